@@ -1,0 +1,1 @@
+"""Built-in sparsity strategies, registered through the `sparsekit.strategies` entry points."""

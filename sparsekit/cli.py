@@ -1,0 +1,56 @@
+"""The `sparsekit` command line. Each command lives in its own module with `configure` and `run`.
+
+A command module defines `configure(parser: argparse.ArgumentParser) -> None` and
+`run(args: argparse.Namespace) -> int`, and is listed once in `COMMANDS`. Modules are imported
+only when their command runs, so `sparsekit --help` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from sparsekit.errors import UserError
+
+# name -> (module, one-line help)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "plugins": ("sparsekit.commands.plugins", "list registered strategies"),
+    "check": ("sparsekit.commands.check", "validate recipes and print them resolved"),
+    "check-plugin": ("sparsekit.commands.check_plugin", "run the conformance checks on a strategy"),
+    "demo": ("sparsekit.commands.demo", "run the demo job on the embedded synthetic data"),
+}
+
+
+def build_parser(argv: list[str]) -> argparse.ArgumentParser:
+    """The parser, with the sub-parser of the command named in `argv` configured."""
+    parser = argparse.ArgumentParser(prog="sparsekit", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (module, help_text) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        if name in argv:
+            importlib.import_module(module).configure(p)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run one command; user errors print one line and exit with status 2."""
+    argv = sys.argv[1:] if argv is None else argv
+    parser = build_parser(argv)
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 2
+    try:
+        code = importlib.import_module(COMMANDS[args.command][0]).run(args)
+    except UserError as err:
+        print(f"error: {err.line()}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    return int(code or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Data: the synthetic driving world, the nuScenes reader, multi-view batches."""

@@ -1,0 +1,21 @@
+"""Errors meant for people: one line naming the file, the key, the bad value and what is valid."""
+
+from __future__ import annotations
+
+
+class UserError(Exception):
+    """A mistake in user input. The CLI prints `error: FILE: KEY: message` and exits with status 2."""
+
+    def __init__(self, message: str, *, file: str | None = None, key: str | None = None) -> None:
+        self.file = file
+        self.key = key
+        self.message = message
+        super().__init__(self.line())
+
+    def line(self) -> str:
+        parts = [p for p in (self.file, self.key) if p]
+        return ": ".join([*parts, self.message])
+
+
+class PluginError(UserError):
+    """A strategy plugin that cannot be found, loaded or validated."""

@@ -1,0 +1,1 @@
+"""Evaluation: nuScenes detection metrics and nuScenes-R relevance."""

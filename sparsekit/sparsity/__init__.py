@@ -1,0 +1,46 @@
+"""The sparsity vocabulary: streams, sites, scorers, routers, buffers, schedules, strategies."""
+
+from sparsekit.sparsity.buffers import DropBuffer, MergeBuffer, StoreBuffer
+from sparsekit.sparsity.routers import GumbelTopKRouter, RandomRouter, TopKRouter, WindowTopKRouter
+from sparsekit.sparsity.schedules import (
+    ExplicitSchedule,
+    GeometricSchedule,
+    KeepSchedule,
+    QuadraticSchedule,
+    Warmup,
+    mean_keep_ratio,
+)
+from sparsekit.sparsity.site import DetectorSpec, SiteContext, SparsityState
+from sparsekit.sparsity.strategy import ComposedStrategy, Strategy, StrategyConfig, StreamPolicy
+from sparsekit.sparsity.stream import Routing, Scores, Stream
+from sparsekit.sparsity.interfaces import Buffer, Router, Schedule, Scorer
+
+__all__ = [
+    "Buffer",
+    "ComposedStrategy",
+    "DetectorSpec",
+    "DropBuffer",
+    "ExplicitSchedule",
+    "GeometricSchedule",
+    "GumbelTopKRouter",
+    "KeepSchedule",
+    "MergeBuffer",
+    "QuadraticSchedule",
+    "RandomRouter",
+    "Router",
+    "Routing",
+    "Schedule",
+    "Scorer",
+    "Scores",
+    "SiteContext",
+    "SparsityState",
+    "StoreBuffer",
+    "Strategy",
+    "StrategyConfig",
+    "Stream",
+    "StreamPolicy",
+    "TopKRouter",
+    "Warmup",
+    "WindowTopKRouter",
+    "mean_keep_ratio",
+]

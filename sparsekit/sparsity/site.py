@@ -1,0 +1,123 @@
+"""What a site tells a strategy: where it is, what the detector looks like, and the pass state."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import torch
+from torch import Tensor
+
+from sparsekit.sparsity.stream import Stream
+
+SiteKind = Literal["backbone", "decoder"]
+
+
+@dataclass(frozen=True)
+class DetectorSpec:
+    """The shape of the detector a strategy is built for: which sites exist and their widths.
+
+    Attributes:
+        backbone_layers: number of ViT blocks; sites `backbone.0 .. backbone.{n-1}`.
+        backbone_dim: token width C.
+        global_layers: 0-based indices of the blocks with global attention.
+        window: window size (tokens per side) of the windowed blocks.
+        grid: token grid (rows, cols) of one camera image.
+        views: cameras per sample.
+        decoder_layers: number of decoder layers; sites `decoder.0 .. decoder.{n-1}`.
+        decoder_dim: query width D.
+        num_queries: queries entering the decoder (initialised + propagated).
+    """
+
+    backbone_layers: int
+    backbone_dim: int
+    global_layers: tuple[int, ...]
+    window: int
+    grid: tuple[int, int]
+    views: int
+    decoder_layers: int
+    decoder_dim: int
+    num_queries: int
+
+    def layers(self, kind: SiteKind) -> int:
+        """Number of sites of one kind."""
+        return self.backbone_layers if kind == "backbone" else self.decoder_layers
+
+    def dim(self, kind: SiteKind) -> int:
+        """Width of the items streamed at sites of one kind."""
+        return self.backbone_dim if kind == "backbone" else self.decoder_dim
+
+
+@dataclass
+class SiteContext:
+    """Everything a site hands a strategy besides the stream itself.
+
+    Attributes:
+        kind: "backbone" (image tokens, one row per camera image) or "decoder" (object queries).
+        layer: 0-based index of the block or decoder layer the site precedes.
+        spec: the detector's shape.
+        training: whether the model is in training mode.
+        step: the optimiser step (drives keep-ratio warm-up).
+        generator: the seeded random generator for this forward pass.
+        batch: the input batch (camera calibration `intrinsics` `[B, V, 3, 3]`, `extrinsics`
+            camera-from-ego `[B, V, 4, 4]`, `ego_pose` `[B, 4, 4]`, ...), when the model has one.
+        queries: the current object queries (`x` `[B, Q, D]`, field `"ref"` `[B, Q, 3]`). At
+            backbone sites these are the queries that will enter the decoder (initialised and
+            propagated), so token scorers can use them from the first frame on.
+        memory: the detector's temporal memory (propagated queries of previous frames), if any.
+        attention: the last layer's attention weights or sampling maps when the model exposes them.
+    """
+
+    kind: SiteKind
+    layer: int
+    spec: DetectorSpec
+    training: bool = False
+    step: int = 0
+    generator: torch.Generator | None = None
+    batch: dict[str, Any] | None = None
+    queries: Stream | None = None
+    memory: Any = None
+    attention: Tensor | None = None
+
+    @property
+    def name(self) -> str:
+        """The site's name, e.g. `backbone.3`."""
+        return f"{self.kind}.{self.layer}"
+
+    @property
+    def num_layers(self) -> int:
+        """Number of sites of this kind."""
+        return self.spec.layers(self.kind)
+
+    @property
+    def is_global(self) -> bool:
+        """Whether the backbone block at this site attends globally."""
+        return self.kind == "backbone" and self.layer in self.spec.global_layers
+
+
+@dataclass
+class SparsityState:
+    """Per-forward-pass state: buffers' stashes, losses and the keep fractions seen at each site.
+
+    The detector creates one per forward pass and hands it to every site, so strategies stay
+    stateless modules and nothing hangs on the model between passes.
+    """
+
+    stash: dict[str, Any] = field(default_factory=dict)
+    losses: dict[str, Tensor] = field(default_factory=dict)
+    fractions: dict[str, float] = field(default_factory=dict)
+    masks: dict[str, list[Tensor]] = field(default_factory=dict)
+    peak_buffer_bytes: int = 0
+
+    def add_loss(self, name: str, value: Tensor) -> None:
+        """Accumulate an auxiliary loss under `name`."""
+        self.losses[name] = self.losses[name] + value if name in self.losses else value
+
+    def record(self, ctx: SiteContext, stream: Stream) -> None:
+        """Remember what fraction of the dense layout the block at `ctx` processes."""
+        self.fractions[ctx.name] = stream.keep_fraction
+
+    def mean_fraction(self, kind: SiteKind) -> float:
+        """Mean fraction of items processed per layer of one kind (1.0 where nothing was recorded)."""
+        values = [v for k, v in self.fractions.items() if k.startswith(kind + ".")]
+        return sum(values) / len(values) if values else 1.0

@@ -1,0 +1,152 @@
+"""Strategies: what a recipe names. A strategy is called at every site of the detector."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+from torch import Tensor, nn
+
+from sparsekit.sparsity.interfaces import Buffer, Router, Scorer
+from sparsekit.sparsity.schedules import KeepSchedule, keep_count
+from sparsekit.sparsity.site import DetectorSpec, SiteContext, SiteKind, SparsityState
+from sparsekit.sparsity.stream import Scores, Stream
+
+
+@dataclass
+class StrategyConfig:
+    """The recipe's `[strategy]` table. Strategies subclass it to add keys of their own.
+
+    Attributes:
+        name: the registered strategy.
+        tkr: total keep ratio, in (0, 1].
+    """
+
+    name: str = "dense"
+    tkr: float = 1.0
+
+    def validate(self) -> None:
+        """Raise `ValueError("key: what is wrong; what is valid")` for values out of range."""
+        if not 0.0 < self.tkr <= 1.0:
+            raise ValueError(f"tkr: {self.tkr!r} is outside (0, 1]; use a ratio such as 0.5")
+
+
+class Strategy(nn.Module):
+    """A sparsity strategy: the detector calls `enter` before and `exit` after every block.
+
+    Subclasses set `config_class` to their config dataclass, and override the three hooks or
+    compose `StreamPolicy`s through `ComposedStrategy`. A strategy holds trainable scorers but
+    no per-pass state: that lives in the `SparsityState` the detector hands to every call.
+
+    Args:
+        config: the validated `[strategy]` table.
+        spec: the detector the strategy is built for.
+    """
+
+    config_class: ClassVar[type[StrategyConfig]] = StrategyConfig
+
+    def __init__(self, config: StrategyConfig, spec: DetectorSpec) -> None:
+        super().__init__()
+        self.config = config
+        self.spec = spec
+
+    def enter(self, stream: Stream, ctx: SiteContext, state: SparsityState) -> Stream:
+        """The stream the block at `ctx` processes."""
+        state.record(ctx, stream)
+        return stream
+
+    def exit(self, stream: Stream, ctx: SiteContext, state: SparsityState) -> Stream:
+        """The stream after the block at `ctx` ran (merge buffers unmerge here)."""
+        return stream
+
+    def finish(self, stream: Stream, ctx: SiteContext, state: SparsityState) -> Stream:
+        """The complete stream, every original item in order, after the last site of a kind."""
+        return stream
+
+    def losses(self, state: SparsityState, targets: dict[str, Any]) -> dict[str, Tensor]:
+        """Auxiliary losses of this pass (ratio, relevance, ...), already weighted."""
+        return dict(state.losses)
+
+    def planned_ratios(self, kind: SiteKind) -> dict[int, float]:
+        """Target keep ratio per site layer of one kind (empty where the stream is not thinned)."""
+        return {}
+
+
+class StreamPolicy(nn.Module):
+    """Scorer, router, buffer and schedule for one kind of stream (tokens or queries).
+
+    Args:
+        scorer: gives relevance to items; None scores every item equally (for random routing).
+        router: turns scores into a split.
+        buffer: what happens to the rest.
+        schedule: keep ratio per site, warm-up and reactivation.
+    """
+
+    def __init__(
+        self, scorer: Scorer | None, router: Router, buffer: Buffer, schedule: KeepSchedule
+    ) -> None:
+        super().__init__()
+        self.scorer = scorer
+        self.router = router
+        self.buffer = buffer
+        self.schedule = schedule
+
+    def enter(self, stream: Stream, ctx: SiteContext, state: SparsityState) -> Stream:
+        key = ctx.kind
+        if self.schedule.reactivate_at == ctx.layer:
+            stream = self.buffer.reactivate(stream, state, key)
+        ratio = self.schedule.keep_ratio_at(ctx.layer, ctx.step if ctx.training else None)
+        if ratio is not None:
+            keep = keep_count(ratio, stream.total)
+            if keep < stream.count:
+                scores = self.score(stream, ctx, state)
+                for name, value in scores.losses.items():
+                    state.add_loss(name, value)
+                routing = self.router.route(scores.score, keep, stream, ctx)
+                if routing.mask is not None:
+                    state.masks.setdefault(key, []).append(routing.mask)
+                stream = self.buffer.split(stream, routing, scores.score, state, key)
+        return stream
+
+    def score(self, stream: Stream, ctx: SiteContext, state: SparsityState) -> Scores:
+        if self.scorer is None:
+            return Scores(score=stream.x.new_zeros(stream.x.shape[:2]))
+        return self.scorer(stream, ctx, state)
+
+    def exit(self, stream: Stream, state: SparsityState, key: str) -> Stream:
+        return self.buffer.after_block(stream, state, key)
+
+    def finish(self, stream: Stream, state: SparsityState, key: str) -> Stream:
+        return self.buffer.restore(stream, state, key)
+
+
+class ComposedStrategy(Strategy):
+    """A strategy made of one `StreamPolicy` per stream kind; kinds without one pass through.
+
+    Subclasses build their policies in `__init__` and assign `self.policies`.
+    """
+
+    def __init__(self, config: StrategyConfig, spec: DetectorSpec) -> None:
+        super().__init__(config, spec)
+        self.policies = nn.ModuleDict()
+
+    def enter(self, stream: Stream, ctx: SiteContext, state: SparsityState) -> Stream:
+        if ctx.kind in self.policies:
+            stream = self.policies[ctx.kind].enter(stream, ctx, state)
+        state.record(ctx, stream)
+        return stream
+
+    def exit(self, stream: Stream, ctx: SiteContext, state: SparsityState) -> Stream:
+        if ctx.kind in self.policies:
+            stream = self.policies[ctx.kind].exit(stream, state, ctx.kind)
+        return stream
+
+    def finish(self, stream: Stream, ctx: SiteContext, state: SparsityState) -> Stream:
+        if ctx.kind in self.policies:
+            stream = self.policies[ctx.kind].finish(stream, state, ctx.kind)
+        return stream
+
+    def planned_ratios(self, kind: SiteKind) -> dict[int, float]:
+        if kind not in self.policies:
+            return {}
+        return self.policies[kind].schedule.schedule.ratios()
