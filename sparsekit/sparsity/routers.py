@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from sparsekit.sparsity.site import SiteContext
+from sparsekit.sparsity.site import DetectorSpec, SiteContext
 from sparsekit.sparsity.stream import Routing, Stream
 
 
@@ -33,12 +33,16 @@ def top_k_split(scores: Tensor, keep: int) -> tuple[Tensor, Tensor]:
 class TopKRouter:
     """Keeps the `keep` highest-scoring items of each row."""
 
+    def count_tolerance(self, spec: DetectorSpec) -> int:
+        """How far (in items per row) the kept count may fall from the scheduled count."""
+        return 1
+
     def route(self, scores: Tensor, keep: int, stream: Stream, ctx: SiteContext) -> Routing:
         kept, rest = top_k_split(scores, keep)
         return Routing(keep=kept, rest=rest)
 
 
-class GumbelTopKRouter:
+class GumbelTopKRouter(TopKRouter):
     """Top-k on Gumbel-perturbed scores in training, with a straight-through keep mask.
 
     The forward value of the mask is the hard 0/1 decision; its gradient is that of a soft
@@ -64,10 +68,11 @@ class GumbelTopKRouter:
         soft = torch.sigmoid((perturbed - threshold) / self.tau)
         kept, rest = top_k_split(perturbed.detach(), keep)
         hard = torch.zeros_like(soft).scatter(1, kept, 1.0)
-        return Routing(keep=kept, rest=rest, mask=hard - soft.detach() + soft)
+        # `hard + (soft - soft.detach())` is exactly the hard mask in the forward pass.
+        return Routing(keep=kept, rest=rest, mask=hard + (soft - soft.detach()))
 
 
-class RandomRouter:
+class RandomRouter(TopKRouter):
     """Keeps `keep` items of each row chosen uniformly at random (ignores the scores)."""
 
     def route(self, scores: Tensor, keep: int, stream: Stream, ctx: SiteContext) -> Routing:
@@ -87,7 +92,7 @@ def window_ids(pos: Tensor, grid: tuple[int, int], window: int) -> tuple[Tensor,
     return ids, rows * cols
 
 
-class WindowTopKRouter:
+class WindowTopKRouter(TopKRouter):
     """Keeps the same fraction inside every window, so each window stays a rectangle of tokens.
 
     Each window keeps `floor(size * keep / N)` of its tokens (at least one), the ones with the
@@ -100,6 +105,11 @@ class WindowTopKRouter:
 
     def __init__(self, window: int | None = None) -> None:
         self.window = window
+
+    def count_tolerance(self, spec: DetectorSpec) -> int:
+        """Rounding happens per window: up to one item per window."""
+        window = self.window or spec.window
+        return max(1, window_ids(torch.zeros(1, 1, 2), spec.grid, window)[1])
 
     def route(self, scores: Tensor, keep: int, stream: Stream, ctx: SiteContext) -> Routing:
         window = self.window or ctx.spec.window

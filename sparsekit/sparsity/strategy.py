@@ -8,7 +8,8 @@ from typing import Any, ClassVar
 from torch import Tensor, nn
 
 from sparsekit.sparsity.interfaces import Buffer, Router, Scorer
-from sparsekit.sparsity.schedules import KeepSchedule, keep_count
+from sparsekit.sparsity.buffers import MergeBuffer
+from sparsekit.sparsity.schedules import KeepSchedule, keep_count, layer_fractions
 from sparsekit.sparsity.site import DetectorSpec, SiteContext, SiteKind, SparsityState
 from sparsekit.sparsity.stream import Scores, Stream
 
@@ -70,6 +71,14 @@ class Strategy(nn.Module):
     def planned_ratios(self, kind: SiteKind) -> dict[int, float]:
         """Target keep ratio per site layer of one kind (empty where the stream is not thinned)."""
         return {}
+
+    def planned_fractions(self, kind: SiteKind) -> list[float]:
+        """Fraction of the dense layout each layer of one kind processes at inference."""
+        return [1.0] * self.spec.layers(kind)
+
+    def count_tolerance(self, kind: SiteKind) -> int:
+        """How far (items per row) a site's kept count may fall from `planned_fractions`."""
+        return 1
 
 
 class StreamPolicy(nn.Module):
@@ -150,3 +159,23 @@ class ComposedStrategy(Strategy):
         if kind not in self.policies:
             return {}
         return self.policies[kind].schedule.schedule.ratios()
+
+    def planned_fractions(self, kind: SiteKind) -> list[float]:
+        if kind not in self.policies:
+            return super().planned_fractions(kind)
+        policy = self.policies[kind]
+        return layer_fractions(
+            policy.schedule.schedule.ratios(),
+            self.spec.layers(kind),
+            policy.schedule.reactivate_at,
+            restore_each_block=isinstance(policy.buffer, MergeBuffer),
+        )
+
+    def count_tolerance(self, kind: SiteKind) -> int:
+        if kind not in self.policies:
+            return 1
+        policy = self.policies[kind]
+        tolerance = policy.router.count_tolerance(self.spec)
+        # A merge buffer adds one representative per routing group; a router's tolerance is
+        # one item per group, so the representatives add as much again.
+        return 2 * tolerance if isinstance(policy.buffer, MergeBuffer) else tolerance

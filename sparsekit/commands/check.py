@@ -1,0 +1,27 @@
+"""`sparsekit check RECIPE... [--set key=value]`: validate recipes and print them resolved."""
+
+from __future__ import annotations
+
+import argparse
+
+from sparsekit.recipe import load_recipe
+
+
+def add_set_option(parser: argparse.ArgumentParser) -> None:
+    """The `--set key.path=value` option every recipe command takes."""
+    parser.add_argument("--set", dest="overrides", action="append", default=[],
+                        metavar="KEY=VALUE", help="override a recipe key (repeatable)")
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("recipes", nargs="+", metavar="RECIPE")
+    add_set_option(parser)
+
+
+def run(args: argparse.Namespace) -> int:
+    for path in args.recipes:
+        recipe = load_recipe(path, args.overrides)
+        if len(args.recipes) > 1:
+            print(f"# {path}")
+        print(recipe.to_toml())
+    return 0

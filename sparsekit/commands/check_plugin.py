@@ -1,0 +1,21 @@
+"""`sparsekit check-plugin NAME`: run the conformance kit on a registered strategy."""
+
+from __future__ import annotations
+
+import argparse
+
+from sparsekit.testing import run_checks
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("name", help="a registered strategy (see `sparsekit plugins`)")
+
+
+def run(args: argparse.Namespace) -> int:
+    results = run_checks(args.name)
+    for r in results:
+        mark = "ok  " if r.ok else "FAIL"
+        print(f"{mark} {r.check} (tkr {r.tkr})" + (f": {r.message}" if r.message else ""))
+    failed = sum(not r.ok for r in results)
+    print(f"{args.name}: {len(results) - failed} passed, {failed} failed")
+    return 1 if failed else 0

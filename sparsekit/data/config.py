@@ -1,0 +1,101 @@
+"""The `[data]` table of a recipe: which dataset, how much of it, at what image size."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+
+@dataclass
+class AugmentConfig:
+    """Training-time image augmentation that keeps the calibration consistent.
+
+    Attributes:
+        enabled: apply augmentation to the training loader (never to validation).
+        scale: range of the random resize factor applied before cropping back to the image size.
+        shift: largest random crop offset, as a fraction of the image size.
+        flip: probability of mirroring a sample left-right (images, boxes, cameras and futures).
+    """
+
+    enabled: bool = True
+    scale: tuple[float, float] = (0.94, 1.11)
+    shift: float = 0.04
+    flip: float = 0.0
+
+    def validate(self) -> None:
+        lo, hi = self.scale
+        if not 0.2 <= lo <= hi <= 5.0:
+            raise ValueError(f"augment.scale: {self.scale!r}; use [lo, hi] with 0.2 <= lo <= hi <= 5")
+        if not 0.0 <= self.shift <= 0.5:
+            raise ValueError(f"augment.shift: {self.shift}; use a fraction in [0, 0.5]")
+        if not 0.0 <= self.flip <= 1.0:
+            raise ValueError(f"augment.flip: {self.flip}; use a probability in [0, 1]")
+
+
+@dataclass
+class DataConfig:
+    """What the detector trains and is evaluated on.
+
+    Attributes:
+        source: "synthetic" (the embedded driving world) or "nuscenes" (a dataset on disk,
+            real or exported from the synthetic world).
+        seed: seeds the synthetic world; train and val scenes come from different seeds.
+        train_scenes: synthetic scenes in the train split.
+        val_scenes: synthetic scenes in the val split.
+        frames_per_scene: labelled keyframes (2 Hz) per synthetic scene; each has a 5 s future.
+        image_height: image height fed to the detector, pixels.
+        image_width: image width fed to the detector, pixels.
+        agent_density: scales how many agents the synthetic world places along the road.
+        cache_dir: where generated scenes are cached ("" = $SPARSEKIT_CACHE or ~/.cache/sparsekit).
+        nuscenes_root: dataset folder holding `samples/` and the version folder (source nuscenes).
+        nuscenes_version: table folder, e.g. "v1.0-mini" or "v1.0-trainval".
+        train_split: scene names for training in a nuScenes dataset ("" = every scene not in
+            val_split); a comma-separated list.
+        val_split: scene names for validation in a nuScenes dataset ("" = the last 20%).
+        order: training sample order: "stream" (each batch slot walks consecutive frames of a
+            scene, for temporal training) or "shuffle" (independent frames).
+        augment: training augmentation.
+    """
+
+    source: Literal["synthetic", "nuscenes"] = "synthetic"
+    seed: int = 0
+    train_scenes: int = 48
+    val_scenes: int = 8
+    frames_per_scene: int = 20
+    image_height: int = 128
+    image_width: int = 352
+    agent_density: float = 1.0
+    cache_dir: str = ""
+    nuscenes_root: str = ""
+    nuscenes_version: str = "v1.0-mini"
+    train_split: str = ""
+    val_split: str = ""
+    order: Literal["stream", "shuffle"] = "stream"
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+
+    def validate(self) -> None:
+        if self.source not in ("synthetic", "nuscenes"):
+            raise ValueError(f"source: {self.source!r}; use 'synthetic' or 'nuscenes'")
+        if self.order not in ("stream", "shuffle"):
+            raise ValueError(f"order: {self.order!r}; use 'stream' or 'shuffle'")
+        for key in ("train_scenes", "val_scenes", "frames_per_scene"):
+            if getattr(self, key) < 1:
+                raise ValueError(f"{key}: {getattr(self, key)} is below 1; use a positive integer")
+        for key in ("image_height", "image_width"):
+            value = getattr(self, key)
+            if not 16 <= value <= 4096 or value % 16:
+                raise ValueError(f"{key}: {value}; use a multiple of 16 between 16 and 4096")
+        if not 0.0 <= self.agent_density <= 10.0:
+            raise ValueError(f"agent_density: {self.agent_density}; use a value in [0, 10]")
+        if self.source == "nuscenes" and not self.nuscenes_root:
+            raise ValueError("nuscenes_root: empty; name the folder that holds samples/ and v1.0-*")
+        self.augment.validate()
+
+    def cache_root(self) -> Path:
+        """The folder that holds generated scenes: cache_dir, else $SPARSEKIT_CACHE, else ~/.cache."""
+        if self.cache_dir:
+            return Path(self.cache_dir).expanduser()
+        env = os.environ.get("SPARSEKIT_CACHE")
+        return Path(env).expanduser() if env else Path.home() / ".cache" / "sparsekit"

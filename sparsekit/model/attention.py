@@ -1,0 +1,248 @@
+"""Windowed and global multi-head attention over a sparse token stream.
+
+A sparse stream is a rectangular `[B, N, C]` of kept tokens per image at any grid positions.
+Global attention is plain attention within each row. Windowed attention groups the kept
+tokens by the window their grid position falls in and runs one batched attention call over all
+windows of all images, `[G, M, C]` with `M` the largest kept count of any window:
+
+- every window holds the same count (the dense grid when windows tile it, or ToC3D-style
+  per-window top-k): the groups are exactly rectangular and the call needs no mask;
+- otherwise windows are padded to `M` slots and the padding is masked out as keys.
+  Empty windows are dropped, so no query row is ever fully masked.
+
+Windows tile the grid from the top-left (`sparsekit.sparsity.routers.window_ids`); the last row
+and column of windows may be partial. A partial window is a smaller window: its missing
+positions are absent, not zero tokens. (ViTDet pads the grid with zero tokens that take part in
+attention; here padding never does, so the sparse and the dense paths agree exactly.)
+
+The projections run on the kept tokens only; grouping moves the `qkv` rows into window order
+and the outputs back, so what is thinned is saved in every matrix product.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from sparsekit.model.rope import Rotary2D, apply_rope
+from sparsekit.sparsity.routers import window_ids
+
+
+@dataclass
+class WindowLayout:
+    """Where each token of a stream goes in the batched window layout `[G, M, ...]`.
+
+    Attributes:
+        dest: slot of each token `[B * N]` (row-major over the stream) in the flat `[G * M]`.
+        groups: number of non-empty windows over all images, G.
+        slots: slots per window, M (the largest kept count of any window).
+        mask: key mask `[G, M]`, True where a slot holds a token; None when every window is full.
+        rows: B, and `tokens`: N, of the stream the layout was built for.
+    """
+
+    dest: Tensor
+    groups: int
+    slots: int
+    mask: Tensor | None
+    rows: int
+    tokens: int
+
+    @classmethod
+    def build(cls, pos: Tensor, grid: tuple[int, int], window: int) -> WindowLayout:
+        """The layout for tokens at grid positions `pos` `[B, N, 2]` in windows of `window`."""
+        ids, per_image = window_ids(pos, grid, window)
+        b, n = ids.shape
+        offsets = torch.arange(b, device=ids.device).unsqueeze(1) * per_image
+        flat = (ids + offsets).flatten()  # window id over all images, [B * N]
+        counts = torch.bincount(flat, minlength=b * per_image)
+        order = torch.argsort(flat, stable=True)
+        sorted_ids = flat[order]
+        starts = torch.cumsum(counts, 0) - counts
+        rank = torch.arange(b * n, device=ids.device) - starts[sorted_ids]
+        occupied = counts > 0
+        compact = torch.cumsum(occupied, 0) - 1
+        filled = counts[occupied]
+        slots = int(filled.max())
+        dest = torch.empty_like(order).scatter_(0, order, compact[sorted_ids] * slots + rank)
+        full = bool((filled == slots).all())
+        mask = None if full else torch.arange(slots, device=ids.device) < filled.unsqueeze(1)
+        return cls(dest=dest, groups=filled.numel(), slots=slots, mask=mask, rows=b, tokens=n)
+
+    @property
+    def padding_fraction(self) -> float:
+        """Fraction of the `G * M` slots that hold padding rather than a token."""
+        return 1.0 - self.rows * self.tokens / (self.groups * self.slots)
+
+    def group(self, t: Tensor) -> Tensor:
+        """Per-token values `[B, N, D]` in window layout `[G, M, D]` (padding slots are zero)."""
+        d = t.shape[-1]
+        flat = t.reshape(-1, d)
+        size = self.groups * self.slots
+        # Every slot is written when windows are full; otherwise padding must be 0, not garbage,
+        # because masked keys still multiply their values by a zero weight.
+        out = flat.new_empty(size, d) if self.mask is None else flat.new_zeros(size, d)
+        return out.index_copy(0, self.dest, flat).view(self.groups, self.slots, d)
+
+    def ungroup(self, t: Tensor) -> Tensor:
+        """Window-layout values `[G, M, D]` back in stream order `[B, N, D]`."""
+        d = t.shape[-1]
+        return t.reshape(-1, d).index_select(0, self.dest).view(self.rows, self.tokens, d)
+
+
+class TokenGeometry:
+    """What attention needs to know about a stream's positions, built once per distinct stream.
+
+    Consecutive blocks between two routing sites see the same tokens; the model keeps one
+    geometry for as long as the stream's `pos` tensor is the same object.
+
+    Args:
+        pos: grid positions `[B, N, 2]` (row, col) of the stream's tokens.
+        grid: the token grid (rows, cols) of one image.
+        window: window side of the windowed layers.
+        rotary: the RoPE tables' maker, or None without RoPE.
+        dtype: dtype of the RoPE tables.
+    """
+
+    def __init__(
+        self,
+        pos: Tensor,
+        grid: tuple[int, int],
+        window: int,
+        rotary: Rotary2D | None,
+        dtype: torch.dtype,
+    ) -> None:
+        self.pos = pos
+        self.grid = grid
+        self.window = window
+        self.rotary = rotary
+        self.dtype = dtype
+
+    @cached_property
+    def windows(self) -> WindowLayout:
+        """The window layout of the windowed layers."""
+        return WindowLayout.build(self.pos, self.grid, self.window)
+
+    @cached_property
+    def rope_global(self) -> tuple[Tensor, Tensor] | None:
+        """RoPE tables `[B, 1, N, d]` for global layers (the grid's long side maps to ref_grid)."""
+        if self.rotary is None:
+            return None
+        cos, sin = self.rotary.tables(self.pos, max(self.grid), self.dtype)
+        return cos.unsqueeze(1), sin.unsqueeze(1)
+
+    @cached_property
+    def rope_window(self) -> tuple[Tensor, Tensor] | None:
+        """RoPE tables `[G, 1, M, d]` in window layout for windowed layers."""
+        if self.rotary is None:
+            return None
+        cos, sin = self.rotary.tables(self.pos, self.window, self.dtype)
+        return self.windows.group(cos).unsqueeze(1), self.windows.group(sin).unsqueeze(1)
+
+
+class Attention(nn.Module):
+    """Multi-head attention with a fused `qkv` projection (EVA-02 / timm weight layout).
+
+    Args:
+        dim: token width C.
+        heads: number of heads; `dim // heads` channels each.
+        inner_norm: EVA-02's sub-LN: a LayerNorm on the attention output before `proj`.
+    """
+
+    def __init__(self, dim: int, heads: int, inner_norm: bool = False) -> None:
+        super().__init__()
+        self.heads = heads
+        self.qkv = nn.Linear(dim, 3 * dim)
+        self.norm = nn.LayerNorm(dim) if inner_norm else nn.Identity()
+        self.proj = nn.Linear(dim, dim)
+
+    def forward(self, x: Tensor, geometry: TokenGeometry, is_global: bool) -> Tensor:
+        """Attention over the stream's tokens `x` `[B, N, C]`; returns `[B, N, C]`."""
+        qkv = self.qkv(x)  # [B, N, 3C]
+        if is_global:
+            out = self.attend(qkv, geometry.rope_global, None)
+        else:
+            layout = geometry.windows
+            out = layout.ungroup(self.attend(layout.group(qkv), geometry.rope_window, layout.mask))
+        return self.proj(self.norm(out))
+
+    def attend(
+        self, qkv: Tensor, rope: tuple[Tensor, Tensor] | None, key_mask: Tensor | None
+    ) -> Tensor:
+        """Scaled dot-product attention inside each group of `qkv` `[G, M, 3C]`: `[G, M, C]`.
+
+        Args:
+            qkv: projected queries, keys and values, grouped (an image, or a window).
+            rope: RoPE tables broadcastable to `[G, heads, M, d]`, or None.
+            key_mask: `[G, M]`, True where a key takes part; None when all do.
+        """
+        g, m, c3 = qkv.shape
+        q, k, v = qkv.view(g, m, 3, self.heads, -1).permute(2, 0, 3, 1, 4).unbind(0)
+        if rope is not None:
+            q, k = apply_rope(q, *rope), apply_rope(k, *rope)
+        mask = None if key_mask is None else key_mask[:, None, None, :]
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)  # [G, heads, M, d]
+        return out.transpose(1, 2).reshape(g, m, c3 // 3)
+
+    def forward_grid(self, x: Tensor, window: int | None, rotary: Rotary2D | None) -> Tensor:
+        """Plain dense attention over a full grid `x` `[B, H, W, C]` (ViTDet-style partition).
+
+        The reference the sparse path is tested and benchmarked against: windows by reshape,
+        the grid padded to whole windows, padding masked as keys (see the module docstring).
+        """
+        b, h, w, c = x.shape
+        rows, cols = torch.meshgrid(
+            torch.arange(h, device=x.device), torch.arange(w, device=x.device), indexing="ij"
+        )
+        if window is None:
+            pos = torch.stack((rows, cols), -1).view(1, h * w, 2)
+            rope = None
+            if rotary is not None:
+                cos, sin = rotary.tables(pos, max(h, w), x.dtype)
+                rope = cos.unsqueeze(1), sin.unsqueeze(1)
+            out = self.attend(self.qkv(x.view(b, h * w, c)), rope, None).view(b, h, w, c)
+            return self.proj(self.norm(out))
+        ph, pw = -h % window, -w % window
+        padded = F.pad(x, (0, 0, 0, pw, 0, ph))
+        hp, wp = h + ph, w + pw
+        rows, cols = torch.meshgrid(
+            torch.arange(hp, device=x.device), torch.arange(wp, device=x.device), indexing="ij"
+        )
+        pos = torch.stack((rows, cols), -1).unsqueeze(0)  # [1, Hp, Wp, 2]
+        valid = ((rows < h) & (cols < w)).view(1, hp, wp, 1)
+        windows = partition_windows(padded, window)  # [B * nW, ws * ws, C]
+        rope = None
+        if rotary is not None:
+            cos, sin = rotary.tables(partition_windows(pos, window), window, x.dtype)
+            rope = cos.repeat(b, 1, 1).unsqueeze(1), sin.repeat(b, 1, 1).unsqueeze(1)
+        mask = None
+        if ph or pw:
+            mask = partition_windows(valid, window).squeeze(-1).repeat(b, 1)
+        out = self.attend(self.qkv(windows), rope, mask)
+        out = unpartition_windows(out, window, b, hp, wp)[:, :h, :w]
+        return self.proj(self.norm(out))
+
+
+def partition_windows(x: Tensor, window: int) -> Tensor:
+    """`[B, H, W, C]` with H, W multiples of `window` -> `[B * nW, window * window, C]`."""
+    b, h, w, c = x.shape
+    x = x.view(b, h // window, window, w // window, window, c)
+    return x.permute(0, 1, 3, 2, 4, 5).reshape(-1, window * window, c)
+
+
+def unpartition_windows(x: Tensor, window: int, b: int, h: int, w: int) -> Tensor:
+    """Inverse of `partition_windows`: `[B * nW, window * window, C]` -> `[B, H, W, C]`."""
+    x = x.view(b, h // window, w // window, window, window, -1)
+    return x.permute(0, 1, 3, 2, 4, 5).reshape(b, h, w, -1)
+
+
+__all__ = [
+    "Attention",
+    "TokenGeometry",
+    "WindowLayout",
+    "partition_windows",
+    "unpartition_windows",
+]

@@ -1,0 +1,170 @@
+"""The recipe's `[model]` table: backbone, decoder, losses, input shape; presets by name."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+from sparsekit.model.vit import ViTConfig
+
+PresetName = Literal["tiny", "vit-b", "vit-l"]
+PRESETS: tuple[str, ...] = ("tiny", "vit-b", "vit-l")
+
+
+@dataclass
+class DecoderConfig:
+    """The DETR3D-style decoder and its temporal memory (`[model.decoder]`).
+
+    Attributes:
+        dim: query width D.
+        layers: decoder layers (sites `decoder.0 ..`).
+        heads: attention heads, in self- and cross-attention.
+        ffn_dim: hidden width of the FFN.
+        dropout: dropout in attention and FFN.
+        points: 3D sampling points per query in the deformable cross-attention.
+        offset_scale: metres of the initial ring of sampling points around a reference point.
+        levels: how many pyramid levels the cross-attention samples (the coarsest ones).
+        num_init_queries: queries from learned anchors.
+        num_propagated: memory queries of the previous frame that join the queries (top-K).
+        memory_frames: frames the FIFO memory holds, each `num_propagated` queries; all but
+            the newest frame are extra keys in self-attention.
+        denoise: add denoising queries (noised ground truth) in training.
+        dn_groups: denoising groups.
+        dn_noise: box noise scale (fraction of box size) of the denoising queries.
+    """
+
+    dim: int = 256
+    layers: int = 6
+    heads: int = 8
+    ffn_dim: int = 2048
+    dropout: float = 0.1
+    points: int = 4
+    offset_scale: float = 1.0
+    levels: int = 4
+    num_init_queries: int = 644
+    num_propagated: int = 256
+    memory_frames: int = 4
+    denoise: bool = False
+    dn_groups: int = 10
+    dn_noise: float = 1.0
+
+    @property
+    def num_queries(self) -> int:
+        """Queries entering the decoder: initialised + propagated."""
+        return self.num_init_queries + self.num_propagated
+
+    def validate(self) -> None:
+        for key in ("dim", "layers", "heads", "ffn_dim", "points", "levels",
+                    "num_init_queries", "memory_frames", "dn_groups"):
+            if getattr(self, key) < 1:
+                raise ValueError(f"{key}: {getattr(self, key)} is below 1; use a positive integer")
+        if self.num_propagated < 0:
+            raise ValueError(f"num_propagated: {self.num_propagated} is negative; use 0 or more")
+        if self.dim % self.heads:
+            raise ValueError(f"heads: {self.heads} does not divide dim {self.dim}; use a divisor")
+        if self.dim % 2:
+            raise ValueError(f"dim: {self.dim} is odd; the 3D sine embedding needs an even width")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"dropout: {self.dropout} is outside [0, 1)")
+
+
+@dataclass
+class LossConfig:
+    """Loss weights and Hungarian matching costs (`[model.loss]`), StreamPETR's by default.
+
+    Attributes:
+        cls_weight: focal classification loss weight.
+        l1_weight: L1 box regression loss weight.
+        focal_alpha, focal_gamma: focal loss parameters (loss and matching cost).
+        match_cls: weight of the focal cost in matching.
+        match_l1: weight of the L1 cost (encoded boxes without velocity) in matching.
+        code_weights: per-coordinate L1 weights of the encoded box
+            `[x, y, z, log l, log w, log h, sin, cos, vx, vy]`.
+        dn_weight: weight of the denoising losses relative to the matched ones.
+    """
+
+    cls_weight: float = 2.0
+    l1_weight: float = 0.25
+    focal_alpha: float = 0.25
+    focal_gamma: float = 2.0
+    match_cls: float = 2.0
+    match_l1: float = 0.25
+    code_weights: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2)
+    dn_weight: float = 1.0
+
+    def validate(self) -> None:
+        if len(self.code_weights) != 10:
+            raise ValueError(
+                f"code_weights: {len(self.code_weights)} values; give 10, one per encoded "
+                "coordinate [x, y, z, log l, log w, log h, sin, cos, vx, vy]"
+            )
+        for key in ("cls_weight", "l1_weight", "match_cls", "match_l1", "dn_weight"):
+            if getattr(self, key) < 0:
+                raise ValueError(f"{key}: {getattr(self, key)} is negative; use 0 or more")
+
+
+@dataclass
+class DetectorConfig:
+    """The whole detector (`[model]`): input shape, backbone, pyramid, decoder, losses.
+
+    Attributes:
+        image_size: (H, W) of every camera image, multiples of 32.
+        views: cameras per sample.
+        pc_range: detection range `(x0, y0, z0, x1, y1, z1)` in metres, ego frame.
+        fpn_dim: channels of the feature pyramid.
+        max_boxes: boxes per sample kept by post-processing.
+        backbone: the ViT.
+        decoder: the decoder and its memory.
+        loss: loss weights and matching costs.
+    """
+
+    image_size: tuple[int, int] = (320, 800)
+    views: int = 6
+    pc_range: tuple[float, ...] = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)
+    fpn_dim: int = 256
+    max_boxes: int = 300
+    backbone: ViTConfig = field(default_factory=lambda: ViTConfig.preset("vit-b"))
+    decoder: DecoderConfig = field(default_factory=DecoderConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+
+    @classmethod
+    def preset(cls, name: str) -> DetectorConfig:
+        """The named preset: `tiny` (two CPU cores), `vit-b` or `vit-l` (the paper's)."""
+        if name == "tiny":
+            return cls(
+                image_size=(128, 352),
+                fpn_dim=128,
+                backbone=ViTConfig.preset("tiny"),
+                decoder=DecoderConfig(
+                    dim=128, layers=3, heads=4, ffn_dim=512, dropout=0.0, points=4,
+                    levels=3, num_init_queries=200, num_propagated=100, memory_frames=2,
+                ),
+            )
+        if name == "vit-b":
+            return cls(backbone=ViTConfig.preset("vit-b"))
+        if name == "vit-l":
+            return cls(backbone=ViTConfig.preset("vit-l"))
+        raise ValueError(f"preset: {name!r} is unknown; valid presets: {', '.join(PRESETS)}")
+
+    def validate(self) -> None:
+        h, w = self.image_size
+        if h <= 0 or w <= 0 or h % 32 or w % 32:
+            raise ValueError(
+                f"image_size: {list(self.image_size)} is not a positive multiple of 32 per side; "
+                "use e.g. [128, 352] or [320, 800]"
+            )
+        if self.views < 1:
+            raise ValueError(f"views: {self.views} is below 1; use the number of cameras, e.g. 6")
+        lo, hi = self.pc_range[:3], self.pc_range[3:]
+        if len(self.pc_range) != 6 or any(a >= b for a, b in zip(lo, hi, strict=False)):
+            raise ValueError(
+                f"pc_range: {list(self.pc_range)} is not [x0, y0, z0, x1, y1, z1] with each "
+                "minimum below its maximum"
+            )
+        if self.max_boxes < 1:
+            raise ValueError(f"max_boxes: {self.max_boxes} is below 1; nuScenes allows up to 500")
+        self.decoder.validate()
+        self.loss.validate()
+
+
+__all__ = ["PRESETS", "DecoderConfig", "DetectorConfig", "LossConfig", "PresetName"]

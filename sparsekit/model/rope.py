@@ -1,0 +1,68 @@
+"""2D rotary position embedding (EVA-02 / timm layout), computed per token from its grid position.
+
+Each head's channels are split in two halves: the first rotates by the token's row, the second
+by its column, in adjacent channel pairs `(2i, 2i + 1)` with frequencies
+`theta ** (-k / (head_dim / 4))`. This is the layout of EVA-02's `VisionRotaryEmbeddingFast` and of
+timm's `RotaryEmbeddingCat`, so pretrained attention weights see the rotation they were trained
+with.
+
+Rotary embedding is relative: `<rot(q, p), rot(k, p')>` depends only on `p - p'`. A windowed
+layer therefore gets the same attention from absolute grid positions as from positions inside
+its window, and a sparse stream can carry absolute positions everywhere.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+
+class Rotary2D:
+    """Rotation tables for 2D RoPE; no parameters.
+
+    Args:
+        head_dim: channels per head; must be divisible by 4 (two axes, channel pairs).
+        theta: the frequency base.
+        ref_grid: the pretraining grid side the positions are rescaled to (EVA-02: 224 / 14 = 16).
+    """
+
+    def __init__(self, head_dim: int, theta: float = 10000.0, ref_grid: int = 16) -> None:
+        if head_dim % 4:
+            raise ValueError(f"head_dim: {head_dim} is not divisible by 4; 2D RoPE needs that")
+        self.head_dim = head_dim
+        self.theta = theta
+        self.ref_grid = ref_grid
+
+    def frequencies(self) -> Tensor:
+        """Angular frequency of each channel pair of one axis, `[head_dim // 4]`."""
+        bands = self.head_dim // 4
+        return self.theta ** (-torch.arange(bands, dtype=torch.float32) / bands)
+
+    def tables(self, pos: Tensor, span: int, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
+        """`cos` and `sin` tables `[B, N, head_dim]` for grid positions `pos` `[B, N, 2]`.
+
+        Args:
+            pos: (row, col) of each token.
+            span: tokens per side of the region the layer attends over (the window, or the grid);
+                it maps onto `ref_grid`, as EVA-02 does when fine-tuning at a new resolution.
+            dtype: dtype of the returned tables.
+        """
+        scale = self.ref_grid / span
+        angles = pos.to(torch.float32).unsqueeze(-1) * scale * self.frequencies().to(pos.device)
+        # [B, N, 2, bands] -> [B, N, 2 * bands], rows first, each angle twice (one channel pair).
+        angles = angles.flatten(-2).repeat_interleave(2, dim=-1)
+        return angles.cos().to(dtype), angles.sin().to(dtype)
+
+
+def rotate_pairs(x: Tensor) -> Tensor:
+    """`(x0, x1, x2, x3, ...) -> (-x1, x0, -x3, x2, ...)` over the last dimension."""
+    pairs = x.unflatten(-1, (-1, 2))
+    return torch.stack((-pairs[..., 1], pairs[..., 0]), dim=-1).flatten(-2)
+
+
+def apply_rope(x: Tensor, cos: Tensor, sin: Tensor) -> Tensor:
+    """Rotate queries or keys `x` `[..., N, head_dim]` by tables broadcastable to it."""
+    return x * cos + rotate_pairs(x) * sin
+
+
+__all__ = ["Rotary2D", "apply_rope", "rotate_pairs"]

@@ -1,0 +1,88 @@
+"""Reading recipes: TOML files, `base` chains merged deeply, `--set` overrides."""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Any
+
+from sparsekit.errors import UserError
+
+
+def read_toml(path: Path) -> dict[str, Any]:
+    """One TOML file as a table; missing files and syntax errors are user errors."""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise UserError("file not found; give the path of a TOML recipe", file=str(path)) from None
+    except (IsADirectoryError, PermissionError, UnicodeDecodeError) as err:
+        raise UserError(f"cannot read ({err.__class__.__name__}); give a UTF-8 TOML file",
+                        file=str(path)) from None
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise UserError(f"TOML syntax error: {err}; fix the syntax there", file=str(path)) from None
+
+
+def deep_merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    """`over` on top of `base`: tables merge key by key, everything else is replaced."""
+    out = dict(base)
+    for key, value in over.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = deep_merge(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def resolve_chain(path: Path, _seen: tuple[Path, ...] = ()) -> dict[str, Any]:
+    """A recipe with its `base` chain merged in (the base first, this file on top).
+
+    `base` is a path relative to the file that names it. Cycles are rejected.
+    """
+    path = path.resolve()
+    if path in _seen:
+        chain = " -> ".join(p.name for p in (*_seen, path))
+        raise UserError(f"base cycle {chain}; a recipe cannot inherit from itself",
+                        file=str(_seen[-1]), key="base")
+    data = read_toml(path)
+    base = data.pop("base", None)
+    if base is None:
+        return data
+    if not isinstance(base, str):
+        raise UserError(f"got {base!r}; expected a relative path string", file=str(path), key="base")
+    base_path = path.parent / base
+    if not base_path.is_file():
+        raise UserError(f"base file {base!r} not found (looked at {base_path}); give a path "
+                        "relative to this recipe", file=str(path), key="base")
+    return deep_merge(resolve_chain(base_path, (*_seen, path)), data)
+
+
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """`key.path=value` as (path, value); the value is read as TOML, else as a plain string."""
+    key, sep, raw = text.partition("=")
+    keys = [k.strip() for k in key.split(".")]
+    if not sep or not all(keys):
+        raise UserError(f"{text!r} is not KEY=VALUE; write e.g. strategy.tkr=0.3", file="--set")
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    return keys, value
+
+
+def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
+    """The recipe table with each `--set key.path=value` applied in order."""
+    out = deep_merge({}, data)
+    for text in overrides:
+        keys, value = parse_override(text)
+        table = out
+        for i, key in enumerate(keys[:-1]):
+            nxt = table.setdefault(key, {})
+            if not isinstance(nxt, dict):
+                raise UserError(f"{'.'.join(keys[: i + 1])} is not a table; cannot set {text!r}",
+                                file="--set", key=".".join(keys))
+            table[key] = nxt = dict(nxt)
+            table = nxt
+        table[keys[-1]] = value
+    return out

@@ -1,0 +1,118 @@
+"""The recipe: one TOML file (with its base chain) that fixes everything a run does."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import tomli_w
+
+from sparsekit import registry
+from sparsekit.errors import UserError
+from sparsekit.recipe.load import apply_overrides, resolve_chain
+from sparsekit.recipe.validate import _unknown, build, to_table
+from sparsekit.sparsity.strategy import StrategyConfig
+from sparsekit.train.config import TrainConfig
+
+
+@dataclass
+class Recipe:
+    """A validated recipe.
+
+    Attributes:
+        name: a label for tables and plots (defaults to the file's stem).
+        seed: seeds data order, initialisation and random routing.
+        strategy: the `[strategy]` table, validated by the named strategy's own config class.
+        train: the `[train]` table.
+        source: the file the recipe was read from (not a TOML key).
+    """
+
+    name: str = ""
+    seed: int = 0
+    strategy: StrategyConfig = field(default_factory=StrategyConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    source: str = ""
+
+    def to_toml(self) -> str:
+        """The fully resolved recipe as TOML."""
+        table = to_table(self)
+        table.pop("source", None)
+        return tomli_w.dumps(table)
+
+    def write(self, path: Path) -> None:
+        """Write the resolved recipe atomically to `path`."""
+        atomic_write_text(path, self.to_toml())
+
+    def resolve_path(self, value: str) -> Path:
+        """A path written in the recipe, relative to the recipe's file."""
+        p = Path(value).expanduser()
+        return p if p.is_absolute() or not self.source else Path(self.source).parent / p
+
+
+# Top-level tables other than [strategy], and the dataclass each is validated into.
+SECTIONS: dict[str, type] = {"train": TrainConfig}
+
+
+def recipe_from_table(data: dict[str, Any], *, file: str) -> Recipe:
+    """Validate a resolved recipe table completely: every key, type and range."""
+    known = {"name", "seed", "strategy", *SECTIONS}
+    for key in data:
+        if key not in known:
+            raise UserError(_unknown(key, sorted(known)), file=file, key=key)
+    values: dict[str, Any] = {}
+    for key in ("name", "seed"):
+        if key in data:
+            expected = str if key == "name" else int
+            if not isinstance(data[key], expected) or isinstance(data[key], bool):
+                kind = "a string" if expected is str else "an integer"
+                raise UserError(f"got {data[key]!r}; expected {kind}", file=file, key=key)
+            values[key] = data[key]
+    values.setdefault("name", Path(file).stem)
+    values["strategy"] = strategy_config(data.get("strategy", {}), file=file)
+    for key, cls in SECTIONS.items():
+        values[key] = build(cls, data.get(key, {}), file=file, prefix=key)
+    return Recipe(**values, source=file)
+
+
+def strategy_config(table: Any, *, file: str) -> StrategyConfig:
+    """The `[strategy]` table validated by the config class of the strategy it names."""
+    if not isinstance(table, dict):
+        raise UserError(f"got {table!r}; expected a table with name and tkr", file=file,
+                        key="strategy")
+    name = table.get("name", "dense")
+    if not isinstance(name, str):
+        raise UserError(f"got {name!r}; expected a strategy name string", file=file,
+                        key="strategy.name")
+    try:
+        cls = registry.get(name)
+    except UserError as err:
+        raise UserError(err.message, file=file, key=err.key) from None
+    return build(cls.config_class, table, file=file, prefix="strategy")
+
+
+def load_recipe(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> Recipe:
+    """Read, merge, override and validate a recipe before any work starts."""
+    file = str(path)
+    data = apply_overrides(resolve_chain(Path(path)), list(overrides))
+    return recipe_from_table(data, file=file)
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    """Write a text file so that readers see the old or the new content, never a half."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+__all__ = ["Recipe", "SECTIONS", "atomic_write_text", "load_recipe", "recipe_from_table"]

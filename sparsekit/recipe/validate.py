@@ -1,0 +1,156 @@
+"""Build typed config dataclasses from TOML tables, with errors that say what would be valid."""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import types
+import typing
+from typing import Any, Literal, TypeVar, get_args, get_origin
+
+from sparsekit.errors import UserError
+
+T = TypeVar("T")
+
+
+def build(cls: type[T], data: dict[str, Any], *, file: str, prefix: str = "") -> T:
+    """An instance of dataclass `cls` from a mapping, checked key by key.
+
+    Unknown keys are rejected with the nearest valid one; values are checked against the field
+    types; afterwards the instance's own `validate()` (if any) checks ranges.
+
+    Args:
+        cls: the config dataclass.
+        data: the TOML table.
+        file: the recipe file, named in errors.
+        prefix: the dotted path of this table in the recipe, named in errors.
+    """
+    if not isinstance(data, dict):
+        raise UserError(f"expected a table, got {_describe(data)}", file=file, key=prefix or None)
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.init}  # type: ignore[arg-type]
+    values: dict[str, Any] = {}
+    for key, value in data.items():
+        path = f"{prefix}.{key}" if prefix else key
+        if key not in fields:
+            raise UserError(_unknown(key, list(fields)), file=file, key=path)
+        values[key] = _convert(hints[key], value, file=file, path=path)
+    missing = [
+        name
+        for name, f in fields.items()
+        if name not in values
+        and f.default is dataclasses.MISSING
+        and f.default_factory is dataclasses.MISSING
+    ]
+    if missing:
+        key = f"{prefix}.{missing[0]}" if prefix else missing[0]
+        raise UserError("required key is missing", file=file, key=key)
+    instance = cls(**values)
+    check = getattr(instance, "validate", None)
+    if callable(check):
+        try:
+            check()
+        except ValueError as err:
+            key, _, message = str(err).partition(": ")
+            if not message:
+                key, message = "", str(err)
+            full = ".".join(p for p in (prefix, key) if p)
+            raise UserError(message, file=file, key=full or None) from None
+    return instance
+
+
+def _unknown(key: str, valid: list[str]) -> str:
+    near = difflib.get_close_matches(key, valid, n=1, cutoff=0.5)
+    hint = f"did you mean {near[0]!r}? " if near else ""
+    return f"unknown key; {hint}valid keys: {', '.join(sorted(valid))}"
+
+
+def _describe(value: Any) -> str:
+    kind = {dict: "a table", list: "an array", str: "a string", bool: "a boolean"}.get(type(value))
+    return f"{kind or type(value).__name__} {value!r}" if not isinstance(value, dict) else "a table"
+
+
+def _type_name(tp: Any) -> str:
+    origin = get_origin(tp)
+    if origin is Literal:
+        return "one of " + ", ".join(repr(a) for a in get_args(tp))
+    if origin in (list, tuple):
+        args = [a for a in get_args(tp) if a is not Ellipsis]
+        return f"an array of {_type_name(args[0])}" if args else "an array"
+    if origin in (typing.Union, types.UnionType):
+        return " or ".join(_type_name(a) for a in get_args(tp) if a is not type(None))
+    if dataclasses.is_dataclass(tp):
+        return "a table"
+    return {int: "an integer", float: "a number", str: "a string", bool: "true or false"}.get(
+        tp, getattr(tp, "__name__", str(tp))
+    )
+
+
+def _convert(tp: Any, value: Any, *, file: str, path: str) -> Any:
+    def wrong() -> UserError:
+        return UserError(f"got {_describe(value)}; expected {_type_name(tp)}", file=file, key=path)
+
+    origin = get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        options = [a for a in get_args(tp) if a is not type(None)]
+        for option in options:
+            try:
+                return _convert(option, value, file=file, path=path)
+            except UserError:
+                continue
+        raise wrong()
+    if origin is Literal:
+        if value not in get_args(tp) or isinstance(value, bool) != any(
+            isinstance(a, bool) for a in get_args(tp)
+        ):
+            raise wrong()
+        return value
+    if origin in (list, tuple):
+        if not isinstance(value, list):
+            raise wrong()
+        args = get_args(tp)
+        item_tp = args[0] if args else Any
+        items = [_convert(item_tp, v, file=file, path=f"{path}[{i}]") for i, v in enumerate(value)]
+        return tuple(items) if origin is tuple else items
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise wrong()
+        item_tp = get_args(tp)[1] if get_args(tp) else Any
+        return {k: _convert(item_tp, v, file=file, path=f"{path}.{k}") for k, v in value.items()}
+    if dataclasses.is_dataclass(tp):
+        return build(tp, value, file=file, prefix=path)  # type: ignore[arg-type]
+    if tp is Any:
+        return value
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise wrong()
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise wrong()
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise wrong()
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise wrong()
+        return value
+    raise UserError(f"unsupported config type {tp!r}", file=file, key=path)
+
+
+def to_table(instance: Any) -> dict[str, Any]:
+    """A dataclass as a TOML-ready table (None values left out, tuples as arrays)."""
+
+    def plain(v: Any) -> Any:
+        if dataclasses.is_dataclass(v) and not isinstance(v, type):
+            return {f.name: plain(getattr(v, f.name)) for f in dataclasses.fields(v)
+                    if getattr(v, f.name) is not None}
+        if isinstance(v, (list, tuple)):
+            return [plain(x) for x in v]
+        if isinstance(v, dict):
+            return {k: plain(x) for k, x in v.items() if x is not None}
+        return v
+
+    return plain(instance)

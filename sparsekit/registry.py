@@ -1,0 +1,124 @@
+"""The strategy registry: plugins found through the `sparsekit.strategies` entry-point group.
+
+Discovery (reading entry points) is separate from loading (importing a plugin), results are
+sorted by name for determinism, and both are cached once per process. Built-in strategies are
+declared in sparsekit's own `pyproject.toml` exactly as a third party declares its own.
+"""
+
+from __future__ import annotations
+
+import difflib
+import functools
+import importlib.metadata as md
+from dataclasses import dataclass
+
+from sparsekit.errors import PluginError
+from sparsekit.sparsity.strategy import Strategy
+
+GROUP = "sparsekit.strategies"
+
+
+@dataclass(frozen=True)
+class PluginEntry:
+    """A discovered (not yet imported) strategy plugin."""
+
+    name: str
+    value: str
+    distribution: str
+    version: str
+
+    @property
+    def module(self) -> str:
+        """The module the entry point names."""
+        return self.value.split(":")[0].strip()
+
+
+@dataclass(frozen=True)
+class PluginInfo:
+    """A plugin after loading: its class, or the error that kept it from loading."""
+
+    entry: PluginEntry
+    strategy: type[Strategy] | None
+    error: str | None
+
+    @property
+    def summary(self) -> str:
+        """First line of the strategy's docstring, or the load error."""
+        if self.strategy is None:
+            return f"failed to load: {self.error}"
+        doc = (self.strategy.__doc__ or "").strip()
+        return doc.splitlines()[0] if doc else ""
+
+    def as_dict(self) -> dict[str, str | None]:
+        return {
+            "name": self.entry.name,
+            "module": self.entry.module,
+            "distribution": self.entry.distribution,
+            "version": self.entry.version,
+            "summary": self.summary,
+            "error": self.error,
+        }
+
+
+@functools.cache
+def discover() -> tuple[PluginEntry, ...]:
+    """Every entry point in the group, sorted by name; duplicates of one name are an error."""
+    seen: dict[str, PluginEntry] = {}
+    for dist in md.distributions():
+        dist_name = dist.metadata["Name"] or "?"
+        for ep in dist.entry_points:
+            if ep.group != GROUP:
+                continue
+            entry = PluginEntry(ep.name, ep.value, dist_name, dist.version or "")
+            other = seen.get(ep.name)
+            # The same distribution can be visible twice (an editable install's metadata
+            # beside its source tree); only a real clash of two sources is an error.
+            if other is not None and (other.distribution, other.value) != (
+                entry.distribution,
+                entry.value,
+            ):
+                raise PluginError(
+                    f"two plugins are named {ep.name!r}: {other.value} (from {other.distribution}) "
+                    f"and {entry.value} (from {entry.distribution}); rename one entry point",
+                    key=GROUP,
+                )
+            seen[ep.name] = entry
+    return tuple(seen[name] for name in sorted(seen))
+
+
+def names() -> list[str]:
+    """Names of the discovered strategies, sorted."""
+    return [e.name for e in discover()]
+
+
+@functools.cache
+def _load(entry: PluginEntry) -> PluginInfo:
+    try:
+        obj = md.EntryPoint(entry.name, entry.value, GROUP).load()
+    except Exception as err:  # a broken plugin must not take the others down
+        return PluginInfo(entry, None, f"{type(err).__name__}: {err}")
+    if not (isinstance(obj, type) and issubclass(obj, Strategy)):
+        return PluginInfo(entry, None, f"{entry.value} is not a sparsekit.sparsity.Strategy subclass")
+    return PluginInfo(entry, obj, None)
+
+
+def describe() -> list[PluginInfo]:
+    """Every plugin, loaded (or with its load error), sorted by name."""
+    return [_load(e) for e in discover()]
+
+
+def get(name: str) -> type[Strategy]:
+    """The strategy class registered as `name`."""
+    entries = {e.name: e for e in discover()}
+    if name not in entries:
+        near = difflib.get_close_matches(name, list(entries), n=1)
+        hint = f" (did you mean {near[0]!r}?)" if near else ""
+        valid = ", ".join(entries) or "none"
+        raise PluginError(f"unknown strategy {name!r}{hint}; registered: {valid}", key="strategy.name")
+    info = _load(entries[name])
+    if info.strategy is None:
+        raise PluginError(
+            f"strategy {name!r} from {info.entry.distribution} failed to load: {info.error}",
+            key="strategy.name",
+        )
+    return info.strategy

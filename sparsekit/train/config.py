@@ -1,0 +1,55 @@
+"""The `[train]` table of a recipe."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass
+class TrainConfig:
+    """How a detector is trained.
+
+    Attributes:
+        steps: optimiser steps.
+        batch_size: samples (of all views) per step and process.
+        lr: peak AdamW learning rate.
+        weight_decay: AdamW weight decay.
+        lr_warmup_steps: linear learning-rate warm-up before the cosine decay.
+        min_lr_ratio: the cosine decays to `lr * min_lr_ratio`.
+        grad_clip: max gradient norm (0 disables clipping).
+        bf16: autocast the forward pass to bfloat16.
+        init: checkpoint to start from (a path relative to the recipe, or empty for scratch).
+        log_every: steps between `metrics.jsonl` lines.
+        checkpoint_every: steps between checkpoints.
+        max_minutes: stop early after this much wall-clock training (0: no limit).
+        threads: torch intra-op threads (0: torch's default).
+        workers: DataLoader worker processes.
+    """
+
+    steps: int = 1000
+    batch_size: int = 1
+    lr: float = 4e-4
+    weight_decay: float = 0.01
+    lr_warmup_steps: int = 50
+    min_lr_ratio: float = 0.01
+    grad_clip: float = 35.0
+    bf16: bool = False
+    init: str = ""
+    log_every: int = 10
+    checkpoint_every: int = 200
+    max_minutes: float = 0.0
+    threads: int = 0
+    workers: int = 0
+
+    def validate(self) -> None:
+        for key in ("steps", "batch_size", "log_every", "checkpoint_every"):
+            if getattr(self, key) < 1:
+                raise ValueError(f"{key}: {getattr(self, key)} is below 1; use a positive integer")
+        if self.lr <= 0:
+            raise ValueError(f"lr: {self.lr} is not positive; use e.g. 4e-4")
+        if not 0 <= self.min_lr_ratio <= 1:
+            raise ValueError(f"min_lr_ratio: {self.min_lr_ratio} is outside [0, 1]")
+        for key in ("weight_decay", "grad_clip", "max_minutes", "lr_warmup_steps", "threads",
+                    "workers"):
+            if getattr(self, key) < 0:
+                raise ValueError(f"{key}: {getattr(self, key)} is negative; use 0 or more")
