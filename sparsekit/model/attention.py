@@ -182,7 +182,9 @@ class Attention(nn.Module):
         g, m, c3 = qkv.shape
         q, k, v = qkv.view(g, m, 3, self.heads, -1).permute(2, 0, 3, 1, 4).unbind(0)
         if rope is not None:
-            q, k = apply_rope(q, *rope), apply_rope(k, *rope)
+            # Under autocast the projections run in low precision; the tables follow them.
+            cos, sin = (t.to(q.dtype) for t in rope)
+            q, k = apply_rope(q, cos, sin), apply_rope(k, cos, sin)
         mask = None if key_mask is None else key_mask[:, None, None, :]
         out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)  # [G, heads, M, d]
         return out.transpose(1, 2).reshape(g, m, c3 // 3)
