@@ -1,0 +1,45 @@
+import subprocess
+import sys
+from pathlib import Path
+
+
+def test_check_prints_the_resolved_recipe(cli, tmp_path):
+    path = tmp_path / "r.toml"
+    path.write_text('[strategy]\nname = "random"\ntkr = 0.5\n')
+    code, out, _ = cli("check", str(path), "--set", "train.steps=4")
+    assert code == 0
+    assert 'name = "random"' in out and "steps = 4" in out and "tkr = 0.5" in out
+
+
+def test_bad_recipe_exits_2_with_one_line_and_no_traceback(tmp_path):
+    path = tmp_path / "r.toml"
+    path.write_text('[strategy]\nname = "random"\ntkr = 1.5\n')
+    proc = subprocess.run([sys.executable, "-m", "sparsekit", "check", str(path)],
+                          capture_output=True, text=True)
+    assert proc.returncode == 2
+    assert proc.stderr.strip() == (
+        f"error: {path}: strategy.tkr: 1.5 is outside (0, 1]; use a ratio such as 0.5")
+
+
+def test_check_plugin_reports_every_check(cli):
+    code, out, _ = cli("check-plugin", "random")
+    assert code == 0 and out.strip().endswith("random: 12 passed, 0 failed")
+
+
+def test_check_plugin_unknown_name_is_a_user_error(cli):
+    code, _, err = cli("check-plugin", "nope")
+    assert code == 2 and "unknown strategy 'nope'" in err
+
+
+def test_no_command_prints_help_and_exits_2(cli):
+    code, out, _ = cli()
+    assert code == 2 and "COMMAND" in out
+
+
+def test_every_package_folder_is_declared_in_pyproject():
+    import tomllib
+
+    root = Path(__file__).resolve().parents[1]
+    declared = set(tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
+    found = {".".join(p.parent.relative_to(root).parts) for p in (root / "sparsekit").rglob("__init__.py")}
+    assert found <= declared, f"add {sorted(found - declared)} to [tool.setuptools] packages"
