@@ -118,3 +118,29 @@ def test_two_plugins_with_one_name_is_an_error_naming_both(tmp_path, cli_process
 @pytest.mark.parametrize("name", ["dense", "random"])
 def test_get_returns_the_strategy_class(name):
     assert registry.get(name).__module__ == f"sparsekit_plugins.{name}"
+
+
+def test_the_readme_plugin_example_installs_and_conforms(tmp_path, cli_process):
+    """The README's 'write your own strategy' section, built by pip as a package of its own."""
+    import re
+    import subprocess
+    import sys
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    blocks = re.findall(r"```(\w+)\n(.*?)```", readme, re.S)
+    project = next(b for lang, b in blocks if lang == "toml" and "sparsekit-norm" in b)
+    code = next(b for lang, b in blocks if lang == "python" and "NormStrategy" in b)
+    pkg = tmp_path / "pkg"
+    (pkg / "sparsekit_norm").mkdir(parents=True)
+    (pkg / "pyproject.toml").write_text(
+        '[build-system]\nrequires = ["setuptools"]\nbuild-backend = "setuptools.build_meta"\n'
+        + project.replace('dependencies = ["sparsekit"]', "dependencies = []")
+    )
+    (pkg / "sparsekit_norm" / "__init__.py").write_text(code)
+    site = tmp_path / "site"
+    subprocess.run([sys.executable, "-m", "pip", "install", "--quiet", "--no-deps",
+                    "--no-build-isolation", "--target", str(site), str(pkg)], check=True,
+                   capture_output=True)
+    checked = cli_process("check-plugin", "norm", pythonpath=[site])
+    assert checked.returncode == 0, checked.stdout + checked.stderr
+    assert "norm: 12 passed, 0 failed" in checked.stdout
