@@ -34,9 +34,9 @@ class Rotary2D:
         self.ref_grid = ref_grid
 
     def frequencies(self) -> Tensor:
-        """Angular frequency of each channel pair of one axis, `[head_dim // 4]`."""
+        """Angular frequency of each channel pair of one axis, `[head_dim // 4]` (float64)."""
         bands = self.head_dim // 4
-        return self.theta ** (-torch.arange(bands, dtype=torch.float32) / bands)
+        return self.theta ** (-torch.arange(bands, dtype=torch.float64) / bands)
 
     def tables(self, pos: Tensor, span: int, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
         """`cos` and `sin` tables `[B, N, head_dim]` for grid positions `pos` `[B, N, 2]`.
@@ -48,7 +48,9 @@ class Rotary2D:
             dtype: dtype of the returned tables.
         """
         scale = self.ref_grid / span
-        angles = pos.to(torch.float32).unsqueeze(-1) * scale * self.frequencies().to(pos.device)
+        work = torch.promote_types(dtype, torch.float32)  # float64 tables for float64 tests
+        freqs = self.frequencies().to(pos.device, work)
+        angles = pos.to(work).unsqueeze(-1) * scale * freqs
         # [B, N, 2, bands] -> [B, N, 2 * bands], rows first, each angle twice (one channel pair).
         angles = angles.flatten(-2).repeat_interleave(2, dim=-1)
         return angles.cos().to(dtype), angles.sin().to(dtype)
