@@ -1,0 +1,1 @@
+"""SToRe3D: joint token/query sparsity with store-reactivate buffers."""
