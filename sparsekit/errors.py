@@ -4,7 +4,7 @@ from __future__ import annotations
 
 
 class UserError(Exception):
-    """A mistake in user input. The CLI prints `error: FILE: KEY: message` and exits with status 2."""
+    """A mistake in user input: the CLI prints `error: FILE: KEY: message` and exits with 2."""
 
     def __init__(self, message: str, *, file: str | None = None, key: str | None = None) -> None:
         self.file = file

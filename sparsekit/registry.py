@@ -98,7 +98,9 @@ def _load(entry: PluginEntry) -> PluginInfo:
     except Exception as err:  # a broken plugin must not take the others down
         return PluginInfo(entry, None, f"{type(err).__name__}: {err}")
     if not (isinstance(obj, type) and issubclass(obj, Strategy)):
-        return PluginInfo(entry, None, f"{entry.value} is not a sparsekit.sparsity.Strategy subclass")
+        return PluginInfo(
+            entry, None, f"{entry.value} is not a sparsekit.sparsity.Strategy subclass"
+        )
     return PluginInfo(entry, obj, None)
 
 
@@ -114,7 +116,9 @@ def get(name: str) -> type[Strategy]:
         near = difflib.get_close_matches(name, list(entries), n=1)
         hint = f" (did you mean {near[0]!r}?)" if near else ""
         valid = ", ".join(entries) or "none"
-        raise PluginError(f"unknown strategy {name!r}{hint}; registered: {valid}", key="strategy.name")
+        raise PluginError(
+            f"unknown strategy {name!r}{hint}; registered: {valid}", key="strategy.name"
+        )
     info = _load(entries[name])
     if info.strategy is None:
         raise PluginError(

@@ -32,7 +32,13 @@ def cli_process():
     def run(*args: str, pythonpath: list[Path] = (), cwd: Path | None = None):
         env = dict(os.environ)
         env["PYTHONPATH"] = os.pathsep.join([*map(str, pythonpath), env.get("PYTHONPATH", "")])
-        return subprocess.run([sys.executable, "-m", "sparsekit", *args], capture_output=True,
-                              text=True, env=env, cwd=cwd or ROOT, timeout=300)
+        return subprocess.run(
+            [sys.executable, "-m", "sparsekit", *args],
+            capture_output=True,
+            text=True,
+            env=env,
+            cwd=cwd or ROOT,
+            timeout=300,
+        )
 
     return run

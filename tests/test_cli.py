@@ -14,11 +14,13 @@ def test_check_prints_the_resolved_recipe(cli, tmp_path):
 def test_bad_recipe_exits_2_with_one_line_and_no_traceback(tmp_path):
     path = tmp_path / "r.toml"
     path.write_text('[strategy]\nname = "random"\ntkr = 1.5\n')
-    proc = subprocess.run([sys.executable, "-m", "sparsekit", "check", str(path)],
-                          capture_output=True, text=True)
+    proc = subprocess.run(
+        [sys.executable, "-m", "sparsekit", "check", str(path)], capture_output=True, text=True
+    )
     assert proc.returncode == 2
     assert proc.stderr.strip() == (
-        f"error: {path}: strategy.tkr: 1.5 is outside (0, 1]; use a ratio such as 0.5")
+        f"error: {path}: strategy.tkr: 1.5 is outside (0, 1]; use a ratio such as 0.5"
+    )
 
 
 def test_check_plugin_reports_every_check(cli):
@@ -40,6 +42,11 @@ def test_every_package_folder_is_declared_in_pyproject():
     import tomllib
 
     root = Path(__file__).resolve().parents[1]
-    declared = set(tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
-    found = {".".join(p.parent.relative_to(root).parts) for p in (root / "sparsekit").rglob("__init__.py")}
+    declared = set(
+        tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]
+    )
+    found = {
+        ".".join(p.parent.relative_to(root).parts)
+        for p in (root / "sparsekit").rglob("__init__.py")
+    }
     assert found <= declared, f"add {sorted(found - declared)} to [tool.setuptools] packages"

@@ -42,8 +42,9 @@ class NormStrategy(ComposedStrategy):
         super().__init__(config, spec)
         last = spec.decoder_layers - 1
         schedule = QuadraticSchedule(config.tkr, spec.decoder_layers, (1,))
-        self.policies["decoder"] = StreamPolicy(NormScorer(spec.decoder_dim), GumbelTopKRouter(),
-                                                StoreBuffer(), KeepSchedule(schedule, reactivate_at=last))
+        self.policies["decoder"] = StreamPolicy(
+            NormScorer(spec.decoder_dim), GumbelTopKRouter(), StoreBuffer(),
+            KeepSchedule(schedule, reactivate_at=last))
 '''
 
 
@@ -75,8 +76,13 @@ def test_discovery_is_sorted_and_cached():
 
 
 def test_third_party_plugin_is_listed_checked_and_usable_in_a_recipe(tmp_path, cli_process):
-    site = install_fake_distribution(tmp_path / "site", "sparsekit-norm", "norm_plugin", PLUGIN,
-                                     {"norm": "norm_plugin:NormStrategy"})
+    site = install_fake_distribution(
+        tmp_path / "site",
+        "sparsekit-norm",
+        "norm_plugin",
+        PLUGIN,
+        {"norm": "norm_plugin:NormStrategy"},
+    )
     listed = cli_process("plugins", "--json", pythonpath=[site])
     entry = {p["name"]: p for p in json.loads(listed.stdout)}["norm"]
     assert entry["distribution"] == "sparsekit-norm" and entry["error"] is None
@@ -90,9 +96,13 @@ def test_third_party_plugin_is_listed_checked_and_usable_in_a_recipe(tmp_path, c
 
 
 def test_broken_plugin_is_reported_and_the_others_keep_working(tmp_path, cli_process):
-    site = install_fake_distribution(tmp_path / "site", "sparsekit-broken", "broken_plugin",
-                                     "raise ImportError('needs libfoo')",
-                                     {"broken": "broken_plugin:Strategy"})
+    site = install_fake_distribution(
+        tmp_path / "site",
+        "sparsekit-broken",
+        "broken_plugin",
+        "raise ImportError('needs libfoo')",
+        {"broken": "broken_plugin:Strategy"},
+    )
     listed = cli_process("plugins", "--json", pythonpath=[site])
     items = {p["name"]: p for p in json.loads(listed.stdout)}
     assert "needs libfoo" in items["broken"]["error"]
@@ -107,8 +117,13 @@ def test_broken_plugin_is_reported_and_the_others_keep_working(tmp_path, cli_pro
 
 
 def test_two_plugins_with_one_name_is_an_error_naming_both(tmp_path, cli_process):
-    site = install_fake_distribution(tmp_path / "site", "sparsekit-clash", "clash_plugin", PLUGIN,
-                                     {"random": "clash_plugin:NormStrategy"})
+    site = install_fake_distribution(
+        tmp_path / "site",
+        "sparsekit-clash",
+        "clash_plugin",
+        PLUGIN,
+        {"random": "clash_plugin:NormStrategy"},
+    )
     listed = cli_process("plugins", pythonpath=[site])
     assert listed.returncode == 2
     assert "sparsekit_plugins.random:RandomStrategy (from sparsekit)" in listed.stderr
@@ -138,9 +153,22 @@ def test_the_readme_plugin_example_installs_and_conforms(tmp_path, cli_process):
     )
     (pkg / "sparsekit_norm" / "__init__.py").write_text(code)
     site = tmp_path / "site"
-    subprocess.run([sys.executable, "-m", "pip", "install", "--quiet", "--no-deps",
-                    "--no-build-isolation", "--target", str(site), str(pkg)], check=True,
-                   capture_output=True)
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "install",
+            "--quiet",
+            "--no-deps",
+            "--no-build-isolation",
+            "--target",
+            str(site),
+            str(pkg),
+        ],
+        check=True,
+        capture_output=True,
+    )
     checked = cli_process("check-plugin", "norm", pythonpath=[site])
     assert checked.returncode == 0, checked.stdout + checked.stderr
     assert "norm: 12 passed, 0 failed" in checked.stdout

@@ -9,8 +9,14 @@ from sparsekit.recipe import load_recipe
 
 def add_set_option(parser: argparse.ArgumentParser) -> None:
     """The `--set key.path=value` option every recipe command takes."""
-    parser.add_argument("--set", dest="overrides", action="append", default=[],
-                        metavar="KEY=VALUE", help="override a recipe key (repeatable)")
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a recipe key (repeatable)",
+    )
 
 
 def configure(parser: argparse.ArgumentParser) -> None:

@@ -22,8 +22,10 @@ def run(args: argparse.Namespace) -> int:
     torch.manual_seed(0)
     strategy = cls(config, SPEC)
     result = run_pass(strategy, training=False, identity=False)
-    print(f"strategy {args.strategy} at tkr {args.tkr} on a synthetic stream "
-          f"({SPEC.views} views, {SPEC.grid[0]}x{SPEC.grid[1]} tokens, {SPEC.num_queries} queries)")
+    print(
+        f"strategy {args.strategy} at tkr {args.tkr} on a synthetic stream "
+        f"({SPEC.views} views, {SPEC.grid[0]}x{SPEC.grid[1]} tokens, {SPEC.num_queries} queries)"
+    )
     for site, count in result.counts.items():
         kind = site.split(".")[0]
         print(f"  {site:<12} kept {count:>4} / {result.totals[kind]}")

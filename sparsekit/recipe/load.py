@@ -16,8 +16,9 @@ def read_toml(path: Path) -> dict[str, Any]:
     except FileNotFoundError:
         raise UserError("file not found; give the path of a TOML recipe", file=str(path)) from None
     except (IsADirectoryError, PermissionError, UnicodeDecodeError) as err:
-        raise UserError(f"cannot read ({err.__class__.__name__}); give a UTF-8 TOML file",
-                        file=str(path)) from None
+        raise UserError(
+            f"cannot read ({err.__class__.__name__}); give a UTF-8 TOML file", file=str(path)
+        ) from None
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
@@ -43,18 +44,27 @@ def resolve_chain(path: Path, _seen: tuple[Path, ...] = ()) -> dict[str, Any]:
     path = path.resolve()
     if path in _seen:
         chain = " -> ".join(p.name for p in (*_seen, path))
-        raise UserError(f"base cycle {chain}; a recipe cannot inherit from itself",
-                        file=str(_seen[-1]), key="base")
+        raise UserError(
+            f"base cycle {chain}; a recipe cannot inherit from itself",
+            file=str(_seen[-1]),
+            key="base",
+        )
     data = read_toml(path)
     base = data.pop("base", None)
     if base is None:
         return data
     if not isinstance(base, str):
-        raise UserError(f"got {base!r}; expected a relative path string", file=str(path), key="base")
+        raise UserError(
+            f"got {base!r}; expected a relative path string", file=str(path), key="base"
+        )
     base_path = path.parent / base
     if not base_path.is_file():
-        raise UserError(f"base file {base!r} not found (looked at {base_path}); give a path "
-                        "relative to this recipe", file=str(path), key="base")
+        raise UserError(
+            f"base file {base!r} not found (looked at {base_path}); give a path "
+            "relative to this recipe",
+            file=str(path),
+            key="base",
+        )
     return deep_merge(resolve_chain(base_path, (*_seen, path)), data)
 
 
@@ -80,8 +90,11 @@ def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any
         for i, key in enumerate(keys[:-1]):
             nxt = table.setdefault(key, {})
             if not isinstance(nxt, dict):
-                raise UserError(f"{'.'.join(keys[: i + 1])} is not a table; cannot set {text!r}",
-                                file="--set", key=".".join(keys))
+                raise UserError(
+                    f"{'.'.join(keys[: i + 1])} is not a table; cannot set {text!r}",
+                    file="--set",
+                    key=".".join(keys),
+                )
             table[key] = nxt = dict(nxt)
             table = nxt
         table[keys[-1]] = value

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -11,8 +12,10 @@ from typing import Any
 import tomli_w
 
 from sparsekit import registry
+from sparsekit.data.config import DataConfig
 from sparsekit.errors import UserError
-from sparsekit.recipe.load import apply_overrides, resolve_chain
+from sparsekit.model.config import PRESETS, DetectorConfig
+from sparsekit.recipe.load import apply_overrides, deep_merge, resolve_chain
 from sparsekit.recipe.validate import _unknown, build, to_table
 from sparsekit.sparsity.strategy import StrategyConfig
 from sparsekit.train.config import TrainConfig
@@ -26,6 +29,9 @@ class Recipe:
         name: a label for tables and plots (defaults to the file's stem).
         seed: seeds data order, initialisation and random routing.
         strategy: the `[strategy]` table, validated by the named strategy's own config class.
+        model: the `[model]` table; `preset = "tiny" | "vit-b" | "vit-l"` fills every key of
+            the preset first, and the table's other keys override it.
+        data: the `[data]` table.
         train: the `[train]` table.
         source: the file the recipe was read from (not a TOML key).
     """
@@ -33,6 +39,8 @@ class Recipe:
     name: str = ""
     seed: int = 0
     strategy: StrategyConfig = field(default_factory=StrategyConfig)
+    model: DetectorConfig = field(default_factory=DetectorConfig)
+    data: DataConfig = field(default_factory=DataConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     source: str = ""
 
@@ -40,7 +48,7 @@ class Recipe:
         """The fully resolved recipe as TOML."""
         table = to_table(self)
         table.pop("source", None)
-        return tomli_w.dumps(table)
+        return _inline_arrays(tomli_w.dumps(table))
 
     def write(self, path: Path) -> None:
         """Write the resolved recipe atomically to `path`."""
@@ -53,7 +61,7 @@ class Recipe:
 
 
 # Top-level tables other than [strategy], and the dataclass each is validated into.
-SECTIONS: dict[str, type] = {"train": TrainConfig}
+SECTIONS: dict[str, type] = {"model": DetectorConfig, "data": DataConfig, "train": TrainConfig}
 
 
 def recipe_from_table(data: dict[str, Any], *, file: str) -> Recipe:
@@ -72,20 +80,61 @@ def recipe_from_table(data: dict[str, Any], *, file: str) -> Recipe:
             values[key] = data[key]
     values.setdefault("name", Path(file).stem)
     values["strategy"] = strategy_config(data.get("strategy", {}), file=file)
+    tables = dict(data)
+    tables["model"] = model_table(data.get("model", {}), file=file)
+    values["model"] = build(DetectorConfig, tables["model"], file=file, prefix="model")
+    data_table = tables.get("data", {})
+    if isinstance(data_table, dict):
+        # The images are the size the model takes unless the data table says otherwise.
+        h, w = values["model"].image_size
+        data_table = {"image_height": h, "image_width": w, **data_table}
     for key, cls in SECTIONS.items():
-        values[key] = build(cls, data.get(key, {}), file=file, prefix=key)
+        if key != "model":
+            values[key] = build(
+                cls, data_table if key == "data" else tables.get(key, {}), file=file, prefix=key
+            )
+    check_consistency(values["model"], values["data"], file=file)
     return Recipe(**values, source=file)
+
+
+def model_table(table: Any, *, file: str) -> Any:
+    """The `[model]` table with its `preset` (if any) expanded underneath the explicit keys."""
+    if not isinstance(table, dict) or "preset" not in table:
+        return table
+    table = dict(table)
+    preset = table.pop("preset")
+    if preset not in PRESETS:
+        raise UserError(
+            f"unknown preset {preset!r}; valid presets: {', '.join(PRESETS)}",
+            file=file,
+            key="model.preset",
+        )
+    return deep_merge(to_table(DetectorConfig.preset(preset)), table)
+
+
+def check_consistency(model: DetectorConfig, data: DataConfig, *, file: str) -> None:
+    """Keys of different tables that must agree."""
+    size = (data.image_height, data.image_width)
+    if tuple(model.image_size) != size:
+        raise UserError(
+            f"[{data.image_height}, {data.image_width}] differs from model.image_size "
+            f"{list(model.image_size)}; set both to the same size",
+            file=file,
+            key="data.image_height/image_width",
+        )
 
 
 def strategy_config(table: Any, *, file: str) -> StrategyConfig:
     """The `[strategy]` table validated by the config class of the strategy it names."""
     if not isinstance(table, dict):
-        raise UserError(f"got {table!r}; expected a table with name and tkr", file=file,
-                        key="strategy")
+        raise UserError(
+            f"got {table!r}; expected a table with name and tkr", file=file, key="strategy"
+        )
     name = table.get("name", "dense")
     if not isinstance(name, str):
-        raise UserError(f"got {name!r}; expected a strategy name string", file=file,
-                        key="strategy.name")
+        raise UserError(
+            f"got {name!r}; expected a strategy name string", file=file, key="strategy.name"
+        )
     try:
         cls = registry.get(name)
     except UserError as err:
@@ -98,6 +147,19 @@ def load_recipe(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -
     file = str(path)
     data = apply_overrides(resolve_chain(Path(path)), list(overrides))
     return recipe_from_table(data, file=file)
+
+
+_ARRAY = re.compile(r"\[\n((?:    [^\[\]\n]*,\n)+)\]")
+
+
+def _inline_arrays(text: str) -> str:
+    """Put arrays of scalars on one line, as people write them."""
+    return _ARRAY.sub(
+        lambda m: (
+            "[" + ", ".join(line.strip().rstrip(",") for line in m.group(1).splitlines()) + "]"
+        ),
+        text,
+    )
 
 
 def atomic_write_text(path: Path, text: str) -> None:

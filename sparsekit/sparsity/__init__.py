@@ -1,6 +1,7 @@
 """The sparsity vocabulary: streams, sites, scorers, routers, buffers, schedules, strategies."""
 
 from sparsekit.sparsity.buffers import DropBuffer, MergeBuffer, StoreBuffer
+from sparsekit.sparsity.interfaces import Buffer, Router, Schedule, Scorer
 from sparsekit.sparsity.routers import GumbelTopKRouter, RandomRouter, TopKRouter, WindowTopKRouter
 from sparsekit.sparsity.schedules import (
     ExplicitSchedule,
@@ -13,7 +14,6 @@ from sparsekit.sparsity.schedules import (
 from sparsekit.sparsity.site import DetectorSpec, SiteContext, SparsityState
 from sparsekit.sparsity.strategy import ComposedStrategy, Strategy, StrategyConfig, StreamPolicy
 from sparsekit.sparsity.stream import Routing, Scores, Stream
-from sparsekit.sparsity.interfaces import Buffer, Router, Schedule, Scorer
 
 __all__ = [
     "Buffer",

@@ -89,9 +89,7 @@ class MergeBuffer:
     ) -> Stream:
         rest = stream.gather(routing.rest)
         b, _, c = rest.x.shape
-        groups = (
-            routing.groups if routing.groups is not None else torch.zeros_like(routing.rest)
-        )
+        groups = routing.groups if routing.groups is not None else torch.zeros_like(routing.rest)
         g = routing.num_groups
         logits = torch.gather(scores, 1, routing.rest).float()
         # Softmax within each group: subtract the group's max for stability.
@@ -104,12 +102,18 @@ class MergeBuffer:
         rep_x = _group_sum(rest.x * w.unsqueeze(-1), groups, g)
         fields = {}
         for name, value in rest.fields.items():
-            summed = _group_sum(value.to(w.dtype) * w.view(b, -1, *[1] * (value.dim() - 2)), groups, g)
-            fields[name] = summed.round().to(value.dtype) if not value.is_floating_point() else summed
+            summed = _group_sum(
+                value.to(w.dtype) * w.view(b, -1, *[1] * (value.dim() - 2)), groups, g
+            )
+            fields[name] = (
+                summed.round().to(value.dtype) if not value.is_floating_point() else summed
+            )
         # Representatives sit outside the dense layout: their indices start at `total`.
         rep_index = stream.total + torch.arange(g, device=scores.device).expand(b, g)
         reps = Stream(x=rep_x, index=rep_index, total=stream.total, fields=fields)
-        state.stash[key] = _Merged(rest=rest, groups=groups, rep_in=rep_x, kept=routing.keep.shape[1])
+        state.stash[key] = _Merged(
+            rest=rest, groups=groups, rep_in=rep_x, kept=routing.keep.shape[1]
+        )
         return kept_stream(stream, routing).concat(reps)
 
     def after_block(self, stream: Stream, state: SparsityState, key: str) -> Stream:

@@ -28,14 +28,19 @@ class StreamPlan:
 
     def validate(self) -> None:
         if any(not 0.0 < r <= 1.0 for r in self.ratios):
-            raise ValueError(f"ratios: {self.ratios} has a value outside (0, 1]; use ratios in (0, 1]")
+            raise ValueError(
+                f"ratios: {self.ratios} has a value outside (0, 1]; use ratios in (0, 1]"
+            )
         if any(b > a for a, b in zip(self.ratios, self.ratios[1:], strict=False)):
-            raise ValueError(f"ratios: {self.ratios} increases with depth; use non-increasing ratios")
+            raise ValueError(
+                f"ratios: {self.ratios} increases with depth; use non-increasing ratios"
+            )
         if any(layer < 0 for layer in self.layers):
             raise ValueError(f"layers: {self.layers} has a negative layer; use 0-based indices")
         if self.ratios and self.layers and len(self.ratios) != len(self.layers):
             raise ValueError(
-                f"ratios: {len(self.ratios)} values for {len(self.layers)} layers; give one per layer"
+                f"ratios: {len(self.ratios)} values for {len(self.layers)} layers; "
+                "give one per layer"
             )
 
 

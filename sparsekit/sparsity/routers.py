@@ -16,7 +16,9 @@ def split_by_keep_mask(keep_mask: Tensor) -> tuple[Tensor, Tensor]:
     """
     counts = keep_mask.sum(1)
     if not bool((counts == counts[0]).all()):
-        raise ValueError(f"rows keep different counts {counts.tolist()}; a stream must stay rectangular")
+        raise ValueError(
+            f"rows keep different counts {counts.tolist()}; a stream must stay rectangular"
+        )
     k = int(counts[0])
     # A stable sort on the negated mask lists kept positions first, each group ascending.
     order = torch.argsort((~keep_mask).to(torch.int8), dim=1, stable=True)

@@ -89,7 +89,7 @@ class KeepSchedule:
 
 
 def keep_count(ratio: float, total: int) -> int:
-    """Items kept at a keep ratio of a dense layout of `total`: `floor(ratio * total)`, at least 1."""
+    """Items kept at `ratio` of a dense layout of `total`: `floor(ratio * total)`, at least 1."""
     # The small epsilon keeps ratios such as 0.3 * 10 from flooring to 2 by float error.
     return max(1, min(total, math.floor(ratio * total + 1e-9)))
 

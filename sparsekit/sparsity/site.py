@@ -118,6 +118,6 @@ class SparsityState:
         self.fractions[ctx.name] = stream.keep_fraction
 
     def mean_fraction(self, kind: SiteKind) -> float:
-        """Mean fraction of items processed per layer of one kind (1.0 where nothing was recorded)."""
+        """Mean fraction of items processed per layer of one kind (1.0 if nothing was recorded)."""
         values = [v for k, v in self.fractions.items() if k.startswith(kind + ".")]
         return sum(values) / len(values) if values else 1.0

@@ -7,8 +7,8 @@ from typing import Any, ClassVar
 
 from torch import Tensor, nn
 
-from sparsekit.sparsity.interfaces import Buffer, Router, Scorer
 from sparsekit.sparsity.buffers import MergeBuffer
+from sparsekit.sparsity.interfaces import Buffer, Router, Scorer
 from sparsekit.sparsity.schedules import KeepSchedule, keep_count, layer_fractions
 from sparsekit.sparsity.site import DetectorSpec, SiteContext, SiteKind, SparsityState
 from sparsekit.sparsity.stream import Scores, Stream

@@ -71,13 +71,9 @@ class Stream:
         return self.gather(order)
 
     def scatter_dense(self, fill: Tensor | None = None) -> Tensor:
-        """The dense layout `[B, total, C]`: active items at their positions, `fill` (or 0) elsewhere."""
+        """The dense layout `[B, total, C]`: active items in place, `fill` (or 0) elsewhere."""
         b, _, c = self.x.shape
-        out = (
-            fill.clone()
-            if fill is not None
-            else self.x.new_zeros(b, self.total, c)
-        )
+        out = fill.clone() if fill is not None else self.x.new_zeros(b, self.total, c)
         return out.scatter(1, self.index.unsqueeze(-1).expand(-1, -1, c), self.x)
 
 

@@ -16,7 +16,7 @@ import torch
 from torch import Tensor, nn
 
 from sparsekit import registry
-from sparsekit.sparsity import DetectorSpec, SiteContext, SparsityState, Stream, Strategy
+from sparsekit.sparsity import DetectorSpec, SiteContext, SparsityState, Strategy, Stream
 from sparsekit.sparsity.site import SiteKind
 from sparsekit.sparsity.strategy import StrategyConfig
 
@@ -38,7 +38,9 @@ KINDS: tuple[SiteKind, ...] = ("backbone", "decoder")
 def synthetic_batch(spec: DetectorSpec, batch: int, seed: int) -> dict[str, Tensor]:
     """Camera calibration and ego pose for `batch` samples: a ring of cameras around the ego."""
     g = torch.Generator().manual_seed(seed)
-    intr = torch.tensor([[200.0, 0, 176], [0, 200.0, 64], [0, 0, 1]]).expand(batch, spec.views, 3, 3)
+    intr = torch.tensor([[200.0, 0, 176], [0, 200.0, 64], [0, 0, 1]]).expand(
+        batch, spec.views, 3, 3
+    )
     extr = torch.zeros(batch, spec.views, 4, 4)
     for v in range(spec.views):
         yaw = 2 * math.pi * v / spec.views
@@ -122,8 +124,10 @@ def run_pass(
     tokens, queries = synthetic_streams(spec, batch, seed)
     data = synthetic_batch(spec, batch, seed)
     torch.manual_seed(seed + 1)
-    blocks = {kind: [SyntheticBlock(spec.dim(kind), identity) for _ in range(spec.layers(kind))]
-              for kind in KINDS}
+    blocks = {
+        kind: [SyntheticBlock(spec.dim(kind), identity) for _ in range(spec.layers(kind))]
+        for kind in KINDS
+    }
     state = SparsityState()
     gen = torch.Generator().manual_seed(seed + 2)
     counts: dict[str, int] = {}
@@ -131,8 +135,16 @@ def run_pass(
     for kind, stream in (("backbone", tokens), ("decoder", queries)):
         ctx = None
         for layer, block in enumerate(blocks[kind]):
-            ctx = SiteContext(kind=kind, layer=layer, spec=spec, training=training, step=step,
-                              generator=gen, batch=data, queries=queries)
+            ctx = SiteContext(
+                kind=kind,
+                layer=layer,
+                spec=spec,
+                training=training,
+                step=step,
+                generator=gen,
+                batch=data,
+                queries=queries,
+            )
             stream = strategy.enter(stream, ctx, state)
             counts[ctx.name] = stream.count
             stream = stream.with_x(block(stream.x))
@@ -140,8 +152,9 @@ def run_pass(
         assert ctx is not None
         outputs[kind] = strategy.finish(stream, ctx, state)
     losses = strategy.losses(state, {"batch": data})
-    return PassResult(outputs, state, counts,
-                      {"backbone": tokens.total, "decoder": queries.total}, losses)
+    return PassResult(
+        outputs, state, counts, {"backbone": tokens.total, "decoder": queries.total}, losses
+    )
 
 
 def check_restores_dense_layout(cls: type[Strategy], tkr: float) -> None:
@@ -154,10 +167,12 @@ def check_restores_dense_layout(cls: type[Strategy], tkr: float) -> None:
             mode = "training" if training else "inference"
             assert out.count == original.total, (
                 f"{kind} stream has {out.count} items after finish ({mode}); expected all "
-                f"{original.total}")
+                f"{original.total}"
+            )
             assert torch.equal(out.index, original.index), f"{kind} items out of order ({mode})"
             assert torch.equal(out.x.detach(), original.x), (
-                f"{kind} features changed through identity blocks ({mode})")
+                f"{kind} features changed through identity blocks ({mode})"
+            )
             for name, value in original.fields.items():
                 assert torch.equal(out.fields[name], value), f"{kind} field {name!r} changed"
 
@@ -175,7 +190,8 @@ def check_keep_counts(cls: type[Strategy], tkr: float) -> None:
             want = fraction * total
             assert abs(got - want) <= slack, (
                 f"{kind}.{layer} processed {got} of {total} items; the schedule says "
-                f"{fraction:.3f} ({want:.1f}), tolerance {slack}")
+                f"{fraction:.3f} ({want:.1f}), tolerance {slack}"
+            )
 
 
 def check_seeded_determinism(cls: type[Strategy], tkr: float) -> None:
@@ -185,7 +201,8 @@ def check_seeded_determinism(cls: type[Strategy], tkr: float) -> None:
         b = run_pass(build_strategy(cls, tkr), training=training, identity=False, seed=3)
         for kind in KINDS:
             assert torch.equal(a.outputs[kind].x, b.outputs[kind].x), (
-                f"{kind} output differs between two runs with seed 3 (training={training})")
+                f"{kind} output differs between two runs with seed 3 (training={training})"
+            )
             assert torch.equal(a.outputs[kind].index, b.outputs[kind].index)
 
 
@@ -202,7 +219,8 @@ def check_gradients_reach_scorers(cls: type[Strategy], tkr: float) -> None:
     reached = [n for n, p in params if p.grad is not None and bool(p.grad.abs().sum() > 0)]
     assert reached, (
         f"no gradient reached any of the {len(params)} trainable parameters "
-        f"({', '.join(n for n, _ in params[:4])}, ...)")
+        f"({', '.join(n for n, _ in params[:4])}, ...)"
+    )
     for name, p in params:
         if p.grad is not None:
             assert torch.isfinite(p.grad).all(), f"gradient of {name} is not finite"

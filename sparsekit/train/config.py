@@ -49,7 +49,13 @@ class TrainConfig:
             raise ValueError(f"lr: {self.lr} is not positive; use e.g. 4e-4")
         if not 0 <= self.min_lr_ratio <= 1:
             raise ValueError(f"min_lr_ratio: {self.min_lr_ratio} is outside [0, 1]")
-        for key in ("weight_decay", "grad_clip", "max_minutes", "lr_warmup_steps", "threads",
-                    "workers"):
+        for key in (
+            "weight_decay",
+            "grad_clip",
+            "max_minutes",
+            "lr_warmup_steps",
+            "threads",
+            "workers",
+        ):
             if getattr(self, key) < 0:
                 raise ValueError(f"{key}: {getattr(self, key)} is negative; use 0 or more")

@@ -2,7 +2,9 @@ from pathlib import Path
 
 import pytest
 
+from sparsekit import registry
 from sparsekit.errors import UserError
+from sparsekit.model.config import DetectorConfig
 from sparsekit.recipe import load_recipe
 
 
@@ -22,7 +24,9 @@ def error_of(path, overrides=()) -> UserError:
 def test_base_chain_merges_deeply_with_the_child_on_top(tmp_path):
     write(tmp_path, "base/a.toml", "seed = 1\n[train]\nsteps = 5\nlr = 0.1\n")
     write(tmp_path, "base/b.toml", 'base = "a.toml"\n[train]\nsteps = 7\n')
-    child = write(tmp_path, "c.toml", 'base = "base/b.toml"\n[strategy]\nname = "random"\ntkr = 0.3\n')
+    child = write(
+        tmp_path, "c.toml", 'base = "base/b.toml"\n[strategy]\nname = "random"\ntkr = 0.3\n'
+    )
     r = load_recipe(child)
     assert (r.seed, r.train.steps, r.train.lr) == (1, 7, 0.1)
     assert (r.strategy.name, r.strategy.tkr) == ("random", 0.3)
@@ -31,8 +35,16 @@ def test_base_chain_merges_deeply_with_the_child_on_top(tmp_path):
 
 def test_set_overrides_apply_after_the_chain(tmp_path):
     path = write(tmp_path, "r.toml", '[strategy]\nname = "random"\ntkr = 0.5\n')
-    r = load_recipe(path, ["strategy.tkr=0.25", "train.steps=3", "strategy.buffer=store",
-                           "strategy.tokens.ratios=[0.5]", "strategy.tokens.layers=[3]"])
+    r = load_recipe(
+        path,
+        [
+            "strategy.tkr=0.25",
+            "train.steps=3",
+            "strategy.buffer=store",
+            "strategy.tokens.ratios=[0.5]",
+            "strategy.tokens.layers=[3]",
+        ],
+    )
     assert (r.strategy.tkr, r.train.steps, r.strategy.buffer) == (0.25, 3, "store")
     assert r.strategy.tokens.ratios == [0.5]
 
@@ -50,7 +62,7 @@ def test_unknown_strategy_lists_the_registered_names(tmp_path):
     err = error_of(write(tmp_path, "r.toml", '[strategy]\nname = "randon"\n'))
     assert err.file.endswith("r.toml") and err.key == "strategy.name"
     assert "'randon'" in err.message and "did you mean 'random'" in err.message
-    assert "registered: dense, random" in err.message
+    assert f"registered: {', '.join(registry.names())}" in err.message
 
 
 @pytest.mark.parametrize("tkr", ["0", "1.5", "-0.2"])
@@ -81,9 +93,16 @@ def test_unknown_top_level_table_is_rejected(tmp_path):
         ("[train]\nsteps = 2.5\n", "train.steps", "expected an integer"),
         ("[train]\nbf16 = 1\n", "train.bf16", "expected true or false"),
         ('[strategy]\nname = "random"\ntkr = "half"\n', "strategy.tkr", "expected a number"),
-        ('[strategy]\nname = "random"\nbuffer = "keep"\n', "strategy.buffer", "one of 'drop', 'store'"),
-        ('[strategy]\nname = "random"\n[strategy.tokens]\nratios = [0.5, "x"]\n',
-         "strategy.tokens.ratios[1]", "expected a number"),
+        (
+            '[strategy]\nname = "random"\nbuffer = "keep"\n',
+            "strategy.buffer",
+            "one of 'drop', 'store'",
+        ),
+        (
+            '[strategy]\nname = "random"\n[strategy.tokens]\nratios = [0.5, "x"]\n',
+            "strategy.tokens.ratios[1]",
+            "expected a number",
+        ),
         ("seed = true\n", "seed", "expected an integer"),
         ("train = 3\n", "train", "expected a table"),
     ],
@@ -107,7 +126,9 @@ def test_base_cycle_is_rejected(tmp_path):
     write(tmp_path, "a.toml", 'base = "b.toml"\n')
     b = write(tmp_path, "b.toml", 'base = "a.toml"\n')
     err = error_of(b)
-    assert err.key == "base" and "cycle" in err.message and "b.toml -> a.toml -> b.toml" in err.message
+    assert (
+        err.key == "base" and "cycle" in err.message and "b.toml -> a.toml -> b.toml" in err.message
+    )
 
 
 def test_missing_recipe_file_is_named(tmp_path):
@@ -127,3 +148,33 @@ def test_schedule_ratios_must_not_increase(tmp_path):
     text = '[strategy]\nname = "random"\n[strategy.queries]\nratios = [0.3, 0.5]\n'
     err = error_of(write(tmp_path, "r.toml", text))
     assert err.key == "strategy.queries.ratios" and "non-increasing" in err.message
+
+
+def test_model_preset_expands_under_the_explicit_keys(tmp_path):
+    path = write(tmp_path, "r.toml", '[model]\npreset = "tiny"\n[model.decoder]\nlayers = 2\n')
+    r = load_recipe(path)
+    tiny = DetectorConfig.preset("tiny")
+    assert r.model.vit == tiny.vit and r.model.decoder.layers == 2
+    assert r.model.decoder.dim == tiny.decoder.dim
+    assert (r.data.image_height, r.data.image_width) == tiny.image_size
+
+
+def test_unknown_model_preset_lists_the_valid_ones(tmp_path):
+    err = error_of(write(tmp_path, "r.toml", '[model]\npreset = "vit-h"\n'))
+    assert err.key == "model.preset" and "tiny, vit-b, vit-l" in err.message
+
+
+def test_image_sizes_of_model_and_data_must_agree(tmp_path):
+    text = '[model]\npreset = "tiny"\n[data]\nimage_height = 256\nimage_width = 704\n'
+    err = error_of(write(tmp_path, "r.toml", text))
+    assert "differs from model.image_size [128, 352]" in err.message
+
+
+def test_shipped_recipes_are_valid():
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2] / "recipes"
+    recipes = [p for p in root.rglob("*.toml") if "grids" not in p.parts]
+    assert recipes
+    for path in recipes:
+        load_recipe(path)

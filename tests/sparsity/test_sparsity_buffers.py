@@ -47,8 +47,9 @@ def test_store_buffer_keeps_latest_features_of_active_items():
 
 def test_store_buffer_reports_its_bytes():
     state = SparsityState()
-    StoreBuffer().split(Stream.dense(torch.zeros(2, 10, 4)), split(2, 10, [0]), torch.zeros(2, 10),
-                        state, "q")
+    StoreBuffer().split(
+        Stream.dense(torch.zeros(2, 10, 4)), split(2, 10, [0]), torch.zeros(2, 10), state, "q"
+    )
     assert state.peak_buffer_bytes == 2 * 9 * 4 * 4
 
 

@@ -14,8 +14,9 @@ SPEC = DetectorSpec(6, 8, (1, 3, 5), 2, (4, 4), 1, 3, 8, 10)
 
 
 def ctx(training=False, seed=0):
-    return SiteContext("backbone", 1, SPEC, training=training,
-                       generator=torch.Generator().manual_seed(seed))
+    return SiteContext(
+        "backbone", 1, SPEC, training=training, generator=torch.Generator().manual_seed(seed)
+    )
 
 
 def grid_stream(b=2):

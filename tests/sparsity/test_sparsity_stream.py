@@ -28,7 +28,10 @@ def test_scatter_dense_fills_missing_positions():
 
 def test_sorted_restores_original_order_after_concat():
     s = Stream.dense(torch.randn(2, 6, 3))
-    a, b = s.gather(torch.tensor([[4, 1], [0, 5]])), s.gather(torch.tensor([[0, 2, 3, 5], [1, 2, 3, 4]]))
+    a, b = (
+        s.gather(torch.tensor([[4, 1], [0, 5]])),
+        s.gather(torch.tensor([[0, 2, 3, 5], [1, 2, 3, 4]])),
+    )
     back = a.concat(b).sorted()
     assert torch.equal(back.x, s.x) and torch.equal(back.index, s.index)
 
