@@ -15,8 +15,8 @@ and column of windows may be partial. A partial window is a smaller window: its 
 positions are absent, not zero tokens. (ViTDet pads the grid with zero tokens that take part in
 attention; here padding never does, so the sparse and the dense paths agree exactly.)
 
-The projections run on the kept tokens only; grouping moves the `qkv` rows into window order
-and the outputs back, so what is thinned is saved in every matrix product.
+The projections run on the kept tokens only (never on padding); grouping moves rows into
+window order and back, so what is thinned is saved in every matrix product.
 """
 
 from __future__ import annotations
@@ -38,6 +38,8 @@ class WindowLayout:
 
     Attributes:
         dest: slot of each token `[B * N]` (row-major over the stream) in the flat `[G * M]`.
+        source: token of each slot `[G * M]`; padding slots name some token of the stream, whose
+            finite values the key mask then ignores.
         groups: number of non-empty windows over all images, G.
         slots: slots per window, M (the largest kept count of any window).
         mask: key mask `[G, M]`, True where a slot holds a token; None when every window is full.
@@ -45,6 +47,7 @@ class WindowLayout:
     """
 
     dest: Tensor
+    source: Tensor
     groups: int
     slots: int
     mask: Tensor | None
@@ -67,10 +70,12 @@ class WindowLayout:
         compact = torch.cumsum(occupied, 0) - 1
         filled = counts[occupied]
         slots = int(filled.max())
-        dest = torch.empty_like(order).scatter_(0, order, compact[sorted_ids] * slots + rank)
+        sorted_dest = compact[sorted_ids] * slots + rank
+        dest = torch.empty_like(order).scatter_(0, order, sorted_dest)
+        source = order.new_zeros(filled.numel() * slots).scatter_(0, sorted_dest, order)
         full = bool((filled == slots).all())
         mask = None if full else torch.arange(slots, device=ids.device) < filled.unsqueeze(1)
-        return cls(dest=dest, groups=filled.numel(), slots=slots, mask=mask, rows=b, tokens=n)
+        return cls(dest, source, groups=filled.numel(), slots=slots, mask=mask, rows=b, tokens=n)
 
     @property
     def padding_fraction(self) -> float:
@@ -78,14 +83,11 @@ class WindowLayout:
         return 1.0 - self.rows * self.tokens / (self.groups * self.slots)
 
     def group(self, t: Tensor) -> Tensor:
-        """Per-token values `[B, N, D]` in window layout `[G, M, D]` (padding slots are zero)."""
+        """Per-token values `[B, N, D]` in window layout `[G, M, D]`."""
+        # A gather (index_select) rather than a scatter into the slots: on the CPU it runs at
+        # copy speed, and padding slots then hold real, finite values for masked keys to skip.
         d = t.shape[-1]
-        flat = t.reshape(-1, d)
-        size = self.groups * self.slots
-        # Every slot is written when windows are full; otherwise padding must be 0, not garbage,
-        # because masked keys still multiply their values by a zero weight.
-        out = flat.new_empty(size, d) if self.mask is None else flat.new_zeros(size, d)
-        return out.index_copy(0, self.dest, flat).view(self.groups, self.slots, d)
+        return t.reshape(-1, d).index_select(0, self.source).view(self.groups, self.slots, d)
 
     def ungroup(self, t: Tensor) -> Tensor:
         """Window-layout values `[G, M, D]` back in stream order `[B, N, D]`."""
@@ -161,12 +163,16 @@ class Attention(nn.Module):
 
     def forward(self, x: Tensor, geometry: TokenGeometry, is_global: bool) -> Tensor:
         """Attention over the stream's tokens `x` `[B, N, C]`; returns `[B, N, C]`."""
-        qkv = self.qkv(x)  # [B, N, 3C]
         if is_global:
-            out = self.attend(qkv, geometry.rope_global, None)
+            out = self.attend(self.qkv(x), geometry.rope_global, None)
+        elif (layout := geometry.windows).mask is None:
+            # Full windows: group the C-wide input (a third of the 3C-wide qkv's traffic, as
+            # many rows), so the sparse path moves no more memory than the dense partition.
+            out = layout.ungroup(self.attend(self.qkv(layout.group(x)), geometry.rope_window, None))
         else:
-            layout = geometry.windows
-            out = layout.ungroup(self.attend(layout.group(qkv), geometry.rope_window, layout.mask))
+            # Padded windows: project the tokens first, so no matrix product runs on padding.
+            qkv = layout.group(self.qkv(x))  # [G, M, 3C]
+            out = layout.ungroup(self.attend(qkv, geometry.rope_window, layout.mask))
         return self.proj(self.norm(out))
 
     def attend(

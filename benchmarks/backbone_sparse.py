@@ -1,0 +1,204 @@
+"""Sparse vs dense ViT backbone: latency at keep 1.0 and of thinned windowed attention.
+
+Usage:
+    .venv/bin/python benchmarks/backbone_sparse.py [--preset tiny] [--views 6]
+        [--size 128x352] [--repeats 15] [--threads 2] [--backward]
+
+Prints, per figure, the median over interleaved repeats (every variant once per round, so
+machine noise hits all alike), with a fixed thread count:
+
+1. the whole backbone: the plain dense path (`forward_dense`: reshape windows) against the
+   sparse code path under the no-op dense strategy (keep 1.0), and under thinning strategies
+   that keep a fraction of the tokens from the first block on: global top-k (windows of
+   uneven counts, padded and masked) and ToC3D-style per-window top-k (rectangular windows);
+2. one windowed block on a thinned stream: the same two layouts, and the alternative of
+   restoring the dense grid around the block, with the padding waste of each layout;
+3. FLOPs of the whole backbone (attention counted by `sparsekit.model.flops`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from collections.abc import Callable
+
+import torch
+
+from sparsekit.model.attention import TokenGeometry
+from sparsekit.model.flops import count_flops
+from sparsekit.model.vit import SparseViT, ViTConfig, grid_positions
+from sparsekit.sparsity import (
+    ComposedStrategy,
+    DetectorSpec,
+    DropBuffer,
+    ExplicitSchedule,
+    KeepSchedule,
+    RandomRouter,
+    SiteContext,
+    SparsityState,
+    Strategy,
+    StrategyConfig,
+    StreamPolicy,
+    WindowTopKRouter,
+)
+from sparsekit.sparsity.routers import top_k_split
+from sparsekit.sparsity.stream import Stream
+
+
+def interleaved_medians(fns: dict[str, Callable[[], object]], repeats: int) -> dict[str, float]:
+    """Median seconds per call of each function, timed round-robin after one warm-up round."""
+    times: dict[str, list[float]] = {name: [] for name in fns}
+    for round_ in range(repeats + 1):
+        for name, fn in fns.items():
+            start = time.perf_counter()
+            fn()
+            if round_:
+                times[name].append(time.perf_counter() - start)
+    return {name: statistics.median(t) for name, t in times.items()}
+
+
+def thinning(spec: DetectorSpec, router: object, keep: float) -> Strategy:
+    """Keeps `keep` of the tokens from block 0 on and drops the rest (restored at the end)."""
+    strategy = ComposedStrategy(StrategyConfig(name="bench"), spec)
+    schedule = KeepSchedule(ExplicitSchedule({0: keep}))
+    strategy.policies["backbone"] = StreamPolicy(None, router, DropBuffer(), schedule)
+    return strategy
+
+
+def backbone_call(model: SparseViT, images: torch.Tensor, strategy: Strategy, backward: bool):
+    spec = strategy.spec
+
+    def call() -> None:
+        g = torch.Generator().manual_seed(0)
+        ctx = lambda i: SiteContext("backbone", i, spec, generator=g)  # noqa: E731
+        out = model(images, strategy, SparsityState(), ctx)
+        if backward:
+            out.square().mean().backward()
+
+    return call
+
+
+def dense_call(model: SparseViT, images: torch.Tensor, backward: bool):
+    def call() -> None:
+        out = model.forward_dense(images)
+        if backward:
+            out.square().mean().backward()
+
+    return call
+
+
+def kept_positions(router: str, keep: float, rows: int, spec: DetectorSpec) -> torch.Tensor:
+    """Grid positions `[rows, K, 2]` kept by one routing of random scores."""
+    n = spec.grid[0] * spec.grid[1]
+    pos = grid_positions(spec.grid).expand(rows, n, 2)
+    scores = torch.rand(rows, n, generator=torch.Generator().manual_seed(1))
+    k = max(1, int(keep * n))
+    if router == "window":
+        stream = Stream.dense(torch.zeros(rows, n, 1), {"pos": pos})
+        kept = WindowTopKRouter().route(scores, k, stream, SiteContext("backbone", 0, spec)).keep
+    else:
+        kept, _ = top_k_split(scores, k)
+    return torch.gather(pos, 1, kept.unsqueeze(-1).expand(-1, -1, 2))
+
+
+def block_figures(model: SparseViT, spec: DetectorSpec, rows: int, repeats: int) -> None:
+    block = model.blocks[next(i for i in range(len(model.blocks)) if i not in model.global_layers)]
+    c, window, grid = model.config.dim, model.config.window, spec.grid
+    dense_x = torch.randn(rows, *grid, c)
+    fns: dict[str, Callable[[], object]] = {
+        "dense grid": lambda: block.forward_grid(dense_x, window, model.rotary)
+    }
+    notes: dict[str, str] = {}
+    for keep in (1.0, 0.5, 0.25):
+        for router in ("topk", "window"):
+            if keep == 1.0 and router == "window":
+                continue
+            pos = kept_positions(router, keep, rows, spec)
+            x = torch.randn(rows, pos.shape[1], c)
+
+            def sparse(x=x, pos=pos) -> object:
+                geometry = TokenGeometry(pos, grid, window, model.rotary, x.dtype)
+                return block(x, geometry, is_global=False)
+
+            name = f"sparse {router:6s} keep {keep:.2f}"
+            fns[name] = sparse
+            layout = TokenGeometry(pos, grid, window, None, x.dtype).windows
+            notes[name] = (
+                f"G={layout.groups} M={layout.slots} padding {layout.padding_fraction:5.1%}"
+                f" {'rectangular' if layout.mask is None else 'masked'}"
+            )
+            if keep < 1.0 and router == "topk":
+                index = (pos[..., 0] * grid[1] + pos[..., 1]).unsqueeze(-1).expand(-1, -1, c)
+
+                def restored(x=x, index=index) -> object:
+                    full = dense_x.flatten(1, 2).scatter(1, index, x).view_as(dense_x)
+                    out = block.forward_grid(full, window, model.rotary).flatten(1, 2)
+                    return torch.gather(out, 1, index)
+
+                fns[f"restore-dense keep {keep:.2f}"] = restored
+    with torch.inference_mode():
+        medians = interleaved_medians(fns, repeats)
+    base = medians["dense grid"]
+    print(f"\n2. one windowed block, {rows} images of grid {grid[0]}x{grid[1]}, window {window}")
+    for name, t in medians.items():
+        print(f"   {name:26s} {t * 1e3:8.2f} ms  {t / base:5.2f}x dense  {notes.get(name, '')}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--preset", default="tiny")
+    parser.add_argument("--views", type=int, default=6)
+    parser.add_argument("--size", default="128x352", help="H x W pixels per view")
+    parser.add_argument("--repeats", type=int, default=15)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--backward", action="store_true", help="time forward + backward")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    size = tuple(int(s) for s in args.size.split("x"))
+    model = SparseViT(ViTConfig.preset(args.preset)).eval()
+    spec = DetectorSpec(**model.spec_fields(size), views=args.views, decoder_layers=1,
+                        decoder_dim=8, num_queries=4)  # fmt: skip
+    images = torch.randn(args.views, 3, *size)
+    mode = "forward + backward" if args.backward else "forward (inference mode)"
+    print(
+        f"preset {args.preset}, {args.views} views at {size[0]}x{size[1]}, grid {spec.grid}, "
+        f"window {spec.window}, {args.threads} threads, {mode}, median of {args.repeats}"
+    )
+
+    variants: dict[str, Strategy | None] = {
+        "dense path": None,
+        "sparse keep 1.00": Strategy(StrategyConfig(), spec),
+    }
+    for keep in (0.5, 0.25):
+        variants[f"topk    keep {keep:.2f}"] = thinning(spec, RandomRouter(), keep)
+        variants[f"window  keep {keep:.2f}"] = thinning(spec, WindowTopKRouter(), keep)
+    fns = {
+        name: dense_call(model, images, args.backward)
+        if s is None
+        else backbone_call(model, images, s, args.backward)
+        for name, s in variants.items()
+    }
+    if args.backward:
+        medians = interleaved_medians(fns, args.repeats)
+    else:
+        with torch.inference_mode():
+            medians = interleaved_medians(fns, args.repeats)
+    flops = {}
+    with torch.no_grad():
+        for name, fn in fns.items():
+            flops[name] = count_flops(fn)
+    base, base_flops = medians["dense path"], flops["dense path"]
+    print("\n1. whole backbone")
+    for name, t in medians.items():
+        ratio = flops[name] / base_flops
+        print(
+            f"   {name:18s} {t * 1e3:9.2f} ms  {t / base:6.3f}x time  "
+            f"{flops[name] / 1e9:8.2f} GFLOP  {ratio:5.3f}x FLOPs"
+        )
+    block_figures(model, spec, args.views, args.repeats)
+
+
+if __name__ == "__main__":
+    main()
