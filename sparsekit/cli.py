@@ -19,6 +19,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "check": ("sparsekit.commands.check", "validate recipes and print them resolved"),
     "check-plugin": ("sparsekit.commands.check_plugin", "run the conformance checks on a strategy"),
     "demo": ("sparsekit.commands.demo", "run the demo job on the embedded synthetic data"),
+    "metrics": ("sparsekit.commands.metrics", "nuScenes detection metrics of a submission file"),
 }
 
 

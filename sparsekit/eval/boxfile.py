@@ -180,6 +180,8 @@ def _read_boxes(name: str, results: Mapping[str, Any], predictions: bool) -> Box
 
     def column(field: str, width: int | None, default: Any = None) -> np.ndarray:
         """`field` of every box as a float array of shape (N,) or (N, width)."""
+        if not flat:
+            return np.zeros((0,) if width is None else (0, width))
         try:
             if default is None:
                 values = [b[field] for b in flat]
@@ -203,23 +205,26 @@ def _read_boxes(name: str, results: Mapping[str, Any], predictions: bool) -> Box
         except KeyError:
             i = next(i for i, b in enumerate(flat) if field not in b)
             raise fail(i, field, "missing") from None
-        out = np.array(
-            [table.get(v, -9) if isinstance(v, str) else -9 for v in values], dtype=np.int64
-        ).reshape(len(flat))
-        bad = np.flatnonzero(out == -9)
-        if bad.size:
-            raise fail(int(bad[0]), field, f"unknown value {values[bad[0]]!r}; valid: {valid}")
-        return out
+        try:
+            return np.fromiter(map(table.__getitem__, values), np.int64, count=len(values))
+        except (KeyError, TypeError):
+            i = next(i for i, v in enumerate(values) if not isinstance(v, str) or v not in table)
+            raise fail(i, field, f"unknown value {values[i]!r}; valid: {valid}") from None
 
-    box_tokens = [b.get("sample_token") for b in flat]
-    wrong = [i for i, (t, s) in enumerate(zip(box_tokens, sample, strict=True)) if t != tokens[s]]
-    if wrong:
-        i = wrong[0]
-        if box_tokens[i] is None:
-            raise fail(i, "sample_token", "missing")
-        raise fail(
-            i, "sample_token", f"{box_tokens[i]!r} does not match the sample it is listed under"
+    mislabelled = (
+        (i, b.get("sample_token"))
+        for token, boxes, first in zip(tokens, lists, np.cumsum(counts) - counts, strict=True)
+        for i, b in enumerate(boxes, start=int(first))
+        if b.get("sample_token") != token
+    )
+    i, found = next(mislabelled, (-1, None))
+    if i >= 0:
+        message = (
+            "missing"
+            if found is None
+            else (f"{found!r} does not match the sample it is listed under")
         )
+        raise fail(i, "sample_token", message)
 
     translation = column("translation", 3)
     size = column("size", 3)
@@ -270,9 +275,13 @@ def _read_boxes(name: str, results: Mapping[str, Any], predictions: bool) -> Box
         "must be an integer",
     )
     ego = _optional_column(flat, "ego_translation", 3, fail)
-    relevant = np.array(
-        [_flag(b.get("relevant"), i, fail) for i, b in enumerate(flat)], dtype=np.int8
-    ).reshape(len(flat))
+    flags = [b.get("relevant") for b in flat]
+    relevant = np.full(len(flat), -1, dtype=np.int8)
+    if flags.count(None) < len(flags):
+        for i, v in enumerate(flags):
+            if v is not None and not isinstance(v, bool):
+                raise fail(i, "relevant", f"expected true or false, got {v!r}")
+        relevant[:] = [-1 if v is None else int(v) for v in flags]
     return BoxTable(
         tokens=tokens,
         sample=sample,
@@ -327,14 +336,6 @@ def _optional_column(flat: list[dict], field: str, width: int, fail) -> np.ndarr
     if bad.size:
         raise fail(int(bad[0]), field, f"must be finite, got {out[bad[0]].tolist()}")
     return out
-
-
-def _flag(value: Any, i: int, fail) -> int:
-    if value is None:
-        return -1
-    if not isinstance(value, bool):
-        raise fail(i, "relevant", f"expected true or false, got {value!r}")
-    return int(value)
 
 
 def _read_ego_poses(name: str, data: Mapping[str, Any], tokens: tuple[str, ...]):

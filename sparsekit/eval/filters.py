@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import warnings
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -76,8 +76,7 @@ def pair_files(gt: BoxFile, pred: BoxFile, max_boxes_per_sample: int) -> EvalPai
             key=f"results.{pred.boxes.tokens[over[0]]}",
         )
     remap = np.array([index[t] for t in pred.boxes.tokens], dtype=np.int64)
-    pred_boxes = pred.boxes.with_columns(sample=remap[pred.boxes.sample])
-    pred_boxes = BoxTable(**{**pred_boxes.__dict__, "tokens": gt.boxes.tokens})
+    pred_boxes = replace(pred.boxes, tokens=gt.boxes.tokens, sample=remap[pred.boxes.sample])
     gt_boxes = gt.boxes
     if gt.ego_poses is not None:
         ego_t = np.array([gt.ego_poses[t][0] for t in gt.boxes.tokens]).reshape(-1, 3)

@@ -1,0 +1,72 @@
+"""`sparsekit metrics --gt GT.json --pred PRED.json [--json]`: nuScenes detection metrics.
+
+Prints mAP, the five TP errors, NDS and a per-class table, or with `--json` one JSON object
+(NaN, for TP errors a class does not have, written as null). Boxes the official evaluation
+skips are reported as `warning:` lines on stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import warnings
+
+from sparsekit.eval.detection import TP_METRICS, TP_SUMMARY_NAMES, evaluate
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    """Declare the command's arguments."""
+    parser.add_argument(
+        "--gt",
+        required=True,
+        metavar="GT.json",
+        help="ground truth in the submission format, with num_pts per box",
+    )
+    parser.add_argument(
+        "--pred", required=True, metavar="PRED.json", help="a nuScenes detection submission"
+    )
+    parser.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Evaluate and print; input mistakes surface as `UserError` to the CLI."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        metrics = evaluate(args.gt, args.pred)
+    for w in caught:
+        print(f"warning: {w.message}", file=sys.stderr)
+    if args.json:
+        print(json.dumps(_nan_to_none(metrics), indent=2))
+    else:
+        print(format_metrics(metrics))
+    return 0
+
+
+def format_metrics(metrics: dict) -> str:
+    """The summary and per-class table, laid out like the devkit's printout."""
+    lines = [f"mAP: {metrics['mAP']:.4f}"]
+    lines += [f"{TP_SUMMARY_NAMES[m]}: {metrics[TP_SUMMARY_NAMES[m]]:.4f}" for m in TP_METRICS]
+    lines += [
+        f"NDS: {metrics['NDS']:.4f}",
+        "",
+        "Per-class results:",
+        f"{'Object Class':<22}{'AP':>7}{'ATE':>7}{'ASE':>7}{'AOE':>7}{'AVE':>7}{'AAE':>7}",
+    ]
+    for name, ap in metrics["mean_dist_aps"].items():
+        errors = metrics["label_tp_errors"][name]
+        cells = "".join(
+            f"{errors[m]:>7.3f}"
+            for m in ("trans_err", "scale_err", "orient_err", "vel_err", "attr_err")
+        )
+        lines.append(f"{name:<22}{ap:>7.3f}{cells}")
+    return "\n".join(lines)
+
+
+def _nan_to_none(value):
+    if isinstance(value, dict):
+        return {k: _nan_to_none(v) for k, v in value.items()}
+    if isinstance(value, float) and math.isnan(value):
+        return None
+    return value

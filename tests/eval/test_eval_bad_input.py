@@ -1,0 +1,122 @@
+"""Bad box files are user errors naming the file and the box, never tracebacks."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+from eval_builders import box
+
+from sparsekit.errors import UserError
+from sparsekit.eval.detection import evaluate
+
+
+def good():
+    gt = {"meta": {}, "results": {"a": [box("a", 1, 0, num_pts=3)], "b": []}}
+    pred = {"meta": {}, "results": {"a": [box("a", 1, 0, score=0.5)], "b": []}}
+    return gt, pred
+
+
+def error_of(gt, pred, write_json) -> UserError:
+    with pytest.raises(UserError) as err:
+        evaluate(write_json("gt.json", gt), write_json("pred.json", pred))
+    return err.value
+
+
+def test_a_missing_file_is_named(tmp_path):
+    with pytest.raises(UserError, match="no such ground-truth file") as err:
+        evaluate(tmp_path / "nope.json", tmp_path / "pred.json")
+    assert err.value.file == str(tmp_path / "nope.json")
+
+
+def test_invalid_json_names_the_line(tmp_path, write_json):
+    (tmp_path / "pred.json").write_text('{"results": {\n  "a": [,]}}')
+    with pytest.raises(UserError, match="invalid JSON at line 2") as err:
+        evaluate(write_json("gt.json", good()[0]), tmp_path / "pred.json")
+    assert err.value.file.endswith("pred.json")
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "message"),
+    [
+        ("size", [1.0, math.nan, 1.0], "must be 3 positive finite numbers"),
+        ("size", [1.0, 0.0, 1.0], "must be 3 positive finite numbers"),
+        ("size", [1.0, -2.0, 1.0], "must be 3 positive finite numbers"),
+        ("size", [1.0, 2.0], "expected a list of 3 numbers"),
+        ("translation", [1.0, math.inf, 0.0], "must be 3 finite numbers"),
+        ("rotation", [0.0, 0.0, 0.0, 0.0], "non-zero quaternion"),
+        ("detection_score", math.nan, "must be a finite number"),
+        ("detection_score", "high", "expected a number"),
+        ("detection_name", "tank", "unknown value 'tank'; valid: car, truck"),
+        ("attribute_name", "vehicle.flying", "unknown value 'vehicle.flying'"),
+        ("sample_token", "b", "'b' does not match the sample"),
+    ],
+)
+def test_a_bad_prediction_box_names_file_sample_box_and_field(write_json, field, value, message):
+    gt, pred = good()
+    pred["results"]["a"][0][field] = value
+    err = error_of(gt, pred, write_json)
+    assert err.file.endswith("pred.json") and err.key == f"results.a[0].{field}"
+    assert message in err.message
+
+
+def test_a_missing_field_is_named(write_json):
+    gt, pred = good()
+    del gt["results"]["a"][0]["velocity"]
+    err = error_of(gt, pred, write_json)
+    assert err.file.endswith("gt.json") and err.key == "results.a[0].velocity"
+    assert err.message == "missing"
+
+
+def test_a_prediction_for_an_unknown_sample_is_named(write_json):
+    gt, pred = good()
+    pred["results"]["zzz"] = [box("zzz", 0, 0, score=0.1)]
+    err = error_of(gt, pred, write_json)
+    assert err.key == "results.zzz" and "sample not in the ground truth" in err.message
+
+
+def test_a_submission_missing_samples_is_an_error(write_json):
+    gt, pred = good()
+    del pred["results"]["b"]
+    err = error_of(gt, pred, write_json)
+    assert err.key == "results" and "1 ground-truth samples have no entry, e.g. 'b'" in err.message
+
+
+def test_a_submission_needs_meta_and_results(write_json):
+    gt, pred = good()
+    del pred["meta"]
+    assert error_of(gt, pred, write_json).key == "meta"
+    assert error_of(gt, {"meta": {}}, write_json).key == "results"
+
+
+def test_nan_velocity_is_allowed_as_in_the_nuscenes_database():
+    gt, pred = good()
+    gt["results"]["a"][0]["velocity"] = [math.nan, math.nan]
+    with pytest.warns(UserWarning, match="class ranges not applied"):
+        m = evaluate(gt, pred)
+    assert m["label_tp_errors"]["car"]["vel_err"] == 1.0  # all-NaN errors count as 1
+
+
+def test_a_relevant_flag_must_be_a_bool(write_json):
+    gt, pred = good()
+    gt["results"]["a"][0]["relevant"] = "yes"
+    assert "expected true or false" in error_of(gt, pred, write_json).message
+
+
+def test_ego_poses_must_cover_every_sample(write_json):
+    gt, pred = good()
+    gt["ego_poses"] = {"a": {"translation": [0, 0, 0], "rotation": [1, 0, 0, 0]}}
+    err = error_of(gt, pred, write_json)
+    assert err.key == "ego_poses.b" and "every sample needs an ego pose" in err.message
+
+
+def test_cli_prints_one_error_line_and_exits_2(cli, tmp_path, write_json):
+    gt, pred = good()
+    pred["results"]["a"][0]["size"] = [1.0, -1.0, 1.0]
+    pred_path = write_json("pred.json", pred)
+    code, out, err = cli("metrics", "--gt", write_json("gt.json", gt), "--pred", pred_path)
+    assert code == 2 and out == ""
+    assert err.strip() == (
+        f"error: {pred_path}: results.a[0].size: must be 3 positive finite "
+        "numbers [w, l, h], got [1.0, -1.0, 1.0]"
+    )
