@@ -54,8 +54,17 @@ class DecoderConfig:
         return self.num_init_queries + self.num_propagated
 
     def validate(self) -> None:
-        for key in ("dim", "layers", "heads", "ffn_dim", "points", "levels",
-                    "num_init_queries", "memory_frames", "dn_groups"):
+        for key in (
+            "dim",
+            "layers",
+            "heads",
+            "ffn_dim",
+            "points",
+            "levels",
+            "num_init_queries",
+            "memory_frames",
+            "dn_groups",
+        ):
             if getattr(self, key) < 1:
                 raise ValueError(f"{key}: {getattr(self, key)} is below 1; use a positive integer")
         if self.num_propagated < 0:
@@ -113,7 +122,7 @@ class DetectorConfig:
         pc_range: detection range `(x0, y0, z0, x1, y1, z1)` in metres, ego frame.
         fpn_dim: channels of the feature pyramid.
         max_boxes: boxes per sample kept by post-processing.
-        backbone: the ViT.
+        vit: the ViT backbone (`[model.vit]`).
         decoder: the decoder and its memory.
         loss: loss weights and matching costs.
     """
@@ -123,7 +132,7 @@ class DetectorConfig:
     pc_range: tuple[float, ...] = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)
     fpn_dim: int = 256
     max_boxes: int = 300
-    backbone: ViTConfig = field(default_factory=lambda: ViTConfig.preset("vit-b"))
+    vit: ViTConfig = field(default_factory=lambda: ViTConfig.preset("vit-b"))
     decoder: DecoderConfig = field(default_factory=DecoderConfig)
     loss: LossConfig = field(default_factory=LossConfig)
 
@@ -134,16 +143,24 @@ class DetectorConfig:
             return cls(
                 image_size=(128, 352),
                 fpn_dim=128,
-                backbone=ViTConfig.preset("tiny"),
+                vit=ViTConfig.preset("tiny"),
                 decoder=DecoderConfig(
-                    dim=128, layers=3, heads=4, ffn_dim=512, dropout=0.0, points=4,
-                    levels=3, num_init_queries=200, num_propagated=100, memory_frames=2,
+                    dim=128,
+                    layers=3,
+                    heads=4,
+                    ffn_dim=512,
+                    dropout=0.0,
+                    points=4,
+                    levels=3,
+                    num_init_queries=200,
+                    num_propagated=100,
+                    memory_frames=2,
                 ),
             )
         if name == "vit-b":
-            return cls(backbone=ViTConfig.preset("vit-b"))
+            return cls(vit=ViTConfig.preset("vit-b"))
         if name == "vit-l":
-            return cls(backbone=ViTConfig.preset("vit-l"))
+            return cls(vit=ViTConfig.preset("vit-l"))
         raise ValueError(f"preset: {name!r} is unknown; valid presets: {', '.join(PRESETS)}")
 
     def validate(self) -> None:
@@ -163,6 +180,7 @@ class DetectorConfig:
             )
         if self.max_boxes < 1:
             raise ValueError(f"max_boxes: {self.max_boxes} is below 1; nuScenes allows up to 500")
+        self.vit.validate()
         self.decoder.validate()
         self.loss.validate()
 

@@ -30,7 +30,7 @@ from sparsekit.model.boxes import (
     normalize_points,
 )
 from sparsekit.model.config import DecoderConfig
-from sparsekit.model.deformable import Cameras, MultiViewDeformableAttention
+from sparsekit.model.deformable import Cameras, MultiViewDeformableAttention, mosaic
 from sparsekit.sparsity import SiteContext, SparsityState, Strategy, Stream
 
 
@@ -96,13 +96,14 @@ class DecoderLayer(nn.Module):
         pos: Tensor,
         ref: Tensor,
         memory: MemoryKeys | None,
-        features: list[Tensor],
+        mosaics: list[Tensor],
         cams: Cameras,
         attn_mask: Tensor | None = None,
     ) -> tuple[Tensor, Tensor]:
         """Updated queries `[B, Q, D]` and their cross-attention context `[B, Q, D]`.
 
         Args:
+            mosaics: per level the views' feature maps side by side (`deformable.mosaic`).
             attn_mask: optional `[Q, Q + M]` boolean, True where attention is forbidden
                 (denoising groups).
         """
@@ -114,9 +115,11 @@ class DecoderLayer(nn.Module):
             v = torch.cat([x, memory.x], 1)
             own = torch.zeros(x.shape[:2], dtype=torch.bool, device=x.device)
             pad = torch.cat([own, ~memory.valid], 1)
-        attn = self.self_attn(q, k, v, key_padding_mask=pad, attn_mask=attn_mask, need_weights=False)[0]
+        attn = self.self_attn(
+            q, k, v, key_padding_mask=pad, attn_mask=attn_mask, need_weights=False
+        )[0]
         x = self.norms[0](x + self.dropout(attn))
-        context = self.cross_attn(x + pos, ref, features, cams)
+        context = self.cross_attn(x + pos, ref, mosaics, cams)
         x = self.norms[1](x + self.dropout(context))
         x = self.norms[2](x + self.dropout(self.ffn(x)))
         return x, context
@@ -195,7 +198,9 @@ class Decoder(nn.Module):
     def predict(self, layer: int, x: Tensor, ref: Tensor) -> tuple[Tensor, Tensor]:
         """Logits `[B, Q, K]` and encoded boxes `[B, Q, 10]` of layer `layer`, refining `ref`."""
         delta = self.reg_heads[layer](x)
-        centre = (delta[..., CENTER] + inverse_sigmoid(normalize_points(ref, self.pc_range))).sigmoid()
+        centre = (
+            delta[..., CENTER] + inverse_sigmoid(normalize_points(ref, self.pc_range))
+        ).sigmoid()
         boxes = torch.cat([denormalize_points(centre, self.pc_range), delta[..., 3:]], -1)
         return self.cls_heads[layer](x), boxes
 
@@ -206,8 +211,12 @@ class Decoder(nn.Module):
         boxes[..., CENTER] = queries.fields["ref"]
         boxes[..., 7] = 1.0  # cos yaw
         logits = queries.x.new_full((b, q, self.num_classes), -20.0)
-        fields = {**queries.fields, "logits": logits, "boxes": boxes,
-                  "context": torch.zeros_like(queries.x)}
+        fields = {
+            **queries.fields,
+            "logits": logits,
+            "boxes": boxes,
+            "context": torch.zeros_like(queries.x),
+        }
         return replace(queries, fields=fields)
 
     def forward(
@@ -240,6 +249,7 @@ class Decoder(nn.Module):
             outputs of the extra queries.
         """
         stream = self.prepare(queries)
+        mosaics = [mosaic(level, cams.views) for level in features]
         outputs: list[LayerOutput] = []
         extra_out: list[LayerOutput] = []
         ex = extra
@@ -252,15 +262,20 @@ class Decoder(nn.Module):
                 mask = _joint_mask(x.shape[1], ex.x.shape[1], memory, extra_mask).to(x.device)
                 x = torch.cat([x, ex.x], 1)
                 ref = torch.cat([ref, ex.fields["ref"]], 1)
-            out, context = layer(x, self.position_of(ref), ref, memory, features, cams, mask)
+            out, context = layer(x, self.position_of(ref), ref, memory, mosaics, cams, mask)
             logits, boxes = self.predict(i, out, ref)
             new_ref = boxes[..., CENTER].detach()
             n = stream.count
             if ex is not None:
                 ex = replace(ex, x=out[:, n:], fields={**ex.fields, "ref": new_ref[:, n:]})
                 extra_out.append(LayerOutput(logits[:, n:], boxes[:, n:], ex.index))
-            fields = {**stream.fields, "ref": new_ref[:, :n], "logits": logits[:, :n],
-                      "boxes": boxes[:, :n], "context": context[:, :n]}
+            fields = {
+                **stream.fields,
+                "ref": new_ref[:, :n],
+                "logits": logits[:, :n],
+                "boxes": boxes[:, :n],
+                "context": context[:, :n],
+            }
             stream = replace(stream, x=out[:, :n], fields=fields)
             outputs.append(LayerOutput(logits[:, :n], boxes[:, :n], stream.index))
             stream = strategy.exit(stream, ctx, state)

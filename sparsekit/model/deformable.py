@@ -6,6 +6,12 @@ that camera's feature pyramid bilinearly at the projected pixels (DETR3D / Spars
 The samples are mixed with weights that are a softmax over views x levels x points per head
 (mmcv's multi-scale deformable attention, extended by a view axis); projections behind a
 camera or outside its image get weight zero.
+
+A point is seen by one camera, two where fields of view overlap, so sampling all V views
+wastes most of the work. Each point samples only its first `view_slots` valid views; to do
+that in one `grid_sample` per level, the views of a sample are laid side by side in a
+*mosaic* with one zero column between them, which makes bilinear sampling at a view's edge
+identical to zeros padding.
 """
 
 from __future__ import annotations
@@ -76,17 +82,33 @@ def ring_offsets(points: int, radius: float) -> Tensor:
     return out
 
 
+def mosaic(level: Tensor, views: int) -> Tensor:
+    """Views `[B*V, C, h, w]` side by side: `[B, C, h, V * (w + 1)]`, a zero column after each."""
+    bv, c, h, w = level.shape
+    padded = F.pad(level, (0, 1))  # [B*V, C, h, w + 1]
+    return padded.view(bv // views, views, c, h, w + 1).permute(0, 2, 3, 1, 4).flatten(3)
+
+
+def mosaic_grid(grid: Tensor, view: Tensor, width: int, views: int) -> Tensor:
+    """Per-view normalised coordinates `[..., 2]` of view ids `[...]` into a level's mosaic."""
+    px = (grid[..., 0] + 1) * (width / 2) - 0.5 + view * (width + 1)  # mosaic pixel centres
+    gx = (px + 0.5) * (2.0 / (views * (width + 1))) - 1
+    return torch.stack([gx, grid[..., 1]], -1)
+
+
 class MultiViewDeformableAttention(nn.Module):
     """Cross-attention from 3D-anchored queries to multi-view multi-scale feature maps.
 
     Args:
         dim: query width D.
         feature_dim: channels C of the feature maps.
-        heads: attention heads (channels split as in mmcv; points are shared across heads).
+        heads: attention heads: groups of feature channels, each with its own weights
+            (points are shared across heads).
         views: cameras V.
         levels: pyramid levels L.
         points: sampling points per query P.
         offset_scale: metres of the initial ring of sampling points around the reference.
+        view_slots: views sampled per point (the first valid ones).
     """
 
     def __init__(
@@ -98,15 +120,18 @@ class MultiViewDeformableAttention(nn.Module):
         levels: int,
         points: int,
         offset_scale: float = 1.0,
+        view_slots: int = 2,
     ) -> None:
         super().__init__()
-        if dim % heads:
-            raise ValueError(f"dim {dim} is not divisible by heads {heads}")
+        if feature_dim % heads:
+            raise ValueError(f"feature_dim {feature_dim} is not divisible by heads {heads}")
         self.heads, self.views, self.levels, self.points = heads, views, levels, points
+        self.view_slots = min(view_slots, views)
         self.offsets = nn.Linear(dim, points * 3)
         self.weights = nn.Linear(dim, heads * views * levels * points)
-        self.value_proj = nn.Conv2d(feature_dim, dim, 1)
-        self.output_proj = nn.Linear(dim, dim)
+        # No value projection before sampling (as Sparse4D): the pyramid's maps are already a
+        # learned projection, and projecting them per layer costs more than the sampling.
+        self.output_proj = nn.Linear(feature_dim, dim)
         # Offsets start as a fixed ring whatever the query; the layer learns to move them.
         nn.init.zeros_(self.offsets.weight)
         with torch.no_grad():
@@ -114,32 +139,49 @@ class MultiViewDeformableAttention(nn.Module):
         nn.init.zeros_(self.weights.weight)
         nn.init.zeros_(self.weights.bias)
 
-    def forward(
-        self, query: Tensor, ref: Tensor, features: list[Tensor], cams: Cameras
-    ) -> Tensor:
+    def forward(self, query: Tensor, ref: Tensor, mosaics: list[Tensor], cams: Cameras) -> Tensor:
         """Context `[B, Q, D]` for queries `[B, Q, D]` (with position) at metric refs `[B, Q, 3]`.
 
         Args:
-            features: per level `[B*V, C, h_l, w_l]`, views of one sample consecutive.
+            mosaics: per level the views' maps side by side, `[B, C, h_l, V * (w_l + 1)]`
+                (see `mosaic`).
         """
-        b, q, d = query.shape
-        v, lv, p, nh = self.views, self.levels, self.points, self.heads
+        b, q, _ = query.shape
+        c = mosaics[0].shape[1]
+        v, lv, p, nh, sv = self.views, self.levels, self.points, self.heads, self.view_slots
         points = ref.unsqueeze(2) + self.offsets(query).view(b, q, p, 3)  # [B, Q, P, 3]
         grid, valid = project_points(points.reshape(b, q * p, 3), cams)
-        grid = grid.view(b * v, q, p, 2)
-        sampled = []
-        for level in features:
-            value = self.value_proj(level)
-            # [B*V, D, Q, P] -> [B, V, heads, D/heads, Q, P]
-            s = F.grid_sample(value, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
-            sampled.append(s.view(b, v, nh, d // nh, q, p))
-        sampled_all = torch.stack(sampled, 2)  # [B, V, L, heads, D/heads, Q, P]
-        logits = self.weights(query).view(b, q, nh, v, lv, p)
-        mask = valid.view(b, v, q, p).permute(0, 2, 1, 3)[:, :, None, :, None, :]
+        grid = grid.view(b, v, q, p, 2).permute(0, 2, 3, 1, 4)  # [B, Q, P, V, 2]
+        valid = valid.view(b, v, q, p).permute(0, 2, 3, 1)  # [B, Q, P, V]
+        # The first `sv` valid views of each point (stable: lower view ids first).
+        slot = torch.argsort((~valid).to(torch.int8), dim=-1, stable=True)[..., :sv]
+        ok = torch.gather(valid, -1, slot)  # [B, Q, P, S]
+        slot_grid = torch.gather(grid, 3, slot.unsqueeze(-1).expand(-1, -1, -1, -1, 2))
+        logits = self.weights(query).view(b, q, nh, v, lv, p).permute(0, 1, 5, 2, 4, 3)
+        idx = slot[:, :, :, None, None, :].expand(-1, -1, -1, nh, lv, -1)
+        logits = torch.gather(logits, -1, idx)  # [B, Q, P, heads, L, S]
+        mask = ok[:, :, :, None, None, :]
         logits = logits.masked_fill(~mask, torch.finfo(logits.dtype).min)
-        weights = logits.flatten(3).softmax(-1).view_as(logits) * mask
-        out = torch.einsum("bvlhdqp,bqhvlp->bqhd", sampled_all, weights)
-        return self.output_proj(out.reshape(b, q, d))
+        weights = logits.permute(0, 1, 3, 2, 4, 5).flatten(3).softmax(-1)
+        weights = weights.view(b, q, nh, p, lv, sv) * mask.permute(0, 1, 3, 2, 4, 5)
+        # -> [B, heads, 1, L, Q, P * S], aligned with the samples below.
+        weights = weights.permute(0, 2, 4, 1, 3, 5).reshape(b, nh, 1, lv, q, p * sv)
+        out = query.new_zeros(b, nh, c // nh, q)
+        for i, level in enumerate(mosaics):
+            width = level.shape[-1] // v - 1
+            g = mosaic_grid(slot_grid, slot, width, v).view(b, q, p * sv, 2)
+            g = torch.where(ok.view(b, q, p * sv, 1), g, torch.full_like(g, -2.0))
+            s = F.grid_sample(level, g, mode="bilinear", padding_mode="zeros", align_corners=False)
+            # [B, C, Q, P * S] -> [B, heads, C / heads, Q, P * S], weighted where it lies.
+            out = out + (s.view(b, nh, c // nh, q, p * sv) * weights[:, :, :, i]).sum(-1)
+        return self.output_proj(out.flatten(1, 2).transpose(1, 2))
 
 
-__all__ = ["Cameras", "MultiViewDeformableAttention", "project_points", "ring_offsets"]
+__all__ = [
+    "Cameras",
+    "MultiViewDeformableAttention",
+    "mosaic",
+    "mosaic_grid",
+    "project_points",
+    "ring_offsets",
+]
