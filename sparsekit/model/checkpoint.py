@@ -1,0 +1,255 @@
+"""Loading EVA-02 weights in the timm layout into a `SparseViT`.
+
+Reads a local `.safetensors` file (via `safetensors`) or a `.pth`/`.pt` file (with
+`torch.load(weights_only=True)`), in timm's `eva.py` layout — `patch_embed.proj`, `pos_embed`
+with a class token, `blocks.<i>.attn.{q,k,v}_proj` or `attn.qkv` with `q_bias`/`v_bias`,
+`mlp.fc1_g`/`mlp.fc1_x` (SwiGLU), `mlp.norm`, ... — or in BAAI's original EVA-02 names, which
+are renamed to timm's first (as timm's own `checkpoint_filter_fn` does).
+
+What changes on the way: separate q/k/v projections are packed into `qkv` (EVA-02 has no key
+bias; it loads as zero), SwiGLU's gate and value layers into `fc1`, layer-scale vectors are
+folded into the layers they scale, the absolute position table loses its class token and is
+resized bicubically to the model's `pos_grid`, and a patch kernel of another size is resampled
+so that it responds to a resized patch as the original did to the original (FlexiViT's
+pseudo-inverse resize). Classification parts (`cls_token`, `norm`, `fc_norm`, `head`) have no
+place in a backbone and are reported as unexpected.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from sparsekit.errors import UserError
+from sparsekit.model.vit import SparseViT
+
+log = logging.getLogger(__name__)
+
+# BAAI's EVA-02 names -> timm's (the renames of timm's eva.py checkpoint filter).
+_EVA_RENAMES = (
+    ("mlp.ffn_ln.", "mlp.norm."),
+    ("mlp.w1.", "mlp.fc1_g."),
+    ("mlp.w2.", "mlp.fc1_x."),
+    ("mlp.w3.", "mlp.fc2."),
+    ("attn.inner_attn_ln.", "attn.norm."),
+)
+_WRAPPERS = ("model", "module", "state_dict", "model_ema")
+
+
+@dataclass
+class LoadReport:
+    """What a checkpoint load did.
+
+    Attributes:
+        missing: model parameters the checkpoint had nothing for (left as initialised).
+        unexpected: checkpoint entries that were not used.
+        resized: human-readable notes on tables and kernels resized on the way.
+    """
+
+    missing: list[str] = field(default_factory=list)
+    unexpected: list[str] = field(default_factory=list)
+    resized: list[str] = field(default_factory=list)
+
+
+def read_state_dict(path: str | Path) -> dict[str, Tensor]:
+    """The tensors of a `.safetensors` or `.pth` checkpoint, unwrapped from `{"model": ...}`."""
+    path = Path(path)
+    if not path.is_file():
+        raise UserError("checkpoint file not found", file=str(path))
+    try:
+        if path.suffix == ".safetensors":
+            from safetensors.torch import load_file
+
+            state = load_file(str(path))
+        else:
+            state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # any reader failure is a bad file, reported as such
+        raise UserError(f"cannot read checkpoint: {err}", file=str(path)) from err
+    while isinstance(state, dict) and len(state) == 1 and next(iter(state)) in _WRAPPERS:
+        state = next(iter(state.values()))
+    if not isinstance(state, dict) or not all(isinstance(v, Tensor) for v in state.values()):
+        raise UserError("checkpoint holds no state dict of tensors", file=str(path))
+    return {_timm_name(k): v for k, v in state.items()}
+
+
+def _timm_name(key: str) -> str:
+    key = key.removeprefix("module.").removeprefix("backbone.")
+    for old, new in _EVA_RENAMES:
+        key = key.replace(old, new)
+    return key
+
+
+def resize_patch_kernel(weight: Tensor, size: int) -> Tensor:
+    """Kernel `[C, c, p, p]` -> `[C, c, size, size]` whose response to a bilinearly resized patch
+    equals the original's to the original patch (FlexiViT, Beyer et al. 2023)."""
+    old = weight.shape[-1]
+    basis = torch.eye(old * old, dtype=torch.float64).view(-1, 1, old, old)
+    # resize(x) = A x for flattened patches: A is [size^2, old^2].
+    a = F.interpolate(basis, size=(size, size), mode="bilinear", align_corners=False)
+    a = a.view(old * old, size * size).T
+    flat = weight.to(torch.float64).reshape(-1, old * old).T  # [old^2, C * c]
+    new = torch.linalg.pinv(a.T) @ flat  # solves A^T w_new = w_old
+    return new.T.reshape(*weight.shape[:2], size, size).to(weight.dtype)
+
+
+def resize_position_table(
+    table: Tensor, grid: tuple[int, int], from_grid: tuple[int, int] | None = None
+) -> tuple[Tensor, tuple[int, int]]:
+    """timm's `pos_embed` `[1, prefix + n, C]` -> `[1, rows * cols, C]` for `grid`, and the
+    checkpoint's grid: `from_grid` if given, else `grid` when the count fits it, else square.
+    A class token (prefix 1) is dropped."""
+    n = table.shape[1]
+    if from_grid is None and n - grid[0] * grid[1] in (0, 1):
+        from_grid = grid
+    if from_grid is None:
+        side = math.isqrt(n)
+        if side * side != n:
+            side = math.isqrt(n - 1)
+        from_grid = (side, side)
+    prefix = n - from_grid[0] * from_grid[1]
+    if prefix not in (0, 1):
+        raise ValueError(f"pos_embed of {n} entries is not a {from_grid} grid plus a class token")
+    patches = table[:, prefix:].reshape(1, *from_grid, -1).permute(0, 3, 1, 2)
+    if tuple(from_grid) != tuple(grid):
+        patches = F.interpolate(patches.float(), size=grid, mode="bicubic", align_corners=False)
+    return patches.flatten(2).transpose(1, 2).to(table.dtype), tuple(from_grid)
+
+
+def load_eva02(
+    model: SparseViT, path: str | Path, checkpoint_grid: tuple[int, int] | None = None
+) -> LoadReport:
+    """Load a timm-layout EVA-02 checkpoint into `model`; returns (and logs) what was missing.
+
+    Args:
+        model: the backbone to fill.
+        path: the `.safetensors` or `.pth` file.
+        checkpoint_grid: the checkpoint's position-table grid, when it is not square.
+
+    Raises:
+        UserError: the file cannot be read, or a tensor's shape belongs to another architecture.
+    """
+    source = read_state_dict(path)
+    target = model.state_dict()
+    used: set[str] = set()
+    report = LoadReport()
+    loaded: dict[str, Tensor] = {}
+
+    def take(key: str) -> Tensor | None:
+        if key in source:
+            used.add(key)
+            return source[key]
+        return None
+
+    def put(name: str, value: Tensor | None, key: str) -> None:
+        if value is None:
+            return
+        if value.shape != target[name].shape:
+            raise UserError(
+                f"shape {list(value.shape)} does not fit this model's {name} "
+                f"{list(target[name].shape)}: the checkpoint was made for another architecture "
+                f"(this model: dim {model.config.dim}, mlp {model.config.mlp!r})",
+                file=str(path),
+                key=key,
+            )
+        loaded[name] = value.to(target[name].dtype)
+
+    dim = model.config.dim
+    if "patch_embed.proj.weight" in target and (w := take("patch_embed.proj.weight")) is not None:
+        _check_width(w, 0, dim, path, "patch_embed.proj.weight")
+        if w.shape[-1] != model.config.patch:
+            report.resized.append(f"patch_embed.proj.weight {w.shape[-1]} -> {model.config.patch}")
+            w = resize_patch_kernel(w, model.config.patch)
+        put("patch_embed.proj.weight", w, "patch_embed.proj.weight")
+        put("patch_embed.proj.bias", take("patch_embed.proj.bias"), "patch_embed.proj.bias")
+    if (table := take("pos_embed")) is not None:
+        _check_width(table, -1, dim, path, "pos_embed")
+        grid = tuple(model.config.pos_grid)
+        try:
+            table, from_grid = resize_position_table(table, grid, checkpoint_grid)
+        except ValueError as err:
+            raise UserError(str(err), file=str(path), key="pos_embed") from err
+        if from_grid != grid:
+            report.resized.append(f"pos_embed {from_grid[0]}x{from_grid[1]} -> {grid[0]}x{grid[1]}")
+        put("pos_embed", table, "pos_embed")
+    for i in range(len(model.blocks)):
+        _load_block(f"blocks.{i}.", take, put, target)
+    model.load_state_dict(loaded, strict=False)
+    report.missing = sorted(set(target) - set(loaded))
+    report.unexpected = sorted(set(source) - used)
+    log.info("loaded %s: %d tensors; resized: %s", path, len(loaded), report.resized or "none")
+    if report.missing:
+        log.warning("%s: missing (left as initialised): %s", path, ", ".join(report.missing))
+    if report.unexpected:
+        log.warning("%s: unexpected (not used): %s", path, ", ".join(report.unexpected))
+    return report
+
+
+def _check_width(t: Tensor, axis: int, dim: int, path: str | Path, key: str) -> None:
+    if t.shape[axis] != dim:
+        raise UserError(
+            f"found shape {list(t.shape)}, width {t.shape[axis]}; this model expects width "
+            f"{dim}: the checkpoint was made for another architecture",
+            file=str(path),
+            key=key,
+        )
+
+
+def _load_block(p: str, take, put, target: dict[str, Tensor]) -> None:
+    """Map one timm block `p` (e.g. `blocks.3.`) onto ours."""
+    for name in ("norm1.weight", "norm1.bias", "norm2.weight", "norm2.bias"):
+        put(p + name, take(p + name), p + name)
+    for name in ("attn.norm.weight", "attn.norm.bias", "mlp.norm.weight", "mlp.norm.bias"):
+        if p + name in target:
+            put(p + name, take(p + name), p + name)
+    # Attention input: fused qkv with q/v biases, or separate q/k/v projections.
+    if (qkv := take(p + "attn.qkv.weight")) is not None:
+        q_bias, v_bias = take(p + "attn.q_bias"), take(p + "attn.v_bias")
+        qkv_bias = take(p + "attn.qkv.bias")
+    else:
+        parts = [take(p + f"attn.{n}_proj.weight") for n in "qkv"]
+        qkv = torch.cat(parts) if all(t is not None for t in parts) else None
+        q_bias = _first(take(p + "attn.q_proj.bias"), take(p + "attn.q_bias"))
+        v_bias = _first(take(p + "attn.v_proj.bias"), take(p + "attn.v_bias"))
+        qkv_bias = None
+    put(p + "attn.qkv.weight", qkv, p + "attn.qkv.weight")
+    if qkv_bias is None and q_bias is not None and v_bias is not None:
+        qkv_bias = torch.cat([q_bias, torch.zeros_like(q_bias), v_bias])
+    put(p + "attn.qkv.bias", qkv_bias, p + "attn.q_bias")
+    # MLP input: SwiGLU's separate gate and value layers pack into one (gate first).
+    for suffix in ("weight", "bias"):
+        fc1 = take(p + f"mlp.fc1.{suffix}")
+        if fc1 is None:
+            gate, value = take(p + f"mlp.fc1_g.{suffix}"), take(p + f"mlp.fc1_x.{suffix}")
+            fc1 = torch.cat([gate, value]) if gate is not None and value is not None else None
+        put(p + f"mlp.fc1.{suffix}", fc1, p + f"mlp.fc1.{suffix}")
+    # Outputs, with layer scale (EVA-01 style gamma_1/gamma_2) folded into them.
+    for layer, gamma_key in (("attn.proj", "gamma_1"), ("mlp.fc2", "gamma_2")):
+        weight, bias, gamma = (
+            take(p + layer + ".weight"),
+            take(p + layer + ".bias"),
+            take(p + gamma_key),
+        )
+        if gamma is not None:
+            weight = None if weight is None else weight * gamma.unsqueeze(1)
+            bias = None if bias is None else bias * gamma
+        put(p + layer + ".weight", weight, p + layer + ".weight")
+        put(p + layer + ".bias", bias, p + layer + ".bias")
+
+
+def _first(*values: Tensor | None) -> Tensor | None:
+    return next((v for v in values if v is not None), None)
+
+
+__all__ = [
+    "LoadReport",
+    "load_eva02",
+    "read_state_dict",
+    "resize_patch_kernel",
+    "resize_position_table",
+]
