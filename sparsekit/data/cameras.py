@@ -70,8 +70,10 @@ def camera_rotation(yaw_deg: float) -> np.ndarray:
     return np.stack([right, down, forward], axis=1)
 
 
-def pinhole(width: int, height: int, hfov_deg: float, horizon: float = HORIZON_FRACTION) -> np.ndarray:
-    """Square-pixel intrinsics with the given horizontal FOV and the horizon at `horizon * height`."""
+def pinhole(
+    width: int, height: int, hfov_deg: float, horizon: float = HORIZON_FRACTION
+) -> np.ndarray:
+    """Square-pixel intrinsics: horizontal FOV `hfov_deg`, the horizon at `horizon * height`."""
     f = (width / 2) / np.tan(np.deg2rad(hfov_deg) / 2)
     return np.array([[f, 0.0, width / 2], [0.0, f, horizon * height], [0.0, 0.0, 1.0]])
 

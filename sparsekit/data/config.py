@@ -27,7 +27,9 @@ class AugmentConfig:
     def validate(self) -> None:
         lo, hi = self.scale
         if not 0.2 <= lo <= hi <= 5.0:
-            raise ValueError(f"augment.scale: {self.scale!r}; use [lo, hi] with 0.2 <= lo <= hi <= 5")
+            raise ValueError(
+                f"augment.scale: {self.scale!r}; use [lo, hi] with 0.2 <= lo <= hi <= 5"
+            )
         if not 0.0 <= self.shift <= 0.5:
             raise ValueError(f"augment.shift: {self.shift}; use a fraction in [0, 0.5]")
         if not 0.0 <= self.flip <= 1.0:
@@ -92,9 +94,12 @@ class DataConfig:
         if self.source == "nuscenes" and not self.nuscenes_root:
             raise ValueError("nuscenes_root: empty; name the folder that holds samples/ and v1.0-*")
         self.augment.validate()
+        if self.augment.flip > 0 and self.order == "stream":
+            # A per-frame flip would mirror some frames of a scene and not others.
+            raise ValueError("augment.flip: must be 0 with order = 'stream'; use order 'shuffle'")
 
     def cache_root(self) -> Path:
-        """The folder that holds generated scenes: cache_dir, else $SPARSEKIT_CACHE, else ~/.cache."""
+        """Where generated scenes go: cache_dir, else $SPARSEKIT_CACHE, else ~/.cache/sparsekit."""
         if self.cache_dir:
             return Path(self.cache_dir).expanduser()
         env = os.environ.get("SPARSEKIT_CACHE")

@@ -1,0 +1,56 @@
+"""On-disk cache of generated scenes: content-addressed folders and atomic writes.
+
+A reader never sees half a file: everything is written to a temporary file in the same
+folder and moved into place with `os.replace`, so concurrent workers (or an interrupted
+run) leave either the old state or the new one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+def config_hash(values: dict[str, Any]) -> str:
+    """A short stable hash of a JSON-serialisable mapping (key order does not matter)."""
+    text = json.dumps(values, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def dataclass_hash(obj: Any, fields: tuple[str, ...]) -> str:
+    """`config_hash` of the named fields of a dataclass instance."""
+    values = dataclasses.asdict(obj)
+    return config_hash({k: values[k] for k in fields})
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write `data` to `path` so that readers see the old file or the whole new one."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def atomic_save_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    """`np.savez_compressed` of `arrays` to `path`, atomically."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez_compressed(f, **arrays)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise

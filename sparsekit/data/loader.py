@@ -1,0 +1,271 @@
+"""Datasets and DataLoaders in THE batch format (`sparsekit/data/batch.py`).
+
+Training reads in one of two orders: `stream` (each batch slot walks consecutive frames of a
+scene and moves on to the next scene when it ends, like StreamPETR's sequential sampler, so a
+temporal detector sees every frame after its predecessor) or `shuffle` (independent frames).
+Validation always walks the scenes in order.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset, Sampler
+
+from sparsekit.data.batch import collate, fit_affine, flip_sample, random_affine, warp_views
+from sparsekit.data.config import AugmentConfig, DataConfig
+from sparsekit.data.scene import SceneRecord
+from sparsekit.errors import UserError
+
+
+def read_image(path: str, *, key: str) -> np.ndarray:
+    """An RGB uint8 image `[H, W, 3]`; a missing or unreadable file is a UserError."""
+    bgr = cv2.imread(path, cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise UserError("missing or unreadable image", file=path, key=key)
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+class MultiViewDataset(Dataset):
+    """Keyframes of scenes as samples; index i is frame `index[i]` of its scene.
+
+    Args:
+        scenes: the scenes.
+        image_size: (H, W) of the images handed out.
+        augment: training augmentation, or None for none.
+    """
+
+    def __init__(
+        self,
+        scenes: list[SceneRecord],
+        image_size: tuple[int, int],
+        augment: AugmentConfig | None = None,
+    ) -> None:
+        self.scenes = scenes
+        self.image_size = image_size
+        self.augment = augment if augment is not None and augment.enabled else None
+        self.index = [(s, f) for s, scene in enumerate(scenes) for f in range(len(scene))]
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def scene_lengths(self) -> list[int]:
+        """Frames per scene, in scene order (sample indices are contiguous per scene)."""
+        return [len(s) for s in self.scenes]
+
+    def _images(self, scene: SceneRecord, f: int) -> tuple[torch.Tensor, torch.Tensor, bool]:
+        """Views `[V, 3, H, W]` float32 in [0, 1] at the output size, their intrinsics, and
+        whether the sample is to be flipped."""
+        out_hw = self.image_size
+        key = scene.sample_tokens[f]
+        arrays = [read_image(p, key=f"sample {key}") for p in scene.image_paths[f]]
+        intrinsics = torch.as_tensor(scene.intrinsics[f], dtype=torch.float32)
+        src_hw = arrays[0].shape[:2]
+        base = fit_affine(src_hw, out_hw)
+        if base[0, 0] < 0.75:
+            # Shrink large images with area averaging first: a bilinear warp would alias.
+            s = base[0, 0]
+            size = (round(src_hw[1] * s), round(src_hw[0] * s))
+            arrays = [cv2.resize(a, size, interpolation=cv2.INTER_AREA) for a in arrays]
+            pre = np.diag([size[0] / src_hw[1], size[1] / src_hw[0], 1.0])
+            intrinsics = torch.as_tensor(pre, dtype=torch.float32) @ intrinsics
+            base = fit_affine(arrays[0].shape[:2], out_hw)
+        images = torch.from_numpy(np.stack(arrays)).permute(0, 3, 1, 2).float() / 255.0
+        affine, flip = base, False
+        if self.augment is not None:
+            aug, flip = random_affine(self.augment, out_hw)
+            affine = aug @ base
+        images, intrinsics = warp_views(images, intrinsics, affine, out_hw)
+        return images, intrinsics, flip
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        s, f = self.index[i]
+        scene = self.scenes[s]
+        images, intrinsics, flip = self._images(scene, f)
+        sample = {
+            "images": images,
+            "intrinsics": intrinsics,
+            "extrinsics": torch.as_tensor(scene.extrinsics[f], dtype=torch.float32),
+            "ego_pose": torch.as_tensor(scene.ego_pose[f], dtype=torch.float64),
+            "timestamp": torch.tensor(float(scene.timestamps[f]), dtype=torch.float64),
+            "scene": scene.name,
+            "frame": torch.tensor(f, dtype=torch.long),
+            "sample_token": scene.sample_tokens[f],
+            "boxes": torch.as_tensor(scene.boxes[f], dtype=torch.float32),
+            "labels": torch.as_tensor(scene.labels[f], dtype=torch.long),
+            "num_pts": torch.as_tensor(scene.num_pts[f], dtype=torch.long),
+            "visibility": torch.as_tensor(scene.visibility[f], dtype=torch.long),
+            "attributes": list(scene.attributes[f]),
+            "instance": torch.as_tensor(scene.instance[f], dtype=torch.long),
+            "future": torch.as_tensor(scene.future[f], dtype=torch.float32),
+            "ego_future": torch.as_tensor(scene.ego_future[f], dtype=torch.float32),
+        }
+        return flip_sample(sample, self.image_size[1]) if flip else sample
+
+
+def _offsets(lengths: list[int]) -> np.ndarray:
+    return np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
+
+
+class StreamBatchSampler(Sampler[list[int]]):
+    """Batches whose slot k walks consecutive frames of one scene, then of the next.
+
+    Scenes are dealt to the `batch_size * world_size` slots of all processes from one
+    (per-epoch shuffled) queue; a slot whose scene ends takes the next scene in the queue.
+    The epoch ends when a slot finds the queue empty, so every batch is full.
+
+    Args:
+        scene_lengths: frames per scene, in dataset order.
+        batch_size: slots per process.
+        shuffle: shuffle the scene order each epoch.
+        seed: seeds the shuffle (with the epoch).
+        rank: this process's index.
+        world_size: number of processes.
+    """
+
+    def __init__(
+        self,
+        scene_lengths: list[int],
+        batch_size: int,
+        *,
+        shuffle: bool = True,
+        seed: int = 0,
+        rank: int = 0,
+        world_size: int = 1,
+    ) -> None:
+        self.lengths, self.batch_size = list(scene_lengths), batch_size
+        self.shuffle, self.seed, self.rank, self.world_size = shuffle, seed, rank, world_size
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        """Use the scene order of epoch `epoch` (as DistributedSampler does)."""
+        self.epoch = epoch
+
+    def _batches(self) -> list[list[int]]:
+        order = np.arange(len(self.lengths))
+        if self.shuffle:
+            order = np.random.default_rng([self.seed, self.epoch]).permutation(order)
+        starts = _offsets(self.lengths)
+        queue = list(order)
+        slots = self.batch_size * self.world_size
+        current: list[list[int]] = []
+        for _ in range(slots):
+            if not queue:
+                return []
+            s = queue.pop(0)
+            current.append(list(range(starts[s], starts[s + 1])))
+        batches = []
+        while True:
+            batches.append([frames.pop(0) for frames in current])
+            for k in range(slots):
+                if not current[k]:
+                    if not queue:
+                        return [
+                            b[self.rank * self.batch_size : (self.rank + 1) * self.batch_size]
+                            for b in batches
+                        ]
+                    s = queue.pop(0)
+                    current[k] = list(range(starts[s], starts[s + 1]))
+
+    def __iter__(self) -> Iterator[list[int]]:
+        return iter(self._batches())
+
+    def __len__(self) -> int:
+        return len(self._batches())
+
+
+class ShuffleBatchSampler(Sampler[list[int]]):
+    """Independent frames in a per-epoch random order, sharded across processes, full batches."""
+
+    def __init__(
+        self, size: int, batch_size: int, *, seed: int = 0, rank: int = 0, world_size: int = 1
+    ) -> None:
+        self.size, self.batch_size, self.seed = size, batch_size, seed
+        self.rank, self.world_size, self.epoch = rank, world_size, 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __iter__(self) -> Iterator[list[int]]:
+        order = np.random.default_rng([self.seed, self.epoch]).permutation(self.size)
+        mine = order[self.rank :: self.world_size]
+        for i in range(len(self)):
+            yield mine[i * self.batch_size : (i + 1) * self.batch_size].tolist()
+
+    def __len__(self) -> int:
+        return (self.size // self.world_size) // self.batch_size
+
+
+def load_split(cfg: DataConfig, split: str, workers: int = 0) -> list[SceneRecord]:
+    """The scenes of a split from the configured source (generating synthetic ones if needed)."""
+    if cfg.source == "synthetic":
+        from sparsekit.data.synthetic import synthetic_split
+
+        return synthetic_split(cfg, split, workers=workers)
+    from sparsekit.data.nuscenes_reader import nuscenes_split
+
+    return nuscenes_split(cfg, split)
+
+
+def train_loader(
+    cfg: DataConfig,
+    batch_size: int = 1,
+    workers: int = 0,
+    *,
+    seed: int = 0,
+    rank: int = 0,
+    world_size: int = 1,
+    scenes: list[SceneRecord] | None = None,
+) -> DataLoader:
+    """The training DataLoader (augmented, in `cfg.order`); call `set_epoch` on its sampler.
+
+    Args:
+        cfg: data configuration.
+        batch_size: samples per batch and process.
+        workers: DataLoader worker processes (0: load in the main process).
+        seed: seeds the scene/frame order.
+        rank: this process's index under DistributedDataParallel.
+        world_size: number of processes.
+        scenes: the scenes to use instead of loading the train split.
+    """
+    scenes = load_split(cfg, "train") if scenes is None else scenes
+    dataset = MultiViewDataset(scenes, (cfg.image_height, cfg.image_width), cfg.augment)
+    if cfg.order == "stream":
+        sampler: Sampler[list[int]] = StreamBatchSampler(
+            dataset.scene_lengths(), batch_size, seed=seed, rank=rank, world_size=world_size
+        )
+    else:
+        sampler = ShuffleBatchSampler(
+            len(dataset), batch_size, seed=seed, rank=rank, world_size=world_size
+        )
+    return DataLoader(
+        dataset,
+        batch_sampler=sampler,
+        collate_fn=collate,
+        num_workers=workers,
+        persistent_workers=workers > 0,
+    )
+
+
+def val_loader(
+    cfg: DataConfig, workers: int = 0, *, scenes: list[SceneRecord] | None = None
+) -> DataLoader:
+    """The validation DataLoader: one sample per batch, every frame of every scene, in order."""
+    scenes = load_split(cfg, "val") if scenes is None else scenes
+    dataset = MultiViewDataset(scenes, (cfg.image_height, cfg.image_width), None)
+    return DataLoader(dataset, batch_size=1, shuffle=False, collate_fn=collate, num_workers=workers)
+
+
+def repeat(loader: DataLoader) -> Iterator[dict[str, Any]]:
+    """Batches from `loader` forever, advancing its sampler's epoch each pass."""
+    epoch = 0
+    while True:
+        sampler = loader.batch_sampler
+        if hasattr(sampler, "set_epoch"):
+            sampler.set_epoch(epoch)
+        yield from loader
+        epoch += 1
