@@ -4,8 +4,8 @@
 the fused CPU kernel `aten._scaled_dot_product_flash_attention_for_cpu` that
 `F.scaled_dot_product_attention` dispatches to here, so it counts attention as zero and the
 quadratic saving of token sparsity vanishes from FLOP ratios. `count_flops` registers the
-standard formulas for that kernel and its backward (two matrix products forward, four back, each
-`2 * rows * inner * cols`) before counting. Masked (padding) keys count like real ones: the
+standard formulas for that kernel and its backward (two matrix products forward; five back, as
+the kernel recomputes the scores; each `2 * rows * inner * cols`) before counting. Masked (padding) keys count like real ones: the
 kernel computes them.
 """
 
@@ -33,7 +33,7 @@ def _cpu_attention_forward(query, key, value, *args: Any, out_shape=None, **kwar
 
 
 def _cpu_attention_backward(grad_out, query, key, value, *args: Any, out_shape=None, **kw) -> int:
-    """FLOPs of the CPU kernel's backward: the four products of the attention gradient."""
+    """FLOPs of the CPU kernel's backward: scores recomputed, then four gradient products."""
     return sdpa_backward_flop_count(grad_out, query, key, value)
 
 
