@@ -5,8 +5,8 @@ the fused CPU kernel `aten._scaled_dot_product_flash_attention_for_cpu` that
 `F.scaled_dot_product_attention` dispatches to here, so it counts attention as zero and the
 quadratic saving of token sparsity vanishes from FLOP ratios. `count_flops` registers the
 standard formulas for that kernel and its backward (two matrix products forward; five back, as
-the kernel recomputes the scores; each `2 * rows * inner * cols`) before counting. Masked (padding) keys count like real ones: the
-kernel computes them.
+the kernel recomputes the scores; each `2 * rows * inner * cols`) before counting. Masked
+(padding) keys count like real ones: the kernel computes them.
 """
 
 from __future__ import annotations
