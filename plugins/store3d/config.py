@@ -1,0 +1,157 @@
+"""SToRe3D's recipe keys (`[strategy]` with `name = "store3d"`) and the supplement's schedules.
+
+Defaults follow the paper: joint sparsity of tokens and queries (`prune = "both"`), store
+buffers reactivated before the final backbone and decoder layer (`buffer = "store"`), the
+quadratic layer keep ratio `LKR_l = TKR + (1 - TKR)(1 - l/L)^2` at the default sites, a
+linear warm-up from dense to the targets, and the relevance loss on the top queries.
+
+The supplement's Table "pruning" lists per-layer keep ratios that are *not* exactly the
+quadratic formula (ViT-B at TKR 0.5: 0.63 / 0.53 / 0.50 where the formula gives 0.625 /
+0.556 / 0.514). `lkr_table = "vit-b"` (or `"vit-l"`) reproduces them exactly; so does the
+equivalent explicit TOML, e.g. SToRe3D-1/2 on the ViT-B preset::
+
+    [strategy]
+    name = "store3d"
+    tkr = 0.5
+
+    [strategy.tokens]           # 0-based blocks: before the 1-based global layers 6, 8, 10
+    layers = [5, 7, 9]
+    ratios = [0.63, 0.53, 0.50] # LKR_12 = 1.00: stored tokens return before the last block
+
+The table's column headers are swapped between its ViT-L and ViT-B halves (a 12-layer ViT-B
+has no LKR_15); the layers below are the evident ones: ViT-B prunes before its global layers
+6, 8, 10 and ViT-L before 9, 15, 21 (1-based), both reactivating at the last layer.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+from sparsekit.sparsity.plan import SparseConfig, StreamPlan
+from sparsekit.sparsity.site import SiteKind
+
+# The supplement's Table "pruning": {backbone: (0-based site layers, {TKR: LKRs at those sites})}.
+LKR_TABLES: dict[str, tuple[tuple[int, ...], dict[float, tuple[float, ...]]]] = {
+    "vit-b": ((5, 7, 9), {0.5: (0.63, 0.53, 0.50),
+                          0.3: (0.48, 0.34, 0.30),
+                          0.1: (0.33, 0.16, 0.10)}),
+    "vit-l": ((8, 14, 20), {0.5: (0.63, 0.53, 0.50),
+                            0.3: (0.48, 0.32, 0.30),
+                            0.1: (0.33, 0.16, 0.10)}),
+}  # fmt: skip
+
+
+def table_plan(table: str, tkr: float) -> StreamPlan:
+    """The token sites and explicit ratios of the supplement's table for one backbone and TKR."""
+    layers, by_tkr = LKR_TABLES[table]
+    ratios = next((r for t, r in by_tkr.items() if abs(t - tkr) < 1e-9), None)
+    if ratios is None:
+        valid = ", ".join(str(t) for t in by_tkr)
+        raise ValueError(f"tkr: {tkr} is not in the supplement's {table} table; use {valid}")
+    return StreamPlan(enabled=True, layers=list(layers), ratios=list(ratios))
+
+
+@dataclass
+class SToRe3DConfig(SparseConfig):
+    """SToRe3D's keys.
+
+    Attributes:
+        variant: what relevance means. `det`: a query matched to a ground-truth box by the
+            detector's Hungarian matching. `plan`: matched to a ground-truth agent inside the
+            ego's future interaction corridor (nuScenes-R labels); the query head then also
+            sees an ego-motion embedding.
+        buffer: `store` keeps unkept items aside and reactivates them before the final layer
+            of each stream; `remove` drops them for good (hard pruning, `DropBuffer`).
+        prune: which streams are thinned: `images` (backbone tokens), `objects` (decoder
+            queries) or `both`.
+        warmup: `linear` moves keep ratios from dense to the targets over `warmup_steps`;
+            `flat` fine-tunes at the targets from the first step.
+        warmup_steps: optimiser steps of the linear warm-up.
+        rel_loss_on: `top` puts the relevance loss on the `top_queries` highest-relevance
+            queries of each prediction; `all` on every query.
+        lambda_rel: weight of the query relevance loss (Gaussian focal).
+        top_queries: K, the relevant queries whose attention defines token relevance (and
+            that `rel_loss_on = "top"` supervises); 0 takes the queries' target keep count
+            `floor(tkr * Q)`.
+        tau: temperature of the Gumbel top-k straight-through relaxation.
+        head_hidden: hidden width of the query relevance MLP; 0 takes the query width D.
+        attn_dim: width of the light query-token attention that scores tokens.
+        attn_sigma: spread (in tokens) of the attention prior around each query's reference
+            point projected into the cameras; 0 scores tokens by content alone.
+        ego_dim: width of the ego-motion embedding (`plan` only).
+        d_min: corridor margin in metres (`plan`): an agent is relevant when its swept
+            corridor comes within `d_min` of the ego's.
+        lkr_table: `vit-b` or `vit-l` takes the token sites and ratios of the supplement's
+            table at `tkr` (0.5, 0.3 or 0.1) instead of the quadratic schedule.
+    """
+
+    name: str = "store3d"
+    variant: Literal["det", "plan"] = "det"
+    buffer: Literal["store", "remove"] = "store"
+    prune: Literal["images", "objects", "both"] = "both"
+    warmup: Literal["linear", "flat"] = "linear"
+    warmup_steps: int = 1000
+    rel_loss_on: Literal["top", "all"] = "top"
+    lambda_rel: float = 1.0
+    top_queries: int = 0
+    tau: float = 1.0
+    head_hidden: int = 0
+    attn_dim: int = 64
+    attn_sigma: float = 2.0
+    ego_dim: int = 32
+    d_min: float = 1.2
+    lkr_table: Literal["none", "vit-b", "vit-l"] = "none"
+
+    def validate(self) -> None:
+        super().validate()
+        choices = {
+            "variant": ("det", "plan"),
+            "buffer": ("store", "remove"),
+            "prune": ("images", "objects", "both"),
+            "warmup": ("linear", "flat"),
+            "rel_loss_on": ("top", "all"),
+            "lkr_table": ("none", *LKR_TABLES),
+        }
+        for key, valid in choices.items():
+            if getattr(self, key) not in valid:
+                raise ValueError(
+                    f"{key}: {getattr(self, key)!r} is unknown; use one of {', '.join(valid)}"
+                )
+        if self.warmup == "linear" and self.warmup_steps < 1:
+            raise ValueError(
+                f"warmup_steps: {self.warmup_steps} with warmup = 'linear' never warms up; use a "
+                "positive number of steps, or warmup = 'flat'"
+            )
+        for key in ("lambda_rel", "d_min", "attn_sigma"):
+            if getattr(self, key) < 0:
+                raise ValueError(f"{key}: {getattr(self, key)} is negative; use 0 or more")
+        for key in ("tau", "attn_dim", "ego_dim"):
+            if getattr(self, key) <= 0:
+                raise ValueError(f"{key}: {getattr(self, key)} is not positive; use e.g. 1")
+        for key in ("top_queries", "head_hidden"):
+            if getattr(self, key) < 0:
+                raise ValueError(
+                    f"{key}: {getattr(self, key)} is negative; use 0 (automatic) or a count"
+                )
+        if self.lkr_table != "none":
+            if self.tokens.layers or self.tokens.ratios:
+                raise ValueError(
+                    f"lkr_table: {self.lkr_table!r} sets the token sites and ratios; leave "
+                    "tokens.layers and tokens.ratios empty, or set lkr_table = 'none'"
+                )
+            table_plan(self.lkr_table, self.tkr)
+
+    def prunes(self, kind: SiteKind) -> bool:
+        """Whether the stream of one kind is thinned (`prune` and its plan's `enabled`)."""
+        wanted = "images" if kind == "backbone" else "objects"
+        return self.prune in (wanted, "both") and self.plan(kind).enabled
+
+    def plan(self, kind: SiteKind) -> StreamPlan:
+        """The plan of one stream kind; the supplement's table for tokens if `lkr_table` is set."""
+        if kind == "backbone" and self.lkr_table != "none":
+            return table_plan(self.lkr_table, self.tkr)
+        return super().plan(kind)
+
+
+__all__ = ["LKR_TABLES", "SToRe3DConfig", "table_plan"]

@@ -1,0 +1,219 @@
+"""SToRe3D's relevance heads: query relevance over `[q || c (|| e_t)]`, the ego-motion embedding,
+and token relevance as the mean attention of the top-K relevant queries.
+
+Every head reads detached inputs: relevance must not shape the detector's features, which
+only the detection loss trains (the paper's stop-gradient).
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from sparsekit.model.deformable import Cameras, project_points
+
+# Attention-prior floor (in logits) for tokens far from, or views without, a query's projection:
+# e^-8 leaves them a little mass, so a query seen by no camera still attends by content.
+PRIOR_FLOOR = -8.0
+EGO_MOTION_DIM = 3  # (vx, vy, yaw rate) in the current ego frame
+
+
+class EgoEmbedding(nn.Module):
+    """`e_t`: an embedding `[B, E]` of the ego's motion `[B, 3]` (m/s, m/s, rad/s)."""
+
+    def __init__(self, dim: int) -> None:
+        super().__init__()
+        self.mlp = nn.Sequential(nn.Linear(EGO_MOTION_DIM, dim), nn.GELU(), nn.Linear(dim, dim))
+
+    def forward(self, motion: Tensor) -> Tensor:
+        return self.mlp(motion)
+
+
+def ego_motion(batch: dict[str, Any] | None, size: int, device: torch.device) -> Tensor:
+    """The ego's motion `[B, 3]` = (vx, vy, yaw rate) in its current frame, from what inference has.
+
+    Read from `batch["ego_motion"]` `[B, 3]` if the data gives it; else derived from the
+    previous keyframe's pose, `batch["prev_ego_pose"]` `[B, 4, 4]` (global-from-ego) and
+    `batch["prev_timestamp"]` `[B]`, with `ego_pose` and `timestamp` (seconds); rows without a
+    previous frame (time step <= 0) are at rest. Without either, zeros and a warning: the plan
+    head then cannot condition on ego motion.
+    """
+    if batch is not None and "ego_motion" in batch:
+        return torch.as_tensor(batch["ego_motion"], dtype=torch.float32, device=device)
+    keys = ("prev_ego_pose", "prev_timestamp", "ego_pose", "timestamp")
+    if batch is None or any(k not in batch for k in keys):
+        warnings.warn(
+            "store3d variant 'plan': the batch has neither 'ego_motion' nor 'prev_ego_pose' + "
+            "'prev_timestamp'; the ego embedding sees the ego at rest",
+            stacklevel=2,
+        )
+        return torch.zeros(size, EGO_MOTION_DIM, device=device)
+    pose = torch.as_tensor(batch["ego_pose"], dtype=torch.float64, device=device)
+    prev = torch.as_tensor(batch["prev_ego_pose"], dtype=torch.float64, device=device)
+    now = torch.as_tensor(batch["timestamp"], dtype=torch.float64, device=device)
+    dt = now - torch.as_tensor(batch["prev_timestamp"], dtype=torch.float64, device=device)
+    rel = torch.linalg.solve(pose, prev)  # previous ego frame in the current one
+    moving = dt > 0
+    step = torch.where(moving, dt, torch.ones_like(dt)).unsqueeze(-1)
+    # The ego came from rel's origin to 0: velocity is minus that offset over the time step.
+    velocity = -rel[:, :2, 3] / step
+    yaw_rate = -torch.atan2(rel[:, 1, 0], rel[:, 0, 0]).unsqueeze(-1) / step
+    motion = torch.cat([velocity, yaw_rate], -1) * moving.unsqueeze(-1)
+    return motion.float()
+
+
+class QueryRelevanceHead(nn.Module):
+    """`logit_j = u^T phi([q_j || c_j (|| e_t)])`: a two-layer GELU MLP, one logit per query.
+
+    Args:
+        dim: query width D (`q` and `c` are both D wide).
+        hidden: hidden width of the MLP.
+        ego_dim: width of `e_t`, 0 for the detection variant (no ego term).
+    """
+
+    def __init__(self, dim: int, hidden: int, ego_dim: int = 0) -> None:
+        super().__init__()
+        self.ego_dim = ego_dim
+        self.mlp = nn.Sequential(
+            nn.Linear(2 * dim + ego_dim, hidden), nn.GELU(), nn.Linear(hidden, 1)
+        )
+
+    def forward(self, q: Tensor, context: Tensor, ego: Tensor | None = None) -> Tensor:
+        """Relevance logits `[B, N]` of queries and contexts `[B, N, D]` (ego `[B, E]`)."""
+        parts = [q.detach(), context.detach()]
+        if self.ego_dim:
+            if ego is None:
+                raise ValueError("the plan relevance head needs the ego embedding e_t")
+            parts.append(ego.unsqueeze(1).expand(-1, q.shape[1], -1))
+        return self.mlp(torch.cat(parts, -1)).squeeze(-1)
+
+
+def attention_prior(
+    ref: Tensor, pos: Tensor, cams: Cameras, grid: tuple[int, int], sigma: float
+) -> Tensor:
+    """Log-prior `[B, K, V * N]` of each query attending to each token, from geometry.
+
+    A Gaussian in token units around the query's reference point `ref` `[B, K, 3]` projected
+    into every view (as the decoder's deformable attention samples around it), floored at
+    `PRIOR_FLOOR`; views that do not see the point get the floor.
+
+    Args:
+        pos: grid positions (row, col) of the active tokens, `[B * V, N, 2]`.
+        grid: the token grid (rows, cols) of one image.
+    """
+    b, k = ref.shape[:2]
+    v = cams.views
+    uv, valid = project_points(ref.float(), cams)  # [B, V, K, 2] in [-1, 1], [B, V, K]
+    rows, cols = grid
+    # Token (r, c) has its centre at normalised ((c + 0.5) / cols, (r + 0.5) / rows).
+    col = (uv[..., 0] + 1) / 2 * cols - 0.5
+    row = (uv[..., 1] + 1) / 2 * rows - 0.5
+    p = pos.view(b, v, -1, 2).to(col.dtype)  # [B, V, N, 2]
+    d2 = (row.unsqueeze(-1) - p[..., 0].unsqueeze(2)) ** 2 + (
+        col.unsqueeze(-1) - p[..., 1].unsqueeze(2)
+    ) ** 2  # [B, V, K, N]
+    prior = (-d2 / (2 * sigma**2)).clamp(min=PRIOR_FLOOR)
+    prior = prior.masked_fill(~valid.unsqueeze(-1), PRIOR_FLOOR)
+    return prior.permute(0, 2, 1, 3).reshape(b, k, -1)
+
+
+def log_mean_attention(logits: Tensor) -> Tensor:
+    """`log r_i = log(1/K sum_j A_{j->i})` with `A = softmax(logits)` over the last axis.
+
+    Args:
+        logits: attention logits `[B, K, M]` of K queries over M tokens.
+
+    Returns:
+        `[B, M]`; `exp` of it sums to 1 over the M tokens.
+    """
+    log_attn = torch.log_softmax(logits, -1)
+    return torch.logsumexp(log_attn, 1) - math.log(logits.shape[1])
+
+
+class TokenRelevance(nn.Module):
+    """Token relevance from a light attention of the top-K relevant queries over a sample's tokens.
+
+    `A_{j->i} = softmax_i((W_q q_j) . (W_k x_i) / sqrt(d) + prior_ji)` over all tokens of all
+    views of a sample at once (a query attends where it is seen; a per-view softmax would
+    force every query to spend attention in every view), then `r_i = 1/K sum_j A_{j->i}`. All
+    views go through one matmul.
+
+    Args:
+        token_dim: token width C.
+        query_dim: query width D.
+        attn_dim: width d of the projections.
+        sigma: spread (tokens) of the projection prior, 0 for none.
+    """
+
+    def __init__(self, token_dim: int, query_dim: int, attn_dim: int, sigma: float) -> None:
+        super().__init__()
+        self.q_proj = nn.Linear(query_dim, attn_dim)
+        self.k_proj = nn.Linear(token_dim, attn_dim)
+        self.sigma = sigma
+
+    def logits(
+        self,
+        tokens: Tensor,
+        queries: Tensor,
+        prior: Tensor | None = None,
+    ) -> Tensor:
+        """Attention logits `[B, K, V * N]` of queries `[B, K, D]` over tokens `[B * V, N, C]`."""
+        b = queries.shape[0]
+        keys = self.k_proj(tokens.detach()).reshape(b, -1, self.k_proj.out_features)
+        q = self.q_proj(queries.detach())
+        logits = torch.einsum("bkd,bmd->bkm", q, keys) / math.sqrt(q.shape[-1])
+        return logits if prior is None else logits + prior
+
+    def forward(
+        self,
+        tokens: Tensor,
+        pos: Tensor,
+        queries: Tensor,
+        ref: Tensor,
+        cams: Cameras | None,
+        grid: tuple[int, int],
+    ) -> Tensor:
+        """Log token relevance `[B * V, N]` of tokens `[B * V, N, C]` at grid positions `pos`.
+
+        Args:
+            queries: the top-K relevant queries `[B, K, D]`, at reference points `ref` `[B, K, 3]`.
+            cams: the batch's calibration (None: no geometric prior).
+        """
+        prior = None
+        if cams is not None and self.sigma > 0:
+            prior = attention_prior(ref, pos, cams, grid, self.sigma)
+        log_r = log_mean_attention(self.logits(tokens, queries, prior))  # [B, V * N]
+        return log_r.view(tokens.shape[:2])
+
+
+def batch_cameras(batch: dict[str, Any] | None, views: int) -> Cameras | None:
+    """The batch's calibration as `Cameras`, or None when it carries none."""
+    if batch is None or "intrinsics" not in batch or "extrinsics" not in batch:
+        return None
+    if "image_size" in batch:
+        size = tuple(int(s) for s in torch.as_tensor(batch["image_size"]).flatten()[:2])
+    elif "images" in batch:
+        size = tuple(batch["images"].shape[-2:])
+    else:
+        return None
+    intrinsics = torch.as_tensor(batch["intrinsics"]).float()
+    if intrinsics.shape[1] != views:
+        raise ValueError(
+            f"intrinsics: {intrinsics.shape[1]} cameras in the batch, the detector has {views}"
+        )
+    return Cameras(intrinsics, torch.as_tensor(batch["extrinsics"]).float(), size)
+
+
+__all__ = [
+    "EgoEmbedding",
+    "QueryRelevanceHead",
+    "TokenRelevance",
+    "attention_prior",
+    "batch_cameras",
+    "ego_motion",
+    "log_mean_attention",
+]

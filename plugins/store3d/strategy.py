@@ -1,0 +1,92 @@
+"""The SToRe3D strategy: joint token/query sparsity with store-reactivate buffers.
+
+Tokens are thinned at backbone sites before a subset of the global-attention blocks, scored by
+the attention of the top-K relevant queries; queries are thinned at decoder sites, scored by
+their relevance head over `[q || c (|| e_t)]`. Gumbel top-k routes both in training (plain
+top-k at inference); stored items return before the final layer of their stream. The query
+heads are supervised by a Gaussian focal relevance loss; the token scores only through
+routing, i.e. through the detection loss.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from torch import Tensor
+
+from sparsekit.sparsity import (
+    ComposedStrategy,
+    DetectorSpec,
+    DropBuffer,
+    GumbelTopKRouter,
+    SparsityState,
+    StoreBuffer,
+    StreamPolicy,
+)
+from sparsekit.sparsity.plan import plan_schedule
+from sparsekit.sparsity.schedules import keep_count
+
+from .config import SToRe3DConfig
+from .scorers import PREDICTIONS, EgoTerm, QueryScorer, TokenScorer
+from .targets import matched_relevance, plan_gt_relevance, relevance_loss
+
+
+class SToRe3DStrategy(ComposedStrategy):
+    """SToRe3D: relevance-guided joint token/query sparsity with store-reactivate buffers."""
+
+    config_class = SToRe3DConfig
+
+    def __init__(self, config: SToRe3DConfig, spec: DetectorSpec) -> None:
+        super().__init__(config, spec)
+        self.config: SToRe3DConfig = config
+        q = spec.num_queries
+        # K: by default as many queries as the decoder keeps at the target ratio.
+        self.top = min(q, config.top_queries or keep_count(config.tkr, q))
+        hidden = config.head_hidden or spec.decoder_dim
+        self.ego = EgoTerm(config.ego_dim if config.variant == "plan" else 0)
+        store = config.buffer == "store"
+        for kind in ("backbone", "decoder"):
+            if not config.prunes(kind):
+                continue
+            schedule = plan_schedule(config, spec, kind, reactivate=store)
+            layers = sorted(schedule.schedule.ratios())
+            if kind == "backbone":
+                scorer: TokenScorer | QueryScorer = TokenScorer(
+                    layers,
+                    spec.backbone_dim,
+                    spec.decoder_dim,
+                    hidden,
+                    config.attn_dim,
+                    config.attn_sigma,
+                    self.top,
+                    self.ego,
+                )
+            else:
+                scorer = QueryScorer(layers, spec.decoder_dim, hidden, self.ego)
+            self.policies[kind] = StreamPolicy(
+                scorer=scorer,
+                router=GumbelTopKRouter(config.tau),
+                buffer=StoreBuffer() if store else DropBuffer(),
+                schedule=schedule,
+            )
+
+    def losses(self, state: SparsityState, targets: dict[str, Any]) -> dict[str, Tensor]:
+        """The relevance loss `lambda_rel * L_rel` over every query relevance prediction.
+
+        Needs the detector's final matching (`targets["matches"]`); without it (e.g. the
+        conformance kit's synthetic passes) there is no relevance loss to compute.
+        """
+        losses = dict(state.losses)
+        predictions = state.stash.get(PREDICTIONS, [])
+        if not predictions or "matches" not in targets:
+            return losses
+        gt_relevant = (
+            plan_gt_relevance(targets, self.config.d_min) if self.config.variant == "plan" else None
+        )
+        target = matched_relevance(targets["matches"], self.spec.num_queries, gt_relevant)
+        top = self.top if self.config.rel_loss_on == "top" else None
+        losses["relevance"] = self.config.lambda_rel * relevance_loss(predictions, target, top)
+        return losses
+
+
+__all__ = ["SToRe3DStrategy"]
