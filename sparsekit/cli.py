@@ -19,6 +19,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "check": ("sparsekit.commands.check", "validate recipes and print them resolved"),
     "check-plugin": ("sparsekit.commands.check_plugin", "run the conformance checks on a strategy"),
     "demo": ("sparsekit.commands.demo", "run the demo job on the embedded synthetic data"),
+    "train": ("sparsekit.commands.train", "train a detector from a recipe"),
+    "eval": ("sparsekit.commands.eval", "evaluate a checkpoint on the validation split"),
+    "bench": ("sparsekit.commands.bench", "latency, FLOPs and keep ratios at batch 1"),
     "metrics": ("sparsekit.commands.metrics", "nuScenes detection metrics of a submission file"),
 }
 

@@ -1,0 +1,91 @@
+"""`sparsekit bench RECIPE... [--json] [--sweep tokens|queries]`: latency, FLOPs, keep ratios."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import torch
+
+from sparsekit.commands.check import add_set_option
+from sparsekit.errors import UserError
+from sparsekit.recipe import load_recipe
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("recipes", nargs="+", metavar="RECIPE")
+    parser.add_argument("--json", action="store_true", help="one JSON object per recipe per line")
+    parser.add_argument("--repeats", type=int, default=10, help="timed rounds (default 10)")
+    parser.add_argument("--warmup", type=int, default=2, help="untimed rounds first (default 2)")
+    parser.add_argument(
+        "--threads", type=int, default=0, help="torch threads (default: torch's choice, reported)"
+    )
+    parser.add_argument("--checkpoint", type=Path, help="weights to load (default: random)")
+    parser.add_argument("--device", default="cpu", help="cpu or cuda")
+    parser.add_argument(
+        "--sweep",
+        choices=("tokens", "queries"),
+        help="vary one axis (100%%, 50%%, 10%%) on the first recipe",
+    )
+    parser.add_argument("--plot", type=Path, help="with --sweep: where to write the figure")
+    add_set_option(parser)
+
+
+def run(args: argparse.Namespace) -> int:
+    from sparsekit.bench.measure import measure
+    from sparsekit.bench.sweep import sensitivity_rows, sweep_recipes, write_sweep_plot
+
+    if args.repeats < 1 or args.warmup < 0:
+        raise UserError(
+            f"--repeats {args.repeats} / --warmup {args.warmup}; use repeats >= 1 and warmup >= 0",
+            file="--repeats",
+        )
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    recipes = [load_recipe(p, args.overrides) for p in args.recipes]
+    if args.sweep:
+        recipes = sweep_recipes(recipes[0], args.sweep)
+    rows = measure(
+        recipes,
+        repeats=args.repeats,
+        warmup=args.warmup,
+        checkpoint=args.checkpoint,
+        device=args.device,
+        progress=not args.json,
+    )
+    if args.json:
+        for row in rows:
+            print(json.dumps(row))
+    else:
+        print_table(rows)
+    if args.sweep:
+        for line in sensitivity_rows(rows, args.sweep):
+            print(line)
+        plot = args.plot or Path(f"sweep-{args.sweep}.png")
+        write_sweep_plot(rows, args.sweep, plot)
+        print(f"plot: {plot}")
+    return 0
+
+
+def print_table(rows: list[dict]) -> None:
+    """A readable table with speed-ups against the first recipe."""
+    base = rows[0]["latency_ms"]["total"]
+    head = (
+        f"{'recipe':<28} {'strategy':<10} {'tkr':>5} {'mkr':>5} {'qkeep':>5} "
+        f"{'backbone':>9} {'decoder':>8} {'total ms':>9} {'speed-up':>8} {'GFLOPs':>8} "
+        f"{'buffer MB':>9} {'peak MB':>8}"
+    )
+    print(head)
+    for r in rows:
+        lat = r["latency_ms"]
+        print(
+            f"{r['name'][:28]:<28} {r['strategy']:<10} {r['tkr']:>5.2f} {r['mkr']:>5.2f} "
+            f"{r['query_keep']:>5.2f} {lat['backbone']:>9.1f} {lat['decoder']:>8.1f} "
+            f"{lat['total']:>9.1f} {base / lat['total']:>7.2f}x {r['gflops']['total']:>8.1f} "
+            f"{r['buffer_bytes'] / 1e6:>9.2f} {r['peak_mem_bytes'] / 1e6:>8.1f}"
+        )
+    print(
+        f"{rows[0]['repeats']} interleaved repeats, medians; {rows[0]['threads']} threads; "
+        f"device {rows[0]['device']}"
+    )

@@ -1,0 +1,79 @@
+"""From a recipe to a detector with its strategy, optionally initialised from a checkpoint."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from sparsekit import registry
+from sparsekit.errors import UserError
+from sparsekit.model.detector import Detector
+from sparsekit.recipe import Recipe
+from sparsekit.sparsity import DetectorSpec
+
+log = logging.getLogger(__name__)
+
+
+def build_detector(recipe: Recipe) -> Detector:
+    """The recipe's detector with the recipe's strategy at its sites."""
+    torch.manual_seed(recipe.seed)
+    dense = Detector(recipe.model)
+    cls = registry.get(recipe.strategy.name)
+    try:
+        strategy = cls(recipe.strategy, dense.spec)
+    except ValueError as err:  # e.g. a site beyond the detector's layers
+        key, _, message = str(err).partition(": ")
+        raise UserError(message or key, file=recipe.source, key=f"strategy.{key}") from None
+    dense.strategy = strategy
+    return dense
+
+
+def spec_of(recipe: Recipe) -> DetectorSpec:
+    """The detector shape a recipe builds (for strategies and benchmarks)."""
+    return build_detector(recipe).spec
+
+
+def read_checkpoint(path: Path) -> dict[str, Any]:
+    """A checkpoint written by `sparsekit train` (or a bare state dict), loaded safely."""
+    if not path.is_file():
+        raise UserError("checkpoint not found; give the path of a .pt file", file=str(path))
+    try:
+        data = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # torch raises many kinds for a corrupt file
+        raise UserError(
+            f"cannot read checkpoint ({type(err).__name__}: {err})", file=str(path)
+        ) from None
+    return data if "model" in data else {"model": data}
+
+
+def load_weights(detector: Detector, path: Path) -> None:
+    """Initialise from a checkpoint. A dense checkpoint has no strategy weights: those stay
+    freshly initialised; any other missing or unexpected key is an error."""
+    state = read_checkpoint(path)["model"]
+    own = detector.state_dict()
+    for key, value in state.items():
+        if key in own and tuple(own[key].shape) != tuple(value.shape):
+            raise UserError(
+                f"checkpoint shape {list(value.shape)} differs from the model's "
+                f"{list(own[key].shape)}; use a checkpoint of the same [model] table",
+                file=str(path),
+                key=key,
+            )
+    result = detector.load_state_dict(state, strict=False)
+    missing = [k for k in result.missing_keys if not k.startswith("strategy.")]
+    unexpected = [k for k in result.unexpected_keys if not k.startswith("strategy.")]
+    if missing or unexpected:
+        first = (missing or unexpected)[0]
+        raise UserError(
+            f"checkpoint does not fit this detector: {len(missing)} missing keys, "
+            f"{len(unexpected)} unexpected (first: {first}); use a checkpoint of the same "
+            "[model] table",
+            file=str(path),
+            key=first,
+        )
+    fresh = [k for k in result.missing_keys if k.startswith("strategy.")]
+    if fresh:
+        log.info("%s: %d strategy parameters start fresh", path, len(fresh))

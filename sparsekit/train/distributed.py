@@ -1,0 +1,48 @@
+"""One process or many: `torchrun` sets the environment, gloo carries it on CPUs."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import torch
+import torch.distributed as dist
+
+
+@dataclass(frozen=True)
+class World:
+    """This process's place among the training processes."""
+
+    rank: int = 0
+    size: int = 1
+
+    @property
+    def main(self) -> bool:
+        """Whether this process writes logs, checkpoints and progress."""
+        return self.rank == 0
+
+
+def init_world() -> World:
+    """Join the process group `torchrun` describes (gloo on CPU, nccl on CUDA), or run alone."""
+    size = int(os.environ.get("WORLD_SIZE", "1"))
+    if size == 1:
+        return World()
+    if not dist.is_initialized():
+        backend = "nccl" if torch.cuda.is_available() else "gloo"
+        dist.init_process_group(backend)
+    return World(rank=dist.get_rank(), size=dist.get_world_size())
+
+
+def close_world(world: World) -> None:
+    """Leave the process group."""
+    if world.size > 1 and dist.is_initialized():
+        dist.destroy_process_group()
+
+
+def all_mean(value: torch.Tensor, world: World) -> torch.Tensor:
+    """The mean of a scalar over all processes (itself when alone)."""
+    if world.size == 1:
+        return value
+    out = value.detach().clone()
+    dist.all_reduce(out)
+    return out / world.size

@@ -1,0 +1,252 @@
+"""`sparsekit train`: AdamW with a warmed-up cosine, checkpoints, exact resume, one or many
+processes."""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+from tqdm import tqdm
+
+from sparsekit.errors import UserError
+from sparsekit.model.detector import Detector
+from sparsekit.recipe import Recipe, atomic_write_text
+from sparsekit.train.build import build_detector, load_weights, read_checkpoint
+from sparsekit.train.checkpoint import restore_rng_state, rng_state, save_checkpoint
+from sparsekit.train.distributed import World, all_mean, close_world, init_world
+
+LAST = "last.pt"
+
+
+class TrainingDiverged(UserError):
+    """The loss stopped being a number; the last good checkpoint is kept."""
+
+
+def lr_factor(step: int, warmup: int, total: int, floor: float) -> float:
+    """Linear warm-up to 1 over `warmup` steps, then cosine decay to `floor` at `total`."""
+    if step < warmup:
+        return (step + 1) / warmup
+    progress = min(1.0, (step - warmup) / max(1, total - warmup))
+    return floor + (1.0 - floor) * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+
+def parameter_groups(model: nn.Module, weight_decay: float) -> list[dict[str, Any]]:
+    """AdamW groups: no weight decay on norms, biases, embeddings and anchors (1-D or tables)."""
+    decay, no_decay = [], []
+    for name, p in model.named_parameters():
+        if not p.requires_grad:
+            continue
+        flat = p.dim() < 2 or "anchor" in name or "pos_embed" in name
+        (no_decay if flat else decay).append(p)
+    return [
+        {"params": decay, "weight_decay": weight_decay},
+        {"params": no_decay, "weight_decay": 0.0},
+    ]
+
+
+@dataclass
+class Position:
+    """Where training is: optimiser steps done, and the data epoch and batch within it."""
+
+    step: int = 0
+    epoch: int = 0
+    batch: int = 0
+
+
+class Trainer:
+    """One training run of a recipe into a run folder.
+
+    Args:
+        recipe: the validated recipe.
+        out: the run folder (`recipe.toml`, `metrics.jsonl`, `last.pt`, `final.pt`).
+        batches: `(epoch, skip) -> iterator of batches` for this process, deterministic in the
+            epoch, starting after `skip` batches of it.
+        world: this process among the training processes.
+    """
+
+    def __init__(
+        self,
+        recipe: Recipe,
+        out: Path,
+        batches: Callable[[int, int], Iterator[dict[str, Any]]],
+        world: World,
+    ) -> None:
+        self.recipe, self.out, self.batches, self.world = recipe, out, batches, world
+        cfg = recipe.train
+        self.model: Detector = build_detector(recipe)
+        if cfg.init:
+            load_weights(self.model, recipe.resolve_path(cfg.init))
+        self.net: nn.Module = self.model
+        if world.size > 1:
+            # Strategies skip scorers at some sites, so not every parameter gets a gradient.
+            self.net = nn.parallel.DistributedDataParallel(self.model, find_unused_parameters=True)
+        self.optimizer = torch.optim.AdamW(
+            parameter_groups(self.model, cfg.weight_decay), lr=cfg.lr, betas=(0.9, 0.999)
+        )
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(
+            self.optimizer,
+            lambda s: lr_factor(s, cfg.lr_warmup_steps, cfg.steps, cfg.min_lr_ratio),
+        )
+        self.position = Position()
+        self.generator = torch.Generator().manual_seed(recipe.seed * 1000 + world.rank)
+
+    def state(self) -> dict[str, Any]:
+        """Everything a resume needs to continue exactly where this run is."""
+        return {
+            "model": self.model.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
+            "position": vars(self.position).copy(),
+            "rng": rng_state(),
+            "generator": self.generator.get_state(),
+            "memory": self.model.memory.state_dict(),
+            "recipe": self.recipe.to_toml(),
+        }
+
+    def resume(self, path: Path) -> None:
+        """Continue from a checkpoint written by `state`."""
+        data = read_checkpoint(path)
+        if "optimizer" not in data:
+            raise UserError(
+                "not a training checkpoint (no optimizer state); use --resume only "
+                "on a run folder written by `sparsekit train`",
+                file=str(path),
+            )
+        self.model.load_state_dict(data["model"])
+        self.optimizer.load_state_dict(data["optimizer"])
+        self.scheduler.load_state_dict(data["scheduler"])
+        self.position = Position(**data["position"])
+        restore_rng_state(data["rng"])
+        self.generator.set_state(data["generator"])
+        self.model.memory.load_state_dict(data["memory"])
+
+    def save(self, name: str = LAST) -> None:
+        if self.world.main:
+            save_checkpoint(self.out / name, self.state())
+
+    def log(self, record: dict[str, Any]) -> None:
+        if self.world.main:
+            with open(self.out / "metrics.jsonl", "a", encoding="utf-8") as f:
+                f.write(json.dumps(record) + "\n")
+
+    def step(self, batch: dict[str, Any]) -> dict[str, float]:
+        """One optimiser step; raises `TrainingDiverged` before touching the weights."""
+        cfg = self.recipe.train
+        self.net.train()
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
+            out = self.net(batch, step=self.position.step, generator=self.generator)
+        losses = self.model.losses(out, batch)
+        loss = losses["loss"]
+        if not torch.isfinite(all_mean(loss, self.world)):
+            raise TrainingDiverged(
+                f"loss is {loss.item()} at step {self.position.step}; the last good checkpoint "
+                f"is {self.out / LAST}; lower train.lr or enable train.grad_clip",
+                file=str(self.out),
+                key="loss",
+            )
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        if cfg.grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.grad_clip)
+        self.optimizer.step()
+        self.scheduler.step()
+        record = {k: float(v.detach()) for k, v in losses.items()}
+        record["keep_tokens"] = out.state.mean_fraction("backbone")
+        record["keep_queries"] = out.state.mean_fraction("decoder")
+        return record
+
+    def stream(self) -> Iterator[dict[str, Any]]:
+        """Batches from the current position on, epoch after epoch."""
+        while True:
+            yield from self.batches(self.position.epoch, self.position.batch)
+            self.position.epoch += 1
+            self.position.batch = 0
+
+    def run(self) -> Path:
+        """Train to `train.steps` (or `train.max_minutes`), checkpointing on the way."""
+        cfg = self.recipe.train
+        start = time.monotonic()
+        bar = tqdm(
+            total=cfg.steps,
+            initial=self.position.step,
+            disable=not self.world.main,
+            desc=self.recipe.name,
+            unit="step",
+            dynamic_ncols=True,
+        )
+        recent: list[float] = []
+        for batch in self.stream():
+            if self.position.step >= cfg.steps:
+                break
+            tick = time.monotonic()
+            record = self.step(batch)
+            self.position.step += 1
+            self.position.batch += 1
+            recent = [*recent[-19:], time.monotonic() - tick]
+            bar.update(1)
+            bar.set_postfix(loss=f"{record['loss']:.3f}", it_s=f"{len(recent) / sum(recent):.2f}")
+            if self.position.step % cfg.log_every == 0 or self.position.step == cfg.steps:
+                self.log(
+                    {
+                        "step": self.position.step,
+                        "lr": self.scheduler.get_last_lr()[0],
+                        "seconds": round(time.monotonic() - start, 2),
+                        **record,
+                    }
+                )
+            out_of_time = bool(cfg.max_minutes) and time.monotonic() - start > 60 * cfg.max_minutes
+            if out_of_time:
+                break
+            if self.position.step % cfg.checkpoint_every == 0:
+                self.save()
+        bar.close()
+        self.save()
+        if self.world.main:
+            save_checkpoint(
+                self.out / "final.pt",
+                {"model": self.model.state_dict(), "recipe": self.recipe.to_toml()},
+            )
+        return self.out / "final.pt"
+
+    def trim_log(self) -> None:
+        """Drop log lines past the resumed step (written after the last checkpoint)."""
+        path = self.out / "metrics.jsonl"
+        if not (self.world.main and path.exists()):
+            return
+        lines = path.read_text(encoding="utf-8").splitlines()
+        kept = [ln for ln in lines if ln.strip() and json.loads(ln)["step"] <= self.position.step]
+        atomic_write_text(path, "".join(ln + "\n" for ln in kept))
+
+
+def train(recipe: Recipe, out: Path, resume: bool = False) -> Path:
+    """Train a recipe into `out` (resuming from `out/last.pt` with `resume`); returns the
+    final checkpoint's path."""
+    from sparsekit.data.loader import train_batches
+
+    world = init_world()
+    try:
+        if recipe.train.threads:
+            torch.set_num_threads(recipe.train.threads)
+        out.mkdir(parents=True, exist_ok=True)
+        if world.main:
+            atomic_write_text(out / "recipe.toml", recipe.to_toml())
+        trainer = Trainer(recipe, out, train_batches(recipe, world.rank, world.size), world)
+        if resume:
+            if not (out / LAST).is_file():
+                raise UserError(
+                    f"nothing to resume: no {LAST}; run without --resume", file=str(out)
+                )
+            trainer.resume(out / LAST)
+            trainer.trim_log()
+        elif (out / "metrics.jsonl").exists() and world.main:
+            (out / "metrics.jsonl").unlink()
+        return trainer.run()
+    finally:
+        close_world(world)
