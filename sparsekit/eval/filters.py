@@ -88,15 +88,7 @@ def pair_files(gt: BoxFile, pred: BoxFile, max_boxes_per_sample: int) -> EvalPai
         )
         return EvalPair(gt_boxes, pred_boxes, True, gt.name, pred.name)
     gt_has, pred_has = _has_ego(gt_boxes), _has_ego(pred_boxes)
-    if gt_has is False and pred_has is False:
-        warnings.warn(
-            f"{gt.name}: class ranges not applied: the ground truth has neither ego_poses nor "
-            "ego_translation on its boxes, so every box counts whatever its distance",
-            SkippedBoxesWarning,
-            stacklevel=3,
-        )
-        return EvalPair(gt_boxes, pred_boxes, False, gt.name, pred.name)
-    if gt_has is False or pred_has is False:
+    if gt_has is not pred_has and None not in (gt_has, pred_has):
         lacking, other = (gt, pred) if gt_has is False else (pred, gt)
         raise UserError(
             f"boxes lack ego_translation while {other.name} has it; give it on every box of "
@@ -104,6 +96,14 @@ def pair_files(gt: BoxFile, pred: BoxFile, max_boxes_per_sample: int) -> EvalPai
             file=lacking.name,
             key="results",
         )
+    if False in (gt_has, pred_has):
+        warnings.warn(
+            f"{gt.name}: class ranges not applied: the ground truth has neither ego_poses nor "
+            "ego_translation on its boxes, so every box counts whatever its distance",
+            SkippedBoxesWarning,
+            stacklevel=3,
+        )
+        return EvalPair(gt_boxes, pred_boxes, False, gt.name, pred.name)
     return EvalPair(gt_boxes, pred_boxes, True, gt.name, pred.name)
 
 

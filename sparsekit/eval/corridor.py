@@ -1,0 +1,64 @@
+"""Future interaction corridors (SToRe3D, "Defining Object Relevance"): swept-box convex hulls.
+
+The corridor of an object over a horizon is the convex hull of the union of its oriented BEV
+boxes at the future timesteps; since a box is convex, that is the hull of all box corners.
+Geometry is left to shapely 2's vectorised functions: one geometry holding each agent's
+corners, one convex hull each, one distance call for all of them. The corners are held in a
+LineString rather than a MultiPoint only because shapely builds those fifty times faster; the
+hull of a line's vertices is the hull of the points.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import shapely
+
+# Corner offsets of a unit box in its own frame (x along the length, y along the width).
+_UNIT_CORNERS = np.array([[0.5, 0.5], [0.5, -0.5], [-0.5, -0.5], [-0.5, 0.5]])
+
+
+def box_corners(poses: np.ndarray) -> np.ndarray:
+    """BEV corners `(..., 4, 2)` of boxes `(..., 5)` given as `[x, y, length, width, yaw]`."""
+    local = _UNIT_CORNERS * poses[..., None, 2:4]  # (..., 4, 2)
+    cos, sin = np.cos(poses[..., 4:5]), np.sin(poses[..., 4:5])  # (..., 1)
+    x = poses[..., 0:1] + cos * local[..., 0] - sin * local[..., 1]
+    y = poses[..., 1:2] + sin * local[..., 0] + cos * local[..., 1]
+    return np.stack([x, y], axis=-1)
+
+
+def swept_hulls(poses: np.ndarray) -> np.ndarray:
+    """Convex hulls `(N,)` of each object's boxes over time, from `poses` `(N, T, 5)`.
+
+    Timesteps with any NaN are absent and ignored; an object with none gets `None`.
+    """
+    poses = np.asarray(poses, dtype=float)
+    valid = np.isfinite(poses).all(axis=-1)  # (N, T)
+    owner = np.repeat(np.nonzero(valid)[0], 4)  # the object of each corner, non-decreasing
+    corners = box_corners(poses[valid]).reshape(-1, 2)
+    out = np.full(len(poses), None, dtype=object)
+    if len(corners):
+        shapely.linestrings(corners, indices=owner, out=out)
+    return shapely.convex_hull(out)
+
+
+def corridor_distance(ego: np.ndarray, agents: np.ndarray) -> np.ndarray:
+    """Closest BEV distance between each agent's corridor and the ego's; 0 where they intersect.
+
+    Args:
+        ego: `(T, 5)` ego boxes `[x, y, length, width, yaw]` (metres, radians) over time.
+        agents: `(N, T, 5)` agent boxes at the same timesteps.
+    Returns:
+        `(N,)` distances in metres; NaN for an agent with no valid timestep (and for all of
+        them if the ego has none). Rows with NaN are absent timesteps.
+    """
+    ego = np.asarray(ego, dtype=float)
+    agents = np.asarray(agents, dtype=float)
+    if ego.ndim != 2 or ego.shape[1] != 5:
+        raise ValueError(f"ego must have shape (T, 5), got {ego.shape}")
+    if agents.ndim != 3 or agents.shape[1:] != ego.shape:
+        raise ValueError(f"agents must have shape (N, {ego.shape[0]}, 5), got {agents.shape}")
+    ego_hull = swept_hulls(ego[None])[0]
+    hulls = swept_hulls(agents)
+    if ego_hull is None:
+        return np.full(len(agents), np.nan)
+    return shapely.distance(hulls, ego_hull)

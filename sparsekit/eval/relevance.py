@@ -1,0 +1,105 @@
+"""Planning-relevance labels of nuScenes-R (SToRe3D, "Defining Object Relevance").
+
+An agent is relevant when the closest distance between its future corridor and the ego's is
+at most `d_min`, with corridors swept over `H = 5 s`: the keyframes at tau = 0, 0.5, ..., 5 s
+(11 poses at 2 Hz, both ends included). `d_min` is chosen as the paper does: the 10th
+percentile of the corridor distances over a dataset (1.2 m on nuScenes), read off their CDF.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from sparsekit.eval.corridor import corridor_distance
+
+HORIZON_S = 5.0
+KEYFRAME_HZ = 2.0
+HORIZON_STEPS = int(round(HORIZON_S * KEYFRAME_HZ)) + 1  # tau in [0, H], both ends: 11 poses
+D_MIN = 1.2
+MARGIN_PERCENTILE = 10.0
+
+
+def corridor_poses(boxes: np.ndarray) -> np.ndarray:
+    """`[x, y, length, width, yaw]` `(..., 5)` from sparsekit box rows `(..., 9)`
+    `[x, y, z, l, w, h, yaw, vx, vy]`."""
+    boxes = np.asarray(boxes, dtype=float)
+    return boxes[..., [0, 1, 3, 4, 6]]
+
+
+def relevance_labels(
+    ego_future: np.ndarray, agents_future: np.ndarray, margin: float = D_MIN
+) -> np.ndarray:
+    """Whether each agent is planning-relevant: corridor distance <= `margin`.
+
+    Args:
+        ego_future: `(T, 5)` ego `[x, y, length, width, yaw]` at tau = 0, 0.5, ..., H
+            (`HORIZON_STEPS` rows for the paper's H = 5 s), in one BEV frame.
+        agents_future: `(N, T, 5)` agents at the same times; NaN rows where an agent is not
+            observed (it left the scene); an agent never observed is not relevant.
+    Returns:
+        `(N,)` bool.
+    """
+    distance = corridor_distance(ego_future, agents_future)
+    return np.nan_to_num(distance, nan=np.inf) <= margin
+
+
+def choose_margin(distances: np.ndarray, percentile: float = MARGIN_PERCENTILE) -> float:
+    """The margin `d_min`: the given percentile of corridor distances over a dataset (NaN
+    ignored), so that about that share of agents is labelled relevant."""
+    distances = np.asarray(distances, dtype=float)
+    finite = distances[np.isfinite(distances)]
+    if finite.size == 0:
+        raise ValueError("no finite corridor distance to choose a margin from")
+    return float(np.percentile(finite, percentile))
+
+
+def plot_distance_cdf(
+    distances: np.ndarray,
+    path: str | Path,
+    margin: float | None = None,
+    percentile: float = MARGIN_PERCENTILE,
+) -> Path:
+    """Write the CDF of corridor distances with the chosen margin marked; returns the path.
+
+    `margin` defaults to `choose_margin(distances, percentile)`.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    distances = np.asarray(distances, dtype=float)
+    finite = np.sort(distances[np.isfinite(distances)])
+    margin = choose_margin(finite, percentile) if margin is None else margin
+    share = float(np.mean(finite <= margin)) if finite.size else 0.0
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    ax.plot(finite, np.arange(1, finite.size + 1) / max(finite.size, 1), lw=1.5)
+    ax.axvline(
+        margin, color="C3", ls="--", label=f"d_min = {margin:.2f} m ({100 * share:.1f}% of agents)"
+    )
+    ax.set_xlabel("closest corridor distance d_C (m)")
+    ax.set_ylabel("fraction of agents")
+    ax.set_xlim(left=0)
+    ax.set_ylim(0, 1)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right")
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def relevant_per_frame(labels: Sequence[np.ndarray]) -> dict[str, float]:
+    """Mean and max number of relevant agents per frame, and the relevant share of agents."""
+    counts = np.array([int(np.sum(x)) for x in labels])
+    total = sum(len(x) for x in labels)
+    return {
+        "frames": len(counts),
+        "mean": float(counts.mean()) if counts.size else 0.0,
+        "max": int(counts.max()) if counts.size else 0,
+        "share": float(counts.sum() / total) if total else 0.0,
+    }
