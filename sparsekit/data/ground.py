@@ -63,7 +63,18 @@ def haze_fraction(distance: np.ndarray) -> np.ndarray:
 
 
 def ground_views(rig: CameraRig, res: float, levels: int) -> list[GroundView]:
-    """Ground geometry of each camera of the rig for a map of resolution `res`."""
+    """Ground geometry of each camera of the rig for a map of resolution `res` (memoised)."""
+    key = (rig.height, rig.width, rig.intrinsics.tobytes(), rig.cam_from_ego.tobytes(), res, levels)
+    if key not in _VIEWS:
+        _VIEWS.clear()  # one rig at a time is the rule; keep memory bounded
+        _VIEWS[key] = _ground_views(rig, res, levels)
+    return _VIEWS[key]
+
+
+_VIEWS: dict[tuple, list[GroundView]] = {}
+
+
+def _ground_views(rig: CameraRig, res: float, levels: int) -> list[GroundView]:
     h, w = rig.height, rig.width
     # Pixel centres sit at integer coordinates (OpenCV's convention, as in the intrinsics).
     v, u = np.mgrid[0:h, 0:w].astype(np.float64)
@@ -148,15 +159,12 @@ def _texture(rng: np.random.Generator, shape: tuple[int, int], res: float) -> np
     cell = max(2, int(2.0 / res))
     patches = rng.normal(0, 14, size=(max(2, shape[0] // cell), max(2, shape[1] // cell)))
     field = cv2.resize(
-        patches.astype(np.float32), (shape[1], shape[0]), interpolation=cv2.INTER_CUBIC
+        patches.astype(np.float32), (shape[1], shape[0]), interpolation=cv2.INTER_LINEAR
     )
     tile = rng.normal(0, 6, size=(256, 256)).astype(np.float32)
-    reps = (shape[0] // 256 + 1, shape[1] // 256 + 1)
-    field += np.tile(tile, reps)[: shape[0], : shape[1]]
-    img = np.empty((*shape, 3), dtype=np.uint8)
-    for ch in range(3):
-        img[..., ch] = np.clip(field + _GRASS[ch], 0, 255)
-    return img
+    grain = cv2.repeat(tile, shape[0] // 256 + 1, shape[1] // 256 + 1)[: shape[0], : shape[1]]
+    field = cv2.add(field, grain)
+    return cv2.merge([cv2.convertScaleAbs(field, alpha=1.0, beta=g) for g in _GRASS])
 
 
 def paint_ground(
@@ -169,7 +177,7 @@ def paint_ground(
     """The ground map around the ego's positions `centre_xy` `[T, 2]`, out to MAP_MARGIN."""
     lo = centre_xy.min(axis=0) - MAP_MARGIN
     hi = centre_xy.max(axis=0) + MAP_MARGIN
-    res = max(res, float((hi - lo).max()) / 4096)
+    res = max(res, float((hi - lo).max()) / 3072)
     shape = (int((hi[1] - lo[1]) / res) + 1, int((hi[0] - lo[0]) / res) + 1)
     img = _texture(rng, shape, res)
     p = _Painter(img, float(lo[0]), float(hi[1]), res)

@@ -65,6 +65,12 @@ def _clip_near(poly: np.ndarray) -> np.ndarray:
     return np.array(out).reshape(-1, 3)
 
 
+def _fixed_point(poly: np.ndarray, width: int) -> np.ndarray:
+    """Pixel coordinates `[..., 2]` as OpenCV's fixed-point int32 (far-off values clamped)."""
+    lim = 4.0 * width
+    return (np.minimum(np.maximum(poly, -lim), lim + width) * (1 << _SHIFT) + 0.5).astype(np.int32)
+
+
 def _behind_buildings(eye: np.ndarray, targets: np.ndarray, buildings: np.ndarray) -> np.ndarray:
     """Whether the sight line from `eye` [2] to each target `[A, 2]` crosses a building.
 
@@ -105,6 +111,9 @@ class SceneRenderer:
         azimuth = rng.uniform(-np.pi, np.pi)
         self.sun = np.array([np.cos(azimuth) * 0.55, np.sin(azimuth) * 0.55, 0.8])
         self.sun /= np.linalg.norm(self.sun)
+        self.agent_xy = np.array([a.xy for a in world.agents]).reshape(-1, len(world.times), 2)
+        self.agent_yaw = np.array([a.yaw for a in world.agents]).reshape(-1, len(world.times))
+        self.agent_size = np.array([a.size for a in world.agents]).reshape(-1, 3)
         boxes, colours, owner = [], [], []
         for i, agent in enumerate(world.agents):
             parts = TEMPLATES[(agent.name, agent.kind == "riding")]
@@ -162,7 +171,7 @@ class SceneRenderer:
         )
         shade = 0.5 + 0.55 * np.clip(normals @ sun_ego, 0, None)  # [P, 6]
         face_rgb = self.colours[:, None, :] * shade[..., None]
-        agent_xy = np.array([a.xy[step] for a in world.agents]).reshape(-1, 2)
+        agent_xy = self.agent_xy[:, step]
         agent_ego = (agent_xy - ego_xy) @ np.array([[ce, -se], [se, ce]])
         footprints = self._footprints(step, agent_ego, ego_yaw)
         buildings_ego = world.buildings.copy()
@@ -193,11 +202,8 @@ class SceneRenderer:
 
     def _footprints(self, step: int, agent_ego: np.ndarray, ego_yaw: float) -> np.ndarray:
         """Ego-frame ground quads `[A, 4, 3]` of the agents' boxes, a little enlarged."""
-        agents = self.world.agents
-        if not agents:
-            return np.zeros((0, 4, 3))
-        size = np.array([a.size for a in agents]) * 0.54
-        yaw = np.array([a.yaw[step] for a in agents]) - ego_yaw
+        size = self.agent_size * 0.54
+        yaw = self.agent_yaw[:, step] - ego_yaw
         signs = np.array([[1, 1], [1, -1], [-1, -1], [-1, 1]], dtype=np.float64)
         local = signs[None] * size[:, None, :2]  # [A, 4, 2]
         c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
@@ -219,17 +225,22 @@ class SceneRenderer:
         pi, fi = np.nonzero(keep)
         owner = self.owner[pi]
         layer = np.where(owner < 0, 1, np.where(hidden[np.maximum(owner, 0)], 0, 2))
-        order = np.lexsort((-dist[pi, fi], layer))
         z = np.maximum(faces[pi, fi, :, 2], NEAR)
         uv = (
             kornia.geometry.camera.project_points(
                 torch.from_numpy(np.concatenate([faces[pi, fi, :, :2], z[..., None]], -1)), k_t
             )
         ).numpy()
+        # Drop faces wholly outside the image (by their unclipped projection's bounds).
+        partial = (faces[pi, fi, :, 2] < NEAR).any(axis=-1)
+        lo, hi = uv.min(axis=1), uv.max(axis=1)
+        onscreen = partial | ((hi[:, 0] >= 0) & (hi[:, 1] >= 0) & (lo[:, 0] <= w) & (lo[:, 1] <= h))
+        fixed = list(_fixed_point(uv, w))
         polys = list(uv)  # [4, 2] per kept face, replaced below where the face is clipped
-        for j in np.flatnonzero((faces[pi, fi, :, 2] < NEAR).any(axis=-1)):
+        for j in np.flatnonzero(partial):
             clipped = _clip_near(faces[pi[j], fi[j]])
             polys[j] = kornia.geometry.camera.project_points(torch.from_numpy(clipped), k_t).numpy()
+            fixed[j] = _fixed_point(polys[j], w)
         haze = haze_fraction(dist[pi, fi])[:, None]
         rgb = face_rgb[pi, fi] * (1 - haze) + HAZE_RGB * haze
         edge = (rgb * 0.6).tolist()
@@ -244,18 +255,16 @@ class SceneRenderer:
         hulls: dict[int, list[np.ndarray]] = {}
         bounds = np.array([[0, 0], [w, 0], [w, h], [0, h]], dtype=np.float32)
         owners = owner.tolist()
+        visible = np.flatnonzero(onscreen)
+        order = visible[np.lexsort((-dist[pi, fi][visible], layer[visible]))]
         for j in order.tolist():
-            poly = polys[j]
-            lo, hi = poly.min(axis=0), poly.max(axis=0)
-            if hi[0] < 0 or hi[1] < 0 or lo[0] > w or lo[1] > h:
-                continue
-            pts = np.round(np.clip(poly, -4 * w, 5 * w) * (1 << _SHIFT)).astype(np.int32)
+            pts = fixed[j]
             cv2.fillConvexPoly(image, pts, rgb[j], cv2.LINE_AA, _SHIFT)
             cv2.polylines(image, [pts], True, edge[j], 1, cv2.LINE_AA, _SHIFT)
             o = owners[j]
             cv2.fillConvexPoly(ids, pts, o + 1, cv2.LINE_8, _SHIFT)
             if o >= 0:
-                hulls.setdefault(o, []).append(poly.astype(np.float32))
+                hulls.setdefault(o, []).append(polys[j].astype(np.float32))
         for o, polys in hulls.items():
             hull = cv2.convexHull(np.concatenate(polys))
             inter, _ = cv2.intersectConvexConvex(hull.reshape(-1, 2), bounds)
@@ -275,5 +284,4 @@ class SceneRenderer:
                     kornia.geometry.camera.project_points(torch.from_numpy(clipped), k_t).numpy()
                 )
         for poly in polys:
-            pts = np.round(np.clip(poly, -4 * w, 5 * w) * (1 << _SHIFT)).astype(np.int32)
-            cv2.fillConvexPoly(shadow, pts, 255, cv2.LINE_8, _SHIFT)
+            cv2.fillConvexPoly(shadow, _fixed_point(poly, w), 255, cv2.LINE_8, _SHIFT)

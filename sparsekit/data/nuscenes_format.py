@@ -1,0 +1,269 @@
+"""The nuScenes v1.0 on-disk format: its vocabulary, and writing scenes out in it.
+
+`export_nuscenes` writes SceneRecords (synthetic ones, typically) as a dataset the nuScenes
+devkit and `nuscenes_reader` can read: JSON tables under `<root>/<version>/` and images
+under `<root>/samples/CAM_*/`. Field meanings follow the devkit's schema
+(docs/schema_nuscenes.md). One field beyond the schema rides along in sample_annotation,
+`velocity` (global, m/s): nuScenes derives velocity from neighbouring annotations instead,
+and the devkit ignores fields it does not know.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+from sparsekit.classes import DETECTION_CLASSES
+from sparsekit.data.cache import atomic_write_bytes
+from sparsekit.data.loader import read_image
+from sparsekit.data.poses import invert, matrix_quaternion, yaw_quaternion
+from sparsekit.data.scene import ATTRIBUTES, SceneRecord
+
+# Every nuScenes v1.0 category, and the detection class it counts as (None: not evaluated).
+CATEGORY_TO_CLASS: dict[str, str | None] = {
+    "animal": None,
+    "human.pedestrian.adult": "pedestrian",
+    "human.pedestrian.child": "pedestrian",
+    "human.pedestrian.construction_worker": "pedestrian",
+    "human.pedestrian.personal_mobility": None,
+    "human.pedestrian.police_officer": "pedestrian",
+    "human.pedestrian.stroller": None,
+    "human.pedestrian.wheelchair": None,
+    "movable_object.barrier": "barrier",
+    "movable_object.debris": None,
+    "movable_object.pushable_pullable": None,
+    "movable_object.trafficcone": "traffic_cone",
+    "static_object.bicycle_rack": None,
+    "vehicle.bicycle": "bicycle",
+    "vehicle.bus.bendy": "bus",
+    "vehicle.bus.rigid": "bus",
+    "vehicle.car": "car",
+    "vehicle.construction": "construction_vehicle",
+    "vehicle.emergency.ambulance": None,
+    "vehicle.emergency.police": None,
+    "vehicle.motorcycle": "motorcycle",
+    "vehicle.trailer": "trailer",
+    "vehicle.truck": "truck",
+}
+# The category each detection class is exported as.
+CLASS_TO_CATEGORY: dict[str, str] = {
+    "car": "vehicle.car",
+    "truck": "vehicle.truck",
+    "bus": "vehicle.bus.rigid",
+    "trailer": "vehicle.trailer",
+    "construction_vehicle": "vehicle.construction",
+    "pedestrian": "human.pedestrian.adult",
+    "motorcycle": "vehicle.motorcycle",
+    "bicycle": "vehicle.bicycle",
+    "traffic_cone": "movable_object.trafficcone",
+    "barrier": "movable_object.barrier",
+}
+VISIBILITY_LEVELS = {"1": "v0-40", "2": "v40-60", "3": "v60-80", "4": "v80-100"}
+TABLES = (
+    "attribute",
+    "calibrated_sensor",
+    "category",
+    "ego_pose",
+    "instance",
+    "log",
+    "map",
+    "sample",
+    "sample_annotation",
+    "sample_data",
+    "scene",
+    "sensor",
+    "visibility",
+)
+
+
+def _tok(*parts: object) -> str:
+    return hashlib.md5("/".join(map(str, parts)).encode()).hexdigest()
+
+
+def _us(seconds: float) -> int:
+    return int(round(seconds * 1e6))
+
+
+def _vocabulary() -> dict[str, list[dict]]:
+    categories = [
+        {"token": _tok("category", name), "name": name, "description": name, "index": i}
+        for i, name in enumerate(CATEGORY_TO_CLASS)
+    ]
+    attributes = [
+        {"token": _tok("attribute", a), "name": a, "description": a} for a in ATTRIBUTES if a
+    ]
+    visibility = [
+        {"token": k, "level": v, "description": f"visibility of whole object is {v}"}
+        for k, v in VISIBILITY_LEVELS.items()
+    ]
+    return {"category": categories, "attribute": attributes, "visibility": visibility}
+
+
+def _link(records: list[dict]) -> None:
+    """Fill `prev`/`next` of records listed in time order."""
+    for i, r in enumerate(records):
+        r["prev"] = records[i - 1]["token"] if i > 0 else ""
+        r["next"] = records[i + 1]["token"] if i + 1 < len(records) else ""
+
+
+def _scene_tables(scene: SceneRecord, t: dict[str, list[dict]], root: Path) -> None:
+    """Append one scene's records to the tables and copy its images under `root`."""
+    log_token = _tok("log", scene.token)
+    t["log"].append(
+        {
+            "token": log_token,
+            "logfile": scene.name,
+            "vehicle": "sparsekit",
+            "date_captured": "2020-09-13",
+            "location": "synthetic",
+        }
+    )
+    t["scene"].append(
+        {
+            "token": scene.token,
+            "name": scene.name,
+            "description": "",
+            "log_token": log_token,
+            "nbr_samples": len(scene),
+            "first_sample_token": scene.sample_tokens[0],
+            "last_sample_token": scene.sample_tokens[-1],
+        }
+    )
+    samples = [
+        {"token": tok, "timestamp": _us(ts), "scene_token": scene.token}
+        for tok, ts in zip(scene.sample_tokens, scene.timestamps, strict=True)
+    ]
+    _link(samples)
+    t["sample"] += samples
+    calib_tokens = []
+    for v, cam in enumerate(scene.camera_names):
+        # Calibration is per scene here; nuScenes also shares it across a log's frames.
+        pose = invert(scene.extrinsics[0, v])
+        token = _tok("calibrated_sensor", scene.token, cam)
+        calib_tokens.append(token)
+        t["calibrated_sensor"].append(
+            {
+                "token": token,
+                "sensor_token": _tok("sensor", cam),
+                "translation": pose[:3, 3].tolist(),
+                "rotation": matrix_quaternion(pose[:3, :3]).tolist(),
+                "camera_intrinsic": scene.intrinsics[0, v].tolist(),
+            }
+        )
+    cat_token = {c: _tok("category", CLASS_TO_CATEGORY[c]) for c in DETECTION_CLASSES}
+    chains: dict[int, list[dict]] = {}
+    per_camera: dict[str, list[dict]] = {cam: [] for cam in scene.camera_names}
+    for f, sample_token in enumerate(scene.sample_tokens):
+        ego = scene.ego_pose[f]
+        for v, cam in enumerate(scene.camera_names):
+            src = Path(scene.image_paths[f][v])
+            name = f"samples/{cam}/{scene.name}__{cam}__{_us(scene.timestamps[f])}{src.suffix}"
+            dst = root / name
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(src, dst)
+            sd_token = _tok("sample_data", sample_token, cam)
+            t["ego_pose"].append(
+                {
+                    "token": sd_token,
+                    "timestamp": _us(scene.timestamps[f]),
+                    "translation": ego[:3, 3].tolist(),
+                    "rotation": matrix_quaternion(ego[:3, :3]).tolist(),
+                }
+            )
+            per_camera[cam].append(
+                {
+                    "token": sd_token,
+                    "sample_token": sample_token,
+                    "ego_pose_token": sd_token,
+                    "calibrated_sensor_token": calib_tokens[v],
+                    "filename": name,
+                    "fileformat": src.suffix.lstrip("."),
+                    "width": 0,
+                    "height": 0,
+                    "timestamp": _us(scene.timestamps[f]),
+                    "is_key_frame": True,
+                    "channel": cam,
+                }
+            )
+        ego_yaw = np.arctan2(ego[1, 0], ego[0, 0])
+        for k, box in enumerate(scene.boxes[f]):
+            inst = int(scene.instance[f][k])
+            centre = ego @ np.array([box[0], box[1], box[2], 1.0], dtype=np.float64)
+            vel = ego[:3, :3] @ np.array([box[7], box[8], 0.0], dtype=np.float64)
+            attr = scene.attributes[f][k]
+            ann = {
+                "token": _tok("sample_annotation", sample_token, inst),
+                "sample_token": sample_token,
+                "instance_token": _tok("instance", scene.token, inst),
+                "visibility_token": str(int(scene.visibility[f][k]))
+                if scene.visibility[f][k]
+                else "",
+                "attribute_tokens": [_tok("attribute", attr)] if attr else [],
+                "translation": centre[:3].tolist(),
+                "size": [float(box[4]), float(box[3]), float(box[5])],
+                "rotation": yaw_quaternion(ego_yaw + float(box[6])).tolist(),
+                "num_lidar_pts": int(scene.num_pts[f][k]),
+                "num_radar_pts": 0,
+                "velocity": vel.tolist(),
+            }
+            chains.setdefault(inst, []).append(ann)
+            t["_labels"].append(
+                (ann["instance_token"], cat_token[DETECTION_CLASSES[int(scene.labels[f][k])]])
+            )
+    for records in per_camera.values():
+        _link(records)
+        t["sample_data"] += records
+    for anns in chains.values():
+        _link(anns)
+        t["sample_annotation"] += anns
+        t["instance"].append(
+            {
+                "token": anns[0]["instance_token"],
+                "category_token": "",
+                "nbr_annotations": len(anns),
+                "first_annotation_token": anns[0]["token"],
+                "last_annotation_token": anns[-1]["token"],
+            }
+        )
+
+
+def export_nuscenes(scenes: list[SceneRecord], root: Path, version: str = "v1.0-mini") -> Path:
+    """Write `scenes` as a nuScenes dataset under `root`; returns the table folder."""
+    root = Path(root)
+    t: dict[str, list] = {name: [] for name in TABLES}
+    t["_labels"] = []
+    t.update(_vocabulary())
+    t["sensor"] = [
+        {"token": _tok("sensor", cam), "channel": cam, "modality": "camera"}
+        for cam in (scenes[0].camera_names if scenes else ())
+    ]
+    for scene in scenes:
+        _scene_tables(scene, t, root)
+    category_of = dict(t.pop("_labels"))
+    for inst in t["instance"]:
+        inst["category_token"] = category_of[inst["token"]]
+    # Image sizes: every camera of a scene shares one size.
+    sizes: dict[str, tuple[int, int]] = {}
+    for sd in t["sample_data"]:
+        key = str(Path(sd["filename"]).parent) + sd["calibrated_sensor_token"]
+        if key not in sizes:
+            sizes[key] = read_image(str(root / sd["filename"]), key=sd["token"]).shape[:2]
+        sd["height"], sd["width"] = sizes[key]
+    for sd in t["sample_data"]:
+        sd.pop("channel")
+    t["map"] = [
+        {
+            "token": _tok("map", "synthetic"),
+            "log_tokens": [r["token"] for r in t["log"]],
+            "category": "semantic_prior",
+            "filename": "",
+        }
+    ]
+    folder = root / version
+    for name in TABLES:
+        atomic_write_bytes(folder / f"{name}.json", json.dumps(t[name], indent=0).encode())
+    return folder

@@ -1,0 +1,367 @@
+"""Reading a nuScenes dataset (v1.0-mini, v1.0-trainval, or a synthetic export) without the devkit.
+
+Keyframes only. Annotations are global in nuScenes; they come out in the ego frame of the
+sample (the LIDAR_TOP keyframe's ego pose, or the first camera's where there is no lidar).
+Each camera's extrinsics map that ego frame to the camera at the camera's own capture time,
+so the small ego motion between the lidar sweep and each exposure is compensated. Sizes are
+read from nuScenes' [w, l, h]; velocities from the record if it has one, otherwise as the
+devkit derives them (centre difference of the neighbouring annotations, at most 1.5 s apart).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sparsekit.classes import DETECTION_CLASSES
+from sparsekit.data.cameras import CAMERA_NAMES
+from sparsekit.data.config import DataConfig
+from sparsekit.data.nuscenes_format import CATEGORY_TO_CLASS
+from sparsekit.data.poses import invert, matrix_yaw, quaternion_matrix, transform, wrap_angle
+from sparsekit.data.scene import ATTRIBUTES, FUTURE_STEPS, SceneRecord
+from sparsekit.errors import UserError
+
+REQUIRED = (
+    "attribute",
+    "calibrated_sensor",
+    "category",
+    "ego_pose",
+    "instance",
+    "log",
+    "sample",
+    "sample_annotation",
+    "sample_data",
+    "scene",
+    "sensor",
+)
+MAX_VELOCITY_GAP = 1.5  # seconds, as in the devkit's box_velocity
+
+
+class Tables:
+    """The JSON tables of one dataset version, each indexed by token."""
+
+    def __init__(self, root: Path, version: str) -> None:
+        self.root, self.folder = Path(root), Path(root) / version
+        if not self.folder.is_dir():
+            raise UserError(
+                "no such nuScenes table folder; expected <root>/<version>/*.json",
+                file=str(self.folder),
+            )
+        self.rows: dict[str, list[dict[str, Any]]] = {n: self._load(n) for n in REQUIRED}
+        self.by_token = {n: {r["token"]: r for r in rows} for n, rows in self.rows.items()}
+
+    def _load(self, name: str) -> list[dict[str, Any]]:
+        path = self.folder / f"{name}.json"
+        if not path.exists():
+            raise UserError("missing nuScenes table", file=str(path), key=name)
+        try:
+            with open(path) as f:
+                rows = json.load(f)
+        except (OSError, ValueError) as err:
+            raise UserError(f"unreadable JSON: {err}", file=str(path), key=name) from None
+        if not isinstance(rows, list):
+            raise UserError("expected a JSON list of records", file=str(path), key=name)
+        return rows
+
+    def get(self, table: str, token: str, *, referrer: str) -> dict[str, Any]:
+        """The record `token` of `table`; a dangling reference is a UserError."""
+        try:
+            return self.by_token[table][token]
+        except KeyError:
+            raise UserError(
+                f"refers to {table} {token!r}, which does not exist",
+                file=str(self.folder / f"{table}.json"),
+                key=referrer,
+            ) from None
+
+    def path(self, table: str) -> str:
+        return str(self.folder / f"{table}.json")
+
+
+def _pose(record: dict[str, Any]) -> np.ndarray:
+    return transform(
+        quaternion_matrix(np.array(record["rotation"])), np.array(record["translation"])
+    )
+
+
+def _keyframe_data(t: Tables, cameras: tuple[str, ...]) -> dict[str, dict[str, dict]]:
+    """sample token -> channel -> keyframe sample_data (cameras and LIDAR_TOP)."""
+    channel_of = {}
+    for cs in t.rows["calibrated_sensor"]:
+        sensor = t.get("sensor", cs["sensor_token"], referrer=f"calibrated_sensor {cs['token']}")
+        channel_of[cs["token"]] = sensor["channel"]
+    wanted = set(cameras) | {"LIDAR_TOP"}
+    out: dict[str, dict[str, dict]] = {}
+    for sd in t.rows["sample_data"]:
+        if not sd.get("is_key_frame"):
+            continue
+        channel = channel_of.get(sd["calibrated_sensor_token"])
+        if channel in wanted:
+            out.setdefault(sd["sample_token"], {})[channel] = sd
+    return out
+
+
+def _box(
+    t: Tables, ann: dict[str, Any], world_from_ego: np.ndarray, ego_from_world: np.ndarray
+) -> tuple[np.ndarray, float]:
+    """Ego-frame box row (velocity filled later) and the annotation's global yaw."""
+    key = f"sample_annotation {ann['token']}"
+    size = np.asarray(ann.get("size", []), dtype=np.float64)
+    centre = np.asarray(ann.get("translation", []), dtype=np.float64)
+    if size.shape != (3,) or centre.shape != (3,) or not np.all(np.isfinite(np.r_[size, centre])):
+        raise UserError(
+            f"size {ann.get('size')} / translation {ann.get('translation')} is not "
+            "three finite numbers",
+            file=t.path("sample_annotation"),
+            key=key,
+        )
+    if np.any(size <= 0):
+        raise UserError(
+            f"size {ann['size']} has a non-positive entry; sizes are [w, l, h] > 0",
+            file=t.path("sample_annotation"),
+            key=key,
+        )
+    rot = quaternion_matrix(np.array(ann["rotation"], dtype=np.float64))
+    if not np.all(np.isfinite(rot)):
+        raise UserError(
+            f"rotation {ann['rotation']} is not a quaternion",
+            file=t.path("sample_annotation"),
+            key=key,
+        )
+    p = ego_from_world @ np.append(centre, 1.0)
+    yaw = matrix_yaw(ego_from_world[:3, :3] @ rot)
+    w, l, h = size
+    return np.array([p[0], p[1], p[2], l, w, h, yaw, np.nan, np.nan]), float(matrix_yaw(rot))
+
+
+def _velocity(t: Tables, ann: dict[str, Any], time_of: dict[str, float]) -> np.ndarray:
+    """Global velocity [vx, vy, vz] of an annotation (NaN when it cannot be derived)."""
+    if "velocity" in ann:
+        return np.asarray(ann["velocity"], dtype=np.float64)
+    prev = t.by_token["sample_annotation"].get(ann.get("prev", ""))
+    nxt = t.by_token["sample_annotation"].get(ann.get("next", ""))
+    first, last = prev or ann, nxt or ann
+    if first is last:
+        return np.full(3, np.nan)
+    dt = time_of[last["sample_token"]] - time_of[first["sample_token"]]
+    diff = np.asarray(last["translation"]) - np.asarray(first["translation"])
+    limit = 2 * MAX_VELOCITY_GAP if prev and nxt else MAX_VELOCITY_GAP
+    return diff / dt if 0 < dt <= limit else np.full(3, np.nan)
+
+
+def _category_class(t: Tables, instance_token: str, referrer: str) -> int | None:
+    inst = t.get("instance", instance_token, referrer=referrer)
+    cat = t.get("category", inst["category_token"], referrer=f"instance {instance_token}")
+    if cat["name"] not in CATEGORY_TO_CLASS:
+        raise UserError(
+            f"unknown category {cat['name']!r}; expected a nuScenes v1.0 category "
+            f"such as 'vehicle.car'",
+            file=t.path("category"),
+            key=f"category {cat['token']}",
+        )
+    name = CATEGORY_TO_CLASS[cat["name"]]
+    return None if name is None else DETECTION_CLASSES.index(name)
+
+
+def read_scene(
+    t: Tables,
+    scene: dict[str, Any],
+    keyframes: dict,
+    cameras: tuple[str, ...],
+    instance_ids: dict[str, int],
+    anns_of: dict[str, list[dict]],
+) -> SceneRecord:
+    """One scene's keyframes as a SceneRecord."""
+    samples, token = [], scene["first_sample_token"]
+    while token:
+        samples.append(t.get("sample", token, referrer=f"scene {scene['token']}"))
+        token = samples[-1]["next"]
+    time_of = {s["token"]: s["timestamp"] / 1e6 for s in samples}
+    attr_name = {a["token"]: a["name"] for a in t.rows["attribute"]}
+    poses, intrinsics, extrinsics, paths = [], [], [], []
+    frames: list[dict[str, list]] = []
+    for s in samples:
+        data = keyframes.get(s["token"], {})
+        missing = [c for c in cameras if c not in data]
+        if missing:
+            raise UserError(
+                f"no keyframe image for {', '.join(missing)}",
+                file=t.path("sample_data"),
+                key=f"sample {s['token']}",
+            )
+        ref = data.get("LIDAR_TOP", data[cameras[0]])
+        ego = _pose(
+            t.get("ego_pose", ref["ego_pose_token"], referrer=f"sample_data {ref['token']}")
+        )
+        ego_inv = invert(ego)
+        ks, es, ps = [], [], []
+        for cam in cameras:
+            sd = data[cam]
+            cs = t.get(
+                "calibrated_sensor",
+                sd["calibrated_sensor_token"],
+                referrer=f"sample_data {sd['token']}",
+            )
+            cam_ego = _pose(
+                t.get("ego_pose", sd["ego_pose_token"], referrer=f"sample_data {sd['token']}")
+            )
+            # camera <- camera-time ego <- global <- sample-time ego
+            es.append(invert(_pose(cs)) @ invert(cam_ego) @ ego)
+            ks.append(np.asarray(cs["camera_intrinsic"], dtype=np.float64))
+            image = t.root / sd["filename"]
+            if not image.exists():
+                raise UserError("missing image", file=str(image), key=f"sample {s['token']}")
+            ps.append(str(image))
+        poses.append(ego)
+        intrinsics.append(np.stack(ks))
+        extrinsics.append(np.stack(es))
+        paths.append(ps)
+        rows: dict[str, list] = {
+            k: []
+            for k in (
+                "boxes",
+                "labels",
+                "attributes",
+                "num_pts",
+                "visibility",
+                "instance",
+                "tokens",
+                "global",
+            )
+        }
+        for ann in anns_of.get(s["token"], []):
+            key = f"sample_annotation {ann['token']}"
+            label = _category_class(t, ann["instance_token"], key)
+            if label is None:
+                continue
+            box, gyaw = _box(t, ann, ego, ego_inv)
+            vel = ego_inv[:3, :3] @ _velocity(t, ann, time_of)
+            box[7:9] = vel[:2]
+            attrs = [attr_name.get(a, "") for a in ann.get("attribute_tokens", [])]
+            rows["boxes"].append(box)
+            rows["labels"].append(label)
+            rows["attributes"].append(next((a for a in attrs if a in ATTRIBUTES), ""))
+            rows["num_pts"].append(
+                int(ann.get("num_lidar_pts", 0)) + int(ann.get("num_radar_pts", 0))
+            )
+            vis = str(ann.get("visibility_token", ""))
+            rows["visibility"].append(int(vis) if vis.isdigit() else 0)
+            rows["instance"].append(instance_ids[ann["instance_token"]])
+            rows["tokens"].append((ann["instance_token"], ann["token"]))
+            rows["global"].append((ann["translation"][0], ann["translation"][1], gyaw))
+        frames.append(rows)
+    ego_poses = np.stack(poses)
+    futures, ego_future = _futures(frames, ego_poses)
+    return SceneRecord(
+        name=scene["name"],
+        token=scene["token"],
+        sample_tokens=[s["token"] for s in samples],
+        timestamps=np.array([s["timestamp"] / 1e6 for s in samples]),
+        ego_pose=ego_poses,
+        intrinsics=np.stack(intrinsics),
+        extrinsics=np.stack(extrinsics),
+        camera_names=cameras,
+        image_paths=paths,
+        boxes=[np.array(r["boxes"], dtype=np.float32).reshape(-1, 9) for r in frames],
+        labels=[np.array(r["labels"], dtype=np.int64) for r in frames],
+        attributes=[r["attributes"] for r in frames],
+        num_pts=[np.array(r["num_pts"], dtype=np.int64) for r in frames],
+        visibility=[np.array(r["visibility"], dtype=np.int64) for r in frames],
+        instance=[np.array(r["instance"], dtype=np.int64) for r in frames],
+        future=futures,
+        ego_future=ego_future,
+        instance_tokens=[[a for a, _ in r["tokens"]] for r in frames],
+        annotation_tokens=[[b for _, b in r["tokens"]] for r in frames],
+    )
+
+
+def _to_frame(xy_yaw: np.ndarray, ego: np.ndarray) -> np.ndarray:
+    """Global `[..., 3]` [x, y, yaw] in the ego frame `ego` (global-from-ego)."""
+    inv = invert(ego)
+    xy = xy_yaw[..., :2] @ inv[:2, :2].T + inv[:2, 3]
+    return np.concatenate([xy, wrap_angle(xy_yaw[..., 2:] + matrix_yaw(inv))], axis=-1)
+
+
+def _futures(
+    frames: list[dict[str, list]], ego_poses: np.ndarray
+) -> tuple[list[np.ndarray], np.ndarray]:
+    """Agent futures from the instances' annotations at the next keyframes, and the ego's."""
+    n = len(frames)
+    where = [{inst: g for inst, g in zip(r["instance"], r["global"], strict=True)} for r in frames]
+    ego_xy_yaw = np.stack([ego_poses[:, 0, 3], ego_poses[:, 1, 3], matrix_yaw(ego_poses)], -1)
+    futures, ego_future = [], np.full((n, FUTURE_STEPS, 3), np.nan)
+    for f, rows in enumerate(frames):
+        fut = np.full((len(rows["instance"]), FUTURE_STEPS, 3), np.nan)
+        for k in range(FUTURE_STEPS):
+            if f + k >= n:
+                break
+            ego_future[f, k] = _to_frame(ego_xy_yaw[f + k], ego_poses[f])
+            for m, inst in enumerate(rows["instance"]):
+                g = where[f + k].get(inst)
+                if g is not None:
+                    fut[m, k] = _to_frame(np.array(g), ego_poses[f])
+        futures.append(fut.astype(np.float32))
+    return futures, ego_future.astype(np.float32)
+
+
+def read_nuscenes(
+    root: str | Path,
+    version: str,
+    scene_names: list[str] | None = None,
+    cameras: tuple[str, ...] = CAMERA_NAMES,
+    tables: Tables | None = None,
+) -> list[SceneRecord]:
+    """The keyframes of a nuScenes dataset's scenes (all, or those named), in table order.
+
+    Args:
+        root: folder holding `samples/` and the version folder.
+        version: table folder name, e.g. "v1.0-mini".
+        scene_names: scenes to read (None: all).
+        cameras: channels to read, in view order.
+        tables: the dataset's tables if already loaded.
+    """
+    t = tables if tables is not None else Tables(Path(root), version)
+    keyframes = _keyframe_data(t, cameras)
+    instance_ids = {r["token"]: i for i, r in enumerate(t.rows["instance"])}
+    anns_of: dict[str, list[dict]] = {}
+    for ann in t.rows["sample_annotation"]:
+        anns_of.setdefault(ann["sample_token"], []).append(ann)
+    scenes = t.rows["scene"]
+    if scene_names is not None:
+        known = {s["name"] for s in scenes}
+        unknown = [n for n in scene_names if n not in known]
+        if unknown:
+            raise UserError(
+                f"no scene named {unknown[0]!r} ({len(known)} scenes, e.g. {sorted(known)[:3]})",
+                file=t.path("scene"),
+                key="scene",
+            )
+        scenes = [s for s in scenes if s["name"] in set(scene_names)]
+    return [read_scene(t, s, keyframes, cameras, instance_ids, anns_of) for s in scenes]
+
+
+def split_scene_names(names: list[str], cfg: DataConfig, split: str) -> list[str]:
+    """Scene names of a split: the configured lists, the synthetic export's own split, or
+    else the last 20% (by name) for validation and the rest for training."""
+    listed = [
+        n.strip() for n in (cfg.train_split if split == "train" else cfg.val_split).split(",")
+    ]
+    listed = [n for n in listed if n]
+    if listed:
+        return listed
+    val = [n for n in names if n.startswith("synthetic-val-")]
+    if not val and not cfg.val_split:
+        ordered = sorted(names)
+        val = ordered[len(ordered) - max(1, len(ordered) // 5) :]
+    other = [n for n in cfg.val_split.split(",") if n.strip()] or val
+    return val if split == "val" else [n for n in names if n not in set(other)]
+
+
+def nuscenes_split(cfg: DataConfig, split: str) -> list[SceneRecord]:
+    """The `split` ("train" or "val") of the nuScenes dataset that `cfg` names."""
+    t = Tables(Path(cfg.nuscenes_root), cfg.nuscenes_version)
+    names = split_scene_names([s["name"] for s in t.rows["scene"]], cfg, split)
+    return read_nuscenes(cfg.nuscenes_root, cfg.nuscenes_version, names, tables=t)

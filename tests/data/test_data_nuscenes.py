@@ -1,0 +1,150 @@
+"""The nuScenes export and reader: a round trip, and bad input named by file and token."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sparsekit.data.loader import MultiViewDataset
+from sparsekit.data.nuscenes_format import TABLES, export_nuscenes
+from sparsekit.data.nuscenes_reader import read_nuscenes
+from sparsekit.data.poses import wrap_angle
+from sparsekit.errors import UserError
+
+
+@pytest.fixture(scope="module")
+def exported(tiny_train, tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("nusc")
+    export_nuscenes(tiny_train, root, "v1.0-mini")
+    return root
+
+
+def copy_of(exported: Path, tmp_path: Path) -> Path:
+    dst = tmp_path / "copy"
+    shutil.copytree(exported, dst)
+    return dst
+
+
+def edit_table(root: Path, name: str, edit) -> None:
+    path = root / "v1.0-mini" / f"{name}.json"
+    rows = json.loads(path.read_text())
+    edit(rows)
+    path.write_text(json.dumps(rows))
+
+
+def test_export_writes_every_table_and_the_images(exported, tiny_train):
+    for name in TABLES:
+        assert (exported / "v1.0-mini" / f"{name}.json").exists()
+    images = list((exported / "samples" / "CAM_FRONT").glob("*.jpg"))
+    assert len(images) == sum(len(s) for s in tiny_train)
+    sd = json.loads((exported / "v1.0-mini" / "sample_data.json").read_text())[0]
+    assert (sd["width"], sd["height"]) == (176, 64)
+
+
+def test_round_trip_preserves_boxes_calibration_poses_and_timestamps(exported, tiny_train):
+    back = read_nuscenes(exported, "v1.0-mini")
+    assert [s.name for s in back] == [s.name for s in tiny_train]
+    for a, b in zip(tiny_train, back, strict=True):
+        assert a.sample_tokens == b.sample_tokens
+        np.testing.assert_array_equal(a.timestamps, b.timestamps)
+        np.testing.assert_allclose(a.ego_pose, b.ego_pose, atol=1e-9)
+        np.testing.assert_allclose(a.intrinsics, b.intrinsics, atol=1e-9)
+        np.testing.assert_allclose(a.extrinsics, b.extrinsics, atol=1e-9)
+        for f in range(len(a)):
+            assert len(a.boxes[f]) == len(b.boxes[f])
+            assert len(set(b.instance_tokens[f])) == len(b.boxes[f])
+            # Instances are renumbered by the reader; match through the box positions.
+            for k in range(len(a.boxes[f])):
+                j = int(np.argmin(np.abs(b.boxes[f][:, :2] - a.boxes[f][k, :2]).sum(axis=1)))
+                got, want = b.boxes[f][j], a.boxes[f][k]
+                np.testing.assert_allclose(np.delete(got, 6), np.delete(want, 6), atol=1e-4)
+                assert abs(wrap_angle(got[6] - want[6])) < 1e-5
+                assert b.labels[f][j] == a.labels[f][k]
+                assert b.attributes[f][j] == a.attributes[f][k]
+                assert b.num_pts[f][j] == a.num_pts[f][k]
+                assert b.visibility[f][j] == a.visibility[f][k]
+
+
+def test_reader_derives_futures_from_the_annotation_chain(exported, tiny_train):
+    back = read_nuscenes(exported, "v1.0-mini")
+    a, b = tiny_train[0], back[0]
+    np.testing.assert_allclose(b.ego_future[0, :4], a.ego_future[0, :4], atol=1e-4)
+    assert np.isnan(b.ego_future[0, 4:]).all()  # the exported scene ends after 4 frames
+
+
+def test_reader_output_loads_as_batches(exported):
+    sample = MultiViewDataset(read_nuscenes(exported, "v1.0-mini"), (64, 176))[0]
+    assert sample["images"].shape == (6, 3, 64, 176)
+
+
+def test_missing_table_names_the_file(exported, tmp_path):
+    root = copy_of(exported, tmp_path)
+    (root / "v1.0-mini" / "instance.json").unlink()
+    with pytest.raises(UserError, match="missing nuScenes table") as err:
+        read_nuscenes(root, "v1.0-mini")
+    assert err.value.file.endswith("instance.json")
+
+
+def test_missing_image_names_the_file_and_sample(exported, tmp_path):
+    root = copy_of(exported, tmp_path)
+    victim = sorted((root / "samples" / "CAM_BACK").glob("*.jpg"))[0]
+    victim.unlink()
+    with pytest.raises(UserError, match="missing image") as err:
+        read_nuscenes(root, "v1.0-mini")
+    assert err.value.file == str(victim) and err.value.key.startswith("sample ")
+
+
+def test_corrupt_image_names_the_file_and_sample_when_loaded(exported, tmp_path):
+    root = copy_of(exported, tmp_path)
+    scenes = read_nuscenes(root, "v1.0-mini")
+    victim = Path(scenes[0].image_paths[0][2])
+    victim.write_bytes(b"not a jpeg")
+    with pytest.raises(UserError, match="unreadable image") as err:
+        MultiViewDataset(scenes, (64, 176))[0]
+    assert err.value.file == str(victim) and scenes[0].sample_tokens[0] in err.value.key
+
+
+@pytest.mark.parametrize("size", [[1.0, float("nan"), 1.0], [1.0, 0.0, 1.0], [-2.0, 4.0, 1.5]])
+def test_bad_box_size_names_the_annotation(exported, tmp_path, size):
+    root = copy_of(exported, tmp_path)
+    token = {}
+
+    def spoil(rows):
+        rows[3]["size"] = size
+        token["t"] = rows[3]["token"]
+
+    edit_table(root, "sample_annotation", spoil)
+    with pytest.raises(UserError) as err:
+        read_nuscenes(root, "v1.0-mini")
+    assert err.value.file.endswith("sample_annotation.json") and token["t"] in err.value.key
+
+
+def test_unknown_category_is_named(exported, tmp_path):
+    root = copy_of(exported, tmp_path)
+
+    def rename(rows):
+        for r in rows:
+            if r["name"] == "vehicle.car":
+                r["name"] = "vehicle.hovercraft"
+
+    edit_table(root, "category", rename)
+    with pytest.raises(UserError, match="unknown category 'vehicle.hovercraft'") as err:
+        read_nuscenes(root, "v1.0-mini")
+    assert err.value.file.endswith("category.json")
+
+
+def test_non_detection_categories_are_skipped_not_errors(exported, tmp_path):
+    root = copy_of(exported, tmp_path)
+
+    def rename(rows):
+        for r in rows:
+            if r["name"] == "vehicle.car":
+                r["name"] = "animal"
+
+    edit_table(root, "category", rename)
+    scenes = read_nuscenes(root, "v1.0-mini")
+    assert all((s.labels[0] != 0).all() for s in scenes)
