@@ -179,6 +179,16 @@ class QueryMemory:
             for name, old in self._slots.items()
         }
 
+    def state_dict(self) -> dict[str, Any]:
+        """The memory's contents, for checkpoints that resume a streaming run exactly."""
+        return {"slots": dict(self._slots) if self._slots is not None else None,
+                "scenes": list(self._scenes)}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore what `state_dict` returned."""
+        self._slots = dict(state["slots"]) if state["slots"] is not None else None
+        self._scenes = list(state["scenes"])
+
     def _empty(self, b: int, device: torch.device) -> dict[str, Tensor]:
         m = self.size
         f64 = torch.float64

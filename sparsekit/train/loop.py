@@ -228,7 +228,7 @@ class Trainer:
 def train(recipe: Recipe, out: Path, resume: bool = False) -> Path:
     """Train a recipe into `out` (resuming from `out/last.pt` with `resume`); returns the
     final checkpoint's path."""
-    from sparsekit.data.loader import train_batches
+    from sparsekit.train.data import train_batches
 
     world = init_world()
     try:

@@ -1,0 +1,26 @@
+"""`sparsekit eval RECIPE --checkpoint CKPT --out DIR [--set k=v]`: metrics on the val split."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from sparsekit.commands.check import add_set_option
+from sparsekit.recipe import load_recipe
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("recipe", metavar="RECIPE")
+    parser.add_argument("--checkpoint", required=True, type=Path, help="weights to evaluate")
+    parser.add_argument("--out", required=True, type=Path, help="folder for eval.json")
+    add_set_option(parser)
+
+
+def run(args: argparse.Namespace) -> int:
+    from sparsekit.train.evaluate import evaluate
+
+    recipe = load_recipe(args.recipe, args.overrides)
+    summary = evaluate(recipe, args.checkpoint, args.out)
+    print(" ".join(f"{k} {summary[k]:.4f}" for k in ("mAP", "NDS", "mAP_RA", "NDS_RA", "NDS_RM")))
+    print(f"wrote {args.out / 'eval.json'}")
+    return 0

@@ -1,0 +1,40 @@
+"""Training batches that can start anywhere in an epoch without drawing any randomness twice."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+from typing import Any
+
+from torch.utils.data import DataLoader
+
+from sparsekit.data.loader import train_loader
+from sparsekit.recipe import Recipe
+
+
+def train_batches(
+    recipe: Recipe, rank: int, world_size: int
+) -> Callable[[int, int], Iterator[dict[str, Any]]]:
+    """`(epoch, skip) -> batches` of this process's share of the training split.
+
+    The batch order of an epoch depends only on the seed and the epoch, and skipped batches are
+    never loaded, so a resumed run's augmentation draws the same numbers the uninterrupted run
+    drew (with `train.workers = 0`; worker processes seed themselves from the moment they start).
+    """
+    cfg = recipe.train
+    loader = train_loader(
+        recipe.data, cfg.batch_size, cfg.workers, seed=recipe.seed, rank=rank, world_size=world_size
+    )
+    sampler = loader.batch_sampler
+
+    def batches(epoch: int, skip: int) -> Iterator[dict[str, Any]]:
+        sampler.set_epoch(epoch)
+        plan = list(sampler)[skip:]
+        rest = DataLoader(
+            loader.dataset,
+            batch_sampler=plan,
+            collate_fn=loader.collate_fn,
+            num_workers=cfg.workers,
+        )
+        yield from rest
+
+    return batches
