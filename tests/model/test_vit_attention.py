@@ -96,6 +96,25 @@ def test_full_windows_group_without_mask_and_partial_windows_are_masked():
     assert partial.mask.sum().item() == 2 * 60
 
 
+@pytest.mark.parametrize("rope", [False, True])
+def test_rectangular_window_top_k_subset_equals_brute_force(rope):
+    torch.manual_seed(2)
+    grid, window, b = (8, 12), 4, 2
+    spec = DetectorSpec(4, DIM, (), window, grid, 1, 1, 8, 4)
+    full = Stream.dense(torch.zeros(b, 96, 1), {"pos": grid_positions(grid).expand(b, -1, -1)})
+    ctx = SiteContext("backbone", 0, spec)
+    pos = full.gather(WindowTopKRouter().route(torch.randn(b, 96), 36, full, ctx).keep).fields[
+        "pos"
+    ]
+    attn = Attention(DIM, HEADS).double()
+    x = torch.randn(b, pos.shape[1], DIM, dtype=torch.float64)
+    rotary = Rotary2D(DIM // HEADS) if rope else None
+    geometry = TokenGeometry(pos, grid, window, rotary, torch.float64)
+    assert geometry.windows.mask is None
+    ref = brute_attention(attn, x, pos, same_window(pos, window), window if rope else None)
+    torch.testing.assert_close(attn(x, geometry, is_global=False), ref, rtol=1e-9, atol=1e-9)
+
+
 def test_window_top_k_streams_take_the_rectangular_path():
     grid, window = (8, 12), 4
     spec = DetectorSpec(4, DIM, (), window, grid, 1, 1, 8, 4)
@@ -123,3 +142,20 @@ def test_gradients_reach_every_kept_token_and_weight():
     attn(x, geometry, is_global=False).square().sum().backward()
     assert torch.isfinite(x.grad).all() and (x.grad.abs().sum(-1) > 0).all()
     assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in attn.parameters())
+
+
+@pytest.mark.parametrize("is_global", [False, True])
+def test_gradients_equal_those_of_brute_force_attention(is_global):
+    torch.manual_seed(5)
+    grid, window, b, keep = (7, 10), 4, 2, 31
+    attn = Attention(DIM, HEADS).double()
+    pos = random_subset(b, grid, keep, seed=6)
+    rotary = Rotary2D(DIM // HEADS)
+    geometry = TokenGeometry(pos, grid, window, rotary, torch.float64)
+    x = torch.randn(b, keep, DIM, dtype=torch.float64, requires_grad=True)
+    (grad,) = torch.autograd.grad(attn(x, geometry, is_global).square().sum(), x)
+    allowed = torch.ones(b, keep, keep, dtype=torch.bool) if is_global else same_window(pos, window)
+    span = max(grid) if is_global else window
+    ref = brute_attention(attn, x, pos, allowed, span)
+    (ref_grad,) = torch.autograd.grad(ref.square().sum(), x)
+    torch.testing.assert_close(grad, ref_grad, rtol=1e-9, atol=1e-9)
