@@ -48,7 +48,7 @@ from __future__ import annotations
 
 from typing import Any
 
-import kornia
+import cv2
 import numpy as np
 import torch
 
@@ -99,19 +99,32 @@ def random_affine(
 
 
 def warp_views(
-    images: torch.Tensor, intrinsics: torch.Tensor, affine: np.ndarray, out_hw: tuple[int, int]
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Apply a pixel map to every view: images `[V, 3, h, w]` -> `[V, 3, H, W]`, intrinsics too.
+    images: list[np.ndarray], intrinsics: np.ndarray, affine: np.ndarray, out_hw: tuple[int, int]
+) -> tuple[list[np.ndarray], np.ndarray]:
+    """Apply a pixel map to every view: uint8 images `[h, w, 3]` -> `[H, W, 3]`, and `[V, 3, 3]`
+    intrinsics. A point at pixel p before lands at `affine @ p` after, hence `K' = affine @ K`.
 
-    A point at pixel p before lands at `affine @ p` after, hence `K' = affine @ K`.
+    OpenCV warps the uint8 pixels (an order of magnitude faster here than a float warp);
+    outside the source image is black.
     """
-    m = torch.as_tensor(affine, dtype=torch.float32)
-    if not torch.allclose(m, torch.eye(3)) or tuple(images.shape[-2:]) != out_hw:
-        mats = m[:2][None].expand(images.shape[0], 2, 3)
-        images = kornia.geometry.transform.warp_affine(
-            images, mats, out_hw, mode="bilinear", padding_mode="zeros", align_corners=True
-        )
-    return images.clamp(0, 1), m @ intrinsics
+    size = (out_hw[1], out_hw[0])
+    if not np.allclose(affine, np.eye(3)) or images[0].shape[:2] != out_hw:
+        images = [
+            cv2.warpAffine(
+                im, affine[:2], size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT
+            )
+            for im in images
+        ]
+    return images, affine @ intrinsics
+
+
+def to_tensor(images: list[np.ndarray]) -> torch.Tensor:
+    """uint8 views `[H, W, 3]` as float32 `[V, 3, H, W]` in [0, 1]."""
+    # numpy, not torch: torch's threaded element-wise kernels stall on a busy two-core machine.
+    out = np.empty((len(images), 3, *images[0].shape[:2]), dtype=np.float32)
+    for v, im in enumerate(images):
+        np.multiply(im.transpose(2, 0, 1), np.float32(1.0 / 255.0), out=out[v])
+    return torch.from_numpy(out)
 
 
 _MIRROR = torch.diag(torch.tensor([1.0, -1.0, 1.0, 1.0], dtype=torch.float64))

@@ -16,7 +16,14 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, Sampler
 
-from sparsekit.data.batch import collate, fit_affine, flip_sample, random_affine, warp_views
+from sparsekit.data.batch import (
+    collate,
+    fit_affine,
+    flip_sample,
+    random_affine,
+    to_tensor,
+    warp_views,
+)
 from sparsekit.data.config import AugmentConfig, DataConfig
 from sparsekit.data.scene import SceneRecord
 from sparsekit.errors import UserError
@@ -63,7 +70,7 @@ class MultiViewDataset(Dataset):
         out_hw = self.image_size
         key = scene.sample_tokens[f]
         arrays = [read_image(p, key=f"sample {key}") for p in scene.image_paths[f]]
-        intrinsics = torch.as_tensor(scene.intrinsics[f], dtype=torch.float32)
+        intrinsics = scene.intrinsics[f]
         src_hw = arrays[0].shape[:2]
         base = fit_affine(src_hw, out_hw)
         if base[0, 0] < 0.75:
@@ -72,15 +79,14 @@ class MultiViewDataset(Dataset):
             size = (round(src_hw[1] * s), round(src_hw[0] * s))
             arrays = [cv2.resize(a, size, interpolation=cv2.INTER_AREA) for a in arrays]
             pre = np.diag([size[0] / src_hw[1], size[1] / src_hw[0], 1.0])
-            intrinsics = torch.as_tensor(pre, dtype=torch.float32) @ intrinsics
+            intrinsics = pre @ intrinsics
             base = fit_affine(arrays[0].shape[:2], out_hw)
-        images = torch.from_numpy(np.stack(arrays)).permute(0, 3, 1, 2).float() / 255.0
         affine, flip = base, False
         if self.augment is not None:
             aug, flip = random_affine(self.augment, out_hw)
             affine = aug @ base
-        images, intrinsics = warp_views(images, intrinsics, affine, out_hw)
-        return images, intrinsics, flip
+        arrays, intrinsics = warp_views(arrays, intrinsics, affine, out_hw)
+        return to_tensor(arrays), torch.as_tensor(intrinsics, dtype=torch.float32), flip
 
     def __getitem__(self, i: int) -> dict[str, Any]:
         s, f = self.index[i]

@@ -39,14 +39,14 @@ def test_warp_moves_image_content_where_the_new_intrinsics_project():
     e = torch.eye(4)[None]
     point = torch.tensor([0.3, 0.1, 2.0])
     u, v = project(k[0], e[0], point)
-    img = torch.zeros(1, 3, 64, 176)
-    img[0, :, int(round(v.item())), int(round(u.item()))] = 1.0
+    img = np.zeros((64, 176, 3), dtype=np.uint8)
+    img[int(round(v.item())), int(round(u.item()))] = 255
     gen = torch.Generator().manual_seed(3)
     affine, _ = random_affine(AugmentConfig(scale=(1.2, 1.3), shift=0.05), (64, 176), gen)
-    out, k2 = warp_views(img, k, affine, (64, 176))
-    u2, v2 = project(k2[0], e[0], point)
-    peak = torch.nonzero(out[0, 0] == out[0, 0].max())[0]
-    assert abs(peak[0].item() - v2.item()) <= 1.0 and abs(peak[1].item() - u2.item()) <= 1.0
+    out, k2 = warp_views([img], k.numpy().astype(np.float64), affine, (64, 176))
+    u2, v2 = project(torch.as_tensor(k2[0], dtype=torch.float32), e[0], point)
+    peak = np.argwhere(out[0][..., 0] == out[0][..., 0].max())[0]
+    assert abs(peak[0] - v2.item()) <= 1.0 and abs(peak[1] - u2.item()) <= 1.0
     assert not np.isclose(u2.item(), u.item())
 
 
