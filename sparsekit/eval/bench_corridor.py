@@ -1,7 +1,8 @@
 """Benchmark of `corridor_distance`: `python -m sparsekit.eval.bench_corridor [--agents N]`.
 
 Seeded agents with 11 future boxes each (5 s at 2 Hz), a tenth of the timesteps absent,
-around an ego driving straight; prints agents per second (best of `--repeats`).
+around an ego driving a gentle curve; prints agents per second of wall and of CPU time (best
+of `--repeats`; CPU time is the figure to compare on a shared machine).
 """
 
 from __future__ import annotations
@@ -39,15 +40,17 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args(argv)
     ego, agents = synthetic_futures(args.agents)
-    best = np.inf
+    best = best_cpu = np.inf
     for _ in range(args.repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         distance = corridor_distance(ego, agents)
         best = min(best, time.perf_counter() - t0)
+        best_cpu = min(best_cpu, time.process_time() - c0)
     relevant = float(np.mean(distance <= D_MIN))
     print(
-        f"corridor_distance: {args.agents} agents x {HORIZON_STEPS} steps in {best:.3f} s = "
-        f"{args.agents / best:,.0f} agents/s ({100 * relevant:.1f}% within {D_MIN} m)"
+        f"corridor_distance: {args.agents} agents x {HORIZON_STEPS} steps: {best:.3f} s wall = "
+        f"{args.agents / best:,.0f} agents/s; {best_cpu:.3f} s CPU = "
+        f"{args.agents / best_cpu:,.0f} agents/s ({100 * relevant:.1f}% within {D_MIN} m)"
     )
 
 

@@ -2,8 +2,9 @@
 
 Builds a seeded val-sized submission (6,000 samples x 300 predictions, 40 ground-truth boxes
 per sample, within class range, a third of the predictions near a ground-truth box) and
-prints the seconds spent reading and validating the parsed dicts, filtering, matching and
-scoring; with `--files`, also the seconds to read them back from JSON files.
+prints the wall and CPU seconds spent reading and validating the parsed dicts, filtering,
+matching and scoring; with `--files`, also those to read them back from JSON files. CPU
+seconds are the figure to compare on a shared machine: the work is single-threaded.
 """
 
 from __future__ import annotations
@@ -107,9 +108,12 @@ def main(argv: list[str] | None = None) -> None:
             gt_path.write_text(json.dumps(gt))
             pred_path.write_text(json.dumps(pred))
             del gt, pred
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             evaluate(gt_path, pred_path)
-            print(f"evaluate (JSON files):   {time.perf_counter() - t0:.2f} s")
+            print(
+                f"evaluate (JSON files):   {time.perf_counter() - t0:.2f} s wall, "
+                f"{time.process_time() - c0:.2f} s CPU"
+            )
 
 
 if __name__ == "__main__":

@@ -13,17 +13,21 @@ from __future__ import annotations
 import numpy as np
 import shapely
 
-# Corner offsets of a unit box in its own frame (x along the length, y along the width).
-_UNIT_CORNERS = np.array([[0.5, 0.5], [0.5, -0.5], [-0.5, -0.5], [-0.5, 0.5]])
+# Signs of the half-length and half-width axes at the four corners, in order around the box.
+_ALONG = np.array([1.0, 1.0, -1.0, -1.0])
+_ACROSS = np.array([1.0, -1.0, -1.0, 1.0])
 
 
 def box_corners(poses: np.ndarray) -> np.ndarray:
     """BEV corners `(..., 4, 2)` of boxes `(..., 5)` given as `[x, y, length, width, yaw]`."""
-    local = _UNIT_CORNERS * poses[..., None, 2:4]  # (..., 4, 2)
-    cos, sin = np.cos(poses[..., 4:5]), np.sin(poses[..., 4:5])  # (..., 1)
-    x = poses[..., 0:1] + cos * local[..., 0] - sin * local[..., 1]
-    y = poses[..., 1:2] + sin * local[..., 0] + cos * local[..., 1]
-    return np.stack([x, y], axis=-1)
+    x, y, length, width, yaw = np.moveaxis(poses, -1, 0)
+    cos, sin = np.cos(yaw), np.sin(yaw)
+    # Half-length axis (hl_x, hl_y) along the heading, half-width axis (-hw_y, hw_x) across.
+    hl_x, hl_y = (0.5 * length * cos)[..., None], (0.5 * length * sin)[..., None]
+    hw_x, hw_y = (0.5 * width * cos)[..., None], (0.5 * width * sin)[..., None]
+    corner_x = x[..., None] + _ALONG * hl_x - _ACROSS * hw_y
+    corner_y = y[..., None] + _ALONG * hl_y + _ACROSS * hw_x
+    return np.stack([corner_x, corner_y], axis=-1)
 
 
 def swept_hulls(poses: np.ndarray) -> np.ndarray:

@@ -20,6 +20,10 @@ removed from the precision-recall curve. Counting them as false positives would 
 detector for seeing parked cars; counting them as true positives would reward it for them.
 Predictions matching nothing remain false positives, and a second detection of a non-relevant
 box is one too, as duplicates are in the standard metrics.
+
+Both variants keep every other rule of the standard metrics (class ranges, `num_pts == 0`,
+all ten classes in the means): a class without relevant ground truth scores AP 0 and TP
+errors 1, so on small sets, where some classes have no relevant agent, NDS_RM is low.
 """
 
 from __future__ import annotations

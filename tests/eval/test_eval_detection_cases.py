@@ -170,3 +170,8 @@ def test_unnormalised_quaternions_give_the_same_yaw():
     pred["rotation"] = (3 * np.array(box("s0", 0, 0, yaw=0.5)["rotation"])).tolist()
     m = evaluate(*files([gt], [pred]))
     assert m["label_tp_errors"]["car"]["orient_err"] == pytest.approx(0.2)
+
+
+def test_empty_files_score_zero_without_error():
+    m = evaluate(*files([], [], tokens=("s0", "s1")))
+    assert m["mAP"] == 0 and m["NDS"] == 0 and m["num_gt"] == 0

@@ -67,3 +67,7 @@ def test_ego_poses_give_ego_frame_distances(tmp_path):
     off = gt.boxes.translation[:, :2] - t[:2]
     assert np.hypot(*off.T) == pytest.approx(np.hypot(BOXES[:, 0], BOXES[:, 1]))
     assert gt.boxes.relevant.tolist() == [-1, -1]
+
+
+def test_a_sample_without_boxes_gives_an_empty_list():
+    assert submission_boxes("s", np.zeros((0, 9)), [], [], np.eye(4)) == []
