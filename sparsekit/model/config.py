@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -23,7 +24,6 @@ class DecoderConfig:
         dropout: dropout in attention and FFN.
         points: 3D sampling points per query in the deformable cross-attention.
         offset_scale: metres of the initial ring of sampling points around a reference point.
-        levels: how many pyramid levels the cross-attention samples (the coarsest ones).
         num_init_queries: queries from learned anchors.
         num_propagated: memory queries of the previous frame that join the queries (top-K).
         memory_frames: frames the FIFO memory holds, each `num_propagated` queries; all but
@@ -40,7 +40,6 @@ class DecoderConfig:
     dropout: float = 0.1
     points: int = 4
     offset_scale: float = 1.0
-    levels: int = 4
     num_init_queries: int = 644
     num_propagated: int = 256
     memory_frames: int = 4
@@ -60,7 +59,6 @@ class DecoderConfig:
             "heads",
             "ffn_dim",
             "points",
-            "levels",
             "num_init_queries",
             "memory_frames",
             "dn_groups",
@@ -117,10 +115,12 @@ class DetectorConfig:
     """The whole detector (`[model]`): input shape, backbone, pyramid, decoder, losses.
 
     Attributes:
-        image_size: (H, W) of every camera image, multiples of 32.
+        image_size: (H, W) of every camera image, multiples of the ViT's patch size.
         views: cameras per sample.
         pc_range: detection range `(x0, y0, z0, x1, y1, z1)` in metres, ego frame.
         fpn_dim: channels of the feature pyramid.
+        fpn_scales: pyramid levels, as resolutions relative to the ViT's stride-16 map (powers
+            of two: 2.0 is stride 8); the decoder samples all of them.
         max_boxes: boxes per sample kept by post-processing.
         vit: the ViT backbone (`[model.vit]`).
         decoder: the decoder and its memory.
@@ -131,6 +131,7 @@ class DetectorConfig:
     views: int = 6
     pc_range: tuple[float, ...] = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)
     fpn_dim: int = 256
+    fpn_scales: tuple[float, ...] = (2.0, 1.0, 0.5, 0.25)
     max_boxes: int = 300
     vit: ViTConfig = field(default_factory=lambda: ViTConfig.preset("vit-b"))
     decoder: DecoderConfig = field(default_factory=DecoderConfig)
@@ -143,6 +144,7 @@ class DetectorConfig:
             return cls(
                 image_size=(128, 352),
                 fpn_dim=128,
+                fpn_scales=(2.0, 1.0, 0.5),
                 vit=ViTConfig.preset("tiny"),
                 decoder=DecoderConfig(
                     dim=128,
@@ -151,7 +153,6 @@ class DetectorConfig:
                     ffn_dim=512,
                     dropout=0.0,
                     points=4,
-                    levels=3,
                     num_init_queries=200,
                     num_propagated=100,
                     memory_frames=2,
@@ -165,10 +166,11 @@ class DetectorConfig:
 
     def validate(self) -> None:
         h, w = self.image_size
-        if h <= 0 or w <= 0 or h % 32 or w % 32:
+        p = self.vit.patch
+        if h <= 0 or w <= 0 or h % p or w % p:
             raise ValueError(
-                f"image_size: {list(self.image_size)} is not a positive multiple of 32 per side; "
-                "use e.g. [128, 352] or [320, 800]"
+                f"image_size: {list(self.image_size)} is not a positive multiple of the patch "
+                f"size {p} per side; use e.g. [128, 352] or [320, 800]"
             )
         if self.views < 1:
             raise ValueError(f"views: {self.views} is below 1; use the number of cameras, e.g. 6")
@@ -177,6 +179,12 @@ class DetectorConfig:
             raise ValueError(
                 f"pc_range: {list(self.pc_range)} is not [x0, y0, z0, x1, y1, z1] with each "
                 "minimum below its maximum"
+            )
+        if not self.fpn_scales or any(
+            s <= 0 or not math.log2(s).is_integer() for s in self.fpn_scales
+        ):
+            raise ValueError(
+                f"fpn_scales: {list(self.fpn_scales)} must be powers of two, e.g. [2, 1, 0.5]"
             )
         if self.max_boxes < 1:
             raise ValueError(f"max_boxes: {self.max_boxes} is below 1; nuScenes allows up to 500")

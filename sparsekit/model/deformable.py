@@ -61,7 +61,8 @@ def project_points(points: Tensor, cams: Cameras) -> tuple[Tensor, Tensor]:
     depth = pix[..., 2]
     uv = pix[..., :2] / depth.clamp(min=MIN_DEPTH).unsqueeze(-1)
     h, w = cams.image_size
-    grid = torch.stack([uv[..., 0] / w, uv[..., 1] / h], -1) * 2.0 - 1.0
+    # Pixel centres sit at integer coordinates (OpenCV), so the image spans [-0.5, W - 0.5].
+    grid = torch.stack([(uv[..., 0] + 0.5) / w, (uv[..., 1] + 0.5) / h], -1) * 2.0 - 1.0
     valid = (depth > MIN_DEPTH) & (grid.abs() <= 1.0).all(-1)
     grid = torch.where(valid.unsqueeze(-1), grid, torch.full_like(grid, -2.0))
     return grid, valid

@@ -181,8 +181,10 @@ class QueryMemory:
 
     def state_dict(self) -> dict[str, Any]:
         """The memory's contents, for checkpoints that resume a streaming run exactly."""
-        return {"slots": dict(self._slots) if self._slots is not None else None,
-                "scenes": list(self._scenes)}
+        return {
+            "slots": dict(self._slots) if self._slots is not None else None,
+            "scenes": list(self._scenes),
+        }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore what `state_dict` returned."""

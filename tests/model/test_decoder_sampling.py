@@ -1,0 +1,167 @@
+"""The decoder's cross-attention: projection into cameras, mosaic sampling, and the layer stack."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+
+from sparsekit.model.config import DecoderConfig
+from sparsekit.model.decoder import Decoder, MemoryKeys
+from sparsekit.model.deformable import (
+    Cameras,
+    MultiViewDeformableAttention,
+    mosaic,
+    mosaic_grid,
+    project_points,
+)
+from sparsekit.sparsity import (
+    ComposedStrategy,
+    DetectorSpec,
+    ExplicitSchedule,
+    KeepSchedule,
+    SiteContext,
+    SparsityState,
+    StoreBuffer,
+    Strategy,
+    StrategyConfig,
+    Stream,
+    StreamPolicy,
+    TopKRouter,
+)
+
+PC_RANGE = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)
+
+
+def forward_camera(views: int = 1, h: int = 32, w: int = 64) -> Cameras:
+    """Cameras at the ego origin looking along ego +x (OpenCV axes), focal 32 px."""
+    k = torch.tensor([[32.0, 0.0, (w - 1) / 2], [0.0, 32.0, (h - 1) / 2], [0.0, 0.0, 1.0]])
+    ext = torch.eye(4)
+    # camera x = -ego y, camera y = -ego z, camera z = ego x
+    ext[:3, :3] = torch.tensor([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
+    return Cameras(k.expand(1, views, 3, 3), ext.expand(1, views, 4, 4), (h, w))
+
+
+def test_point_on_the_optical_axis_projects_to_the_image_centre() -> None:
+    cams = forward_camera()
+    grid, valid = project_points(torch.tensor([[[10.0, 0.0, 0.0], [-10.0, 0.0, 0.0]]]), cams)
+    assert torch.allclose(grid[0, 0, 0], torch.zeros(2), atol=1e-6)
+    assert valid[0, 0].tolist() == [True, False]  # the second point is behind the camera
+
+
+def test_point_one_metre_left_at_ten_metres_lands_focal_over_ten_pixels_left() -> None:
+    cams = forward_camera(h=32, w=64)
+    grid, valid = project_points(torch.tensor([[[10.0, 1.0, 0.0]]]), cams)
+    u = (grid[0, 0, 0, 0] + 1) / 2 * 64 - 0.5  # back to OpenCV pixel coordinates
+    assert valid.all()
+    assert math.isclose(float(u), 31.5 - 3.2, abs_tol=1e-4)
+
+
+def test_mosaic_sampling_equals_sampling_each_view_with_zeros_padding() -> None:
+    torch.manual_seed(0)
+    views, c, h, w = 3, 5, 6, 7
+    maps = torch.randn(views, c, h, w)
+    # Include points just inside the edges, where bilinear sampling reaches the padding.
+    grid = torch.rand(1, views, 40, 2) * 2 - 1
+    grid[0, :, 0] = torch.tensor([-0.999, -0.999])
+    grid[0, :, 1] = torch.tensor([0.999, 0.999])
+    per_view = F.grid_sample(maps, grid[0].unsqueeze(2), align_corners=False)  # [V, C, 40, 1]
+    view = torch.arange(views).view(1, views, 1).expand(1, views, 40)
+    g = mosaic_grid(grid, view, w, views).view(1, views * 40, 1, 2)
+    joint = F.grid_sample(mosaic(maps, views), g, align_corners=False).view(c, views, 40)
+    assert torch.allclose(joint.permute(1, 0, 2), per_view[..., 0], atol=1e-5)
+
+
+def test_queries_seen_by_no_camera_get_no_image_context() -> None:
+    torch.manual_seed(0)
+    attn = MultiViewDeformableAttention(16, 8, 2, 1, 1, 4, offset_scale=0.5)
+    cams = forward_camera()
+    maps = [mosaic(torch.randn(1, 8, 4, 8), 1)]
+    behind = torch.tensor([[[-20.0, 0.0, 0.0]]])
+    out = attn(torch.randn(1, 1, 16), behind, maps, cams)
+    assert torch.allclose(out[0, 0], attn.output_proj.bias)
+
+
+def test_context_depends_on_the_features_at_the_projected_point() -> None:
+    torch.manual_seed(0)
+    attn = MultiViewDeformableAttention(16, 8, 2, 1, 1, 1, offset_scale=0.0)
+    cams = forward_camera(h=32, w=64)
+    # A single point on the optical axis samples the map's centre only.
+    level = torch.zeros(1, 8, 32, 64)
+    level[..., 15:17, 31:33] = 1.0
+    out = attn(torch.zeros(1, 1, 16), torch.tensor([[[10.0, 0.0, 0.0]]]), [mosaic(level, 1)], cams)
+    expected = attn.output_proj(torch.ones(8))
+    assert torch.allclose(out[0, 0], expected, atol=1e-5)
+
+
+def tiny_decoder(layers: int = 3) -> Decoder:
+    cfg = DecoderConfig(dim=32, layers=layers, heads=2, ffn_dim=64, dropout=0.0,
+                        num_init_queries=12, num_propagated=4)  # fmt: skip
+    return Decoder(cfg, feature_dim=16, views=2, levels=2, num_classes=10, pc_range=PC_RANGE)
+
+
+def spec(layers: int = 3) -> DetectorSpec:
+    return DetectorSpec(2, 16, (1,), 2, (2, 4), 2, layers, 32, 16)
+
+
+def run(decoder: Decoder, strategy: Strategy, memory: MemoryKeys | None = None):
+    torch.manual_seed(1)
+    cams = forward_camera(views=2)
+    features = [torch.randn(2, 16, 8, 16), torch.randn(2, 16, 4, 8)]
+    ref = torch.rand(1, 16, 3) * torch.tensor([30.0, 10.0, 2.0]) + torch.tensor([5.0, -5.0, -1.0])
+    queries = Stream.dense(torch.randn(1, 16, 32), {"ref": ref})
+    seen: list[SiteContext] = []
+
+    def site(i: int, stream: Stream) -> SiteContext:
+        ctx = SiteContext("decoder", i, spec(len(decoder.layers)), queries=stream)
+        seen.append(ctx)
+        return ctx
+
+    state = SparsityState()
+    outputs, final, _ = decoder(queries, memory, features, cams, strategy, state, site)
+    return outputs, final, seen, state
+
+
+def test_every_layer_predicts_for_every_query_and_refines_detached_references() -> None:
+    decoder = tiny_decoder()
+    outputs, final, seen, _ = run(decoder, Strategy(StrategyConfig(), spec()))
+    assert [ctx.name for ctx in seen] == ["decoder.0", "decoder.1", "decoder.2"]
+    assert [o.logits.shape for o in outputs] == [torch.Size([1, 16, 10])] * 3
+    assert final.count == 16
+    assert torch.equal(final.fields["boxes"], outputs[-1].boxes)
+    assert torch.equal(final.fields["ref"], outputs[-1].boxes[..., :3])
+    assert not final.fields["ref"].requires_grad
+    assert final.fields["context"].shape == (1, 16, 32)
+
+
+def test_memory_keys_change_the_queries_and_masked_slots_do_not() -> None:
+    decoder = tiny_decoder(layers=1)
+    dense = Strategy(StrategyConfig(), spec(1))
+    torch.manual_seed(3)
+    mem = MemoryKeys(
+        torch.randn(1, 5, 32), torch.randn(1, 5, 32), torch.ones(1, 5, dtype=torch.bool)
+    )
+    _, with_memory, _, _ = run(decoder, dense, mem)
+    _, without, _, _ = run(decoder, dense, None)
+    masked = MemoryKeys(mem.x, mem.pos, torch.zeros(1, 5, dtype=torch.bool))
+    masked.valid[0, 0] = True  # a real entry keeps attention well defined
+    only_first = MemoryKeys(mem.x[:, :1], mem.pos[:, :1], mem.valid[:, :1])
+    _, a, _, _ = run(decoder, dense, masked)
+    _, b, _, _ = run(decoder, dense, only_first)
+    assert not torch.allclose(with_memory.x, without.x)
+    assert torch.allclose(a.x, b.x, atol=1e-5)
+
+
+def test_stored_queries_come_back_complete_with_their_last_prediction() -> None:
+    decoder = tiny_decoder()
+    strategy = ComposedStrategy(StrategyConfig(), spec())
+    strategy.policies["decoder"] = StreamPolicy(
+        None, TopKRouter(), StoreBuffer(),
+        KeepSchedule(ExplicitSchedule({1: 0.5}), reactivate_at=2),
+    )  # fmt: skip
+    outputs, final, _, state = run(decoder, strategy)
+    assert [o.index.shape[1] for o in outputs] == [16, 8, 16]
+    assert final.count == 16
+    assert torch.equal(final.index[0], torch.arange(16))
+    assert state.fractions == {"decoder.0": 1.0, "decoder.1": 0.5, "decoder.2": 1.0}

@@ -1,0 +1,197 @@
+"""The assembled detector: forward, losses, backward and predictions, dense and sparse."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import pytest
+import torch
+
+from sparsekit.classes import DETECTION_CLASSES
+from sparsekit.data.cameras import nuscenes_rig
+from sparsekit.model.config import DetectorConfig
+from sparsekit.model.detector import Detector
+from sparsekit.sparsity import (
+    ComposedStrategy,
+    ExplicitSchedule,
+    KeepSchedule,
+    SiteContext,
+    SparsityState,
+    StoreBuffer,
+    Strategy,
+    StrategyConfig,
+    Stream,
+    StreamPolicy,
+    TopKRouter,
+)
+
+H, W, VIEWS = 64, 176, 6
+
+
+def small_config(**decoder: object) -> DetectorConfig:
+    """The tiny preset at 64x176 with fewer queries, so a test pass takes a fraction of a second."""
+    cfg = DetectorConfig.preset("tiny")
+    vit = replace(cfg.vit, depth=4, global_layers=(1, 3))
+    dec = replace(cfg.decoder, dim=64, ffn_dim=128, num_init_queries=40, num_propagated=20,
+                  **decoder)  # fmt: skip
+    return replace(cfg, image_size=(H, W), fpn_dim=64, vit=vit, decoder=dec)
+
+
+def make_batch(b: int = 2, frame: int = 0, t: float = 0.0, seed: int = 0) -> dict:
+    gen = torch.Generator().manual_seed(seed)
+    rig = nuscenes_rig(H, W)
+    boxes = [
+        torch.tensor([[12.0, 1.0, 0.8, 4.5, 1.9, 1.6, 0.2, 2.0, 0.0],
+                      [-8.0, -4.0, 0.9, 0.6, 0.6, 1.7, 1.0, 0.0, 0.0]]),
+        torch.tensor([[20.0, -6.0, 1.5, 10.0, 2.9, 3.2, -0.4, 0.0, 0.0]]),
+    ][:b]  # fmt: skip
+    ego_pose = torch.eye(4, dtype=torch.float64).repeat(b, 1, 1)
+    ego_pose[:, 0, 3] = 100.0 + 5.0 * t
+    return {
+        "images": torch.rand(b, VIEWS, 3, H, W, generator=gen),
+        "intrinsics": torch.tensor(rig.intrinsics, dtype=torch.float32).expand(b, -1, -1, -1),
+        "extrinsics": torch.tensor(rig.cam_from_ego, dtype=torch.float32).expand(b, -1, -1, -1),
+        "ego_pose": ego_pose,
+        "timestamp": torch.full((b,), t, dtype=torch.float64),
+        "scene": [f"scene-{i}" for i in range(b)],
+        "frame": torch.full((b,), frame),
+        "sample_token": [f"token-{frame}-{i}" for i in range(b)],
+        "boxes": boxes,
+        "labels": [torch.tensor([0, 5]), torch.tensor([2])][:b],
+    }
+
+
+def core_sparse_strategy(detector: Detector) -> ComposedStrategy:
+    """Top-k store-reactivate on both streams, from the core parts only (scores all equal)."""
+    spec = detector.spec
+    strategy = ComposedStrategy(StrategyConfig(), spec)
+    last_block = spec.backbone_layers - 1
+    strategy.policies["backbone"] = StreamPolicy(
+        None, TopKRouter(), StoreBuffer(),
+        KeepSchedule(ExplicitSchedule({1: 0.7, 2: 0.5}), reactivate_at=last_block),
+    )  # fmt: skip
+    strategy.policies["decoder"] = StreamPolicy(
+        None, TopKRouter(), StoreBuffer(),
+        KeepSchedule(ExplicitSchedule({1: 0.5}), reactivate_at=spec.decoder_layers - 1),
+    )  # fmt: skip
+    return strategy
+
+
+def assert_submission_boxes(preds: list[list[dict]], batch: dict, max_boxes: int) -> None:
+    assert len(preds) == len(batch["sample_token"])
+    for sample, token in zip(preds, batch["sample_token"], strict=True):
+        assert 0 < len(sample) <= max_boxes
+        scores = [box["detection_score"] for box in sample]
+        assert scores == sorted(scores, reverse=True)
+        for box in sample:
+            assert box["sample_token"] == token
+            assert len(box["translation"]) == 3 and len(box["size"]) == 3
+            assert len(box["rotation"]) == 4 and len(box["velocity"]) == 2
+            assert math.isclose(sum(q * q for q in box["rotation"]), 1.0, rel_tol=1e-6)
+            assert all(s > 0 for s in box["size"])
+            assert box["detection_name"] in DETECTION_CLASSES
+            assert 0.0 <= box["detection_score"] <= 1.0
+            assert isinstance(box["attribute_name"], str)
+            assert all(math.isfinite(v) for v in box["translation"] + box["velocity"])
+
+
+@pytest.mark.parametrize("sparse", [False, True], ids=["dense", "sparse"])
+def test_forward_losses_backward_and_predict_give_submission_boxes(sparse: bool) -> None:
+    torch.manual_seed(0)
+    detector = Detector(small_config())
+    if sparse:
+        detector.strategy = core_sparse_strategy(detector)
+    detector.train()
+    batch = make_batch()
+    out = detector(batch, step=10, generator=torch.Generator().manual_seed(0))
+    losses = detector.losses(out, batch)
+    assert {"cls", "l1", "layer0.cls", "layer1.l1", "loss"} <= set(losses)
+    assert torch.isfinite(losses["loss"])
+    losses["loss"].backward()
+    assert detector.backbone.blocks[0].attn.qkv.weight.grad is not None
+    assert detector.anchors.grad is not None and bool(detector.anchors.grad.abs().sum() > 0)
+    q = small_config().decoder.num_queries
+    assert out.logits.shape == (2, q, len(DETECTION_CLASSES)) and out.boxes.shape == (2, q, 10)
+    if sparse:
+        assert [layer.index.shape[1] for layer in out.layers] == [q, q // 2, q]
+        assert out.state.fractions["backbone.2"] == pytest.approx(0.5, abs=0.02)
+    detector.eval()
+    preds = detector.predict(out, batch, max_boxes=50)
+    assert_submission_boxes(preds, batch, 50)
+
+
+def test_every_site_sees_the_queries_and_the_memory() -> None:
+    torch.manual_seed(0)
+    detector = Detector(small_config())
+    seen: list[SiteContext] = []
+
+    class Recorder(Strategy):
+        def enter(self, stream: Stream, ctx: SiteContext, state: SparsityState) -> Stream:
+            seen.append(ctx)
+            return super().enter(stream, ctx, state)
+
+    detector.strategy = Recorder(StrategyConfig(), detector.spec)
+    detector.eval()
+    with torch.no_grad():
+        detector(make_batch())
+    names = [ctx.name for ctx in seen]
+    assert names[:2] == ["backbone.0", "backbone.1"] and names[-1] == "decoder.2"
+    q = small_config().decoder.num_queries
+    for ctx in seen:
+        assert ctx.queries is not None and ctx.queries.fields["ref"].shape == (2, q, 3)
+        assert ctx.memory is not None and ctx.memory.x.shape[0] == 2
+        assert ctx.batch is not None and "intrinsics" in ctx.batch
+    assert seen[-1].queries.fields["context"].shape == (2, q, 64)
+
+
+def test_the_next_frame_propagates_queries_and_a_new_scene_resets_them() -> None:
+    torch.manual_seed(0)
+    detector = Detector(small_config())
+    detector.eval()
+    with torch.no_grad():
+        first = detector(make_batch(frame=0, t=0.0))
+        assert not first.memory.valid.any()
+        second = detector(make_batch(frame=1, t=0.5))
+        assert second.memory.valid[:, :20].all() and not second.memory.valid[:, 20:].any()
+        third = detector(make_batch(frame=2, t=1.0))
+        assert third.memory.valid.all()
+        again = detector(make_batch(frame=0, t=9.0))
+        assert not again.memory.valid.any()
+    detector.reset_memory()
+    with torch.no_grad():
+        assert not detector(make_batch(frame=3, t=1.5)).memory.valid.any()
+
+
+def test_denoising_queries_add_their_losses_in_training_only() -> None:
+    torch.manual_seed(0)
+    detector = Detector(small_config(denoise=True, dn_groups=2))
+    detector.train()
+    batch = make_batch()
+    out = detector(batch, generator=torch.Generator().manual_seed(1))
+    losses = detector.losses(out, batch)
+    assert {"layer0.dn_cls", "layer2.dn_l1"} <= set(losses)
+    losses["loss"].backward()
+    detector.eval()
+    with torch.no_grad():
+        assert detector(batch).denoising is None
+
+
+def test_presets_follow_the_paper_and_the_tiny_budget() -> None:
+    for name in ("vit-b", "vit-l"):
+        cfg = DetectorConfig.preset(name)
+        cfg.validate()
+        assert (cfg.decoder.layers, cfg.decoder.dim) == (6, 256)
+        assert (cfg.decoder.num_init_queries, cfg.decoder.num_propagated) == (644, 256)
+        assert cfg.decoder.num_queries == 900 and cfg.image_size == (320, 800)
+    tiny = DetectorConfig.preset("tiny")
+    assert (tiny.decoder.layers, tiny.decoder.dim, tiny.decoder.num_queries) == (3, 128, 300)
+    assert not tiny.decoder.denoise
+    with pytest.raises(ValueError, match="preset"):
+        DetectorConfig.preset("vit-h")
+
+
+def test_spec_is_filled_from_the_config() -> None:
+    spec = Detector(small_config()).spec
+    assert spec.grid == (H // 16, W // 16) and spec.views == VIEWS
+    assert (spec.decoder_layers, spec.decoder_dim, spec.num_queries) == (3, 64, 60)
