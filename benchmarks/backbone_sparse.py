@@ -106,8 +106,9 @@ def block_figures(model: SparseViT, spec: DetectorSpec, rows: int, repeats: int)
     block = model.blocks[next(i for i in range(len(model.blocks)) if i not in model.global_layers)]
     c, window, grid = model.config.dim, model.config.window, spec.grid
     dense_x = torch.randn(rows, *grid, c)
+    dense_geometry = model.grid_geometry(rows, grid, dense_x)
     fns: dict[str, Callable[[], object]] = {
-        "dense grid": lambda: block.forward_grid(dense_x, window, model.rotary)
+        "dense grid": lambda: block.forward_grid(dense_x, dense_geometry, is_global=False)
     }
     notes: dict[str, str] = {}
     for keep in (1.0, 0.5, 0.25):
@@ -133,7 +134,7 @@ def block_figures(model: SparseViT, spec: DetectorSpec, rows: int, repeats: int)
 
                 def restored(x=x, index=index) -> object:
                     full = dense_x.flatten(1, 2).scatter(1, index, x).view_as(dense_x)
-                    out = block.forward_grid(full, window, model.rotary).flatten(1, 2)
+                    out = block.forward_grid(full, dense_geometry, is_global=False).flatten(1, 2)
                     return torch.gather(out, 1, index)
 
                 fns[f"restore-dense keep {keep:.2f}"] = restored

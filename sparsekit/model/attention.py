@@ -195,43 +195,83 @@ class Attention(nn.Module):
         out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)  # [G, heads, M, d]
         return out.transpose(1, 2).reshape(g, m, c3 // 3)
 
-    def forward_grid(self, x: Tensor, window: int | None, rotary: Rotary2D | None) -> Tensor:
+    def forward_grid(self, x: Tensor, geometry: GridGeometry, is_global: bool) -> Tensor:
         """Plain dense attention over a full grid `x` `[B, H, W, C]` (ViTDet-style partition).
 
         The reference the sparse path is tested and benchmarked against: windows by reshape,
         the grid padded to whole windows, padding masked as keys (see the module docstring).
         """
         b, h, w, c = x.shape
-        rows, cols = torch.meshgrid(
-            torch.arange(h, device=x.device), torch.arange(w, device=x.device), indexing="ij"
-        )
-        if window is None:
-            pos = torch.stack((rows, cols), -1).view(1, h * w, 2)
-            rope = None
-            if rotary is not None:
-                cos, sin = rotary.tables(pos, max(h, w), x.dtype)
-                rope = cos.unsqueeze(1), sin.unsqueeze(1)
-            out = self.attend(self.qkv(x.view(b, h * w, c)), rope, None).view(b, h, w, c)
-            return self.proj(self.norm(out))
-        ph, pw = -h % window, -w % window
-        padded = F.pad(x, (0, 0, 0, pw, 0, ph))
-        hp, wp = h + ph, w + pw
-        rows, cols = torch.meshgrid(
-            torch.arange(hp, device=x.device), torch.arange(wp, device=x.device), indexing="ij"
-        )
-        pos = torch.stack((rows, cols), -1).unsqueeze(0)  # [1, Hp, Wp, 2]
-        valid = ((rows < h) & (cols < w)).view(1, hp, wp, 1)
-        windows = partition_windows(padded, window)  # [B * nW, ws * ws, C]
-        rope = None
-        if rotary is not None:
-            cos, sin = rotary.tables(partition_windows(pos, window), window, x.dtype)
-            rope = cos.repeat(b, 1, 1).unsqueeze(1), sin.repeat(b, 1, 1).unsqueeze(1)
-        mask = None
-        if ph or pw:
-            mask = partition_windows(valid, window).squeeze(-1).repeat(b, 1)
-        out = self.attend(self.qkv(windows), rope, mask)
+        if is_global:
+            out = self.attend(self.qkv(x.view(b, h * w, c)), geometry.rope_global, None)
+            return self.proj(self.norm(out.view(b, h, w, c)))
+        (hp, wp), window = geometry.padded, geometry.window
+        windows = partition_windows(F.pad(x, (0, 0, 0, wp - w, 0, hp - h)), window)
+        out = self.attend(self.qkv(windows), geometry.rope_window, geometry.window_mask)
         out = unpartition_windows(out, window, b, hp, wp)[:, :h, :w]
         return self.proj(self.norm(out))
+
+
+class GridGeometry:
+    """The dense path's counterpart of `TokenGeometry` for a full grid, built once per forward.
+
+    Args:
+        batch: images B.
+        grid: the token grid (rows, cols).
+        window: window side of the windowed layers.
+        rotary: the RoPE tables' maker, or None without RoPE.
+        dtype: dtype of the RoPE tables.
+        device: where the tables live.
+    """
+
+    def __init__(
+        self,
+        batch: int,
+        grid: tuple[int, int],
+        window: int,
+        rotary: Rotary2D | None,
+        dtype: torch.dtype,
+        device: torch.device,
+    ) -> None:
+        self.batch, self.grid, self.window = batch, grid, window
+        self.rotary, self.dtype, self.device = rotary, dtype, device
+        # ViTDet pads the grid to whole windows.
+        self.padded = (-(-grid[0] // window) * window, -(-grid[1] // window) * window)
+
+    def _positions(self, size: tuple[int, int]) -> Tensor:
+        rows, cols = torch.meshgrid(
+            torch.arange(size[0], device=self.device),
+            torch.arange(size[1], device=self.device),
+            indexing="ij",
+        )
+        return torch.stack((rows, cols), -1).unsqueeze(0)  # [1, H, W, 2]
+
+    @cached_property
+    def window_mask(self) -> Tensor | None:
+        """Key mask `[B * nW, ws * ws]` of the padded grid's windows; None without padding."""
+        if self.padded == tuple(self.grid):
+            return None
+        pos = self._positions(self.padded)
+        valid = (pos[..., 0:1] < self.grid[0]) & (pos[..., 1:2] < self.grid[1])
+        return partition_windows(valid, self.window).squeeze(-1).repeat(self.batch, 1)
+
+    @cached_property
+    def rope_window(self) -> tuple[Tensor, Tensor] | None:
+        """RoPE tables `[B * nW, 1, ws * ws, d]` of the padded grid's windows."""
+        if self.rotary is None:
+            return None
+        pos = partition_windows(self._positions(self.padded), self.window)
+        cos, sin = self.rotary.tables(pos, self.window, self.dtype)
+        return cos.repeat(self.batch, 1, 1).unsqueeze(1), sin.repeat(self.batch, 1, 1).unsqueeze(1)
+
+    @cached_property
+    def rope_global(self) -> tuple[Tensor, Tensor] | None:
+        """RoPE tables `[1, 1, H * W, d]` of the whole grid."""
+        if self.rotary is None:
+            return None
+        pos = self._positions(self.grid).flatten(1, 2)
+        cos, sin = self.rotary.tables(pos, max(self.grid), self.dtype)
+        return cos.unsqueeze(1), sin.unsqueeze(1)
 
 
 def partition_windows(x: Tensor, window: int) -> Tensor:
@@ -249,6 +289,7 @@ def unpartition_windows(x: Tensor, window: int, b: int, h: int, w: int) -> Tenso
 
 __all__ = [
     "Attention",
+    "GridGeometry",
     "TokenGeometry",
     "WindowLayout",
     "partition_windows",

@@ -20,7 +20,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from sparsekit.errors import UserError
-from sparsekit.model.attention import Attention, TokenGeometry
+from sparsekit.model.attention import Attention, GridGeometry, TokenGeometry
 from sparsekit.model.rope import Rotary2D
 from sparsekit.sparsity.site import SiteContext, SparsityState
 from sparsekit.sparsity.strategy import Strategy
@@ -191,9 +191,9 @@ class Block(nn.Module):
         x = x + drop_path(self.attn(self.norm1(x), geometry, is_global), self.drop, self.training)
         return x + drop_path(self.mlp(self.norm2(x)), self.drop, self.training)
 
-    def forward_grid(self, x: Tensor, window: int | None, rotary: Rotary2D | None) -> Tensor:
+    def forward_grid(self, x: Tensor, geometry: GridGeometry, is_global: bool) -> Tensor:
         """The block on a full grid `x` `[B, H, W, C]` by the plain dense path."""
-        attn = self.attn.forward_grid(self.norm1(x), window, rotary)
+        attn = self.attn.forward_grid(self.norm1(x), geometry, is_global)
         x = x + drop_path(attn, self.drop, self.training)
         return x + drop_path(self.mlp(self.norm2(x)), self.drop, self.training)
 
@@ -359,6 +359,10 @@ class SparseViT(nn.Module):
         dense = stream.scatter_dense()  # [B * V, N, C]
         return dense.transpose(1, 2).reshape(x.shape[0], -1, *grid)
 
+    def grid_geometry(self, batch: int, grid: tuple[int, int], like: Tensor) -> GridGeometry:
+        """Padding, masks and RoPE tables of the dense path for `batch` images of `grid`."""
+        return GridGeometry(batch, grid, self.config.window, self.rotary, like.dtype, like.device)
+
     def forward_dense(self, images: Tensor) -> Tensor:
         """The same network by the plain dense path (no strategy, no stream): `[B * V, C, h, w]`.
 
@@ -366,9 +370,9 @@ class SparseViT(nn.Module):
         """
         x, grid = self.tokens(images)
         x = x.view(x.shape[0], *grid, -1)  # [B * V, h, w, C]
+        geometry = self.grid_geometry(x.shape[0], grid, x)
         for i, block in enumerate(self.blocks):
-            window = None if i in self.global_layers else self.config.window
-            x = block.forward_grid(x, window, self.rotary)
+            x = block.forward_grid(x, geometry, i in self.global_layers)
         return x.permute(0, 3, 1, 2)
 
 

@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from sparsekit.model.attention import Attention, TokenGeometry, WindowLayout
+from sparsekit.model.attention import Attention, GridGeometry, TokenGeometry, WindowLayout
 from sparsekit.model.rope import Rotary2D
 from sparsekit.model.vit import grid_positions
 from sparsekit.sparsity.routers import WindowTopKRouter, top_k_split
@@ -79,7 +79,8 @@ def test_dense_grid_path_equals_sparse_path_on_the_full_grid(rope, window):
     attn = Attention(DIM, HEADS)
     x = torch.randn(b, *grid, DIM)
     rotary = Rotary2D(DIM // HEADS) if rope else None
-    dense = attn.forward_grid(x, window, rotary)
+    dense_geometry = GridGeometry(b, grid, window or 4, rotary, x.dtype, x.device)
+    dense = attn.forward_grid(x, dense_geometry, is_global=window is None)
     pos = grid_positions(grid).expand(b, -1, -1)
     geometry = TokenGeometry(pos, grid, window or 4, rotary, x.dtype)
     sparse = attn(x.view(b, -1, DIM), geometry, is_global=window is None)

@@ -67,9 +67,9 @@ def dense_after(model, images, blocks):
     """Token features `[B, N, C]` after the first `blocks` blocks, by the dense path."""
     x, grid = model.tokens(images)
     x = x.view(x.shape[0], *grid, -1)
+    geometry = model.grid_geometry(x.shape[0], grid, x)
     for i in range(blocks):
-        window = None if i in model.global_layers else model.config.window
-        x = model.blocks[i].forward_grid(x, window, model.rotary)
+        x = model.blocks[i].forward_grid(x, geometry, i in model.global_layers)
     return x.flatten(1, 2)
 
 
