@@ -16,6 +16,7 @@ from sparsekit.errors import UserError
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "plugins": ("sparsekit.commands.plugins", "list registered strategies"),
+    "data": ("sparsekit.commands.data", "generate a recipe's data or export it as nuScenes"),
     "check": ("sparsekit.commands.check", "validate recipes and print them resolved"),
     "check-plugin": ("sparsekit.commands.check_plugin", "run the conformance checks on a strategy"),
     "demo": ("sparsekit.commands.demo", "run the demo job on the embedded synthetic data"),

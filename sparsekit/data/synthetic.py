@@ -183,7 +183,8 @@ def synthetic_split(cfg: DataConfig, split: str, workers: int = 0) -> list[Scene
         i for i in range(count) if not (folder / f"scene-{i:04d}" / "annotations.npz").exists()
     ]
     workers = workers or (os.cpu_count() or 1)
-    if len(missing) > 1 and workers > 1:
+    # Starting a spawned worker costs seconds (it imports torch); only worth it for many scenes.
+    if len(missing) >= 8 and workers > 1:
         # spawn, not fork: a forked child can deadlock in torch's thread pool.
         ctx = multiprocessing.get_context("spawn")
         with ProcessPoolExecutor(min(workers, len(missing)), mp_context=ctx) as pool:

@@ -1,0 +1,55 @@
+"""`sparsekit data prepare|export RECIPE`: generate a recipe's data, or write it as nuScenes.
+
+`prepare` generates (or finds in the cache) the train and val splits of the recipe's
+`[data]` table and prints what is there; `export --out DIR` also writes them as a nuScenes
+v1.0 dataset that `source = "nuscenes"` (or the nuScenes devkit) can read.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+from sparsekit.commands.check import add_set_option
+from sparsekit.recipe import load_recipe
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    """Declare the command's arguments."""
+    parser.add_argument("action", choices=["prepare", "export"])
+    parser.add_argument("recipe", metavar="RECIPE")
+    parser.add_argument("--out", type=Path, help="export: the dataset folder to write")
+    parser.add_argument("--version", default="v1.0-mini", help="export: table folder name")
+    parser.add_argument("--split", choices=["train", "val", "all"], default="all")
+    parser.add_argument(
+        "--workers", type=int, default=0, help="processes generating scenes (0: all CPUs)"
+    )
+    add_set_option(parser)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Prepare or export; mistakes surface as UserError to the CLI."""
+    from sparsekit.data.loader import load_split
+    from sparsekit.data.nuscenes_format import export_nuscenes
+    from sparsekit.errors import UserError
+
+    recipe = load_recipe(args.recipe, args.overrides)
+    if args.action == "export" and args.out is None:
+        raise UserError("export needs --out DIR", key="--out")
+    splits = ["train", "val"] if args.split == "all" else [args.split]
+    scenes = []
+    for split in splits:
+        start = time.perf_counter()
+        part = load_split(recipe.data, split, workers=args.workers)
+        frames = sum(len(s) for s in part)
+        boxes = sum(len(b) for s in part for b in s.boxes)
+        print(
+            f"{split}: {len(part)} scenes, {frames} frames, {boxes} boxes "
+            f"({time.perf_counter() - start:.1f} s)"
+        )
+        scenes += part
+    if args.action == "export":
+        folder = export_nuscenes(scenes, args.out, args.version)
+        print(f"wrote {folder} and {args.out / 'samples'}")
+    return 0
