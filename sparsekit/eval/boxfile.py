@@ -82,10 +82,12 @@ class BoxTable:
 
     def select(self, mask: np.ndarray) -> BoxTable:
         """The rows where `mask` (bool or indices) holds, order kept."""
-        cols = {f.name: getattr(self, f.name)[mask] for f in fields(self) if f.name != "tokens"}
+        cols: dict[str, Any] = {
+            f.name: getattr(self, f.name)[mask] for f in fields(self) if f.name != "tokens"
+        }
         return replace(self, **cols)
 
-    def with_columns(self, **columns: np.ndarray) -> BoxTable:
+    def with_columns(self, **columns: Any) -> BoxTable:
         """A copy with some columns replaced."""
         return replace(self, **columns)
 

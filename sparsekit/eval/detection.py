@@ -111,30 +111,23 @@ def detection_metrics(
     pred = pred.select(rank)
     n_cls = len(DETECTION_CLASSES)
     max_th = max(config.dist_ths)
-    pairs = candidate_pairs(
-        pred.sample * n_cls + pred.label,
-        pred.translation[:, :2],
-        gt.sample * n_cls + gt.label,
-        gt.translation[:, :2],
-        max_th,
-    )
-    ignore_pairs = None
-    if ignore is not None:
-        ignore_pairs = candidate_pairs(
-            pred.sample * n_cls + pred.label,
-            pred.translation[:, :2],
-            ignore.sample * n_cls + ignore.label,
-            ignore.translation[:, :2],
-            max_th,
-        )
+    pred_key = pred.sample * n_cls + pred.label
+
+    def pairs_with(truth: BoxTable) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        truth_key = truth.sample * n_cls + truth.label
+        xy = truth.translation[:, :2]
+        return candidate_pairs(pred_key, pred.translation[:, :2], truth_key, xy, max_th)
+
+    pairs = pairs_with(gt)
+    ignore_pairs = None if ignore is None else pairs_with(ignore)
     npos = np.bincount(gt.label, minlength=n_cls)
     aps: dict[str, dict[str, float]] = {name: {} for name in DETECTION_CLASSES}
     tp_errors: dict[str, dict[str, float]] = {}
     for th in config.dist_ths:
-        match = greedy_match(*pairs, th, len(pred), len(gt))
+        match = greedy_match(pairs, th, len(pred), len(gt))
         counted = np.ones(len(pred), dtype=bool)
-        if ignore is not None:
-            spare = greedy_match(*ignore_pairs, th, len(pred), len(ignore), allowed=match < 0)
+        if ignore is not None and ignore_pairs is not None:
+            spare = greedy_match(ignore_pairs, th, len(pred), len(ignore), allowed=match < 0)
             counted = spare < 0
         errors = _match_errors(gt, pred, match, config) if th == config.dist_th_tp else None
         for c, name in enumerate(DETECTION_CLASSES):

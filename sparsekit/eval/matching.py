@@ -29,7 +29,7 @@ def candidate_pairs(
     gt_key: np.ndarray,
     gt_xy: np.ndarray,
     max_dist: float,
-) -> tuple[np.ndarray, ...]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """All (prediction, ground truth) pairs with equal key and centre distance < `max_dist`.
 
     Args:
@@ -68,9 +68,7 @@ def candidate_pairs(
 
 
 def greedy_match(
-    p: np.ndarray,
-    g: np.ndarray,
-    d: np.ndarray,
+    pairs: tuple[np.ndarray, np.ndarray, np.ndarray],
     threshold: float,
     n_pred: int,
     n_gt: int,
@@ -79,10 +77,11 @@ def greedy_match(
     """The ground-truth row each prediction matches at `threshold`, or -1.
 
     Args:
-        p, g, d: candidate pairs from `candidate_pairs`; prediction rows must be in rank
-            order (row 0 is walked first).
+        pairs: `(p, g, d)` from `candidate_pairs`; prediction rows must be in rank order
+            (row 0 is walked first).
         allowed: optional `(P,)` bool; predictions outside it take no part.
     """
+    p, g, d = pairs
     keep = d < threshold
     if allowed is not None:
         keep &= allowed[p]

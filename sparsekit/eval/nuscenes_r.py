@@ -91,14 +91,14 @@ def with_relevance(gt: BoxTable, relevance: Mapping[str, Sequence[bool]], name: 
     flags = np.full(len(gt), -1, dtype=np.int8)
     for s, token in enumerate(gt.tokens):
         rows = np.flatnonzero(gt.sample == s)
-        given = relevance.get(token)
-        if given is None:
+        listed = relevance.get(token)
+        if listed is None:
             raise UserError(
                 "missing; give one flag per ground-truth box of every sample",
                 file="<relevance>",
                 key=token,
             )
-        given = np.asarray(given, dtype=bool).reshape(-1)
+        given = np.asarray(listed, dtype=bool).reshape(-1)
         if rows.size and gt.index[rows].max() >= len(given):
             raise UserError(
                 f"{len(given)} flags for a sample with more ground-truth boxes in {name}",
