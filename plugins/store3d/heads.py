@@ -19,6 +19,7 @@ from sparsekit.model.deformable import Cameras, project_points
 # Attention-prior floor (in logits) for tokens far from, or views without, a query's projection:
 # e^-8 leaves them a little mass, so a query seen by no camera still attends by content.
 PRIOR_FLOOR = -8.0
+RELEVANT_PRIOR = 0.01
 EGO_MOTION_DIM = 3  # (vx, vy, yaw rate) in the current ego frame
 
 
@@ -81,6 +82,9 @@ class QueryRelevanceHead(nn.Module):
         self.mlp = nn.Sequential(
             nn.Linear(2 * dim + ego_dim, hidden), nn.GELU(), nn.Linear(hidden, 1)
         )
+        # Few queries are relevant: start every one at 1% (the focal-loss prior), so the first
+        # steps of the relevance loss are not spent pushing hundreds of negatives down.
+        nn.init.constant_(self.mlp[-1].bias, -math.log((1 - RELEVANT_PRIOR) / RELEVANT_PRIOR))
 
     def forward(self, q: Tensor, context: Tensor, ego: Tensor | None = None) -> Tensor:
         """Relevance logits `[B, N]` of queries and contexts `[B, N, D]` (ego `[B, E]`)."""

@@ -1,0 +1,127 @@
+"""SToRe3D's relevance targets (det from matches, plan from corridors) and relevance loss."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from sparsekit_plugins.store3d import SToRe3DConfig, SToRe3DStrategy
+from sparsekit_plugins.store3d.targets import (
+    RelevancePrediction,
+    corridor_relevance,
+    matched_relevance,
+    plan_gt_relevance,
+    relevance_loss,
+)
+
+from sparsekit.sparsity import SiteContext, SparsityState, Stream
+from sparsekit.sparsity.losses import gaussian_focal_loss
+from sparsekit.testing.conformance import SPEC, run_pass
+
+
+def test_det_targets_are_the_matched_queries():
+    matches = [
+        (torch.tensor([3, 0]), torch.tensor([1, 0])),
+        (torch.tensor([], dtype=torch.long), torch.tensor([], dtype=torch.long)),
+    ]
+    target = matched_relevance(matches, num_queries=5)
+    assert torch.equal(target, torch.tensor([[1.0, 0, 0, 1, 0], [0, 0, 0, 0, 0]]))
+
+
+def test_plan_targets_keep_only_queries_matched_to_relevant_agents():
+    matches = [(torch.tensor([1, 2, 4]), torch.tensor([2, 0, 1]))]
+    gt_relevant = [torch.tensor([True, False, True])]
+    target = matched_relevance(matches, num_queries=5, gt_relevant=gt_relevant)
+    # Query 1 <- gt 2 (relevant), query 2 <- gt 0 (relevant), query 4 <- gt 1 (not).
+    assert torch.equal(target, torch.tensor([[0.0, 1, 1, 0, 0]]))
+
+
+def _agent(x0, y0, vx, vy, length=4.5, width=1.9):
+    """A box row and its 11-keyframe future for an agent moving at constant velocity."""
+    t = torch.arange(11) * 0.5
+    yaw = math.atan2(vy, vx) if (vx or vy) else 0.0
+    future = torch.stack([x0 + vx * t, y0 + vy * t, torch.full_like(t, yaw)], -1)
+    box = torch.tensor([x0, y0, 0.8, length, width, 1.6, yaw, vx, vy])
+    return box, future
+
+
+def _corridor_batch():
+    """The ego drives +x at 8 m/s (40 m in 5 s). Agents, hand-placed against that corridor."""
+    agents = [
+        _agent(25.0, 0.0, 0.0, 0.0),  # stopped ahead in the ego's lane: relevant
+        _agent(15.0, 12.0, 0.0, -3.0),  # crosses the ego's path from the left: relevant
+        _agent(20.0, 6.0, 0.0, 0.0),  # parked 6 m to the side: gap ~3.9 m > 1.2, not relevant
+        _agent(-30.0, 3.5, -8.0, 0.0),  # behind and driving away: not relevant
+        _agent(44.0, 0.0, 0.0, 0.0),  # where the ego will be in 5 s: relevant (and, below,
+        #                               outside the detection range)
+    ]
+    boxes = torch.stack([a[0] for a in agents])
+    future = torch.stack([a[1] for a in agents])
+    t = torch.arange(11) * 0.5
+    ego = torch.stack([8.0 * t, torch.zeros(11), torch.zeros(11)], -1)
+    return boxes, future, ego
+
+
+def test_corridor_relevance_of_hand_made_corridors():
+    boxes, future, ego = _corridor_batch()
+    relevant = corridor_relevance(boxes, future, ego, d_min=1.2)
+    assert relevant.tolist() == [True, True, False, False, True]
+    # A wider margin takes in the parked car beside the corridor (gap 6 - 0.95 - 0.865).
+    assert corridor_relevance(boxes, future, ego, d_min=4.5).tolist()[2]
+
+
+def test_an_agent_without_a_future_is_not_relevant():
+    boxes, future, ego = _corridor_batch()
+    future[0] = float("nan")
+    assert not corridor_relevance(boxes, future, ego, d_min=1.2)[0]
+
+
+def test_plan_gt_relevance_follows_the_ground_truth_inside_the_range():
+    boxes, future, ego = _corridor_batch()
+    inside = torch.tensor([True, True, True, True, False])
+    targets = {"batch": {"boxes": [boxes], "future": [future], "ego_future": ego[None]},
+               "gt_inside": [inside]}  # fmt: skip
+    assert plan_gt_relevance(targets, d_min=1.2)[0].tolist() == [True, True, False, False]
+
+
+def test_relevance_loss_on_top_queries_supervises_only_those():
+    logits = torch.tensor([[2.0, -1.0, 0.5, -3.0, 1.0]], requires_grad=True)
+    target = torch.tensor([[0.0, 1, 0, 0, 1]])
+    pred = RelevancePrediction(logits, torch.arange(5)[None])
+    relevance_loss([pred], target, top=2).backward()
+    assert (logits.grad[0, [1, 2, 3]] == 0).all() and (logits.grad[0, [0, 4]] != 0).all()
+    logits.grad = None
+    relevance_loss([pred], target, top=None).backward()
+    assert (logits.grad != 0).all()
+
+
+def test_relevance_loss_is_the_gaussian_focal_loss_at_the_queries_positions():
+    logits = torch.tensor([[0.3, -0.2, 1.5]])
+    index = torch.tensor([[4, 0, 2]])  # a thinned stream: dense positions 4, 0, 2
+    target = torch.tensor([[1.0, 0, 1, 0, 0]])
+    loss = relevance_loss([RelevancePrediction(logits, index)], target, top=None)
+    assert torch.allclose(loss, gaussian_focal_loss(logits, torch.tensor([[0.0, 1, 1]])))
+
+
+def test_strategy_losses_weight_the_relevance_loss_by_lambda_rel():
+    losses = {}
+    for weight in (1.0, 3.0):
+        config = SToRe3DConfig(tkr=0.5, lambda_rel=weight, warmup="flat")
+        config.validate()
+        torch.manual_seed(0)
+        s = SToRe3DStrategy(config, SPEC)
+        result = run_pass(s, training=True, identity=False)
+        matches = [(torch.tensor([0, 7, 9]), torch.tensor([0, 1, 2]))] * 2
+        losses[weight] = s.losses(result.state, {"matches": matches})["relevance"]
+    assert torch.allclose(losses[3.0], 3 * losses[1.0])
+
+
+def test_without_matches_there_is_no_relevance_loss():
+    s = SToRe3DStrategy(SToRe3DConfig(tkr=0.5), SPEC)
+    state = SparsityState()
+    s.policies["decoder"].scorer(
+        Stream.dense(torch.randn(2, 40, 32), {"ref": torch.zeros(2, 40, 3)}),
+        SiteContext(kind="decoder", layer=1, spec=SPEC),
+        state,
+    )
+    assert "relevance" not in s.losses(state, {"batch": {}})
