@@ -11,7 +11,8 @@ planning-relevance flag, a bool).
 
 The ground-truth file may also carry, next to `results`:
 - `ego_poses`: `{sample_token: {"translation": [x, y, z], "rotation": [w, x, y, z]}}`, the
-  ego pose of each sample in the global frame. When present, every box's `ego_translation`
+  ego pose of each sample in the global frame (for nuScenes, the pose of the sample's
+  LIDAR_TOP keyframe, the one the devkit uses). When present, every box's `ego_translation`
   (predictions' too) is computed from it, exactly as the devkit's `add_center_dist` does.
 - `bike_racks`: `{sample_token: [{"translation", "size", "rotation"}, ...]}`, the
   `static_object.bicycle_rack` annotations; bicycles and motorcycles whose centre lies inside
@@ -27,7 +28,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any
@@ -397,3 +398,21 @@ def _fixed_vector(value: Any, width: int, name: str, key: str) -> np.ndarray:
     if not ok:
         raise UserError(f"expected {width} finite numbers, got {value!r}", file=name, key=key)
     return np.array(value, dtype=float)
+
+
+def with_relevance(gt: BoxTable, relevance: Mapping[str, Sequence[bool]], name: str) -> BoxTable:
+    """`gt` (unfiltered) with its relevance flags from `{sample_token: [flag per box]}`."""
+    counts = np.bincount(gt.sample, minlength=len(gt.tokens))
+    flags = []
+    for token, count in zip(gt.tokens, counts.tolist(), strict=True):
+        listed = relevance.get(token)
+        if listed is None or len(listed) != count:
+            got = "missing" if listed is None else f"{len(listed)} flags"
+            raise UserError(
+                f"{got}; give one flag per ground-truth box of {name}, {count} here",
+                file="<relevance>",
+                key=token,
+            )
+        flags.append(np.asarray(listed, dtype=bool).astype(np.int8).reshape(-1))
+    # Rows are sample by sample in file order, as the flags.
+    return gt.with_columns(relevant=np.concatenate(flags) if flags else gt.relevant)

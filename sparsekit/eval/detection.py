@@ -16,13 +16,13 @@ submission format does not carry; a ground-truth file may add them (see `boxfile
 
 from __future__ import annotations
 
-from collections.abc import Mapping
-from dataclasses import dataclass, field
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from sparsekit.classes import DETECTION_CLASSES
-from sparsekit.eval.boxfile import BoxTable, Source, load_box_file
+from sparsekit.eval.boxfile import BoxTable, Source, load_box_file, with_relevance
 from sparsekit.eval.filters import EvalPair, apply_official_filters, pair_files
 from sparsekit.eval.matching import candidate_pairs, greedy_match
 
@@ -72,9 +72,19 @@ DETECTION_CVPR_2019 = DetectionConfig(
 )
 
 
-def load_pair(gt: Source, pred: Source, config: DetectionConfig = DETECTION_CVPR_2019) -> EvalPair:
-    """Read, validate, pair and filter a ground-truth and a submission file (or parsed dicts)."""
+def load_pair(
+    gt: Source,
+    pred: Source,
+    config: DetectionConfig = DETECTION_CVPR_2019,
+    relevance: Mapping[str, Sequence[bool]] | None = None,
+) -> EvalPair:
+    """Read, validate, pair and filter a ground-truth and a submission file (or parsed dicts).
+
+    `relevance`, if given, replaces the ground truth's `relevant` flags (see `with_relevance`).
+    """
     gt_file = load_box_file(gt, predictions=False)
+    if relevance is not None:
+        gt_file = replace(gt_file, boxes=with_relevance(gt_file.boxes, relevance, gt_file.name))
     pred_file = load_box_file(pred, predictions=True)
     pair = pair_files(gt_file, pred_file, config.max_boxes_per_sample)
     return apply_official_filters(pair, config.class_range, gt_file.bike_racks)

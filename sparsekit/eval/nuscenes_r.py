@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from sparsekit.errors import UserError
-from sparsekit.eval.boxfile import BoxTable, Source
+from sparsekit.eval.boxfile import Source
 from sparsekit.eval.detection import (
     DETECTION_CVPR_2019,
     DetectionConfig,
@@ -86,29 +86,6 @@ def relevant_motion_metrics(pair: EvalPair, config: DetectionConfig = DETECTION_
     )
 
 
-def with_relevance(gt: BoxTable, relevance: Mapping[str, Sequence[bool]], name: str) -> BoxTable:
-    """`gt` with its relevance flags taken from `{sample_token: [flag per box in file order]}`."""
-    flags = np.full(len(gt), -1, dtype=np.int8)
-    for s, token in enumerate(gt.tokens):
-        rows = np.flatnonzero(gt.sample == s)
-        listed = relevance.get(token)
-        if listed is None:
-            raise UserError(
-                "missing; give one flag per ground-truth box of every sample",
-                file="<relevance>",
-                key=token,
-            )
-        given = np.asarray(listed, dtype=bool).reshape(-1)
-        if rows.size and gt.index[rows].max() >= len(given):
-            raise UserError(
-                f"{len(given)} flags for a sample with more ground-truth boxes in {name}",
-                file="<relevance>",
-                key=token,
-            )
-        flags[rows] = given[gt.index[rows]]
-    return gt.with_columns(relevant=flags)
-
-
 def evaluate_all(
     gt: Source,
     pred: Source,
@@ -127,15 +104,7 @@ def evaluate_all(
         `mAP`, `NDS`, `mAP_RA`, `NDS_RA`, `mAP_RM`, `NDS_RM`, and the full metric dicts under
         `standard`, `RA` and `RM`.
     """
-    pair = load_pair(gt, pred, config)
-    if relevance is not None:
-        pair = EvalPair(
-            with_relevance(pair.gt, relevance, pair.gt_name),
-            pair.pred,
-            pair.ego_known,
-            pair.gt_name,
-            pair.pred_name,
-        )
+    pair = load_pair(gt, pred, config, relevance)
     standard = detection_metrics(pair.gt, pair.pred, config)
     ra = relevant_area_metrics(pair, area, config)
     rm = relevant_motion_metrics(pair, config)

@@ -108,3 +108,12 @@ def test_ra_needs_ego_positions():
         warnings.simplefilter("ignore")
         with pytest.raises(UserError, match="RA metrics need ego positions"):
             evaluate_all(gt, pred)
+
+
+def test_a_relevance_mapping_needs_one_flag_per_box_of_every_sample():
+    gt, pred = files([box("s0", 5, 0), box("s0", 9, 0)], [])
+    with pytest.raises(UserError, match="1 flags; give one flag per ground-truth box") as err:
+        evaluate_all(gt, pred, {"s0": [True]})
+    assert err.value.key == "s0"
+    with pytest.raises(UserError, match="missing"):
+        evaluate_all(gt, pred, {})
