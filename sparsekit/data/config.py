@@ -63,7 +63,7 @@ class DataConfig:
 
     source: Literal["synthetic", "nuscenes"] = "synthetic"
     seed: int = 0
-    train_scenes: int = 48
+    train_scenes: int = 64
     val_scenes: int = 8
     frames_per_scene: int = 20
     image_height: int = 128

@@ -148,3 +148,63 @@ def test_non_detection_categories_are_skipped_not_errors(exported, tmp_path):
     edit_table(root, "category", rename)
     scenes = read_nuscenes(root, "v1.0-mini")
     assert all((s.labels[0] != 0).all() for s in scenes)
+
+
+def test_camera_extrinsics_compensate_ego_motion_between_exposures(exported, tmp_path):
+    root = copy_of(exported, tmp_path)
+    before = read_nuscenes(exported, "v1.0-mini")[0]
+    sd = json.loads((root / "v1.0-mini" / "sample_data.json").read_text())
+    cs = {
+        r["token"]: r
+        for r in json.loads((root / "v1.0-mini" / "calibrated_sensor.json").read_text())
+    }
+    sensor = {
+        r["token"]: r["channel"]
+        for r in json.loads((root / "v1.0-mini" / "sensor.json").read_text())
+    }
+    target = next(
+        r
+        for r in sd
+        if r["sample_token"] == before.sample_tokens[0]
+        and sensor[cs[r["calibrated_sensor_token"]]["sensor_token"]] == "CAM_BACK"
+    )
+
+    def shift(rows):
+        for r in rows:
+            if r["token"] == target["ego_pose_token"]:
+                r["translation"][0] += 1.0  # the ego had moved 1 m (global x) at this exposure
+
+    edit_table(root, "ego_pose", shift)
+    after = read_nuscenes(root, "v1.0-mini")[0]
+    v = after.camera_names.index("CAM_BACK")
+    global_from_ego = after.ego_pose[0]
+    point_ego = np.array([-10.0, 0.5, 1.0, 1.0])
+    point_global = global_from_ego @ point_ego
+    # Seen from the moved camera, the same global point is 1 m further back along global x.
+    moved = point_global - np.array([1.0, 0, 0, 0])
+    expect = before.extrinsics[0, v] @ np.linalg.inv(global_from_ego) @ moved
+    np.testing.assert_allclose(after.extrinsics[0, v] @ point_ego, expect, atol=1e-9)
+
+
+def test_velocity_is_derived_like_the_devkit_when_not_stored(exported, tmp_path):
+    root = copy_of(exported, tmp_path)
+
+    def drop(rows):
+        for r in rows:
+            r.pop("velocity")
+
+    edit_table(root, "sample_annotation", drop)
+    scene = read_nuscenes(root, "v1.0-mini")[0]
+
+    def global_xy(f):
+        pts = np.c_[scene.boxes[f][:, :3], np.ones(len(scene.boxes[f]))] @ scene.ego_pose[f].T
+        return dict(zip(scene.instance[f].tolist(), pts[:, :2], strict=True))
+
+    f = 1
+    before, after = global_xy(f - 1), global_xy(f + 1)
+    rot = scene.ego_pose[f][:2, :2]
+    for k, inst in enumerate(scene.instance[f].tolist()):
+        if inst in before and inst in after:
+            # Centre difference of the neighbouring annotations, 1 s apart, in ego axes.
+            expect = rot.T @ ((after[inst] - before[inst]) / 1.0)
+            np.testing.assert_allclose(scene.boxes[f][k, 7:9], expect, atol=1e-3)
