@@ -233,35 +233,19 @@ def _read_boxes(name: str, results: Mapping[str, Any], predictions: bool) -> Box
     size = column("size", 3)
     rotation = column("rotation", 4)
     velocity = column("velocity", 2)
-    _require(
-        translation,
-        np.isfinite(translation).all(axis=1),
-        fail,
-        "translation",
-        "must be 3 finite numbers",
-    )
-    _require(
-        size,
-        (np.isfinite(size) & (size > 0)).all(axis=1),
-        fail,
-        "size",
-        "must be 3 positive finite numbers [w, l, h]",
-    )
     norm = np.linalg.norm(rotation, axis=1) if len(flat) else np.zeros(0)
-    _require(
-        rotation,
-        np.isfinite(rotation).all(axis=1) & (norm > 0),
-        fail,
-        "rotation",
-        "must be a non-zero quaternion [w, x, y, z] of finite numbers",
-    )
-    _require(
-        velocity,
-        ~np.isinf(velocity).any(axis=1),
-        fail,
-        "velocity",
-        "must be 2 numbers [vx, vy] (NaN allowed, not infinity)",
-    )
+    checks = [
+        (translation, np.isfinite(translation).all(axis=1), "translation",
+         "must be 3 finite numbers"),
+        (size, (np.isfinite(size) & (size > 0)).all(axis=1), "size",
+         "must be 3 positive finite numbers [w, l, h]"),
+        (rotation, np.isfinite(rotation).all(axis=1) & (norm > 0), "rotation",
+         "must be a non-zero quaternion [w, x, y, z] of finite numbers"),
+        (velocity, ~np.isinf(velocity).any(axis=1), "velocity",
+         "must be 2 numbers [vx, vy] (NaN allowed, not infinity)"),
+    ]  # fmt: skip
+    for values, ok, field, message in checks:
+        _require(values, ok, fail, field, message)
     label = strings("detection_name", CLASS_INDEX, ", ".join(DETECTION_CLASSES))
     attribute = strings("attribute_name", ATTRIBUTE_INDEX, '"" or ' + ", ".join(ATTRIBUTE_NAMES))
     if predictions:
@@ -270,13 +254,8 @@ def _read_boxes(name: str, results: Mapping[str, Any], predictions: bool) -> Box
     else:
         score = np.full(len(flat), -1.0)
     num_pts = column("num_pts", None, default=-1)
-    _require(
-        num_pts,
-        np.isfinite(num_pts) & (num_pts == np.round(num_pts)),
-        fail,
-        "num_pts",
-        "must be an integer",
-    )
+    integral = np.isfinite(num_pts) & (num_pts == np.round(num_pts))
+    _require(num_pts, integral, fail, "num_pts", "must be an integer")
     ego = _optional_column(flat, "ego_translation", 3, fail)
     flags = [b.get("relevant") for b in flat]
     relevant = np.full(len(flat), -1, dtype=np.int8)
