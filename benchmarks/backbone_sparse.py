@@ -19,6 +19,7 @@ machine noise hits all alike), with a fixed thread count:
 from __future__ import annotations
 
 import argparse
+import contextlib
 import statistics
 import time
 from collections.abc import Callable
@@ -181,15 +182,9 @@ def main() -> None:
         else backbone_call(model, images, s, args.backward)
         for name, s in variants.items()
     }
-    if args.backward:
+    with contextlib.nullcontext() if args.backward else torch.inference_mode():
         medians = interleaved_medians(fns, args.repeats)
-    else:
-        with torch.inference_mode():
-            medians = interleaved_medians(fns, args.repeats)
-    flops = {}
-    with torch.no_grad():
-        for name, fn in fns.items():
-            flops[name] = count_flops(fn)
+        flops = {name: count_flops(fn) for name, fn in fns.items()}
     base, base_flops = medians["dense path"], flops["dense path"]
     print("\n1. whole backbone")
     for name, t in medians.items():
