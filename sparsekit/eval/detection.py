@@ -162,24 +162,29 @@ def detection_metrics(
 def _match_errors(
     gt: BoxTable, pred: BoxTable, match: np.ndarray, config: DetectionConfig
 ) -> dict[str, np.ndarray]:
-    """Per prediction TP errors against its match (meaningful only where `match >= 0`)."""
-    g = np.maximum(match, 0)
-    diff = pred.translation[:, :2] - gt.translation[g, :2]
-    vdiff = pred.velocity - gt.velocity[g]
-    inter = np.prod(np.minimum(pred.size, gt.size[g]), axis=1)
-    union = np.prod(pred.size, axis=1) + np.prod(gt.size[g], axis=1) - inter
+    """Per prediction `(P,)` TP errors against its match; NaN where it has none."""
+    hit = np.flatnonzero(match >= 0)
+    g, p = match[hit], pred.select(hit)
+    diff = p.translation[:, :2] - gt.translation[g, :2]
+    vdiff = p.velocity - gt.velocity[g]
+    inter = np.prod(np.minimum(p.size, gt.size[g]), axis=1)
+    union = np.prod(p.size, axis=1) + np.prod(gt.size[g], axis=1) - inter
     periods = np.array([config.yaw_period.get(n, 2 * np.pi) for n in DETECTION_CLASSES])
-    period = periods[pred.label]
-    yaw = (gt.yaw[g] - pred.yaw + period / 2) % period - period / 2
+    period = periods[p.label]
+    yaw = (gt.yaw[g] - p.yaw + period / 2) % period - period / 2
     yaw = np.where(yaw > np.pi, yaw - 2 * np.pi, yaw)
     attr_gt = gt.attribute[g]
-    return {
+    values = {
         "trans_err": np.sqrt(diff[:, 0] * diff[:, 0] + diff[:, 1] * diff[:, 1]),
         "vel_err": np.sqrt(vdiff[:, 0] * vdiff[:, 0] + vdiff[:, 1] * vdiff[:, 1]),
         "scale_err": 1.0 - inter / union,
         "orient_err": np.abs(yaw),
-        "attr_err": np.where(attr_gt < 0, np.nan, 1.0 - (attr_gt == pred.attribute)),
+        "attr_err": np.where(attr_gt < 0, np.nan, 1.0 - (attr_gt == p.attribute)),
     }
+    out = {m: np.full(len(pred), np.nan) for m in TP_METRICS}
+    for m in TP_METRICS:
+        out[m][hit] = values[m]
+    return out
 
 
 def cummean(x: np.ndarray) -> np.ndarray:

@@ -114,3 +114,8 @@ def test_the_hull_is_shapely_geometry():
     hull = swept_hulls(straight(0, 0, 1, 0)[None])[0]
     assert shapely.get_type_id(hull) == shapely.GeometryType.POLYGON
     assert hull.area == pytest.approx(2.0 * (4.0 + 5.0))
+
+
+def test_an_ego_without_any_valid_timestep_gives_nan_for_every_agent():
+    d = corridor_distance(np.full((11, 5), np.nan), straight(0, 0, 1, 0)[None].repeat(2, 0))
+    assert np.isnan(d).all() and d.shape == (2,)

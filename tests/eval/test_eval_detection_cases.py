@@ -175,3 +175,8 @@ def test_unnormalised_quaternions_give_the_same_yaw():
 def test_empty_files_score_zero_without_error():
     m = evaluate(*files([], [], tokens=("s0", "s1")))
     assert m["mAP"] == 0 and m["NDS"] == 0 and m["num_gt"] == 0
+
+
+def test_predictions_on_a_set_without_ground_truth_score_zero():
+    m = evaluate(*files([], [box("s0", 1, 0, score=0.5), box("s0", 3, 0, "bus", score=0.2)]))
+    assert m["mAP"] == 0 and m["num_pred"] == 2
