@@ -1,8 +1,9 @@
-"""`sparsekit metrics --gt GT.json --pred PRED.json [--json]`: nuScenes detection metrics.
+"""`sparsekit metrics --gt GT.json --pred PRED.json [--json] [--nuscenes-r]`.
 
 Prints mAP, the five TP errors, NDS and a per-class table, or with `--json` one JSON object
 (NaN, for TP errors a class does not have, written as null). Boxes the official evaluation
-skips are reported as `warning:` lines on stderr.
+skips are reported as `warning:` lines on stderr. `--nuscenes-r` adds the relevant-area and
+relevant-motion metrics (the ground truth then needs ego positions and `relevant` flags).
 """
 
 from __future__ import annotations
@@ -14,6 +15,9 @@ import sys
 import warnings
 
 from sparsekit.eval.detection import TP_METRICS, TP_SUMMARY_NAMES, evaluate
+from sparsekit.eval.nuscenes_r import RelevantArea, evaluate_all
+
+R_NAMES = ("mAP_RA", "NDS_RA", "mAP_RM", "NDS_RM")
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -28,13 +32,29 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "--pred", required=True, metavar="PRED.json", help="a nuScenes detection submission"
     )
     parser.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
+    parser.add_argument(
+        "--nuscenes-r",
+        action="store_true",
+        help="also the nuScenes-R metrics mAP_RA, NDS_RA, mAP_RM, NDS_RM",
+    )
+    parser.add_argument(
+        "--ra-radius",
+        type=float,
+        default=RelevantArea().radius,
+        metavar="M",
+        help="radius of the relevant area around the ego (default %(default)s m)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
     """Evaluate and print; input mistakes surface as `UserError` to the CLI."""
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        metrics = evaluate(args.gt, args.pred)
+        if args.nuscenes_r:
+            everything = evaluate_all(args.gt, args.pred, area=RelevantArea(args.ra_radius))
+            metrics = everything["standard"] | {k: everything[k] for k in R_NAMES}
+        else:
+            metrics = evaluate(args.gt, args.pred)
     for w in caught:
         print(f"warning: {w.message}", file=sys.stderr)
     if args.json:
@@ -48,8 +68,9 @@ def format_metrics(metrics: dict) -> str:
     """The summary and per-class table, laid out like the devkit's printout."""
     lines = [f"mAP: {metrics['mAP']:.4f}"]
     lines += [f"{TP_SUMMARY_NAMES[m]}: {metrics[TP_SUMMARY_NAMES[m]]:.4f}" for m in TP_METRICS]
+    lines.append(f"NDS: {metrics['NDS']:.4f}")
+    lines += [f"{name}: {metrics[name]:.4f}" for name in R_NAMES if name in metrics]
     lines += [
-        f"NDS: {metrics['NDS']:.4f}",
         "",
         "Per-class results:",
         f"{'Object Class':<22}{'AP':>7}{'ATE':>7}{'ASE':>7}{'AOE':>7}{'AVE':>7}{'AAE':>7}",

@@ -38,3 +38,20 @@ def test_text_output_lists_every_class(cli, write_json):
     code, out, _ = cli("metrics", "--gt", gt, "--pred", pred)
     assert code == 0 and out.startswith("mAP: 0.1000\nmATE:")
     assert "barrier" in out and "traffic_cone" in out and "NDS:" in out
+
+
+def test_nuscenes_r_adds_the_relevance_metrics(cli, write_json):
+    pose = {"translation": [0.0, 0.0, 0.0], "rotation": [1.0, 0.0, 0.0, 0.0]}
+    gt = {
+        "meta": {},
+        "ego_poses": {"a": pose},
+        "results": {"a": [box("a", 1, 0, relevant=True), box("a", 25, 0, relevant=False)]},
+    }
+    pred = {"meta": {}, "results": {"a": [box("a", 1, 0, score=0.5)]}}
+    args = ("metrics", "--gt", write_json("gt.json", gt), "--pred", write_json("p.json", pred))
+    code, out, _ = cli(*args, "--nuscenes-r", "--json")
+    metrics = json.loads(out)
+    assert code == 0 and metrics["mAP_RM"] == metrics["mAP_RA"] == 0.10000000000000005
+    assert metrics["mAP"] < 0.1
+    code, out, _ = cli(*args, "--nuscenes-r", "--ra-radius", "30")
+    assert code == 0 and "mAP_RA: 0.0444" in out and "NDS_RM:" in out
