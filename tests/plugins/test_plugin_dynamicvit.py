@@ -6,6 +6,9 @@ import torch
 from sparsekit_plugins.dynamicvit import DynamicViTConfig, DynamicViTStrategy, RatioLossScorer
 from torch import nn
 
+from sparsekit.bench.inputs import bench_batch
+from sparsekit.model.config import DetectorConfig
+from sparsekit.model.detector import Detector
 from sparsekit.sparsity import DetectorSpec, Scores, SiteContext, SparsityState, Stream
 from sparsekit.sparsity.plan import StreamPlan
 from sparsekit.testing.conformance import SPEC, run_pass, synthetic_streams
@@ -149,3 +152,24 @@ def test_dense_layout_holds_dropped_tokens_as_they_were_when_dropped():
     out = strategy.finish(stream, ctx, state)
     assert torch.equal(out.index, tokens.index)
     assert torch.allclose(out.x - tokens.x, dropped_at.unsqueeze(-1).expand_as(out.x), atol=1e-5)
+
+
+def test_detector_trains_with_dynamicvit():
+    cfg = DetectorConfig.preset("tiny")
+    vit = dataclasses.replace(cfg.vit, depth=4, global_layers=(1, 3))
+    decoder = dataclasses.replace(cfg.decoder, dim=64, ffn_dim=128, num_init_queries=40,
+                                  num_propagated=20)  # fmt: skip
+    cfg = dataclasses.replace(cfg, image_size=(64, 96), fpn_dim=64, vit=vit, decoder=decoder)
+    torch.manual_seed(0)
+    detector = Detector(cfg)
+    detector.strategy = build(detector.spec, tkr=0.3)
+    batch = bench_batch(cfg, 0)
+    batch["boxes"] = [torch.tensor([[12.0, 1.0, 0.8, 4.5, 1.9, 1.6, 0.2, 2.0, 0.0]])]
+    batch["labels"] = [torch.tensor([0])]
+    out = detector.train()(batch, step=0, generator=torch.Generator().manual_seed(0))
+    losses = detector.losses(out, batch)
+    losses["loss"].backward()
+    predictor = detector.strategy.policies["backbone"].scorer.scorer.predictors["1"]
+    assert losses["strategy.ratio"] > 0
+    assert predictor.head[-2].weight.grad.abs().sum() > 0
+    assert out.state.fractions["backbone.3"] == pytest.approx(0.3, abs=1 / 24)
