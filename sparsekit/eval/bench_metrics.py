@@ -96,11 +96,11 @@ def main(argv: list[str] | None = None) -> None:
         f"in {time.perf_counter() - t0:.1f} s"
     )
     warnings.simplefilter("ignore")
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     metrics = evaluate(gt, pred)
     print(
-        f"evaluate (parsed dicts): {time.perf_counter() - t0:.2f} s  "
-        f"mAP {metrics['mAP']:.4f} NDS {metrics['NDS']:.4f}"
+        f"evaluate (parsed dicts): {time.perf_counter() - t0:.2f} s wall, "
+        f"{time.process_time() - c0:.2f} s CPU; mAP {metrics['mAP']:.4f} NDS {metrics['NDS']:.4f}"
     )
     if args.files:
         with tempfile.TemporaryDirectory() as tmp:

@@ -2,7 +2,8 @@
 
 RA (`mAP_RA`, `NDS_RA`): the standard metrics over the boxes, ground truth and predictions
 alike, whose centre lies within `RelevantArea.radius` of the ego in the ground plane (the
-devkit's `ego_dist`, so the area needs ego positions; see `filters`). The default radius,
+devkit's `ego_dist`, which for a level ego is the distance in the ego frame; the area needs
+ego positions, see `filters`). The default radius,
 20 m, is about how far the ego travels in the 5-s relevance horizon at nuScenes' urban speeds
 (~4 m/s), so RA approximates the region where relevant agents live without using the future.
 Boxes are cut before matching, so a prediction inside the area whose object is just outside
@@ -11,7 +12,8 @@ counts as a false positive, as at the class-range borders of the standard metric
 RM (`NDS_RM`, also `mAP_RM`): positives are the relevant ground truth (`"relevant": true` on a
 ground-truth box, or a separate `relevance` mapping). Predictions are matched to them exactly
 as in the standard metrics: those matched are the true positives, with their TP errors, and
-relevant boxes left unmatched are the misses (recall is over relevant boxes only). The paper
+relevant boxes left unmatched are the false negatives (recall is over relevant boxes only;
+the labels come from ground-truth futures, so the misses are known). The paper
 matches detections to RM-filtered ground truth "for true positives and false positives";
 what it leaves open is the detections of non-relevant agents, which are right but not wanted
 here. They are neither true nor false positives: unmatched predictions are matched, by the
