@@ -158,10 +158,9 @@ class DetectorConfig:
                     memory_frames=2,
                 ),
             )
-        if name == "vit-b":
-            return cls(vit=ViTConfig.preset("vit-b"))
-        if name == "vit-l":
-            return cls(vit=ViTConfig.preset("vit-l"))
+        if name in ("vit-b", "vit-l"):
+            # StreamPETR's training: 10 denoising groups at noise scale 1.0.
+            return cls(vit=ViTConfig.preset(name), decoder=DecoderConfig(denoise=True))
         raise ValueError(f"preset: {name!r} is unknown; valid presets: {', '.join(PRESETS)}")
 
     def validate(self) -> None:

@@ -184,6 +184,7 @@ def test_presets_follow_the_paper_and_the_tiny_budget() -> None:
         assert (cfg.decoder.layers, cfg.decoder.dim) == (6, 256)
         assert (cfg.decoder.num_init_queries, cfg.decoder.num_propagated) == (644, 256)
         assert cfg.decoder.num_queries == 900 and cfg.image_size == (320, 800)
+        assert cfg.decoder.denoise and cfg.decoder.dn_groups == 10
     tiny = DetectorConfig.preset("tiny")
     assert (tiny.decoder.layers, tiny.decoder.dim, tiny.decoder.num_queries) == (3, 128, 300)
     assert not tiny.decoder.denoise

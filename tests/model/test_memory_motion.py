@@ -96,3 +96,15 @@ def test_motion_norm_starts_as_a_layer_norm_and_zeroes_empty_slots() -> None:
     out = MotionNorm(8)(state)
     assert torch.allclose(out[0, 0], torch.layer_norm(state.x[0, 0], (8,)), atol=1e-6)
     assert torch.equal(out[0, 1], torch.zeros(8))
+
+
+def test_state_dict_round_trips_the_contents() -> None:
+    memory = QueryMemory(dim=4, top_k=1, frames=2)
+    first = frame(0.0, pose(1.0, 2.0, 0.3), 0)
+    memory.read(first)
+    push_one(memory, first, [10.0, 0.0, 0.0], [1.0, 0.0])
+    copy = QueryMemory(dim=4, top_k=1, frames=2)
+    copy.load_state_dict(memory.state_dict())
+    later = frame(0.5, pose(2.0, 2.0, 0.3), 1)
+    a, b = memory.read(later), copy.read(later)
+    assert torch.equal(a.ref, b.ref) and torch.equal(a.valid, b.valid)
