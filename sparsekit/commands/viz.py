@@ -1,0 +1,42 @@
+"""`sparsekit viz RUN_DIR --sample N --out DIR`: pictures of what a run keeps, stores and
+reactivates, like SToRe3D's Figure 1."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from sparsekit.errors import UserError
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("run_dir", metavar="RUN_DIR", type=Path, help="a `sparsekit train` folder")
+    parser.add_argument(
+        "--sample", required=True, type=int, help="position in the validation split (0-based)"
+    )
+    parser.add_argument("--out", required=True, type=Path, help="folder for the PNGs")
+    parser.add_argument(
+        "--score", type=float, default=0.3, help="draw predicted boxes at or above this score"
+    )
+    parser.add_argument(
+        "--scale", type=int, default=0, help="integer upscaling of camera images (0: automatic)"
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    from sparsekit.viz.capture import open_run, record_sample
+    from sparsekit.viz.figures import write_figures
+
+    if args.scale < 0:
+        raise UserError(
+            f"{args.scale} is negative; use 0 (automatic) or a factor >= 1", key="--scale"
+        )
+    recipe, checkpoint = open_run(args.run_dir)
+    sample = record_sample(recipe, checkpoint, args.sample)
+    try:
+        paths = write_figures(sample, args.out, score=args.score, scale=args.scale)
+    except OSError as err:
+        raise UserError(f"cannot write the pictures ({err})", file=str(args.out)) from None
+    for path in paths:
+        print(f"wrote {path}")
+    return 0
