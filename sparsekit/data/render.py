@@ -65,6 +65,18 @@ def _clip_near(poly: np.ndarray) -> np.ndarray:
     return np.array(out).reshape(-1, 3)
 
 
+def _project(points: np.ndarray, k_t: torch.Tensor) -> np.ndarray:
+    """Pixels `[n, 2]` of a few camera-frame points `[n, 3]` (z >= NEAR).
+
+    The bulk of the geometry goes through kornia in one call per camera; the handful of
+    near-clipped polygons are projected here, where a per-call tensor round trip would cost
+    more than the arithmetic.
+    """
+    k = k_t.numpy()
+    uvw = points @ k.T
+    return uvw[:, :2] / uvw[:, 2:3]
+
+
 def _fixed_point(poly: np.ndarray, width: int) -> np.ndarray:
     """Pixel coordinates `[..., 2]` as OpenCV's fixed-point int32 (far-off values clamped)."""
     lim = 4.0 * width
@@ -239,7 +251,7 @@ class SceneRenderer:
         polys = list(uv)  # [4, 2] per kept face, replaced below where the face is clipped
         for j in np.flatnonzero(partial):
             clipped = _clip_near(faces[pi[j], fi[j]])
-            polys[j] = kornia.geometry.camera.project_points(torch.from_numpy(clipped), k_t).numpy()
+            polys[j] = _project(clipped, k_t)
             fixed[j] = _fixed_point(polys[j], w)
         haze = haze_fraction(dist[pi, fi])[:, None]
         rgb = face_rgb[pi, fi] * (1 - haze) + HAZE_RGB * haze
@@ -280,8 +292,6 @@ class SceneRenderer:
         for quad in prints[~near]:
             if (quad[:, 2] >= NEAR).any() and quad[:, 2].min() < 120:
                 clipped = _clip_near(quad)
-                polys.append(
-                    kornia.geometry.camera.project_points(torch.from_numpy(clipped), k_t).numpy()
-                )
+                polys.append(_project(clipped, k_t))
         for poly in polys:
             cv2.fillConvexPoly(shadow, _fixed_point(poly, w), 255, cv2.LINE_8, _SHIFT)

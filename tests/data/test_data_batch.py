@@ -79,3 +79,25 @@ def test_flip_mirrors_boxes_and_cameras_so_projections_flip_in_the_image(tiny_tr
     fu, fv = project(flipped["intrinsics"][0], flipped["extrinsics"][0], q)
     assert torch.isclose(fu, 175 - u, atol=1e-3) and torch.isclose(fv, v, atol=1e-3)
     assert torch.equal(flipped["images"], sample["images"].flip(-1))
+
+
+def test_a_box_centre_shows_the_same_colour_before_and_after_augmentation(tiny_train):
+    torch.manual_seed(1)
+    plain = MultiViewDataset(tiny_train, (64, 176))[0]
+    aug = MultiViewDataset(tiny_train, (64, 176), AugmentConfig(scale=(1.25, 1.25), shift=0.03))[0]
+    checked = 0
+    for k in np.argsort(-plain["num_pts"].numpy())[:6]:
+        p = plain["boxes"][k, :3]
+        for v in range(6):
+            e = plain["extrinsics"][v]
+            if (e @ torch.cat([p, torch.ones(1)]))[2] < 3.0:
+                continue
+            u0, v0 = project(plain["intrinsics"][v], e, p).round().long().tolist()
+            u1, v1 = project(aug["intrinsics"][v], e, p).round().long().tolist()
+            if not (2 <= u0 < 174 and 2 <= v0 < 62 and 2 <= u1 < 174 and 2 <= v1 < 62):
+                continue
+            a = plain["images"][v, :, v0, u0]
+            b = aug["images"][v, :, v1, u1]
+            assert (a - b).abs().max() < 0.15, (k, v, a, b)
+            checked += 1
+    assert checked >= 2

@@ -208,3 +208,11 @@ def test_velocity_is_derived_like_the_devkit_when_not_stored(exported, tmp_path)
             # Centre difference of the neighbouring annotations, 1 s apart, in ego axes.
             expect = rot.T @ ((after[inst] - before[inst]) / 1.0)
             np.testing.assert_allclose(scene.boxes[f][k, 7:9], expect, atol=1e-3)
+
+
+def test_corrupt_table_names_the_file(exported, tmp_path):
+    root = copy_of(exported, tmp_path)
+    (root / "v1.0-mini" / "sample.json").write_text("[{not json")
+    with pytest.raises(UserError, match="unreadable JSON") as err:
+        read_nuscenes(root, "v1.0-mini")
+    assert err.value.file.endswith("sample.json") and err.value.key == "sample"
