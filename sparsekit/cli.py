@@ -24,6 +24,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "eval": ("sparsekit.commands.eval", "evaluate a checkpoint on the validation split"),
     "bench": ("sparsekit.commands.bench", "latency, FLOPs and keep ratios at batch 1"),
     "metrics": ("sparsekit.commands.metrics", "nuScenes detection metrics of a submission file"),
+    "grid": ("sparsekit.commands.grid", "run an ablation grid resumably and tabulate it"),
     "viz": ("sparsekit.commands.viz", "draw kept, stored and reactivated tokens and queries"),
 }
 

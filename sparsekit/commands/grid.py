@@ -1,0 +1,127 @@
+"""`sparsekit grid GRID --out DIR [--resume] [--list] [--shard I/N]` and
+`sparsekit grid --merge DIR... --out DIR`: run an ablation grid resumably and tabulate it."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+from sparsekit.commands.check import add_set_option
+from sparsekit.errors import UserError
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("grid", nargs="?", metavar="GRID", help="the grid TOML file")
+    parser.add_argument("--out", type=Path, help="the output folder")
+    parser.add_argument("--resume", action="store_true", help="continue a grid in OUT")
+    parser.add_argument("--list", action="store_true", help="print the runs, run nothing")
+    parser.add_argument("--shard", metavar="I/N", help="run every N-th run, starting at I")
+    parser.add_argument(
+        "--nproc", type=int, help="train each run under torchrun with this many processes"
+    )
+    parser.add_argument(
+        "--merge", nargs="+", type=Path, metavar="DIR", help="combine shard outputs into OUT"
+    )
+    parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    add_set_option(parser)
+
+
+def run(args: argparse.Namespace) -> int:
+    from sparsekit.grid.spec import load_grid, parse_shard
+
+    if args.merge:
+        if args.grid:
+            raise UserError("give GRID or --merge DIR..., not both", file="--merge")
+        return merge(args.merge, _need_out(args))
+    if not args.grid:
+        raise UserError("name a grid file, or --merge shard outputs", file="GRID")
+    shard = parse_shard(args.shard) if args.shard else None
+    if args.nproc is not None and args.nproc < 1:
+        raise UserError(f"{args.nproc} is below 1; use 1 or more", file="--nproc")
+    grid = load_grid(args.grid, args.overrides, out=args.out)
+    if args.list:
+        print(listing(grid, shard, args.out))
+        return 0
+    from sparsekit.grid.runner import GridOptions, run_grid
+
+    out = _need_out(args)
+    options = GridOptions(out, args.resume, shard, args.nproc, progress=not args.quiet)
+    records = run_grid(grid, options)
+    publish(records, out, grid.name)
+    return 0
+
+
+def _need_out(args: argparse.Namespace) -> Path:
+    if args.out is None:
+        raise UserError("required; give the output folder, e.g. --out runs/abl1", file="--out")
+    return args.out
+
+
+def listing(grid: Any, shard: tuple[int, int] | None, out: Path | None) -> str:
+    """The runs a grid (shard) expands to: id, row, seed, the row's overrides; with `out`,
+    whether each is finished there."""
+    from sparsekit.grid.results import RESULTS, finished_ids, read_results
+    from sparsekit.grid.spec import shard_runs
+
+    runs = shard_runs(grid.runs, shard)
+    done = finished_ids(read_results(out / RESULTS)) if out else None
+    if grid.pretrain_checkpoint is not None:
+        source = f"pre-trained checkpoint {grid.pretrain_checkpoint}"
+    else:
+        source = f"pre-training {grid.pretrain_recipe.source} into DIR/pretrain/"
+    rows = len({r.row for r in runs})
+    lines = [
+        f"grid {grid.name}: {len(runs)} runs ({rows} rows x {len(grid.spec.seeds)} seeds); "
+        f"from {source}",
+    ]
+    width = max(len(r.id) for r in runs)
+    row_width = max(len(r.row) for r in runs)
+    status = "status  " if done is not None else ""
+    lines.append(f"{'run':<{width}}  {'row':<{row_width}}  seed  {status}overrides")
+    for r in runs:
+        mark = f"{'done' if r.id in done else 'todo':<8}" if done is not None else ""
+        lines.append(
+            f"{r.id:<{width}}  {r.row:<{row_width}}  {r.seed:<4}  {mark}{' '.join(r.overrides)}"
+        )
+    return "\n".join(lines)
+
+
+def merge(folders: list[Path], out: Path) -> int:
+    """Combine results of shard outputs (deduplicated by run id) and write the tables."""
+    from sparsekit.grid.results import RESULTS, merge_results, read_results, write_results
+
+    sources = []
+    for folder in folders:
+        path = folder / RESULTS
+        if not path.is_file():
+            raise UserError(
+                f"no {RESULTS}; give output folders of `sparsekit grid`", file=str(folder)
+            )
+        sources.append((str(folder), read_results(path)))
+    own = out / RESULTS
+    if own.is_file() and out.resolve() not in {f.resolve() for f in folders}:
+        sources.append((str(out), read_results(own)))
+    records = merge_results(sources)
+    write_results(own, records)
+    grid = next((r.get("grid") for r in records if r.get("grid")), out.name)
+    print(f"merged {len(records)} runs from {len(folders)} folders into {own}", file=sys.stderr)
+    publish(records, out, grid)
+    return 0
+
+
+def publish(records: list[dict[str, Any]], out: Path, title: str) -> None:
+    """Write results.csv, results.md and frontier.png; print the table and the paths."""
+    from sparsekit.grid.frontier import write_frontier
+    from sparsekit.grid.report import write_tables
+
+    if not records:
+        print(f"no finished runs in {out}", file=sys.stderr)
+        return
+    csv_path, md_path = write_tables(records, out, title)
+    plot = write_frontier(records, out / "frontier.png")
+    print(md_path.read_text(encoding="utf-8"))
+    print(f"table: {md_path}\ncsv: {csv_path}")
+    if plot is not None:
+        print(f"plot: {plot}")

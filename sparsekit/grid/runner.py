@@ -1,0 +1,257 @@
+"""Running a grid resumably: one shared dense pre-training, then per run fine-tune, evaluate,
+bench, and one appended line in results.jsonl.
+
+A run is finished exactly when its line is in results.jsonl. Anything else in its folder is
+work in progress: a rerun with `--resume` continues its training from `last.pt` (or restarts it)
+and redoes evaluation and timing, which are cheap next to training.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import socket
+import subprocess
+import sys
+import time
+import tomllib
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+from sparsekit.errors import UserError
+from sparsekit.grid.results import RESULTS, append_result, cut_torn_tail, read_results
+from sparsekit.grid.spec import PRETRAIN_DIR, BenchSpec, Grid, Run, shard_runs
+from sparsekit.recipe import Recipe, atomic_write_text
+
+METRICS = ("mAP", "NDS", "mAP_RA", "NDS_RA", "mAP_RM", "NDS_RM", "mkr", "query_keep")
+RUNS_DIR = "runs"
+LAST, FINAL = "last.pt", "final.pt"
+
+
+@dataclass
+class GridOptions:
+    """How to run a grid.
+
+    Attributes:
+        out: the output folder.
+        resume: continue a grid in a non-empty `out`.
+        shard: `(I, N)`: run every N-th run starting at I.
+        nproc: processes per training (torchrun) instead of the grid's `launch.nproc_per_node`.
+        progress: show progress bars.
+    """
+
+    out: Path
+    resume: bool = False
+    shard: tuple[int, int] | None = None
+    nproc: int | None = None
+    progress: bool = True
+
+
+def check_out(out: Path, resume: bool) -> None:
+    """Refuse to write a fresh grid over an existing one."""
+    if not resume and out.exists() and any(out.iterdir()):
+        raise UserError(
+            "folder exists and is not empty; add --resume to continue the grid in it, or give "
+            "a new --out",
+            file=str(out),
+        )
+
+
+def run_grid(grid: Grid, options: GridOptions) -> list[dict[str, Any]]:
+    """Run the grid's (shard of) runs not yet in `out/results.jsonl`; returns all records."""
+    from tqdm import tqdm
+
+    out = options.out
+    check_out(out, options.resume)
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / "grid.toml", grid.path.read_text(encoding="utf-8"))
+    results = out / RESULTS
+    cut_torn_tail(results)
+    done = {r["run"]: r for r in read_results(results)}
+    runs = shard_runs(grid.runs, options.shard)
+    check_finished_match(runs, done, results)
+    pending = [r for r in runs if r.id not in done]
+    nproc = options.nproc or grid.spec.launch.nproc_per_node
+    init = pretrained_checkpoint(grid, out, nproc) if pending else None
+    bar = tqdm(
+        total=len(runs),
+        initial=len(runs) - len(pending),
+        desc=f"grid {grid.name}",
+        unit="run",
+        disable=not options.progress,
+        dynamic_ncols=True,
+    )
+    for run in pending:
+        bar.set_postfix_str(run.id)
+        record = execute_run(run, grid, out, init, nproc, options.progress)
+        append_result(results, record)
+        bar.update(1)
+        tqdm.write(summary_line(record))
+    bar.close()
+    return read_results(results)
+
+
+def check_finished_match(runs: list[Run], done: dict[str, dict[str, Any]], path: Path) -> None:
+    """A finished run of an id must be this grid's run of that id, not a since-edited one."""
+    for run in runs:
+        record = done.get(run.id)
+        if record is not None and record.get("config_sha") != run.config_sha:
+            raise UserError(
+                f"run {run.id!r} finished with another configuration (config "
+                f"{record.get('config_sha')}, now {run.config_sha}); the grid or --set changed. "
+                "Use a new --out, or remove its line to redo it",
+                file=str(path),
+                key=run.id,
+            )
+
+
+def pretrained_checkpoint(grid: Grid, out: Path, nproc: int) -> Path:
+    """The grid's dense checkpoint, trained once into `out/pretrain/` (resumably) if needed."""
+    if grid.pretrain_checkpoint is not None:
+        return grid.pretrain_checkpoint
+    assert grid.pretrain_recipe is not None  # load_grid guarantees one or the other
+    folder = (out / PRETRAIN_DIR).resolve()
+    check_same_recipe(folder, grid.pretrain_recipe)
+    if not (folder / FINAL).is_file():
+        print(f"pre-training {grid.pretrain_recipe.name} into {folder}", file=sys.stderr)
+        train_recipe(grid.pretrain_recipe, folder, nproc)
+    return folder / FINAL
+
+
+def check_same_recipe(folder: Path, recipe: Recipe) -> None:
+    """A run folder started by an earlier attempt must hold the same recipe (checkpoint paths
+    aside), else resuming it would mix two configurations."""
+    path = folder / "recipe.toml"
+    if not path.is_file():
+        return
+
+    def portable(text: str) -> dict[str, Any]:
+        table = tomllib.loads(text)
+        table.get("train", {}).pop("init", None)
+        return table
+
+    if portable(path.read_text(encoding="utf-8")) != portable(recipe.to_toml()):
+        raise UserError(
+            "this run folder holds another recipe (the grid or --set changed since it was "
+            "started); delete the folder to redo the run, or restore the grid",
+            file=str(path),
+        )
+
+
+def train_recipe(recipe: Recipe, folder: Path, nproc: int) -> Path:
+    """Train into `folder`, continuing from its `last.pt` if an earlier attempt left one;
+    under `torchrun` when `nproc` > 1."""
+    resume = (folder / LAST).is_file()
+    if nproc <= 1:
+        from sparsekit.train.loop import train
+
+        return train(recipe, folder, resume=resume)
+    folder.mkdir(parents=True, exist_ok=True)
+    spec = folder / "run.toml"
+    recipe.write(spec)
+    command = [
+        sys.executable, "-m", "torch.distributed.run", "--standalone",
+        f"--nproc_per_node={nproc}", "-m", "sparsekit", "train", str(spec), "--out", str(folder),
+        *(["--resume"] if resume else []),
+    ]  # fmt: skip
+    code = subprocess.run(command, check=False).returncode
+    if code != 0:
+        raise UserError(
+            f"training under torchrun exited with status {code}; its output is above "
+            f"(command: {' '.join(command)})",
+            file=str(folder),
+        )
+    return folder / FINAL
+
+
+def execute_run(
+    run: Run, grid: Grid, out: Path, init: Path | None, nproc: int, progress: bool
+) -> dict[str, Any]:
+    """Fine-tune, evaluate and bench one run; returns its results record."""
+    from sparsekit.train.evaluate import evaluate
+
+    folder = (out / RUNS_DIR / run.id).resolve()
+    recipe = run.recipe
+    if init is not None:
+        recipe = dataclasses.replace(
+            recipe, train=dataclasses.replace(recipe.train, init=str(init))
+        )
+    check_same_recipe(folder, recipe)
+    start = time.monotonic()
+    resumed = (folder / LAST).is_file()
+    if not (folder / FINAL).is_file():  # written last: training of this run is complete
+        train_recipe(recipe, folder, nproc)
+    trained = time.monotonic()
+    summary = evaluate(recipe, folder / FINAL, folder / "eval", progress=progress)
+    evaluated = time.monotonic()
+    bench = bench_run(run, grid.spec.bench, progress)
+    done = time.monotonic()
+    return {
+        "run": run.id,
+        "row": run.row,
+        "row_index": run.row_index,
+        "seed": run.seed,
+        "grid": grid.name,
+        "reference": run.reference,
+        "note": run.note,
+        "strategy": run.strategy,
+        "overrides": list(run.overrides),
+        "metrics": {k: float(summary[k]) for k in METRICS},
+        "bench": bench,
+        "seconds": {
+            "train": round(trained - start, 2),
+            "eval": round(evaluated - trained, 2),
+            "bench": round(done - evaluated, 2),
+            "total": round(done - start, 2),
+        },
+        "resumed": resumed,
+        "checkpoint": str(folder / FINAL),
+        "config_sha": run.config_sha,
+        "finished_at": datetime.now(UTC).isoformat(timespec="seconds"),
+        "host": socket.gethostname(),
+    }
+
+
+def bench_run(run: Run, spec: BenchSpec, progress: bool) -> dict[str, Any]:
+    """Time the row's bench recipe interleaved with dense in one `measure` call (dense alone
+    when the row is dense), so the speed-up compares numbers taken under the same noise."""
+    import torch
+
+    from sparsekit.bench.measure import measure
+
+    threads = torch.get_num_threads()
+    if spec.threads:
+        torch.set_num_threads(spec.threads)
+    try:
+        recipes = [run.dense_bench]
+        if _anonymous(run.bench) != _anonymous(run.dense_bench):
+            recipes.append(run.bench)
+        rows = measure(recipes, repeats=spec.repeats, warmup=spec.warmup, progress=progress)
+    finally:
+        torch.set_num_threads(threads)
+    dense, mine = rows[0], rows[-1]
+    return {
+        "latency_ms": mine["latency_ms"],
+        "dense_latency_ms": dense["latency_ms"],
+        "speedup": round(dense["latency_ms"]["total"] / mine["latency_ms"]["total"], 4),
+        "gflops": mine["gflops"],
+        "dense_gflops": dense["gflops"],
+        **{k: mine[k] for k in ("mkr", "query_keep", "buffer_bytes", "peak_mem_bytes")},
+        **{k: mine[k] for k in ("repeats", "threads", "device")},
+    }
+
+
+def _anonymous(recipe: Recipe) -> str:
+    return dataclasses.replace(recipe, name="").to_toml()
+
+
+def summary_line(record: dict[str, Any]) -> str:
+    """One line per finished run: accuracy, speed, wall time."""
+    m, b = record["metrics"], record["bench"]
+    return (
+        f"{record['run']}: NDS {m['NDS']:.4f} mAP {m['mAP']:.4f} NDS_RA {m['NDS_RA']:.4f} "
+        f"mAP_RA {m['mAP_RA']:.4f} NDS_RM {m['NDS_RM']:.4f} | mkr {m['mkr']:.2f} | "
+        f"{b['latency_ms']['total']:.1f} ms, {b['speedup']:.2f}x dense | "
+        f"{record['seconds']['total']:.0f} s"
+    )
