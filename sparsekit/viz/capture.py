@@ -67,6 +67,17 @@ def open_run(run_dir: Path) -> tuple[Recipe, Path]:
     )
 
 
+def one_line(err: UserError) -> UserError:
+    """`err` cut to one line: the core's checkpoint errors quote torch's message, which runs over
+    several lines (and advises `weights_only=False`), where the command line promises one."""
+    if "\n" not in err.message:
+        return err
+    head, _, detail = err.message.splitlines()[0].partition(" (")
+    kind = detail.split(":", 1)[0]
+    message = f"{head} ({kind}); give a checkpoint written by `sparsekit train`"
+    return UserError(message, file=err.file, key=err.key)
+
+
 def record_sample(
     recipe: Recipe, checkpoint: Path, sample: int, progress: bool = True
 ) -> RecordedSample:
@@ -79,7 +90,10 @@ def record_sample(
         progress: show a progress bar over the frames run.
     """
     model = build_detector(recipe)
-    load_weights(model, checkpoint)
+    try:
+        load_weights(model, checkpoint)
+    except UserError as err:
+        raise one_line(err) from None
     loader = val_loader(recipe.data)
     size = len(loader.dataset)
     if not 0 <= sample < size:
