@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import Callable, Iterator
 from typing import Any
 
+import torch
 from torch.utils.data import DataLoader
 
 from sparsekit.data.loader import train_loader
@@ -29,11 +30,15 @@ def train_batches(
     def batches(epoch: int, skip: int) -> Iterator[dict[str, Any]]:
         sampler.set_epoch(epoch)
         plan = list(sampler)[skip:]
+        # A generator of its own: otherwise creating the iterator draws its base seed from the
+        # global generator, and a resumed run (which creates one more) would drift.
+        seed = torch.Generator().manual_seed(recipe.seed * 7919 + epoch * 104729 + rank)
         rest = DataLoader(
             loader.dataset,
             batch_sampler=plan,
             collate_fn=loader.collate_fn,
             num_workers=cfg.workers,
+            generator=seed,
         )
         yield from rest
 

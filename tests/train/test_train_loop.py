@@ -1,0 +1,146 @@
+"""The training loop: exact resume after a kill, NaN handling, torchrun, evaluation output."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from sparsekit.recipe import load_recipe
+from sparsekit.train.loop import LAST, TrainingDiverged, lr_factor, train
+
+MICRO = Path(__file__).with_name("micro.toml")
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    """One synthetic-world cache for the module, so scenes are rendered once."""
+    path = tmp_path_factory.mktemp("cache")
+    os.environ["SPARSEKIT_CACHE"] = str(path)
+    yield path
+    os.environ.pop("SPARSEKIT_CACHE", None)
+
+
+def weights(path: Path) -> dict[str, torch.Tensor]:
+    return torch.load(path, weights_only=True)["model"]
+
+
+def test_lr_warms_up_linearly_then_decays_by_cosine():
+    assert lr_factor(0, 4, 20, 0.0) == 0.25
+    assert lr_factor(3, 4, 20, 0.0) == 1.0
+    assert lr_factor(4, 4, 20, 0.1) == pytest.approx(1.0)
+    assert lr_factor(12, 4, 20, 0.0) == pytest.approx(0.5)
+    assert lr_factor(20, 4, 20, 0.1) == pytest.approx(0.1)
+
+
+def test_training_writes_recipe_metrics_and_checkpoints(cache, tmp_path):
+    final = train(load_recipe(MICRO), tmp_path)
+    assert final == tmp_path / "final.pt" and (tmp_path / LAST).is_file()
+    lines = [json.loads(x) for x in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert [x["step"] for x in lines] == [1, 2, 3, 4]
+    assert all(torch.isfinite(torch.tensor(x["loss"])) for x in lines)
+    assert load_recipe(tmp_path / "recipe.toml").train == load_recipe(MICRO).train
+
+
+def test_resume_after_a_kill_continues_exactly(cache, tmp_path):
+    straight = train(load_recipe(MICRO), tmp_path / "straight")
+    run = tmp_path / "killed"
+    env = {**os.environ, "SPARSEKIT_CACHE": str(cache)}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "sparsekit", "train", str(MICRO), "--out", str(run)],
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    deadline = time.monotonic() + 240
+    while not (run / LAST).exists() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    step = torch.load(run / LAST, weights_only=True)["position"]["step"]
+    assert step in (2, 4)
+    resumed = train(load_recipe(MICRO), run, resume=True)
+    a, b = weights(straight), weights(resumed)
+    assert a.keys() == b.keys()
+    assert all(torch.equal(a[k], b[k]) for k in a), "resumed weights differ from a straight run"
+    steps = [json.loads(x)["step"] for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert steps == [1, 2, 3, 4]
+
+
+def test_nan_loss_stops_with_a_clear_error_and_keeps_the_last_good_checkpoint(
+    cache, tmp_path, monkeypatch
+):
+    from sparsekit.model.detector import Detector
+
+    real = Detector.losses
+    calls = {"n": 0}
+
+    def poisoned(self, out, batch):
+        losses = real(self, out, batch)
+        calls["n"] += 1
+        if calls["n"] == 3:
+            losses["loss"] = losses["loss"] * float("nan")
+        return losses
+
+    monkeypatch.setattr(Detector, "losses", poisoned)
+    with pytest.raises(TrainingDiverged, match="loss is nan at step 2"):
+        train(load_recipe(MICRO), tmp_path)
+    kept = torch.load(tmp_path / LAST, weights_only=True)
+    assert kept["position"]["step"] == 2
+    assert all(torch.isfinite(v).all() for v in kept["model"].values() if v.is_floating_point())
+
+
+def test_resume_without_a_checkpoint_is_a_user_error(cache, tmp_path, cli):
+    code, _, err = cli("train", str(MICRO), "--out", str(tmp_path), "--resume")
+    assert code == 2 and "nothing to resume" in err
+
+
+def test_two_processes_train_with_torchrun_on_gloo(cache, tmp_path):
+    env = {**os.environ, "SPARSEKIT_CACHE": str(cache), "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "torch.distributed.run",
+            "--nproc_per_node",
+            "2",
+            "--master_port",
+            "29517",
+            "-m",
+            "sparsekit",
+            "train",
+            str(MICRO),
+            "--out",
+            str(tmp_path),
+            "--set",
+            "train.steps=2",
+            "--set",
+            "train.batch_size=1",
+        ],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert (tmp_path / "final.pt").is_file()
+    steps = [json.loads(x)["step"] for x in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert steps == [1, 2]
+
+
+def test_eval_writes_the_metrics_of_the_data_issue(cache, tmp_path, cli):
+    final = train(load_recipe(MICRO), tmp_path / "run")
+    code, out, _ = cli("eval", str(MICRO), "--checkpoint", str(final), "--out", str(tmp_path / "e"))
+    assert code == 0 and "NDS" in out
+    summary = json.loads((tmp_path / "e" / "eval.json").read_text())
+    for key in ("mAP", "NDS", "mAP_RA", "NDS_RA", "NDS_RM"):
+        assert 0.0 <= summary[key] <= 1.0
+    assert summary["frames"] == 3
+    assert (tmp_path / "e" / "predictions.json").is_file() and (
+        tmp_path / "e" / "gt.json"
+    ).is_file()
