@@ -190,9 +190,11 @@ def _read_boxes(name: str, results: Mapping[str, Any], predictions: bool) -> Box
                 values = [b[field] for b in flat]
             else:
                 values = [b.get(field, default) for b in flat]
-            arr = np.array(values, dtype=float)
-            if arr.shape == ((len(flat),) if width is None else (len(flat), width)):
-                return arr
+            # No dtype: strings, None or ragged lists then show as a non-numeric array.
+            arr = np.array(values)
+            shape = (len(flat),) if width is None else (len(flat), width)
+            if arr.dtype.kind in "iuf" and arr.shape == shape:
+                return arr.astype(float)
         except KeyError:
             i = next(i for i, b in enumerate(flat) if field not in b)
             raise fail(i, field, "missing") from None

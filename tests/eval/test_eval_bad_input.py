@@ -120,3 +120,11 @@ def test_cli_prints_one_error_line_and_exits_2(cli, tmp_path, write_json):
         f"error: {pred_path}: results.a[0].size: must be 3 positive finite "
         "numbers [w, l, h], got [1.0, -1.0, 1.0]"
     )
+
+
+@pytest.mark.parametrize("value", [["1", 2.0, 3.0], [None, 2.0, 3.0], [[1.0], 2.0, 3.0]])
+def test_a_non_number_in_a_vector_is_named(write_json, value):
+    gt, pred = good()
+    pred["results"]["a"][0]["translation"] = value
+    err = error_of(gt, pred, write_json)
+    assert err.key == "results.a[0].translation" and "expected a list of 3 numbers" in err.message
