@@ -111,8 +111,8 @@ def ground_truth_results(
             truth.labels,
             truth.ego_pose,
             attributes=truth.attributes,
-            num_pts=truth.num_pts,
-            relevant=rel,
+            num_pts=truth.num_pts.tolist(),
+            relevant=None if rel is None else rel.tolist(),
         )
         poses[truth.sample_token] = truth.ego_pose
     return results, poses

@@ -270,8 +270,8 @@ def repeat(loader: DataLoader) -> Iterator[dict[str, Any]]:
     """Batches from `loader` forever, advancing its sampler's epoch each pass."""
     epoch = 0
     while True:
-        sampler = loader.batch_sampler
-        if hasattr(sampler, "set_epoch"):
-            sampler.set_epoch(epoch)
+        set_epoch = getattr(loader.batch_sampler, "set_epoch", None)
+        if set_epoch is not None:
+            set_epoch(epoch)
         yield from loader
         epoch += 1

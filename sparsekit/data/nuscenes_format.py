@@ -156,6 +156,7 @@ def _scene_tables(scene: SceneRecord, t: dict[str, list[dict]], root: Path) -> N
         )
     cat_token = {c: _tok("category", CLASS_TO_CATEGORY[c]) for c in DETECTION_CLASSES}
     chains: dict[int, list[dict]] = {}
+    category_of: dict[int, str] = {}
     per_camera: dict[str, list[dict]] = {cam: [] for cam in scene.camera_names}
     for f, sample_token in enumerate(scene.sample_tokens):
         ego = scene.ego_pose[f]
@@ -211,19 +212,17 @@ def _scene_tables(scene: SceneRecord, t: dict[str, list[dict]], root: Path) -> N
                 "velocity": vel.tolist(),
             }
             chains.setdefault(inst, []).append(ann)
-            t["_labels"].append(
-                (ann["instance_token"], cat_token[DETECTION_CLASSES[int(scene.labels[f][k])]])
-            )
+            category_of[inst] = cat_token[DETECTION_CLASSES[int(scene.labels[f][k])]]
     for records in per_camera.values():
         _link(records)
         t["sample_data"] += records
-    for anns in chains.values():
+    for inst, anns in chains.items():
         _link(anns)
         t["sample_annotation"] += anns
         t["instance"].append(
             {
                 "token": anns[0]["instance_token"],
-                "category_token": "",
+                "category_token": category_of[inst],
                 "nbr_annotations": len(anns),
                 "first_annotation_token": anns[0]["token"],
                 "last_annotation_token": anns[-1]["token"],
@@ -235,7 +234,6 @@ def export_nuscenes(scenes: list[SceneRecord], root: Path, version: str = "v1.0-
     """Write `scenes` as a nuScenes dataset under `root`; returns the table folder."""
     root = Path(root)
     t: dict[str, list] = {name: [] for name in TABLES}
-    t["_labels"] = []
     t.update(_vocabulary())
     t["sensor"] = [
         {"token": _tok("sensor", cam), "channel": cam, "modality": "camera"}
@@ -243,9 +241,6 @@ def export_nuscenes(scenes: list[SceneRecord], root: Path, version: str = "v1.0-
     ]
     for scene in scenes:
         _scene_tables(scene, t, root)
-    category_of = dict(t.pop("_labels"))
-    for inst in t["instance"]:
-        inst["category_token"] = category_of[inst["token"]]
     # Image sizes: every camera of a scene shares one size.
     sizes: dict[str, tuple[int, int]] = {}
     for sd in t["sample_data"]:

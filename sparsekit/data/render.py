@@ -109,7 +109,7 @@ def _behind_buildings(eye: np.ndarray, targets: np.ndarray, buildings: np.ndarra
         parallel = np.abs(d) < 1e-12
         t0 = np.where(parallel, np.where(inside, t0, 2.0), np.maximum(t0, np.minimum(lo, hi)))
         t1 = np.where(parallel, np.where(inside, t1, -1.0), np.minimum(t1, np.maximum(lo, hi)))
-    return (t0 < t1).any(axis=1)
+    return np.asarray((t0 < t1).any(axis=1))
 
 
 class SceneRenderer:
@@ -223,8 +223,32 @@ class SceneRenderer:
         y = s * local[..., 0] + c * local[..., 1] + agent_ego[:, None, 1]
         return np.stack([x, y, np.full_like(x, 0.02)], axis=-1)
 
-    def _camera(self, v, cam_pts, corners, normals, face_rgb, eye, hidden, prints, ego_xy, ego_yaw):
-        """One camera's image `[H, W, 3]`, id buffer `[H, W]` and agents' silhouette areas `[A]`."""
+    def _camera(
+        self,
+        v: int,
+        cam_pts: np.ndarray,
+        corners: np.ndarray,
+        normals: np.ndarray,
+        face_rgb: np.ndarray,
+        eye: np.ndarray,
+        hidden: np.ndarray,
+        prints: np.ndarray,
+        ego_xy: np.ndarray,
+        ego_yaw: float,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """One camera's image `[H, W, 3]`, id buffer `[H, W]` and agents' silhouette areas `[A]`.
+
+        Args:
+            v: camera index.
+            cam_pts: `[P, 8, 3]` part corners in this camera's frame.
+            corners: `[P, 8, 3]` the same in the ego frame.
+            normals: `[P, 6, 3]` ego-frame face normals.
+            face_rgb: `[P, 6, 3]` shaded face colours.
+            eye: `[3]` the camera centre in the ego frame.
+            hidden: `[A]` agents whose centre is behind a building from this camera.
+            prints: `[A, 4, 3]` agents' ground footprints in this camera's frame.
+            ego_xy: the ego's global position; ego_yaw: its heading.
+        """
         rig, h, w = self.rig, self.rig.height, self.rig.width
         n_agents = len(self.world.agents)
         k_t = torch.from_numpy(rig.intrinsics[v])

@@ -12,6 +12,7 @@ import multiprocessing
 import os
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -65,9 +66,7 @@ def _to_ego(xy: np.ndarray, yaw: np.ndarray, ego_xy: np.ndarray, ego_yaw: float)
     )
 
 
-def annotate(
-    world: World, frame: int, render: FrameRender, instance_base: int
-) -> dict[str, np.ndarray]:
+def annotate(world: World, frame: int, render: FrameRender, instance_base: int) -> dict[str, Any]:
     """Annotations of labelled keyframe `frame`: agents within ANNOTATION_RANGE of the ego."""
     step = frame * STEPS_PER_KEYFRAME
     ego_xy, ego_yaw = _ego_frame(world, step)

@@ -133,7 +133,7 @@ class _Placer:
         self,
         name: str,
         path: Polyline,
-        s: np.ndarray,
+        s: np.ndarray | float,
         d: float,
         *,
         kind: str,
