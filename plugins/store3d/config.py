@@ -18,9 +18,13 @@ equivalent explicit TOML, e.g. SToRe3D-1/2 on the ViT-B preset::
     layers = [5, 7, 9]
     ratios = [0.63, 0.53, 0.50] # LKR_12 = 1.00: stored tokens return before the last block
 
-The table's column headers are swapped between its ViT-L and ViT-B halves (a 12-layer ViT-B
-has no LKR_15); the layers below are the evident ones: ViT-B prunes before its global layers
-6, 8, 10 and ViT-L before 9, 15, 21 (1-based), both reactivating at the last layer.
+The table's two halves carry each other's model labels: the half labelled ViT-L has columns
+LKR_6, LKR_8, LKR_10, LKR_12, which only a 12-layer ViT-B has, and the half labelled ViT-B
+has LKR_9 ... LKR_24. Each half's ratios also give the mean keep ratio (MKR) printed in that
+half (within 0.025; the table's MKR is approximate) for the depth its own columns imply, and
+not for the other. So `vit-b` takes the half with LKR_6 ... LKR_12 (it prunes before its
+1-based global layers 6, 8, 10) and `vit-l` the half with LKR_9 ... LKR_24 (before 9, 15,
+21); both reactivate at the last layer. The halves differ only at TKR 0.3 (0.32 vs 0.34).
 """
 
 from __future__ import annotations
@@ -34,12 +38,17 @@ from sparsekit.sparsity.site import SiteKind
 # The supplement's Table "pruning": {backbone: (0-based site layers, {TKR: LKRs at those sites})}.
 LKR_TABLES: dict[str, tuple[tuple[int, ...], dict[float, tuple[float, ...]]]] = {
     "vit-b": ((5, 7, 9), {0.5: (0.63, 0.53, 0.50),
-                          0.3: (0.48, 0.34, 0.30),
+                          0.3: (0.48, 0.32, 0.30),
                           0.1: (0.33, 0.16, 0.10)}),
     "vit-l": ((8, 14, 20), {0.5: (0.63, 0.53, 0.50),
-                            0.3: (0.48, 0.32, 0.30),
+                            0.3: (0.48, 0.34, 0.30),
                             0.1: (0.33, 0.16, 0.10)}),
 }  # fmt: skip
+# The table's MKR column, per backbone and TKR (for checking the reading above).
+TABLE_MKR: dict[str, dict[float, float]] = {
+    "vit-b": {0.5: 0.76, 0.3: 0.67, 0.1: 0.58},
+    "vit-l": {0.5: 0.74, 0.3: 0.64, 0.1: 0.53},
+}
 
 
 def table_plan(table: str, tkr: float) -> StreamPlan:
@@ -154,4 +163,4 @@ class SToRe3DConfig(SparseConfig):
         return super().plan(kind)
 
 
-__all__ = ["LKR_TABLES", "SToRe3DConfig", "table_plan"]
+__all__ = ["LKR_TABLES", "TABLE_MKR", "SToRe3DConfig", "table_plan"]

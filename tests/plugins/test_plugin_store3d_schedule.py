@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 from sparsekit_plugins.store3d import LKR_TABLES, SToRe3DConfig, SToRe3DStrategy
+from sparsekit_plugins.store3d.config import TABLE_MKR
 
 from sparsekit.errors import UserError
 from sparsekit.recipe.validate import build
@@ -52,10 +53,10 @@ def test_default_schedule_is_the_quadratic_lkr_at_the_default_sites(tkr):
     ("table", "spec", "tkr", "want"),
     [
         ("vit-b", VITB, 0.5, {5: 0.63, 7: 0.53, 9: 0.50}),
-        ("vit-b", VITB, 0.3, {5: 0.48, 7: 0.34, 9: 0.30}),
+        ("vit-b", VITB, 0.3, {5: 0.48, 7: 0.32, 9: 0.30}),
         ("vit-b", VITB, 0.1, {5: 0.33, 7: 0.16, 9: 0.10}),
         ("vit-l", VITL, 0.5, {8: 0.63, 14: 0.53, 20: 0.50}),
-        ("vit-l", VITL, 0.3, {8: 0.48, 14: 0.32, 20: 0.30}),
+        ("vit-l", VITL, 0.3, {8: 0.48, 14: 0.34, 20: 0.30}),
         ("vit-l", VITL, 0.1, {8: 0.33, 14: 0.16, 20: 0.10}),
     ],
 )
@@ -66,6 +67,14 @@ def test_lkr_table_reproduces_the_supplement_exactly(table, spec, tkr, want):
     fractions = s.planned_fractions("backbone")
     assert fractions[-1] == 1.0
     assert fractions[max(want)] == want[max(want)]
+
+
+@pytest.mark.parametrize(("table", "spec"), [("vit-b", VITB), ("vit-l", VITL)])
+def test_each_table_half_gives_its_printed_mean_keep_ratio(table, spec):
+    for tkr, mkr in TABLE_MKR[table].items():
+        s = strategy(spec, tkr=tkr, lkr_table=table)
+        fractions = s.planned_fractions("backbone")
+        assert sum(fractions) / len(fractions) == pytest.approx(mkr, abs=0.025)
 
 
 def test_explicit_toml_expresses_the_supplement_table():
