@@ -24,6 +24,8 @@ class DecoderConfig:
         dropout: dropout in attention and FFN.
         points: 3D sampling points per query in the deformable cross-attention.
         offset_scale: metres of the initial ring of sampling points around a reference point.
+        view_slots: cameras each sampling point reads, the first that see it (2 covers the
+            overlaps of a nuScenes-like rig; more only costs time).
         num_init_queries: queries from learned anchors.
         num_propagated: memory queries of the previous frame that join the queries (top-K).
         memory_frames: frames the FIFO memory holds, each `num_propagated` queries; all but
@@ -40,6 +42,7 @@ class DecoderConfig:
     dropout: float = 0.1
     points: int = 4
     offset_scale: float = 1.0
+    view_slots: int = 2
     num_init_queries: int = 644
     num_propagated: int = 256
     memory_frames: int = 4
@@ -61,6 +64,7 @@ class DecoderConfig:
             "points",
             "num_init_queries",
             "memory_frames",
+            "view_slots",
             "dn_groups",
         ):
             if getattr(self, key) < 1:

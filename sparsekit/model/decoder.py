@@ -79,7 +79,7 @@ class DecoderLayer(nn.Module):
         d = cfg.dim
         self.self_attn = nn.MultiheadAttention(d, cfg.heads, dropout=cfg.dropout, batch_first=True)
         self.cross_attn = MultiViewDeformableAttention(
-            d, feature_dim, cfg.heads, views, levels, cfg.points, cfg.offset_scale
+            d, feature_dim, cfg.heads, views, levels, cfg.points, cfg.offset_scale, cfg.view_slots
         )
         self.ffn = nn.Sequential(
             nn.Linear(d, cfg.ffn_dim),

@@ -172,8 +172,15 @@ class MultiViewDeformableAttention(nn.Module):
             width = level.shape[-1] // v - 1
             g = mosaic_grid(slot_grid, slot, width, v).view(b, q, p * sv, 2)
             g = torch.where(ok.view(b, q, p * sv, 1), g, torch.full_like(g, -2.0))
-            s = F.grid_sample(level, g, mode="bilinear", padding_mode="zeros", align_corners=False)
-            # [B, C, Q, P * S] -> [B, heads, C / heads, Q, P * S], weighted where it lies.
+            # Heads as batch rows: the CPU kernels run faster on fewer channels at a time.
+            s = F.grid_sample(
+                level.reshape(b * nh, c // nh, *level.shape[-2:]),
+                g.repeat_interleave(nh, 0),
+                mode="bilinear",
+                padding_mode="zeros",
+                align_corners=False,
+            )
+            # [B * heads, C / heads, Q, P * S] -> [B, heads, ...], weighted where it lies.
             out = out + (s.view(b, nh, c // nh, q, p * sv) * weights[:, :, :, i]).sum(-1)
         return self.output_proj(out.flatten(1, 2).transpose(1, 2))
 
