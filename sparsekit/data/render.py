@@ -282,9 +282,9 @@ class SceneRenderer:
         edge = (rgb * 0.6).tolist()
         rgb = rgb.tolist()
         ground = render_ground(self.views[v], self.ground, ego_xy, ego_yaw)
-        shadow = np.zeros((h, w), dtype=np.uint8)
-        self._shadows(shadow, prints, k_t)
-        shadow = cv2.blur(shadow, (3, 3)).astype(np.float32)[..., None] / 255.0
+        mask = np.zeros((h, w), dtype=np.uint8)
+        self._shadows(mask, prints, k_t)
+        shadow = cv2.blur(mask, (3, 3)).astype(np.float32)[..., None] / 255.0
         image = np.clip(ground * (1 - 0.45 * shadow), 0, 255).astype(np.uint8)
         ids = np.zeros((h, w), dtype=np.uint16)
         area = np.zeros(n_agents)
