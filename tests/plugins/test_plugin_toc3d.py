@@ -3,10 +3,8 @@ import math
 
 import pytest
 import torch
-from sparsekit_plugins.toc3d import (
-    RELEVANCE,
-    ToC3DConfig,
-    ToC3DStrategy,
+from sparsekit_plugins.toc3d import RELEVANCE, ToC3DConfig, ToC3DStrategy
+from sparsekit_plugins.toc3d.targets import (
     box_corners,
     box_patch_mask,
     ground_truth_boxes,
@@ -118,18 +116,26 @@ def test_without_memory_the_first_frame_predictor_scores():
     assert torch.equal(got, scorer.first_frame[0].keep_log_prob(tokens.x))
 
 
-def test_scores_are_computed_once_per_stage():
+def test_each_stage_is_scored_and_split_once():
     strategy = build(tkr=0.5).eval()
-    scorer = strategy.policies["backbone"].scorer
-    assert scorer.starts == [1, 3, 4]
     tokens, _ = synthetic_streams(SPEC, 1, 0)
+    assert strategy.policies["backbone"].scorer.starts == [1, 3, 4]
     state = SparsityState()
-    first = scorer(tokens, SiteContext(kind="backbone", layer=1, spec=SPEC), state).score
-    changed = tokens.with_x(2 * tokens.x)
-    again = scorer(changed, SiteContext(kind="backbone", layer=2, spec=SPEC), state).score
-    assert torch.equal(again, first)
-    fresh = scorer(changed, SiteContext(kind="backbone", layer=3, spec=SPEC), state).score
-    assert torch.equal(fresh, scorer.first_frame[1].keep_log_prob(changed.x))
+
+    def enter(layer, stream):
+        ctx = SiteContext(kind="backbone", layer=layer, spec=SPEC)
+        out = strategy.enter(stream, ctx, state)
+        strategy.exit(out, ctx, state)
+        return out
+
+    first = enter(1, tokens)
+    # Features change from block to block, but the stage's tokens and positions do not.
+    again = enter(2, tokens.with_x(torch.randn(tokens.x.shape)))
+    assert torch.equal(again.index, first.index)
+    assert again.fields["pos"] is first.fields["pos"]
+    fresh = enter(3, tokens.with_x(torch.randn(tokens.x.shape)))
+    assert fresh.fields["pos"] is not first.fields["pos"]
+    assert not torch.equal(fresh.index, first.index)
 
 
 def test_every_window_keeps_the_same_count_and_gets_one_representative():

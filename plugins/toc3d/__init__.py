@@ -16,8 +16,9 @@ What is reproduced (DYZhang09/ToC3D, `backbones/toc3d_eva_vit.py`, `backbones/to
   every full window), the rest of the window is merged into one score-weighted representative
   that goes through the block with them, the merged tokens receive the representative's
   attention and MLP residuals, and the full grid is restored after the block (`MergeBuffer`).
-  The stage's scores are computed once at its first block and reused by its other blocks,
-  as in ToC3D. Global blocks are routed within the same windows as windowed ones.
+  A stage is scored once, at its first block, as in ToC3D; since the grid comes back complete
+  after every block, every block of the stage keeps the same tokens, so the split is made once
+  and reused (`StagePolicy`). Global blocks are routed within the windows of windowed ones.
 - Schedules: `fast = [0.7, 0.5, 0.5]` (tkr 0.5), `faster = [0.5, 0.4, 0.3]` (tkr 0.3), chosen
   with `schedule`; `auto` takes `fast` for tkr >= 0.5 and `faster` below, scaled so that the
   last stage keeps exactly `tkr` (exact for 0.5 and 0.3; tkr 0.1 gives `[1/6, 2/15, 0.1]`,
@@ -48,22 +49,19 @@ from __future__ import annotations
 
 import bisect
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
-from sparsekit.model.boxes import decode_boxes, normalize_points
-from sparsekit.model.decoder import PointEmbedding
-from sparsekit.model.memory import MemoryState
 from sparsekit.sparsity import (
     ComposedStrategy,
     DetectorSpec,
     ExplicitSchedule,
     KeepSchedule,
     MergeBuffer,
+    Routing,
     Scores,
     SiteContext,
     SparsityState,
@@ -72,13 +70,16 @@ from sparsekit.sparsity import (
     Warmup,
     WindowTopKRouter,
 )
-from sparsekit.sparsity.losses import gaussian_focal_loss
 from sparsekit.sparsity.plan import SparseConfig, StreamPlan
+from sparsekit.sparsity.schedules import keep_count
 from sparsekit.sparsity.scorers import KEEP, PredictorLG, predictor_sites
+
+from .history import HistoryTokenScorer
+from .targets import box_patch_mask, ground_truth_boxes, mean_gaussian_focal
 
 SCHEDULES: dict[str, tuple[float, ...]] = {"fast": (0.7, 0.5, 0.5), "faster": (0.5, 0.4, 0.3)}
 # Stash keys of this strategy in the pass's `SparsityState`.
-STAGE_SCORES = "toc3d.scores"
+STAGE_SPLIT = "toc3d.split"
 RELEVANCE = "toc3d.relevance"
 
 
@@ -162,101 +163,8 @@ class ToC3DConfig(SparseConfig):
         )
 
 
-def fourier_features(t: Tensor, bands: int = 6) -> Tensor:
-    """NeRF's encoding `[..., d] -> [..., 2 * bands * d]`: sin and cos at `2^0 .. 2^(bands-1)`."""
-    freqs = 2.0 ** torch.arange(bands, dtype=t.dtype, device=t.device)
-    angles = t.unsqueeze(-2) * freqs.unsqueeze(-1)  # [..., bands, d]
-    return torch.stack([angles.sin(), angles.cos()], -2).flatten(-3)
-
-
-def sine_embedding_1d(t: Tensor, feats: int, temperature: float = 10000.0) -> Tensor:
-    """Transformer sinusoids `[..., feats]` of scalars `t` `[...]` (PETR's `pos2posemb1d`)."""
-    dim_t = torch.arange(feats, dtype=torch.float32, device=t.device)
-    dim_t = temperature ** (2 * torch.div(dim_t, 2, rounding_mode="floor") / feats)
-    angles = t.float().unsqueeze(-1) * (2 * math.pi) / dim_t
-    return torch.stack([angles[..., 0::2].sin(), angles[..., 1::2].cos()], -1).flatten(-2)
-
-
-class MotionLayerNorm(nn.Module):
-    """StreamPETR's motion-aware layer norm: `gamma(m) * LN(x) + beta(m)` for a motion code m.
-
-    Starts as a plain layer norm (`gamma = 1`, `beta = 0`).
-    """
-
-    def __init__(self, motion_dim: int, dim: int) -> None:
-        super().__init__()
-        self.norm = nn.LayerNorm(dim, elementwise_affine=False)
-        self.reduce = nn.Sequential(nn.Linear(motion_dim, dim), nn.ReLU())
-        self.gamma = nn.Linear(dim, dim)
-        self.beta = nn.Linear(dim, dim)
-        nn.init.zeros_(self.gamma.weight)
-        nn.init.ones_(self.gamma.bias)
-        nn.init.zeros_(self.beta.weight)
-        nn.init.zeros_(self.beta.bias)
-
-    def forward(self, x: Tensor, motion: Tensor) -> Tensor:
-        code = self.reduce(motion)
-        return self.gamma(code) * self.norm(x) + self.beta(code)
-
-
-class HistoryQueries(nn.Module):
-    """ToC3D's motion-aware history queries `[B, M, D]` from memory entries.
-
-    `MLN_q(x, m) + MLN_p(MLP(PE(ref)), m) + time(PE(dt))` with `m` the Fourier code of
-    `[vx, vy, dt]`; empty slots are zero, so they add nothing to the scores.
-    """
-
-    MOTION = 3 * 12
-
-    def __init__(self, dim: int, pc_range: tuple[float, ...]) -> None:
-        super().__init__()
-        self.pc_range = tuple(pc_range)
-        self.position = PointEmbedding(dim)
-        self.motion_position = MotionLayerNorm(self.MOTION, dim)
-        self.motion_content = MotionLayerNorm(self.MOTION, dim)
-        self.time = nn.Sequential(nn.Linear(dim, dim), nn.LayerNorm(dim))
-
-    def forward(self, memory: MemoryState) -> Tensor:
-        ref = normalize_points(memory.ref, self.pc_range).clamp(0.0, 1.0)
-        motion = fourier_features(torch.cat([memory.velocity, memory.dt.unsqueeze(-1)], -1))
-        pos = self.motion_position(self.position(ref), motion)
-        pos = pos + self.time(sine_embedding_1d(memory.dt, memory.x.shape[-1]))
-        queries = self.motion_content(memory.x, motion) + pos
-        return queries * memory.valid.unsqueeze(-1).to(queries.dtype)
-
-
-class HistoryTokenScorer(nn.Module):
-    """Keep/drop log-probabilities `[B * V, N, 2]` of tokens from their affinity to history queries.
-
-    Args:
-        dim: token width C.
-        query_dim: memory width D.
-        num_queries: history queries Q (the newest memory entries; missing ones count as empty).
-        pc_range: the detector's range, for the queries' position encoding.
-    """
-
-    def __init__(
-        self, dim: int, query_dim: int, num_queries: int, pc_range: tuple[float, ...]
-    ) -> None:
-        super().__init__()
-        self.num_queries = num_queries
-        self.queries = HistoryQueries(query_dim, pc_range)
-        self.proj = nn.Linear(dim, query_dim)
-        self.aggregate = nn.Linear(num_queries, 2)
-        self.scale = query_dim**-0.5
-
-    def forward(self, x: Tensor, memory: MemoryState) -> Tensor:
-        queries = self.queries(memory.newest(self.num_queries))  # [B, <=Q, D]
-        queries = F.pad(queries, (0, 0, 0, self.num_queries - queries.shape[1]))
-        b, (rows, n) = queries.shape[0], x.shape[:2]
-        # Rows are sample-major (B x V images); one product per sample covers all its views.
-        tokens = self.proj(x).reshape(b, rows // b * n, -1)  # [B, V * N, D]
-        affinity = torch.einsum("bnd,bqd->bnq", tokens, queries) * self.scale
-        return F.log_softmax(self.aggregate(affinity), -1).view(rows, n, 2)
-
-
 class ToC3DScorer(nn.Module):
-    """Scores tokens once per stage, from history queries where the memory holds them.
+    """Scores a stage's tokens from history queries where the memory holds them.
 
     Args:
         spec: the detector.
@@ -274,20 +182,17 @@ class ToC3DScorer(nn.Module):
             HistoryTokenScorer(c, d, config.history, config.pc_range) for _ in starts
         )
 
+    def stage_of(self, layer: int) -> int:
+        """The stage a block belongs to."""
+        return bisect.bisect_right(self.starts, layer) - 1
+
     def forward(self, stream: Stream, ctx: SiteContext, state: SparsityState) -> Scores:
-        stage = bisect.bisect_right(self.starts, ctx.layer) - 1
-        cached = state.stash.get(STAGE_SCORES)
-        if cached is None or cached[0] != stage:
-            log_probs = self.log_probs(stage, stream, ctx)  # [B * V, N, 2]
-            dense = log_probs.new_zeros(stream.x.shape[0], stream.total, 2)
-            dense = dense.scatter(1, stream.index.unsqueeze(-1).expand(-1, -1, 2), log_probs)
-            cached = (stage, dense[..., KEEP])
-            state.stash[STAGE_SCORES] = cached
-            if ctx.training:
-                state.stash.setdefault(RELEVANCE, []).append(
-                    dense[..., KEEP] - dense[..., 1 - KEEP]
-                )
-        return Scores(score=torch.gather(cached[1], 1, stream.index))
+        log_probs = self.log_probs(self.stage_of(ctx.layer), stream, ctx)  # [B * V, N, 2]
+        if ctx.training:  # keep logits, whose sigmoid is the keep probability, for the loss
+            logits = log_probs[..., KEEP] - log_probs[..., 1 - KEEP]
+            dense = logits.new_zeros(stream.x.shape[0], stream.total)
+            state.stash.setdefault(RELEVANCE, []).append(dense.scatter(1, stream.index, logits))
+        return Scores(score=log_probs[..., KEEP])
 
     def has_history(self, ctx: SiteContext, rows: int) -> Tensor | None:
         """Per image row `[B * V]`: whether its sample has a valid memory entry to guide it."""
@@ -308,81 +213,41 @@ class ToC3DScorer(nn.Module):
         return torch.where(history.view(-1, 1, 1), guided, first(stream.x))
 
 
-def box_corners(boxes: Tensor) -> Tensor:
-    """The 8 corners `[M, 8, 3]` of boxes `[M, >=7]` `[x, y, z, l, w, h, yaw, ...]` (ego frame)."""
-    signs = torch.tensor(
-        [[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)],
-        dtype=boxes.dtype,
-        device=boxes.device,
-    )
-    local = signs * boxes[:, None, 3:6] / 2  # [M, 8, 3]
-    cos, sin = boxes[:, 6].cos()[:, None], boxes[:, 6].sin()[:, None]
-    x = local[..., 0] * cos - local[..., 1] * sin
-    y = local[..., 0] * sin + local[..., 1] * cos
-    return torch.stack([x, y, local[..., 2]], -1) + boxes[:, None, :3]
+@dataclass
+class _StageSplit:
+    stage: int
+    keep: int
+    routing: Routing
+    scores: Tensor
+    pos: Tensor | None = None
 
 
-def box_patch_mask(
-    boxes: list[Tensor],
-    intrinsics: Tensor,
-    extrinsics: Tensor,
-    image_size: tuple[int, int],
-    grid: tuple[int, int],
-    min_depth: float = 0.1,
-) -> Tensor:
-    """1 where a patch overlaps the 2D box of a projected ground-truth box: `[B * V, rows * cols]`.
+class StagePolicy(StreamPolicy):
+    """Scores and routes once per stage and splits every block of the stage the same way.
 
-    Args:
-        boxes: per sample, boxes `[M, >=7]` in the ego frame.
-        intrinsics: `[B, V, 3, 3]` pixel-from-camera.
-        extrinsics: `[B, V, 4, 4]` camera-from-ego.
-        image_size: (H, W) in pixels.
-        grid: (rows, cols) of patches.
-        min_depth: corners nearer than this (metres, camera z) count as behind the camera.
+    The grid is complete and in order again after every block and a stage's scores do not
+    change, so each block of a stage keeps the same tokens (ToC3D recomputes that same top-k
+    every block). Handing the backbone the very same positions tensor lets it keep its
+    attention geometry (window layout, RoPE tables) for the whole stage as well.
     """
-    (h, w), (rows, cols) = image_size, grid
-    views = intrinsics.shape[1]
-    masks = []
-    for b, sample in enumerate(boxes):
-        if sample.numel() == 0:
-            masks.append(intrinsics.new_zeros(views, rows * cols))
-            continue
-        corners = box_corners(sample.to(intrinsics.dtype)).reshape(-1, 3)  # [M * 8, 3]
-        rot, trans = extrinsics[b, :, :3, :3], extrinsics[b, :, :3, 3]
-        cam = torch.einsum("vij,pj->vpi", rot, corners) + trans[:, None]  # [V, M * 8, 3]
-        pix = torch.einsum("vij,vpj->vpi", intrinsics[b], cam)
-        front = (cam[..., 2] > min_depth).view(views, -1, 8)
-        uv = (pix[..., :2] / pix[..., 2:].clamp(min=min_depth)).view(views, -1, 8, 2)
-        inf = torch.full_like(uv, math.inf)
-        lo = torch.where(front.unsqueeze(-1), uv, inf).amin(2).clamp(min=0.0)  # [V, M, 2]
-        hi = torch.where(front.unsqueeze(-1), uv, -inf).amax(2)
-        hi = torch.minimum(hi, hi.new_tensor([w, h]))
-        stride = lo.new_tensor([w / cols, h / rows])
-        first = torch.floor(lo / stride)
-        last = torch.ceil(hi / stride)  # exclusive
-        seen = front.any(2) & (hi > lo).all(-1)  # [V, M]
-        col = torch.arange(cols, device=lo.device)
-        row = torch.arange(rows, device=lo.device)
-        in_col = (col >= first[..., :1]) & (col < last[..., :1])  # [V, M, cols]
-        in_row = (row >= first[..., 1:]) & (row < last[..., 1:])  # [V, M, rows]
-        cover = in_row.unsqueeze(-1) & in_col.unsqueeze(-2) & seen[..., None, None]
-        masks.append(cover.any(1).flatten(1).to(intrinsics.dtype))  # [V, rows * cols]
-    return torch.cat(masks, 0)
 
-
-def ground_truth_boxes(targets: dict[str, Any]) -> list[Tensor] | None:
-    """Per sample, ground-truth boxes `[M, 9]`: the detector's in-range targets, else the batch's
-    own; None without either."""
-    if "gt" in targets:
-        return [decode_boxes(t.boxes) for t in targets["gt"]]
-    batch = targets.get("batch") or {}
-    return list(batch["boxes"]) if "boxes" in batch else None
-
-
-def mean_gaussian_focal(logits: Tensor, target: Tensor) -> Tensor:
-    """The core's Gaussian focal loss averaged over all items, as mmdet's reduction 'mean'."""
-    positives = target.ge(1.0 - 1e-6).sum().clamp(min=1)
-    return gaussian_focal_loss(logits, target) * positives / target.numel()
+    def enter(self, stream: Stream, ctx: SiteContext, state: SparsityState) -> Stream:
+        ratio = self.schedule.keep_ratio_at(ctx.layer, ctx.step if ctx.training else None)
+        keep = keep_count(ratio, stream.total) if ratio is not None else stream.count
+        if keep >= stream.count:
+            return stream
+        stage = self.scorer.stage_of(ctx.layer)
+        split = state.stash.get(STAGE_SPLIT)
+        if split is None or (split.stage, split.keep) != (stage, keep):
+            scores = self.score(stream, ctx, state)
+            for name, value in scores.losses.items():
+                state.add_loss(name, value)
+            routing = self.router.route(scores.score, keep, stream, ctx)
+            split = state.stash[STAGE_SPLIT] = _StageSplit(stage, keep, routing, scores.score)
+        out = self.buffer.split(stream, split.routing, split.scores, state, ctx.kind)
+        if split.pos is None:
+            split.pos = out.fields["pos"]
+        return replace(out, fields={**out.fields, "pos": split.pos})
 
 
 class ToC3DStrategy(ComposedStrategy):
@@ -393,7 +258,7 @@ class ToC3DStrategy(ComposedStrategy):
     def __init__(self, config: ToC3DConfig, spec: DetectorSpec) -> None:
         super().__init__(config, spec)
         starts, schedule = config.keep_schedule(spec)
-        self.policies["backbone"] = StreamPolicy(
+        self.policies["backbone"] = StagePolicy(
             scorer=ToC3DScorer(spec, starts, config),
             router=WindowTopKRouter(),
             buffer=MergeBuffer(),
@@ -404,7 +269,7 @@ class ToC3DStrategy(ComposedStrategy):
         """The scorers' losses and the Gaussian focal relevance loss of every stage."""
         out = super().losses(state, targets)
         relevance = state.stash.pop(RELEVANCE, [])
-        state.stash.pop(STAGE_SCORES, None)
+        state.stash.pop(STAGE_SPLIT, None)
         boxes = ground_truth_boxes(targets)
         weight = self.config.relevance_weight
         if not relevance or boxes is None or weight == 0:
