@@ -21,6 +21,7 @@ import logging
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -62,6 +63,7 @@ def read_state_dict(path: str | Path) -> dict[str, Tensor]:
     path = Path(path)
     if not path.is_file():
         raise UserError("checkpoint file not found", file=str(path))
+    state: Any
     try:
         if path.suffix == ".safetensors":
             from safetensors.torch import load_file
@@ -118,7 +120,7 @@ def resize_position_table(
     patches = table[:, prefix:].reshape(1, *from_grid, -1).permute(0, 3, 1, 2)
     if tuple(from_grid) != tuple(grid):
         patches = F.interpolate(patches.float(), size=grid, mode="bicubic", align_corners=False)
-    return patches.flatten(2).transpose(1, 2).to(table.dtype), tuple(from_grid)
+    return patches.flatten(2).transpose(1, 2).to(table.dtype), (from_grid[0], from_grid[1])
 
 
 def load_eva02(
@@ -169,7 +171,7 @@ def load_eva02(
         put("patch_embed.proj.bias", take("patch_embed.proj.bias"), "patch_embed.proj.bias")
     if (table := take("pos_embed")) is not None:
         _check_width(table, -1, dim, path, "pos_embed")
-        grid = tuple(model.config.pos_grid)
+        grid = (model.config.pos_grid[0], model.config.pos_grid[1])
         try:
             table, from_grid = resize_position_table(table, grid, checkpoint_grid)
         except ValueError as err:

@@ -13,7 +13,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, replace
-from typing import Any, Literal
+from typing import Any, Literal, cast
 
 import torch
 import torch.nn.functional as F
@@ -316,7 +316,7 @@ class SparseViT(nn.Module):
                 f"expected camera images [B * V, 3, H, W], got shape {list(images.shape)}",
                 key="images",
             )
-        grid = self.grid(tuple(images.shape[-2:]))
+        grid = self.grid((images.shape[-2], images.shape[-1]))
         x = self.embed(images).flatten(2).transpose(1, 2)  # [B * V, N, C]
         return x + self.position_table(grid), grid
 
@@ -371,7 +371,7 @@ class SparseViT(nn.Module):
         x, grid = self.tokens(images)
         x = x.view(x.shape[0], *grid, -1)  # [B * V, h, w, C]
         geometry = self.grid_geometry(x.shape[0], grid, x)
-        for i, block in enumerate(self.blocks):
+        for i, block in enumerate(cast("list[Block]", self.blocks)):
             x = block.forward_grid(x, geometry, i in self.global_layers)
         return x.permute(0, 3, 1, 2)
 
