@@ -50,6 +50,9 @@ class DataConfig:
         image_height: image height fed to the detector, pixels.
         image_width: image width fed to the detector, pixels.
         agent_density: scales how many agents the synthetic world places along the road.
+        min_visible_pixels: a synthetic agent with fewer visible pixels (all cameras together,
+            after occlusion) gets `num_pts = 0`, so the evaluation drops it: a camera cannot
+            detect what it barely sees.
         cache_dir: where generated scenes are cached ("" = $SPARSEKIT_CACHE or ~/.cache/sparsekit).
         nuscenes_root: dataset folder holding `samples/` and the version folder (source nuscenes).
         nuscenes_version: table folder, e.g. "v1.0-mini" or "v1.0-trainval".
@@ -69,6 +72,7 @@ class DataConfig:
     image_height: int = 128
     image_width: int = 352
     agent_density: float = 1.0
+    min_visible_pixels: int = 8
     cache_dir: str = ""
     nuscenes_root: str = ""
     nuscenes_version: str = "v1.0-mini"
@@ -89,6 +93,8 @@ class DataConfig:
             value = getattr(self, key)
             if not 16 <= value <= 4096 or value % 16:
                 raise ValueError(f"{key}: {value}; use a multiple of 16 between 16 and 4096")
+        if self.min_visible_pixels < 0:
+            raise ValueError(f"min_visible_pixels: {self.min_visible_pixels}; use 0 or more")
         if not 0.0 <= self.agent_density <= 10.0:
             raise ValueError(f"agent_density: {self.agent_density}; use a value in [0, 10]")
         if self.source == "nuscenes" and not self.nuscenes_root:

@@ -47,6 +47,7 @@ def split_folder(cfg: DataConfig, split: str) -> Path:
             "height": cfg.image_height,
             "width": cfg.image_width,
             "density": cfg.agent_density,
+            "min_pixels": cfg.min_visible_pixels,
         }
     )
     return cfg.cache_root() / f"synthetic-{key}" / split
@@ -66,8 +67,13 @@ def _to_ego(xy: np.ndarray, yaw: np.ndarray, ego_xy: np.ndarray, ego_yaw: float)
     )
 
 
-def annotate(world: World, frame: int, render: FrameRender, instance_base: int) -> dict[str, Any]:
-    """Annotations of labelled keyframe `frame`: agents within ANNOTATION_RANGE of the ego."""
+def annotate(
+    world: World, frame: int, render: FrameRender, instance_base: int, min_pixels: int = 0
+) -> dict[str, Any]:
+    """Annotations of labelled keyframe `frame`: agents within ANNOTATION_RANGE of the ego.
+
+    `num_pts` is the agent's visible pixel count, or 0 below `min_pixels`.
+    """
     step = frame * STEPS_PER_KEYFRAME
     ego_xy, ego_yaw = _ego_frame(world, step)
     future_steps = step + STEPS_PER_KEYFRAME * np.arange(FUTURE_STEPS)
@@ -82,7 +88,8 @@ def annotate(world: World, frame: int, render: FrameRender, instance_base: int) 
         rows.append([x, y, h / 2, l, w, h, yaw, c * vel[0] + s * vel[1], -s * vel[0] + c * vel[1]])
         labels.append(agent.label)
         attrs.append(agent.attribute(step))
-        pts.append(render.visible_pixels[i])
+        seen = int(render.visible_pixels[i])
+        pts.append(seen if seen >= max(min_pixels, 1) else 0)
         v = render.visibility[i]
         vis.append(0 if pts[-1] == 0 else 1 + int(v >= 0.4) + int(v >= 0.6) + int(v >= 0.8))
         inst.append(instance_base + i)
@@ -126,7 +133,7 @@ def generate_scene(cfg: DataConfig, split: str, index: int, folder: Path) -> Sce
             atomic_write_bytes(path, data.tobytes())
             row.append(str(path))
         paths.append(row)
-        per_frame.append(annotate(world, f, render, instance_base=index * 100_000))
+        per_frame.append(annotate(world, f, render, index * 100_000, cfg.min_visible_pixels))
         sample_tokens.append(token(scene_token, f))
         ego_xy, ego_yaw = _ego_frame(world, f * STEPS_PER_KEYFRAME)
         poses.append(planar_pose(ego_xy[0], ego_xy[1], ego_yaw))

@@ -71,3 +71,9 @@ def test_train_and_val_scenes_differ(tiny_config, tiny_train):
     assert val[0].name == "synthetic-val-0000"
     assert not set(val[0].sample_tokens) & set(tiny_train[0].sample_tokens)
     assert not np.allclose(val[0].ego_pose[0], tiny_train[0].ego_pose[0])
+
+
+def test_barely_visible_agents_get_zero_points(tiny_config, tiny_train):
+    pts = np.concatenate([p for s in tiny_train for p in s.num_pts])
+    assert tiny_config.min_visible_pixels == 8
+    assert np.all((pts == 0) | (pts >= 8))
