@@ -12,76 +12,24 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sparsekit.classes import DETECTION_CLASSES
 from sparsekit.data import motion
-from sparsekit.data.roads import (
-    BIKE_CENTRE,
-    LANE,
-    LANE_CENTRE,
-    PARKING_CENTRE,
-    ROAD_HALF,
-    SIDEWALK,
-    Polyline,
-    RoadLayout,
-    generate_layout,
+from sparsekit.data.agents import CLASS_SIZES, EGO_SIZE, Agent
+from sparsekit.data.placement import (
+    Placer,
+    choose,
+    place_buildings,
+    place_cross_traffic,
+    place_crosswalk,
+    place_cyclists,
+    place_lane_traffic,
+    place_oncoming,
+    place_parking,
+    place_roadworks,
+    place_sidewalks,
 )
+from sparsekit.data.roads import LANE_CENTRE, ROAD_HALF, RoadLayout, generate_layout
 
-# Mean (length, width, height) per class, close to the nuScenes training-set means.
-CLASS_SIZES: dict[str, tuple[float, float, float]] = {
-    "car": (4.63, 1.95, 1.73),
-    "truck": (6.93, 2.51, 2.84),
-    "bus": (10.9, 2.94, 3.47),
-    "trailer": (12.3, 2.90, 3.87),
-    "construction_vehicle": (6.40, 2.85, 3.20),
-    "pedestrian": (0.73, 0.67, 1.77),
-    "motorcycle": (2.11, 0.77, 1.47),
-    "bicycle": (1.70, 0.60, 1.28),
-    "traffic_cone": (0.41, 0.41, 1.07),
-    "barrier": (0.50, 2.53, 0.98),
-}
-VEHICLES = ("car", "truck", "bus", "trailer", "construction_vehicle")
-CYCLES = ("motorcycle", "bicycle")
-EGO_SIZE = (4.08, 1.73)  # length, width of the ego car (a Renault Zoe, as in nuScenes)
-
-
-@dataclass
-class Agent:
-    """One object over the scene's time grid.
-
-    Attributes:
-        label: class id (index into DETECTION_CLASSES).
-        size: (l, w, h) in metres.
-        xy: global positions `[T, 2]` of the box centre.
-        yaw: global headings `[T]`.
-        speed: `[T]` m/s.
-        kind: "parked", "driving", "walking", "riding" or "static".
-        style: seed of its appearance (colours).
-    """
-
-    label: int
-    size: np.ndarray
-    xy: np.ndarray
-    yaw: np.ndarray
-    speed: np.ndarray
-    kind: str
-    style: int
-
-    @property
-    def name(self) -> str:
-        return DETECTION_CLASSES[self.label]
-
-    def attribute(self, step: int) -> str:
-        """The nuScenes attribute at a time step ("" for cones and barriers)."""
-        name, moving = self.name, self.speed[step] > 0.3
-        if name in VEHICLES:
-            if self.kind == "parked":
-                return "vehicle.parked"
-            return "vehicle.moving" if moving else "vehicle.stopped"
-        if name == "pedestrian":
-            return "pedestrian.moving" if moving else "pedestrian.standing"
-        if name in CYCLES:
-            return "cycle.with_rider" if self.kind == "riding" else "cycle.without_rider"
-        return ""
+__all__ = ["CLASS_SIZES", "EGO_SIZE", "Agent", "World", "simulate_world"]
 
 
 @dataclass
@@ -107,62 +55,6 @@ class World:
     buildings: np.ndarray
 
 
-class _Placer:
-    """Places agents along the route, remembering which stretches of each strip are taken."""
-
-    def __init__(self, rng: np.random.Generator, layout: RoadLayout, t: np.ndarray) -> None:
-        self.rng, self.layout, self.t = rng, layout, t
-        self.agents: list[Agent] = []
-        self.taken: dict[tuple[str, int], list[tuple[float, float]]] = {}
-
-    def size(self, name: str) -> np.ndarray:
-        jitter = self.rng.uniform(0.9, 1.1, size=3)
-        if name in ("traffic_cone", "barrier"):
-            jitter = self.rng.uniform(0.97, 1.03, size=3)
-        return np.array(CLASS_SIZES[name]) * jitter
-
-    def free(self, strip: str, side: int, lo: float, hi: float, margin: float = 3.0) -> bool:
-        if self.layout.near_crossing(np.array([lo, hi]), margin).any():
-            return False
-        return all(hi <= a or lo >= b for a, b in self.taken.get((strip, side), []))
-
-    def take(self, strip: str, side: int, lo: float, hi: float) -> None:
-        self.taken.setdefault((strip, side), []).append((lo, hi))
-
-    def add(
-        self,
-        name: str,
-        path: Polyline,
-        s: np.ndarray | float,
-        d: float,
-        *,
-        kind: str,
-        reverse: bool = False,
-        size: np.ndarray | None = None,
-        yaw_offset: float = 0.0,
-    ) -> Agent:
-        s = np.broadcast_to(np.asarray(s, dtype=np.float64), self.t.shape)
-        xy, yaw = motion.follow(path, s, d, reverse)
-        speed = np.hypot(*motion.velocity(xy).T)
-        agent = Agent(
-            DETECTION_CLASSES.index(name),
-            self.size(name) if size is None else size,
-            xy,
-            yaw + yaw_offset,
-            speed,
-            kind,
-            int(self.rng.integers(1 << 30)),
-        )
-        self.agents.append(agent)
-        return agent
-
-
-def _choice(rng: np.random.Generator, weights: dict[str, float]) -> str:
-    names = list(weights)
-    p = np.array([weights[n] for n in names])
-    return names[int(rng.choice(len(names), p=p / p.sum()))]
-
-
 def _ego_speed(rng: np.random.Generator, t: np.ndarray) -> np.ndarray:
     u = rng.random()
     if u < 0.12:
@@ -172,205 +64,6 @@ def _ego_speed(rng: np.random.Generator, t: np.ndarray) -> np.ndarray:
     if u < 0.37:
         return motion.start_at(t, rng.uniform(5, 10), rng.uniform(0, 6))
     return motion.cruise(t, rng.uniform(4, 12), rng.uniform(-0.4, 0.4))
-
-
-def _roadworks(p: _Placer, route: Polyline, side: int, lo: float) -> None:
-    """Cones along the lane edge, barriers at the kerb, and a construction vehicle inside."""
-    rng = p.rng
-    hi = lo + rng.uniform(20, 35)
-    if not p.free("parking", side, lo, hi) or not p.free("bike", side, lo, hi):
-        return
-    p.take("parking", side, lo, hi)
-    p.take("bike", side, lo, hi)
-    for s in np.arange(lo, hi, rng.uniform(2.5, 4.0)):
-        p.add("traffic_cone", route, s, side * (LANE + 0.25), kind="static")
-    for s in np.arange(lo + 1.5, hi - 1.0, 2.7):
-        p.add("barrier", route, s, side * (ROAD_HALF - 0.4), kind="static", yaw_offset=np.pi / 2)
-    name = _choice(rng, {"construction_vehicle": 0.7, "truck": 0.2, "trailer": 0.1})
-    size = p.size(name)
-    if size[0] < hi - lo - 4:
-        s = rng.uniform(lo + 2 + size[0] / 2, hi - 2 - size[0] / 2)
-        p.add(name, route, s, side * (LANE + 1.7), kind="parked", reverse=side > 0, size=size)
-
-
-def _parking(p: _Placer, route: Polyline, side: int, lo: float, hi: float, density: float) -> None:
-    rng, s = p.rng, lo + p.rng.uniform(0, 6)
-    weights = {
-        "car": 0.8,
-        "truck": 0.08,
-        "trailer": 0.04,
-        "bus": 0.03,
-        "construction_vehicle": 0.05,
-    }
-    while s < hi:
-        name = _choice(rng, weights)
-        size = p.size(name)
-        if rng.random() < min(0.9, 0.45 * density) and p.free("parking", side, s, s + size[0]):
-            p.take("parking", side, s, s + size[0])
-            yaw_noise = rng.normal(0, 0.03)
-            p.add(
-                name,
-                route,
-                s + size[0] / 2,
-                side * PARKING_CENTRE + rng.normal(0, 0.1),
-                kind="parked",
-                reverse=side > 0,
-                size=size,
-                yaw_offset=yaw_noise,
-            )
-            s += size[0] + rng.uniform(0.8, 3.0)
-        else:
-            s += rng.uniform(3, 12)
-
-
-def _lane_traffic(p: _Placer, route: Polyline, ego_s: np.ndarray, density: float) -> None:
-    """Vehicles ahead of and behind the ego in its lane, with gaps that never close."""
-    rng, t = p.rng, p.t
-    ego_speed = np.gradient(ego_s, motion.DT)
-    weights = {
-        "car": 0.72,
-        "truck": 0.1,
-        "bus": 0.07,
-        "motorcycle": 0.08,
-        "construction_vehicle": 0.03,
-    }
-    for direction in (1, -1):
-        s_prev, dv_prev, len_prev = ego_s[0], 0.0, 4.1
-        for _ in range(rng.poisson(1.6 * density)):
-            name = _choice(rng, weights)
-            size = p.size(name)
-            gap = rng.uniform(10, 40)
-            s0 = s_prev + direction * ((len_prev + size[0]) / 2 + gap)
-            # The leader of a pair may not be slower than this bound, or the gap would close.
-            bound = (gap - 5.0) / t[-1]
-            dv = rng.uniform(-1.5, 2.0)
-            dv = max(dv, dv_prev - bound) if direction > 0 else min(dv, dv_prev + bound)
-            s = s0 + motion.distance(np.clip(ego_speed + dv, 0, None))
-            kind = "riding" if name == "motorcycle" else "driving"
-            p.add(name, route, s, -LANE_CENTRE, kind=kind, size=size)
-            s_prev, dv_prev, len_prev = s0, dv, size[0]
-
-
-def _oncoming(p: _Placer, route: Polyline, lo: float, hi: float, density: float) -> None:
-    rng, t = p.rng, p.t
-    speed = motion.cruise(t, rng.uniform(5, 13), rng.uniform(-0.3, 0.3))
-    weights = {"car": 0.72, "truck": 0.1, "bus": 0.07, "motorcycle": 0.08, "trailer": 0.03}
-    s = hi + rng.uniform(0, 60)
-    while s > lo:
-        if rng.random() < min(0.9, 0.5 * density):
-            name = _choice(rng, weights)
-            kind = "riding" if name == "motorcycle" else "driving"
-            p.add(name, route, s - motion.distance(speed), LANE_CENTRE, kind=kind, reverse=True)
-        s -= rng.uniform(15, 50)
-
-
-def _cyclists(p: _Placer, route: Polyline, lo: float, hi: float, density: float) -> None:
-    rng, t = p.rng, p.t
-    for side in (-1, 1):
-        if p.taken.get(("bike", side)):
-            continue  # roadworks close this bike lane
-        speed = motion.cruise(t, rng.uniform(2.5, 6), 0.0)
-        for _ in range(rng.poisson(0.8 * density)):
-            s0 = rng.uniform(lo, hi)
-            s = s0 - side * motion.distance(speed)
-            size = p.size("bicycle") if rng.random() < 0.8 else p.size("motorcycle")
-            name = "bicycle" if size[0] < 1.9 else "motorcycle"
-            p.add(name, route, s, side * BIKE_CENTRE, kind="riding", reverse=side > 0, size=size)
-
-
-def _sidewalks(p: _Placer, route: Polyline, lo: float, hi: float, density: float) -> None:
-    rng, t = p.rng, p.t
-    for side in (-1, 1):
-        for _ in range(rng.poisson(5 * density)):
-            s0, d = rng.uniform(lo, hi), side * (ROAD_HALF + rng.uniform(1.7, SIDEWALK - 0.4))
-            if rng.random() < 0.35:
-                speed = np.zeros_like(t)
-            else:
-                speed = motion.cruise(t, rng.uniform(0.8, 1.7), 0.0) * rng.choice([-1, 1])
-            p.add(
-                "pedestrian",
-                route,
-                s0 + motion.distance(speed),
-                d,
-                kind="walking",
-                reverse=bool(speed[0] < 0),
-            )
-        for _ in range(rng.poisson(0.8 * density)):
-            s0 = rng.uniform(lo, hi)
-            if not p.free("kerb", side, s0 - 0.5, s0 + 0.5):
-                continue
-            p.take("kerb", side, s0 - 0.5, s0 + 0.5)
-            name = "bicycle" if rng.random() < 0.6 else "motorcycle"
-            size = p.size(name)
-            size[2] *= 0.8 if name == "bicycle" else 0.75  # no rider
-            p.add(
-                name,
-                route,
-                s0,
-                side * (ROAD_HALF + 0.15 + size[0] / 2),
-                kind="parked",
-                size=size,
-                yaw_offset=side * np.pi / 2,
-            )
-
-
-def _crosswalk(p: _Placer, route: Polyline, s: float, count: int) -> None:
-    """Pedestrians crossing the route at arc length `s`, some waiting at the kerb first."""
-    rng, t = p.rng, p.t
-    centre, heading = route.pose(np.array(s))
-    normal = np.array([-np.sin(heading), np.cos(heading)])
-    half = ROAD_HALF + 1.2
-    line = Polyline(centre + np.linspace(-half, half, 50)[:, None] * normal)
-    for i in range(count):
-        speed = rng.uniform(0.9, 1.6)
-        t0 = rng.uniform(-line.length / speed, t[-1] - 1.0)
-        walked = np.clip(speed * (t - t0), 0, line.length)
-        reverse = bool(rng.random() < 0.5)
-        along = line.length - walked if reverse else walked
-        p.add("pedestrian", line, along, (i - count / 2) * 0.8, kind="walking", reverse=reverse)
-
-
-def _cross_traffic(p: _Placer, route: Polyline, ego_s: np.ndarray, k: int) -> None:
-    """Traffic on the k-th crossing street: waiting at the stop line, or passing while the
-    ego is far from the junction."""
-    rng, t, layout = p.rng, p.t, p.layout
-    street, s_junction = layout.crossings[k], layout.crossing_s[k]
-    mid = street.length / 2
-    for reverse in (False, True):
-        d = LANE_CENTRE if reverse else -LANE_CENTRE
-        sign = -1 if reverse else 1
-        for q in range(rng.integers(0, 3)):
-            name = _choice(rng, {"car": 0.8, "truck": 0.1, "bus": 0.1})
-            size = p.size(name)
-            v = rng.uniform(6, 11)
-            s0 = mid - sign * rng.uniform(30, 80)
-            s = s0 + sign * v * t
-            at_junction = np.abs(s - mid) < ROAD_HALF + size[0]
-            if at_junction.any() and (np.abs(ego_s[at_junction] - s_junction) < 30).any():
-                s = np.full_like(t, mid - sign * (ROAD_HALF + 2.5 + size[0] / 2 + q * 7.0))
-            p.add(name, street, s, d, kind="driving", reverse=reverse, size=size)
-        for _ in range(rng.poisson(1.0)):
-            s0 = mid + rng.choice([-1, 1]) * rng.uniform(ROAD_HALF + 8, 60)
-            p.add("car", street, s0, -sign * PARKING_CENTRE, kind="parked", reverse=reverse)
-
-
-def _buildings(rng: np.random.Generator, layout: RoadLayout, lo: float, hi: float) -> np.ndarray:
-    rows = []
-    for street, skip in [(layout.route, layout.crossing_s)] + [
-        (c, [c.length / 2]) for c in layout.crossings
-    ]:
-        clear = ROAD_HALF + SIDEWALK + 2
-        s_lo, s_hi = (lo, hi) if street is layout.route else (0.0, street.length)
-        for side in (-1, 1):
-            s = s_lo + rng.uniform(0, 5)
-            while s < s_hi:
-                length, depth = rng.uniform(8, 16), rng.uniform(8, 16)
-                if all(abs(s + length / 2 - c) > clear + length / 2 for c in skip):
-                    d = side * (ROAD_HALF + SIDEWALK + 0.8 + depth / 2)
-                    xy, h = street.pose(np.array(s + length / 2), d)
-                    rows.append([*xy, h, length, depth, rng.uniform(5, 18), rng.integers(1 << 30)])
-                s += length + rng.uniform(1, 6)
-    return np.array(rows, dtype=np.float64).reshape(-1, 7)
 
 
 def simulate_world(rng: np.random.Generator, keyframes: int, density: float = 1.0) -> World:
@@ -384,32 +77,32 @@ def simulate_world(rng: np.random.Generator, keyframes: int, density: float = 1.
     route = layout.route
     ego_xy, ego_yaw = motion.follow(route, ego_s, -LANE_CENTRE)
 
-    p = _Placer(rng, layout, t)
+    p = Placer(rng, layout, t)
     lo, hi = ego_start - 50, ego_s[-1] + 90
     if rng.random() < 0.5 * min(density, 1.5):
-        _roadworks(p, route, int(rng.choice([-1, 1])), rng.uniform(ego_start - 10, hi - 40))
+        place_roadworks(p, route, int(rng.choice([-1, 1])), rng.uniform(ego_start - 10, hi - 40))
     for side in (-1, 1):
-        _parking(p, route, side, lo, hi, density)
-    _lane_traffic(p, route, ego_s, density)
-    _oncoming(p, route, lo, hi, density)
-    _cyclists(p, route, lo, hi, density)
-    _sidewalks(p, route, lo, hi, density)
+        place_parking(p, route, side, lo, hi, density)
+    place_lane_traffic(p, route, ego_s, density)
+    place_oncoming(p, route, lo, hi, density)
+    place_cyclists(p, route, lo, hi, density)
+    place_sidewalks(p, route, lo, hi, density)
     for k, s in enumerate(layout.crossing_s):
         for offset in (-(ROAD_HALF + 2.5), ROAD_HALF + 2.5):
-            _crosswalk(p, route, s + offset, int(rng.poisson(1.2 * density)))
-        _cross_traffic(p, route, ego_s, k)
+            place_crosswalk(p, route, s + offset, int(rng.poisson(1.2 * density)))
+        place_cross_traffic(p, route, ego_s, k)
     if rng.random() < 0.6:
-        _crosswalk(p, route, rng.uniform(ego_start + 15, hi - 20), 1 + int(rng.poisson(0.5)))
+        place_crosswalk(p, route, rng.uniform(ego_start + 15, hi - 20), 1 + int(rng.poisson(0.5)))
     for _ in range(rng.poisson(1.0 * density)):
         s, side = rng.uniform(lo, hi), int(rng.choice([-1, 1]))
         if p.free("bike", side, s - 1, s + 1):
             p.add(
-                _choice(rng, {"traffic_cone": 0.6, "barrier": 0.4}),
+                choose(rng, {"traffic_cone": 0.6, "barrier": 0.4}),
                 route,
                 s,
                 side * (ROAD_HALF - 0.5),
                 kind="static",
                 yaw_offset=np.pi / 2,
             )
-    buildings = _buildings(rng, layout, lo - 40, hi + 60)
+    buildings = place_buildings(rng, layout, lo - 40, hi + 60)
     return World(layout, t, keyframes, ego_xy, ego_yaw, p.agents, buildings)
