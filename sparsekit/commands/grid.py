@@ -29,7 +29,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from sparsekit.grid.spec import load_grid, parse_shard
+    from sparsekit.grid.expand import load_grid, parse_shard
 
     if args.merge:
         if args.grid:
@@ -62,8 +62,8 @@ def _need_out(args: argparse.Namespace) -> Path:
 def listing(grid: Any, shard: tuple[int, int] | None, out: Path | None) -> str:
     """The runs a grid (shard) expands to: id, row, seed, the row's overrides; with `out`,
     whether each is finished there."""
+    from sparsekit.grid.expand import shard_runs
     from sparsekit.grid.results import RESULTS, finished_ids, read_results
-    from sparsekit.grid.spec import shard_runs
 
     runs = shard_runs(grid.runs, shard)
     done = finished_ids(read_results(out / RESULTS)) if out else None

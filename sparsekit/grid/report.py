@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from sparsekit.grid.spec import flatten
+from sparsekit.grid.expand import flatten
 from sparsekit.recipe import atomic_write_text
 
 # Accuracy columns of Table 4 after NDS and mAP, as evaluate() names them.

@@ -33,6 +33,7 @@ def cut_torn_tail(path: Path) -> None:
 
 def append_result(path: Path, record: dict[str, Any]) -> None:
     """Append one record as one complete line: a single `write`, then flush and fsync."""
+    path.parent.mkdir(parents=True, exist_ok=True)
     cut_torn_tail(path)
     line = (json.dumps(record, sort_keys=True, default=float) + "\n").encode()
     fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)

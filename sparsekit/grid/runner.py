@@ -20,8 +20,9 @@ from pathlib import Path
 from typing import Any
 
 from sparsekit.errors import UserError
+from sparsekit.grid.expand import Grid, Run, shard_runs
 from sparsekit.grid.results import RESULTS, append_result, cut_torn_tail, read_results
-from sparsekit.grid.spec import PRETRAIN_DIR, BenchSpec, Grid, Run, shard_runs
+from sparsekit.grid.spec import PRETRAIN_DIR, BenchSpec
 from sparsekit.recipe import Recipe, atomic_write_text
 
 METRICS = ("mAP", "NDS", "mAP_RA", "NDS_RA", "mAP_RM", "NDS_RM", "mkr", "query_keep")

@@ -1,0 +1,305 @@
+"""A grid expanded into runs: every row at every seed as a full recipe and a bench recipe,
+validated before any work starts, so a typo in the last row fails in a second, not after the
+first hour of training."""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from sparsekit.errors import UserError
+from sparsekit.grid.spec import PRETRAIN_DIR, BenchSpec, GridSpec, RowSpec, check_spec
+from sparsekit.recipe import Recipe
+from sparsekit.recipe.load import apply_overrides, deep_merge, read_toml, resolve_chain
+from sparsekit.recipe.schema import recipe_from_table
+from sparsekit.recipe.validate import build, to_table
+
+
+@dataclass(frozen=True)
+class Run:
+    """One row at one seed: what to train, evaluate and bench.
+
+    Attributes:
+        id: `<row>-s<seed>`, the run folder's name and the key in results.jsonl.
+        row: the row's name; `row_index` its position in the grid.
+        seed: the recipe seed of this run.
+        recipe: the fine-tuning recipe (`train.init` is the pre-trained checkpoint).
+        bench: the row's bench recipe; `dense_bench` the dense one timed beside it.
+        overrides: the row's own changes as `key=value` (for `--list` and the tables).
+        strategy: the run's resolved `[strategy]` table.
+        reference: whether this is the grid's reference row.
+        note: the row's note.
+        config_sha: hash of everything that defines the run's numbers (paths excluded), so
+            results of the same run from two machines can be told apart from different runs.
+    """
+
+    id: str
+    row: str
+    row_index: int
+    seed: int
+    recipe: Recipe
+    bench: Recipe
+    dense_bench: Recipe
+    overrides: tuple[str, ...]
+    strategy: dict[str, Any]
+    reference: bool
+    note: str
+    config_sha: str
+
+
+@dataclass
+class Grid:
+    """A grid file read and checked: its spec, where it lives, and the runs it expands to."""
+
+    spec: GridSpec
+    path: Path
+    runs: list[Run]
+    pretrain_checkpoint: Path | None
+    pretrain_recipe: Recipe | None
+
+    @property
+    def name(self) -> str:
+        return self.spec.name or self.path.stem
+
+
+def load_grid(path: str | Path, overrides: list[str] = (), out: Path | None = None) -> Grid:
+    """Read and validate a grid file and every run it expands to, before any work starts.
+
+    Args:
+        path: the grid TOML file.
+        overrides: `--set` overrides applied to every run's recipe (and the pre-training).
+        out: the output folder (where the pre-training goes when it has to be trained).
+    """
+    path = Path(path)
+    file = str(path)
+    spec = build(GridSpec, read_toml(path), file=file)
+    check_spec(spec, file)
+    here = path.resolve().parent
+    checkpoint = _path(here, spec.pretrain.checkpoint) if spec.pretrain.checkpoint else None
+    pretrain_recipe = None
+    if checkpoint is None or not checkpoint.is_file():
+        if not spec.pretrain.recipe:
+            why = f"checkpoint {spec.pretrain.checkpoint!r} not found; " if checkpoint else ""
+            raise UserError(
+                f"{why}give pretrain.checkpoint (an existing file) or pretrain.recipe (a dense "
+                "recipe trained once into DIR/pretrain/)",
+                file=file,
+                key="pretrain",
+            )
+        pretrain_recipe = load_part(
+            here,
+            spec.pretrain.recipe,
+            [*spec.set, *spec.pretrain.set, *overrides],
+            file,
+            "pretrain.recipe",
+        )
+        checkpoint = None
+    init = checkpoint or (out or Path("DIR")).resolve() / PRETRAIN_DIR / "final.pt"
+    runs = expand(spec, here, file, list(overrides), init)
+    return Grid(spec, path, runs, checkpoint, pretrain_recipe)
+
+
+def expand(spec: GridSpec, here: Path, file: str, overrides: list[str], init: Path) -> list[Run]:
+    """Every row at every seed, in row-major order, each recipe validated."""
+    dense_bench = load_bench(here, spec.bench.recipe, {"name": "dense"}, spec, file, "bench")
+    reference = spec.reference or next(
+        (r.name for r in spec.rows if r.strategy.get("name", "dense") == "dense"), ""
+    )
+    runs = []
+    for i, row in enumerate(spec.rows):
+        key = f"rows[{i}]"
+        recipes = [
+            row_recipe(spec, row, here, file, key, overrides, seed, f"{row.name}-s{seed}", init)
+            for seed in spec.seeds
+        ]
+        # The bench recipe takes the row's resolved strategy (also when it comes from a row
+        # recipe rather than the row's own keys); seeds do not change a strategy.
+        strategy = to_table(recipes[0].strategy)
+        if row.bench_recipe:
+            bench = load_bench(here, row.bench_recipe, {}, spec, file, f"{key}.bench_recipe")
+        else:
+            bench = load_bench(here, spec.bench.recipe, strategy, spec, file, key)
+        bench = dataclasses.replace(bench, name=row.name)
+        for seed, recipe in zip(spec.seeds, recipes, strict=True):
+            runs.append(
+                Run(
+                    id=recipe.name,
+                    row=row.name,
+                    row_index=i,
+                    seed=seed,
+                    recipe=recipe,
+                    bench=bench,
+                    dense_bench=dense_bench,
+                    overrides=tuple(row_overrides(row)),
+                    strategy=strategy,
+                    reference=row.name == reference,
+                    note=row.note,
+                    config_sha=config_sha(recipe, bench, dense_bench, spec.bench),
+                )
+            )
+    return runs
+
+
+def row_recipe(
+    spec: GridSpec,
+    row: RowSpec,
+    here: Path,
+    file: str,
+    key: str,
+    overrides: list[str],
+    seed: int,
+    run_id: str,
+    init: Path,
+) -> Recipe:
+    """The fine-tuning recipe of one row at one seed: the row's recipe (or the grid's), the
+    grid's `set`, the row's strategy and fine-tuning keys and `set`, then `--set`; the seed,
+    the name and `train.init` come last so that nothing can undo the grid's structure."""
+    source = _existing(
+        here, row.recipe or spec.recipe, file, f"{key}.recipe" if row.recipe else "recipe"
+    )
+    try:
+        data = apply_overrides(resolve_chain(source), spec.set)
+        data = merge_strategy(data, row.strategy)
+        train = deep_merge(deep_merge(data.get("train", {}), spec.finetune), row.finetune)
+        data["train"] = train
+        data = apply_overrides(data, [*row.set, *overrides])
+        data["train"] = {**data.get("train", {}), "init": str(init)}
+        data.update(seed=seed, name=run_id)
+        return recipe_from_table(data, file=str(source))
+    except UserError as err:
+        raise UserError(
+            f"(row {row.name!r}, recipe {source.name}) {err.message}",
+            file=file,
+            key=".".join(p for p in (key, err.key) if p),
+        ) from None
+
+
+def load_bench(
+    here: Path, recipe: str, strategy: dict[str, Any], spec: GridSpec, file: str, key: str
+) -> Recipe:
+    """A bench recipe: the file with the bench `set` and a row's strategy keys over it."""
+    source = _existing(here, recipe, file, key if key.endswith("recipe") else "bench.recipe")
+    try:
+        data = merge_strategy(apply_overrides(resolve_chain(source), spec.bench.set), strategy)
+        return recipe_from_table(data, file=str(source))
+    except UserError as err:
+        raise UserError(
+            f"(bench recipe {source.name}) {err.message}",
+            file=file,
+            key=".".join(p for p in (key, err.key) if p),
+        ) from None
+
+
+def load_part(here: Path, recipe: str, overrides: list[str], file: str, key: str) -> Recipe:
+    """A recipe named by the grid, with overrides, errors naming the grid's key."""
+    source = _existing(here, recipe, file, key)
+    try:
+        return recipe_from_table(
+            apply_overrides(resolve_chain(source), overrides), file=str(source)
+        )
+    except UserError as err:
+        raise UserError(
+            f"(recipe {source.name}) {err.message}",
+            file=file,
+            key=".".join(p for p in (key, err.key) if p),
+        ) from None
+
+
+def merge_strategy(data: dict[str, Any], strategy: dict[str, Any]) -> dict[str, Any]:
+    """`strategy` over the recipe's `[strategy]`: another strategy's name starts a fresh table
+    (the old one's keys would not be valid for it); the same name merges key by key."""
+    if not strategy:
+        return data
+    current = data.get("strategy", {})
+    same = isinstance(current, dict) and strategy.get("name", current.get("name", "dense")) == (
+        current.get("name", "dense")
+    )
+    return {**data, "strategy": deep_merge(current, strategy) if same else dict(strategy)}
+
+
+def row_overrides(row: RowSpec) -> list[str]:
+    """The row's own changes, spelt like `--set` (what `--list` and the tables show)."""
+    items = [f"recipe={toml_value(row.recipe)}"] if row.recipe else []
+    items += [f"strategy.{k}={toml_value(v)}" for k, v in flatten(row.strategy).items()]
+    items += [f"train.{k}={toml_value(v)}" for k, v in flatten(row.finetune).items()]
+    return [*items, *row.set]
+
+
+def flatten(table: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """Nested tables as dotted keys: `{"tokens": {"layers": [1]}}` -> `{"tokens.layers": [1]}`."""
+    out: dict[str, Any] = {}
+    for key, value in table.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, dict):
+            out.update(flatten(value, f"{name}."))
+        else:
+            out[name] = value
+    return out
+
+
+def toml_value(value: Any) -> str:
+    """A value as TOML writes it inline (what `--set` reads back)."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return json.dumps(value)
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(toml_value(v) for v in value) + "]"
+    if isinstance(value, dict):
+        return "{ " + ", ".join(f"{k} = {toml_value(v)}" for k, v in value.items()) + " }"
+    return repr(value)
+
+
+def config_sha(recipe: Recipe, bench: Recipe, dense: Recipe, timing: BenchSpec) -> str:
+    """A short hash of the run's resolved recipes and timing settings, paths left out (the
+    checkpoint path differs between machines, the run does not)."""
+    portable = dataclasses.replace(recipe, train=dataclasses.replace(recipe.train, init=""))
+    text = "\n".join(
+        [
+            portable.to_toml(),
+            bench.to_toml(),
+            dense.to_toml(),
+            json.dumps([timing.repeats, timing.warmup, timing.threads]),
+        ]
+    )
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def parse_shard(text: str) -> tuple[int, int]:
+    """`I/N` as (I, N) with 0 <= I < N."""
+    index, sep, count = text.partition("/")
+    try:
+        i, n = int(index), int(count)
+    except ValueError:
+        i, n = -1, 0
+    if not sep or not 0 <= i < n:
+        raise UserError(f"{text!r} is not I/N with 0 <= I < N; write e.g. 0/4", file="--shard")
+    return i, n
+
+
+def shard_runs(runs: list[Run], shard: tuple[int, int] | None) -> list[Run]:
+    """Every N-th run starting at I (all runs without a shard)."""
+    if shard is None:
+        return runs
+    i, n = shard
+    return runs[i::n]
+
+
+def _path(here: Path, value: str) -> Path:
+    p = Path(value).expanduser()
+    return p if p.is_absolute() else here / p
+
+
+def _existing(here: Path, value: str, file: str, key: str) -> Path:
+    p = _path(here, value)
+    if not p.is_file():
+        raise UserError(
+            f"file {value!r} not found (looked at {p}); give a path relative to the grid file",
+            file=file,
+            key=key,
+        )
+    return p

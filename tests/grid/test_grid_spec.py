@@ -1,0 +1,200 @@
+"""The grid file: expansion into runs, validation before any work, shards, `--list`."""
+
+from __future__ import annotations
+
+import pytest
+from conftest import HEADER, MICRO, ROWS, write_grid
+
+from sparsekit.errors import UserError
+from sparsekit.grid.expand import load_grid, merge_strategy, parse_shard, shard_runs
+
+
+def test_rows_cross_seeds_into_run_ids_in_row_major_order(tmp_path):
+    path = write_grid(tmp_path, HEADER.replace("seeds = [0]", "seeds = [0, 3]") + ROWS)
+    grid = load_grid(path, out=tmp_path / "out")
+    assert [r.id for r in grid.runs] == ["dense-s0", "dense-s3", "random-0.5-s0", "random-0.5-s3"]
+    assert [(r.row, r.seed, r.recipe.seed) for r in grid.runs] == [
+        ("dense", 0, 0),
+        ("dense", 3, 3),
+        ("random-0.5", 0, 0),
+        ("random-0.5", 3, 3),
+    ]
+    assert [r.recipe.strategy.name for r in grid.runs] == ["dense", "dense", "random", "random"]
+    assert grid.runs[2].recipe.strategy.tkr == 0.5
+    assert [r.reference for r in grid.runs] == [True, True, False, False]
+    init = (tmp_path / "out" / "pretrain" / "final.pt").resolve()
+    assert {r.recipe.train.init for r in grid.runs} == {str(init)}
+
+
+def test_row_finetune_keys_override_the_grid_finetune_table(tmp_path):
+    rows = ROWS.replace("tkr = 0.5 }", "tkr = 0.5 }\nfinetune = { steps = 7 }")
+    text = HEADER + "\n[finetune]\nsteps = 5\nlr = 1e-4\n" + rows
+    grid = load_grid(write_grid(tmp_path, text))
+    dense, random = (r.recipe.train for r in grid.runs)
+    assert (dense.steps, dense.lr) == (5, 1e-4)
+    assert (random.steps, random.lr) == (7, 1e-4)
+
+
+def test_set_applies_to_every_run_and_to_the_pretraining(tmp_path):
+    grid = load_grid(write_grid(tmp_path, HEADER + ROWS), ["train.batch_size=3"])
+    assert {r.recipe.train.batch_size for r in grid.runs} == {3}
+    assert grid.pretrain_recipe.train.batch_size == 3
+
+
+def test_another_strategy_replaces_the_table_and_the_same_one_merges_into_it():
+    data = {"strategy": {"name": "store3d", "tkr": 0.5, "buffer": "remove"}}
+    assert merge_strategy(data, {"name": "random", "tkr": 0.3})["strategy"] == {
+        "name": "random",
+        "tkr": 0.3,
+    }
+    assert merge_strategy(data, {"tkr": 0.1})["strategy"] == {
+        "name": "store3d",
+        "tkr": 0.1,
+        "buffer": "remove",
+    }
+
+
+def test_bench_recipe_takes_the_row_strategy_beside_a_dense_one(tmp_path):
+    grid = load_grid(write_grid(tmp_path, HEADER + ROWS))
+    run = grid.runs[1]
+    assert (run.bench.strategy.name, run.bench.strategy.tkr) == ("random", 0.5)
+    assert run.dense_bench.strategy.name == "dense"
+    assert run.bench.name == "random-0.5"
+
+
+def test_an_existing_checkpoint_is_used_relative_to_the_grid_file(tmp_path):
+    (tmp_path / "ckpt").mkdir()
+    (tmp_path / "ckpt" / "dense.pt").write_bytes(b"")
+    text = HEADER.replace("[pretrain]\n", '[pretrain]\ncheckpoint = "ckpt/dense.pt"\n')
+    grid = load_grid(write_grid(tmp_path, text + ROWS))
+    assert grid.pretrain_checkpoint == (tmp_path / "ckpt" / "dense.pt").resolve()
+    assert grid.pretrain_recipe is None
+    assert grid.runs[0].recipe.train.init == str(grid.pretrain_checkpoint)
+
+
+def test_config_sha_ignores_the_output_folder_but_not_the_row(tmp_path):
+    path = write_grid(tmp_path, HEADER + ROWS)
+    a, b = load_grid(path, out=tmp_path / "a"), load_grid(path, out=tmp_path / "b")
+    assert [r.config_sha for r in a.runs] == [r.config_sha for r in b.runs]
+    changed = write_grid(tmp_path, HEADER + ROWS.replace("0.5 }", "0.4 }"), "other.toml")
+    assert load_grid(changed).runs[1].config_sha != a.runs[1].config_sha
+
+
+BAD = [
+    ('[[rows]]\nnmae = "a"\n', "rows[0].nmae: unknown key; did you mean 'name'?"),
+    (
+        '[[rows]]\nname = "a"\n[[rows]]\nname = "a"\n',
+        "rows[1].name: duplicate row name 'a' (also rows[0])",
+    ),
+    ('[[rows]]\nname = "a b"\n', "rows[0].name: 'a b' is not a run-folder name"),
+    (
+        '[[rows]]\nname = "a"\nstrategy = { name = "random", tkkr = 0.5 }\n',
+        "rows[0].strategy.tkkr: (row 'a', recipe micro.toml) unknown key; did you mean 'tkr'?",
+    ),
+    (
+        '[[rows]]\nname = "a"\nstrategy = { name = "random", tkr = 1.5 }\n',
+        "rows[0].strategy.tkr: (row 'a', recipe micro.toml) 1.5 is outside (0, 1]",
+    ),
+    (
+        '[[rows]]\nname = "a"\nstrategy = { name = "store3d", buffer = "keep" }\n',
+        "rows[0].strategy.buffer: (row 'a', recipe micro.toml) got a string 'keep'; "
+        "expected one of 'store', 'remove'",
+    ),
+    (
+        '[[rows]]\nname = "a"\nfinetune = { stepz = 3 }\n',
+        "rows[0].finetune.stepz: unknown key; did you mean 'steps'?",
+    ),
+    (
+        '[[rows]]\nname = "a"\nfinetune = { steps = "3" }\n',
+        "rows[0].finetune.steps: got a string '3'; expected an integer",
+    ),
+    ('[[rows]]\nname = "a"\nrecipe = "nope.toml"\n', "rows[0].recipe: file 'nope.toml' not found"),
+    ('[[rows]]\nname = "a"\nset = ["nosuch.key=1"]\n', "rows[0].nosuch: (row 'a', recipe"),
+    ("", "rows: no rows"),
+]
+
+
+@pytest.mark.parametrize(("rows", "expected"), BAD)
+def test_a_bad_row_is_named_with_what_would_be_valid(tmp_path, rows, expected):
+    with pytest.raises(UserError) as info:
+        load_grid(write_grid(tmp_path, HEADER + rows))
+    assert info.value.file == str(tmp_path / "grid.toml")
+    assert expected in info.value.line()
+
+
+BAD_TOP = [
+    ("seeds = [0]", "seeds = [0, 0]", "seeds: [0, 0] repeats a seed"),
+    ("seeds = [0]", 'seeds = "0"', "seeds: got a string '0'; expected an array of an integer"),
+    ('name = "t"', 'name = "t"\nreferense = "dense"', "referense: unknown key; did you mean"),
+    ('name = "t"', 'name = "t"\nreference = "nope"', "reference: 'nope' is not a row"),
+    ("repeats = 1", "repeats = 0", "bench.repeats: 0 is below 1"),
+    (f'recipe = "{MICRO}"\nseeds', 'recipe = "missing.toml"\nseeds', "recipe: file 'missing"),
+    (
+        f'[pretrain]\nrecipe = "{MICRO}"',
+        '[pretrain]\ncheckpoint = "none.pt"',
+        "pretrain: checkpoint 'none.pt' not found; give pretrain.checkpoint",
+    ),
+]
+
+
+@pytest.mark.parametrize(("old", "new", "expected"), BAD_TOP)
+def test_a_bad_grid_key_is_named_with_what_would_be_valid(tmp_path, old, new, expected):
+    assert old in HEADER
+    with pytest.raises(UserError) as info:
+        load_grid(write_grid(tmp_path, HEADER.replace(old, new) + ROWS))
+    assert expected in info.value.line()
+
+
+def test_shard_i_of_n_takes_every_nth_run_starting_at_i(tmp_path):
+    grid = load_grid(write_grid(tmp_path, HEADER.replace("[0]", "[0, 1, 2]") + ROWS))
+    ids = [r.id for r in grid.runs]
+    shards = [[r.id for r in shard_runs(grid.runs, (i, 4))] for i in range(4)]
+    assert shards == [ids[0::4], ids[1::4], ids[2::4], ids[3::4]]
+    assert sorted(sum(shards, [])) == sorted(ids)
+
+
+@pytest.mark.parametrize("text", ["4/4", "1", "a/b", "-1/2", "0/0"])
+def test_a_shard_outside_0_to_n_is_a_user_error(text):
+    with pytest.raises(UserError, match="is not I/N"):
+        parse_shard(text)
+
+
+def test_list_prints_each_run_with_its_row_seed_and_overrides(tmp_path, cli):
+    path = write_grid(tmp_path, HEADER.replace("[0]", "[0, 1]") + ROWS)
+    code, out, _ = cli("grid", str(path), "--list")
+    assert code == 0
+    assert out.splitlines() == [
+        f"grid t: 4 runs (2 rows x 2 seeds); from pre-training {MICRO} into DIR/pretrain/",
+        "run            row         seed  overrides",
+        'dense-s0       dense       0     strategy.name="dense"',
+        'dense-s1       dense       1     strategy.name="dense"',
+        'random-0.5-s0  random-0.5  0     strategy.name="random" strategy.tkr=0.5',
+        'random-0.5-s1  random-0.5  1     strategy.name="random" strategy.tkr=0.5',
+    ]
+
+
+def test_list_of_a_shard_with_out_marks_finished_runs(tmp_path, cli):
+    from conftest import record
+
+    from sparsekit.grid.results import append_result
+
+    path = write_grid(tmp_path, HEADER.replace("[0]", "[0, 1]") + ROWS)
+    append_result(tmp_path / "out" / "results.jsonl", record("random-0.5", 1))
+    code, out, _ = cli(
+        "grid", str(path), "--list", "--shard", "1/2", "--out", str(tmp_path / "out")
+    )
+    assert code == 0
+    assert [line.split()[:4] for line in out.splitlines()[2:]] == [
+        ["dense-s1", "dense", "1", "todo"],
+        ["random-0.5-s1", "random-0.5", "1", "done"],
+    ]
+
+
+def test_a_fresh_grid_into_a_non_empty_folder_is_refused_naming_resume(tmp_path, cli):
+    path = write_grid(tmp_path, HEADER + ROWS)
+    (tmp_path / "out").mkdir()
+    (tmp_path / "out" / "something").write_text("x")
+    code, _, err = cli("grid", str(path), "--out", str(tmp_path / "out"))
+    assert code == 2
+    assert err.startswith(f"error: {tmp_path / 'out'}: ")
+    assert "--resume" in err
