@@ -67,12 +67,17 @@ def _plot(xy: np.ndarray) -> np.ndarray:
     return np.stack([-xy[..., 1], xy[..., 0]], -1)
 
 
-def _draw_boxes(ax, boxes: np.ndarray, edge, face, width: float, style: str = "-") -> None:
+def _draw_boxes(
+    ax, boxes: np.ndarray, edge, face, width: float, style: str = "-", zorder: float = 2
+) -> None:
     for corners in box_footprints(boxes) if len(boxes) else []:
         pts = _plot(corners)
-        ax.add_patch(Polygon(pts, closed=True, facecolor=face, edgecolor=edge, lw=width, ls=style))
+        ax.add_patch(
+            Polygon(pts, closed=True, facecolor=face, edgecolor=edge, lw=width, ls=style,
+                    zorder=zorder)
+        )  # fmt: skip
         # The front edge, heavier: the heading.
-        ax.plot(pts[:2, 0], pts[:2, 1], color=edge, lw=2 * width, ls=style)
+        ax.plot(pts[:2, 0], pts[:2, 1], color=edge, lw=2 * width, ls=style, zorder=zorder)
 
 
 def _draw_panel(ax, panel: BevPanel, scene: BevScene) -> None:
@@ -89,7 +94,9 @@ def _draw_panel(ax, panel: BevPanel, scene: BevScene) -> None:
     gt = np.asarray(scene.gt).reshape(-1, 9)
     _draw_boxes(ax, gt[~relevant], "black", "none", 0.8)
     _draw_boxes(ax, gt[relevant], _rgb(RELEVANT_COLOR), (*_rgb(RELEVANT_COLOR), 0.35), 1.2)
-    _draw_boxes(ax, np.asarray(scene.pred).reshape(-1, 9), _rgb(PRED_COLOR), "none", 0.9, "--")
+    # Predictions above the query points: they are what the queries became.
+    pred = np.asarray(scene.pred).reshape(-1, 9)
+    _draw_boxes(ax, pred, _rgb(PRED_COLOR), "none", 1.3, "--", zorder=4)
     length, width = scene.ego_size
     ego = np.array([[0.0, 0.0, 0.0, length, width, 1.5, 0.0, 0.0, 0.0]])
     _draw_boxes(ax, ego, "black", (0.2, 0.2, 0.2, 0.9), 1.0)

@@ -79,7 +79,7 @@ def camera_view(
     k[:2] *= scale
     k[:2, 2] += 0.5 * (scale - 1)
     relevant = np.asarray(relevant, dtype=bool)
-    thickness = max(1, scale // 2)
+    thickness = max(1, scale // 3)
     for box, rel in sorted(zip(np.asarray(gt).reshape(-1, 9), relevant, strict=True),
                            key=lambda br: bool(br[1])):  # fmt: skip
         color = RELEVANT_COLOR if rel else GT_COLOR

@@ -7,9 +7,10 @@ sample are those of evaluation.
 
 from __future__ import annotations
 
+from collections.abc import Sized
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import torch
 from tqdm import tqdm
@@ -95,7 +96,7 @@ def record_sample(
     except UserError as err:
         raise one_line(err) from None
     loader = val_loader(recipe.data)
-    size = len(loader.dataset)
+    size = len(cast(Sized, loader.dataset))
     if not 0 <= sample < size:
         raise UserError(
             f"sample {sample} is outside the validation split of {size} samples; use 0..{size - 1}",

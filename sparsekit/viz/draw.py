@@ -21,7 +21,7 @@ CATEGORY_COLORS: dict[int, tuple[int, int, int]] = {
 }
 GT_COLOR = (255, 255, 255)
 RELEVANT_COLOR = (255, 40, 40)
-PRED_COLOR = (0, 230, 255)
+PRED_COLOR = (0, 150, 170)  # teal: apart from the categories and from red
 
 # How strongly a category's colour covers its patch (dropped patches fade almost out).
 TINT_ALPHA: dict[int, float] = {KEPT: 0.25, STORED: 0.55, REACTIVATED: 0.55, DROPPED: 0.75,

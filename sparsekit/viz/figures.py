@@ -134,11 +134,14 @@ def write_query_bev(
         c = cats[s, 0]
         active = int(((c == KEPT) | (c == REACTIVATED)).sum())
         label = stage_label(sites, starts, k, "layer")
+        # Queries without reference points (none in this detector) would draw no points.
+        ref = sites[s].ref
+        ref = ref[0] if ref is not None else np.full((c.size, 3), np.nan)
         panels.append(
             BevPanel(
                 title=f"queries, stage {k + 1}/{len(starts)} ({label}): {active} of {c.size}\n"
                 f"{shares(c)}",
-                ref=sites[s].ref[0],
+                ref=ref,
                 cats=c,
             )
         )

@@ -69,17 +69,23 @@ def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def pictures(run_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[int, str, Path]:
+def pictures(run_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[int, Path]:
     """`sparsekit viz` on the run's second validation frame (the first one fills the memory)."""
     from sparsekit.cli import main
 
     out = tmp_path_factory.mktemp("viz-out")
-    code = main(["viz", str(run_dir), "--sample", "1", "--out", str(out)])
-    return code, "", out
+    # A model this small runs faster on one thread than split over several.
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        code = main(["viz", str(run_dir), "--sample", "1", "--out", str(out)])
+    finally:
+        torch.set_num_threads(threads)
+    return code, out
 
 
 def test_viz_writes_one_page_per_token_stage_and_the_bev(pictures):
-    code, _, out = pictures
+    code, out = pictures
     assert code == 0
     assert sorted(p.name for p in out.iterdir()) == [
         "bev.png",
@@ -90,7 +96,7 @@ def test_viz_writes_one_page_per_token_stage_and_the_bev(pictures):
 
 
 def test_token_pages_are_images_of_two_rows_of_three_upscaled_views(pictures):
-    _, _, out = pictures
+    _, out = pictures
     # Views of 64 x 192 are upscaled 4 times (to at least 600 wide), under a 52-pixel header,
     # 4 pixels apart.
     for page in out.glob("tokens_*.png"):
@@ -99,7 +105,7 @@ def test_token_pages_are_images_of_two_rows_of_three_upscaled_views(pictures):
 
 
 def test_the_bev_is_an_image_with_a_panel_per_query_stage(pictures):
-    _, _, out = pictures
+    _, out = pictures
     image = cv2.imread(str(out / "bev.png"))
     assert image is not None and image.shape == (562, 3 * 450, 3)
 
