@@ -103,12 +103,14 @@ def place_parking(
     p: Placer, route: Polyline, side: int, lo: float, hi: float, density: float
 ) -> None:
     rng, s = p.rng, lo + p.rng.uniform(0, 6)
+    # Rarer classes are over-represented relative to real streets: every class counts
+    # equally in mAP, so each needs enough examples to be learnt in a short run.
     weights = {
-        "car": 0.8,
-        "truck": 0.08,
-        "trailer": 0.04,
-        "bus": 0.03,
-        "construction_vehicle": 0.05,
+        "car": 0.7,
+        "truck": 0.1,
+        "trailer": 0.07,
+        "bus": 0.05,
+        "construction_vehicle": 0.08,
     }
     while s < hi:
         name = choose(rng, weights)
@@ -136,11 +138,11 @@ def place_lane_traffic(p: Placer, route: Polyline, ego_s: np.ndarray, density: f
     rng, t = p.rng, p.t
     ego_speed = np.gradient(ego_s, motion.DT)
     weights = {
-        "car": 0.72,
-        "truck": 0.1,
-        "bus": 0.07,
-        "motorcycle": 0.08,
-        "construction_vehicle": 0.03,
+        "car": 0.6,
+        "truck": 0.12,
+        "bus": 0.12,
+        "motorcycle": 0.12,
+        "construction_vehicle": 0.04,
     }
     for direction in (1, -1):
         s_prev, dv_prev, len_prev = ego_s[0], 0.0, 4.1
@@ -162,7 +164,7 @@ def place_lane_traffic(p: Placer, route: Polyline, ego_s: np.ndarray, density: f
 def place_oncoming(p: Placer, route: Polyline, lo: float, hi: float, density: float) -> None:
     rng, t = p.rng, p.t
     speed = motion.cruise(t, rng.uniform(5, 13), rng.uniform(-0.3, 0.3))
-    weights = {"car": 0.72, "truck": 0.1, "bus": 0.07, "motorcycle": 0.08, "trailer": 0.03}
+    weights = {"car": 0.6, "truck": 0.12, "bus": 0.12, "motorcycle": 0.12, "trailer": 0.04}
     s = hi + rng.uniform(0, 60)
     while s > lo:
         if rng.random() < min(0.9, 0.5 * density):
@@ -178,7 +180,7 @@ def place_cyclists(p: Placer, route: Polyline, lo: float, hi: float, density: fl
         if p.taken.get(("bike", side)):
             continue  # roadworks close this bike lane
         speed = motion.cruise(t, rng.uniform(2.5, 6), 0.0)
-        for _ in range(rng.poisson(0.8 * density)):
+        for _ in range(rng.poisson(1.2 * density)):
             s0 = rng.uniform(lo, hi)
             s = s0 - side * motion.distance(speed)
             size = p.size("bicycle") if rng.random() < 0.8 else p.size("motorcycle")

@@ -26,7 +26,7 @@ from sparsekit.data.render import FrameRender, SceneRenderer
 from sparsekit.data.scene import FUTURE_STEPS, SceneRecord, load_scene, save_scene
 from sparsekit.data.world import World, simulate_world
 
-GENERATOR_VERSION = 2  # bump when the world or renderer changes what a seed produces
+GENERATOR_VERSION = 3  # bump when the world or renderer changes what a seed produces
 ANNOTATION_RANGE = 60.0  # metres (BEV) from the ego within which agents are annotated
 SPLITS = {"train": 0, "val": 1}
 JPEG_QUALITY = 93

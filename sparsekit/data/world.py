@@ -79,7 +79,7 @@ def simulate_world(rng: np.random.Generator, keyframes: int, density: float = 1.
 
     p = Placer(rng, layout, t)
     lo, hi = ego_start - 50, ego_s[-1] + 90
-    if rng.random() < 0.5 * min(density, 1.5):
+    if rng.random() < 0.75 * min(density, 1.3):
         place_roadworks(p, route, int(rng.choice([-1, 1])), rng.uniform(ego_start - 10, hi - 40))
     for side in (-1, 1):
         place_parking(p, route, side, lo, hi, density)
