@@ -4,8 +4,9 @@ Usage:
     .venv/bin/python benchmarks/backbone_sparse.py [--preset tiny] [--views 6]
         [--size 128x352] [--repeats 15] [--threads 2] [--backward]
 
-Prints, per figure, the median over interleaved repeats (every variant once per round, so
-machine noise hits all alike), with a fixed thread count:
+Prints, per figure, the median time over interleaved repeats (every variant once per round,
+so machine noise hits all alike) and the median of the per-round ratio to the dense baseline,
+with a fixed thread count:
 
 1. the whole backbone: the plain dense path (`forward_dense`: reshape windows) against the
    sparse code path under the no-op dense strategy (keep 1.0), and under thinning strategies
@@ -47,16 +48,31 @@ from sparsekit.sparsity.routers import top_k_split
 from sparsekit.sparsity.stream import Stream
 
 
-def interleaved_medians(fns: dict[str, Callable[[], object]], repeats: int) -> dict[str, float]:
-    """Median seconds per call of each function, timed round-robin after one warm-up round."""
+def interleaved_timing(
+    fns: dict[str, Callable[[], object]], repeats: int, baseline: str
+) -> dict[str, tuple[float, float]]:
+    """Per function: median seconds per call, and median over rounds of its time over the
+    baseline's in the same round (robust to load that drifts between rounds).
+
+    Every round calls each function once, after one warm-up round; the order reverses every
+    other round so that no function always follows the same neighbour.
+    """
     times: dict[str, list[float]] = {name: [] for name in fns}
+    names = list(fns)
     for round_ in range(repeats + 1):
-        for name, fn in fns.items():
+        for name in names if round_ % 2 else reversed(names):
             start = time.perf_counter()
-            fn()
+            fns[name]()
             if round_:
                 times[name].append(time.perf_counter() - start)
-    return {name: statistics.median(t) for name, t in times.items()}
+    base = times[baseline]
+    return {
+        name: (
+            statistics.median(t),
+            statistics.median(a / b for a, b in zip(t, base, strict=True)),
+        )
+        for name, t in times.items()
+    }
 
 
 def thinning(spec: DetectorSpec, router: object, keep: float) -> Strategy:
@@ -140,11 +156,10 @@ def block_figures(model: SparseViT, spec: DetectorSpec, rows: int, repeats: int)
 
                 fns[f"restore-dense keep {keep:.2f}"] = restored
     with torch.inference_mode():
-        medians = interleaved_medians(fns, repeats)
-    base = medians["dense grid"]
+        timing = interleaved_timing(fns, repeats, "dense grid")
     print(f"\n2. one windowed block, {rows} images of grid {grid[0]}x{grid[1]}, window {window}")
-    for name, t in medians.items():
-        print(f"   {name:26s} {t * 1e3:8.2f} ms  {t / base:5.2f}x dense  {notes.get(name, '')}")
+    for name, (t, ratio) in timing.items():
+        print(f"   {name:26s} {t * 1e3:8.2f} ms  {ratio:5.3f}x dense  {notes.get(name, '')}")
 
 
 def main() -> None:
@@ -183,15 +198,13 @@ def main() -> None:
         for name, s in variants.items()
     }
     with contextlib.nullcontext() if args.backward else torch.inference_mode():
-        medians = interleaved_medians(fns, args.repeats)
+        timing = interleaved_timing(fns, args.repeats, "dense path")
         flops = {name: count_flops(fn) for name, fn in fns.items()}
-    base, base_flops = medians["dense path"], flops["dense path"]
-    print("\n1. whole backbone")
-    for name, t in medians.items():
-        ratio = flops[name] / base_flops
+    print("\n1. whole backbone (time ratio: median over rounds of variant / dense path)")
+    for name, (t, ratio) in timing.items():
         print(
-            f"   {name:18s} {t * 1e3:9.2f} ms  {t / base:6.3f}x time  "
-            f"{flops[name] / 1e9:8.2f} GFLOP  {ratio:5.3f}x FLOPs"
+            f"   {name:18s} {t * 1e3:9.2f} ms  {ratio:6.3f}x time  "
+            f"{flops[name] / 1e9:8.2f} GFLOP  {flops[name] / flops['dense path']:5.3f}x FLOPs"
         )
     block_figures(model, spec, args.views, args.repeats)
 
