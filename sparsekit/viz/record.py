@@ -64,8 +64,9 @@ class PassRecord:
 
     Attributes:
         sites: every site in call order.
-        final: per kind, the complete stream after `finish` (queries: fields `ref` `[B, Q, 3]`,
-            `logits` `[B, Q, K]`, `boxes` `[B, Q, 10]`, in original order).
+        final: per kind, the complete stream after `finish`, in original order, without its
+            features (`x` is `[R, N, 0]`); queries keep the fields `ref` `[B, Q, 3]`, `logits`
+            `[B, Q, K]` and `boxes` `[B, Q, 10]` (their final predictions).
         state: the pass's sparsity state (a capture records one pass only).
     """
 
