@@ -22,6 +22,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("sparsekit.commands.demo", "run the demo job on the embedded synthetic data"),
     "train": ("sparsekit.commands.train", "train a detector from a recipe"),
     "eval": ("sparsekit.commands.eval", "evaluate a checkpoint on the validation split"),
+    "relevance": ("sparsekit.commands.relevance", "nuScenes-R relevance labels of a split"),
     "bench": ("sparsekit.commands.bench", "latency, FLOPs and keep ratios at batch 1"),
     "metrics": ("sparsekit.commands.metrics", "nuScenes detection metrics of a submission file"),
     "grid": ("sparsekit.commands.grid", "run an ablation grid resumably and tabulate it"),

@@ -103,3 +103,48 @@ def relevant_per_frame(labels: Sequence[np.ndarray]) -> dict[str, float]:
         "max": int(counts.max()) if counts.size else 0,
         "share": float(counts.sum() / total) if total else 0.0,
     }
+
+
+def sample_corridors(
+    boxes: np.ndarray, future: np.ndarray, ego_future: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Corridor inputs of one sample from the batch format.
+
+    Args:
+        boxes: `[M, 9]` ego-frame boxes (their l and w size the agents' footprints).
+        future: `[M, T, 3]` agents' `[x, y, yaw]` now and at the next keyframes; NaN if absent.
+        ego_future: `[T, 3]` the ego's poses likewise (its size is `EGO_SIZE`).
+    Returns:
+        ego `(T, 5)` and agents `(M, T, 5)` rows `[x, y, length, width, yaw]`; an agent's
+        row is all NaN wherever its pose is.
+    """
+    from sparsekit.data.agents import EGO_SIZE
+
+    boxes = np.asarray(boxes, dtype=np.float64)
+    future = np.asarray(future, dtype=np.float64)
+    ego_future = np.asarray(ego_future, dtype=np.float64)
+    m, t = future.shape[:2]
+    size = np.broadcast_to(boxes[:, None, 3:5], (m, t, 2))
+    agents = np.concatenate([future[..., :2], size, future[..., 2:3]], axis=-1)
+    agents[np.isnan(future).any(axis=-1)] = np.nan
+    ego_size = np.broadcast_to(np.asarray(EGO_SIZE, dtype=np.float64), (len(ego_future), 2))
+    ego = np.concatenate([ego_future[:, :2], ego_size, ego_future[:, 2:3]], axis=-1)
+    return ego, agents
+
+
+def sample_corridor_distance(
+    boxes: np.ndarray, future: np.ndarray, ego_future: np.ndarray
+) -> np.ndarray:
+    """`(M,)` corridor distance of each agent of one sample to the ego (NaN: never seen)."""
+    if len(boxes) == 0:
+        return np.zeros(0)
+    return corridor_distance(*sample_corridors(boxes, future, ego_future))
+
+
+def sample_relevance(
+    boxes: np.ndarray, future: np.ndarray, ego_future: np.ndarray, margin: float = D_MIN
+) -> np.ndarray:
+    """`(M,)` planning relevance of each agent of one sample (nuScenes-R labels)."""
+    if len(boxes) == 0:
+        return np.zeros(0, dtype=bool)
+    return relevance_labels(*sample_corridors(boxes, future, ego_future), margin)

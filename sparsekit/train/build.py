@@ -44,7 +44,9 @@ def read_checkpoint(path: Path) -> dict[str, Any]:
         data = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:  # torch raises many kinds for a corrupt file
         raise UserError(
-            f"cannot read checkpoint ({type(err).__name__}: {err})", file=str(path)
+            f"cannot read checkpoint ({type(err).__name__}); give a checkpoint written by "
+            "sparsekit train (or a state dict saved with torch.save)",
+            file=str(path),
         ) from None
     return data if "model" in data else {"model": data}
 

@@ -12,34 +12,11 @@ import torch
 from tqdm import tqdm
 
 from sparsekit.data.loader import val_loader
-from sparsekit.data.world import EGO_SIZE
 from sparsekit.eval.export import gt_boxes, write_gt, write_submission
 from sparsekit.eval.nuscenes_r import evaluate_all
-from sparsekit.eval.relevance import D_MIN, relevance_labels
+from sparsekit.eval.relevance import sample_relevance
 from sparsekit.recipe import Recipe, atomic_write_text
 from sparsekit.train.build import build_detector, load_weights
-
-
-def sample_relevance(
-    boxes: np.ndarray, future: np.ndarray, ego_future: np.ndarray, margin: float = D_MIN
-) -> np.ndarray:
-    """Planning relevance of each agent of one sample from the batch's futures.
-
-    Args:
-        boxes: `[M, 9]` ego-frame boxes (their l and w size the swept footprints).
-        future: `[M, T, 3]` agents' `[x, y, yaw]` now and at the next keyframes, NaN if absent.
-        ego_future: `[T, 3]` the ego's poses likewise.
-        margin: d_min in metres.
-    """
-    m, t = future.shape[:2]
-    size = np.broadcast_to(boxes[:, None, 3:5], (m, t, 2))
-    agents = np.concatenate([future[..., :2], size, future[..., 2:3]], -1)
-    ego = np.concatenate(
-        [ego_future[:, :2], np.broadcast_to(np.array(EGO_SIZE), (t, 2)), ego_future[:, 2:3]], -1
-    )
-    if m == 0:
-        return np.zeros(0, dtype=bool)
-    return relevance_labels(ego, agents, margin)
 
 
 def evaluate(recipe: Recipe, checkpoint: Path, out: Path, progress: bool = True) -> dict[str, Any]:

@@ -1,0 +1,89 @@
+"""`sparsekit relevance RECIPE --out DIR [--split val]`: nuScenes-R labels of a dataset split.
+
+Writes `labels.json` (per sample token, one flag per ground-truth box in order),
+`distances.npy` (every agent's corridor distance), `cdf.png` (their CDF with the margin
+marked) and `summary.json` (the margin in use, the paper's 10th-percentile choice, and the
+relevant agents per frame: mean and max).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from sparsekit.commands.check import add_set_option
+from sparsekit.recipe import atomic_write_text, load_recipe
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("recipe", metavar="RECIPE")
+    parser.add_argument("--out", required=True, type=Path, help="output folder")
+    parser.add_argument("--split", choices=("train", "val"), default="val")
+    parser.add_argument(
+        "--margin", type=float, default=None, help="d_min in metres (default 1.2, the paper's)"
+    )
+    parser.add_argument(
+        "--percentile",
+        type=float,
+        default=10.0,
+        help="percentile that proposes d_min from the data (default 10)",
+    )
+    add_set_option(parser)
+
+
+def run(args: argparse.Namespace) -> int:
+    from sparsekit.data.loader import load_split
+    from sparsekit.errors import UserError
+    from sparsekit.eval.relevance import (
+        D_MIN,
+        choose_margin,
+        plot_distance_cdf,
+        relevant_per_frame,
+        sample_corridor_distance,
+    )
+
+    margin = D_MIN if args.margin is None else args.margin
+    if margin < 0 or not 0 < args.percentile < 100:
+        raise UserError(
+            f"--margin {margin} / --percentile {args.percentile}; use a margin >= 0 "
+            "and a percentile in (0, 100)",
+            file="--margin",
+        )
+    recipe = load_recipe(args.recipe, args.overrides)
+    scenes = load_split(recipe.data, args.split)
+    per_sample: dict[str, np.ndarray] = {}
+    for scene in tqdm(scenes, desc=f"relevance {args.split}", unit="scene"):
+        for f in range(len(scene)):
+            per_sample[scene.sample_tokens[f]] = sample_corridor_distance(
+                scene.boxes[f], scene.future[f], scene.ego_future[f]
+            )
+    distances = np.concatenate(list(per_sample.values())) if per_sample else np.zeros(0)
+    labels = {t: (np.nan_to_num(d, nan=np.inf) <= margin) for t, d in per_sample.items()}
+    args.out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(
+        args.out / "labels.json", json.dumps({t: v.tolist() for t, v in labels.items()})
+    )
+    np.save(args.out / "distances.npy", distances)
+    proposed = choose_margin(distances, args.percentile) if np.isfinite(distances).any() else None
+    plot_distance_cdf(distances, args.out / "cdf.png", margin, args.percentile)
+    counts = relevant_per_frame(list(labels.values()))
+    summary = {
+        "split": args.split,
+        "margin": margin,
+        "agents": int(distances.size),
+        f"p{args.percentile:g}_distance": proposed,
+        "relevant_per_frame": counts,
+    }
+    atomic_write_text(args.out / "summary.json", json.dumps(summary, indent=2))
+    print(
+        f"{counts['frames']} frames, {distances.size} agents; relevant at d_min = {margin:.2f} m: "
+        f"{counts['mean']:.2f} per frame (max {counts['max']}), {100 * counts['share']:.1f}% "
+        f"of agents; the {args.percentile:g}th percentile of distances is "
+        f"{proposed if proposed is None else round(proposed, 2)} m"
+    )
+    print(f"wrote {args.out}")
+    return 0
