@@ -189,7 +189,8 @@ class Decoder(nn.Module):
         # Focal-loss prior: every query starts at 1% foreground probability.
         prior = -math.log((1 - 0.01) / 0.01)
         for head in self.cls_heads:
-            nn.init.constant_(head[-1].bias, prior)
+            last = head[-1]  # type: ignore[index]
+            nn.init.constant_(last.bias, prior)
 
     def position_of(self, ref: Tensor) -> Tensor:
         """Position embedding `[..., D]` of metric reference points `[..., 3]`."""

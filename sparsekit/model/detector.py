@@ -27,6 +27,7 @@ from sparsekit.model.memory import MemoryState, MotionNorm, QueryMemory
 from sparsekit.model.postprocess import submission_boxes, top_boxes
 from sparsekit.model.vit import SparseViT
 from sparsekit.sparsity import DetectorSpec, SiteContext, SparsityState, Strategy, Stream
+from sparsekit.sparsity.site import SiteKind
 from sparsekit.sparsity.strategy import StrategyConfig
 
 # ImageNet statistics: the ViT expects normalised pixels; batches carry [0, 1].
@@ -169,16 +170,19 @@ class Detector(nn.Module):
         memory = self.memory.read(batch)
         queries, keys = self.initial_queries(memory)
         state = SparsityState()
-        common = dict(
-            spec=self.spec, training=self.training, step=step, generator=generator,
-            batch=dict(batch), memory=memory,
-        )  # fmt: skip
+        plain_batch = dict(batch)
+
+        def site(kind: SiteKind, i: int, stream: Stream) -> SiteContext:
+            return SiteContext(
+                kind=kind, layer=i, spec=self.spec, training=self.training, step=step,
+                generator=generator, batch=plain_batch, queries=stream, memory=memory,
+            )  # fmt: skip
 
         def backbone_site(i: int) -> SiteContext:
-            return SiteContext(kind="backbone", layer=i, queries=queries, **common)
+            return site("backbone", i, queries)
 
         def decoder_site(i: int, stream: Stream) -> SiteContext:
-            return SiteContext(kind="decoder", layer=i, queries=stream, **common)
+            return site("decoder", i, stream)
 
         features = self.backbone(images, self.strategy, state, backbone_site)
         levels = self.fpn(features)
@@ -351,11 +355,11 @@ def check_batch(batch: Mapping[str, Any], views: int, image_size: tuple[int, int
     }
     for key, shape in shapes.items():
         value = batch[key]
-        got = tuple(value.shape) if isinstance(value, Tensor) else None
-        if got != shape:
+        found = tuple(value.shape) if isinstance(value, Tensor) else None
+        if found != shape:
             raise UserError(
                 f"expected a tensor of shape {list(shape)}, got "
-                f"{list(got) if got is not None else type(value).__name__}",
+                f"{list(found) if found is not None else type(value).__name__}",
                 key=key,
             )
     for key in ("scene", "sample_token"):

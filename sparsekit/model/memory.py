@@ -9,6 +9,7 @@ FIFO of `frames` pushes, newest first, zeroed per batch element on a scene chang
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -105,7 +106,7 @@ class QueryMemory:
         self._slots = None
         self._scenes = []
 
-    def read(self, batch: dict[str, Any]) -> MemoryState:
+    def read(self, batch: Mapping[str, Any]) -> MemoryState:
         """The memory in the batch's ego frames; resets the elements that start a scene.
 
         Uses `ego_pose` `[B, 4, 4]`, `timestamp` `[B]`, `scene` list[str], `frame` `[B]`.
@@ -143,7 +144,7 @@ class QueryMemory:
 
     @torch.no_grad()
     def push(
-        self, x: Tensor, ref: Tensor, velocity: Tensor, logits: Tensor, batch: dict[str, Any]
+        self, x: Tensor, ref: Tensor, velocity: Tensor, logits: Tensor, batch: Mapping[str, Any]
     ) -> None:
         """Push the top-K of this frame's queries.
 
