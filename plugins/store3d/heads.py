@@ -16,8 +16,8 @@ from torch import Tensor, nn
 
 from sparsekit.model.deformable import Cameras, project_points
 
-# Attention-prior floor (in logits) for tokens far from, or views without, a query's projection:
-# e^-8 leaves them a little mass, so a query seen by no camera still attends by content.
+# Attention log-prior of the views that do not see a query: e^-8 leaves them a little mass, so
+# a query seen by no camera still attends by content.
 PRIOR_FLOOR = -8.0
 RELEVANT_PRIOR = 0.01
 EGO_MOTION_DIM = 3  # (vx, vy, yaw rate) in the current ego frame
@@ -96,46 +96,65 @@ class QueryRelevanceHead(nn.Module):
         return self.mlp(torch.cat(parts, -1)).squeeze(-1)
 
 
-def attention_prior(
+def prior_features(
     ref: Tensor, pos: Tensor, cams: Cameras, grid: tuple[int, int], sigma: float
-) -> Tensor:
-    """Log-prior `[B, K, V * N]` of each query attending to each token, from geometry.
+) -> tuple[Tensor, Tensor]:
+    """Query and token features whose dot product is the geometric attention log-prior.
 
-    A Gaussian in token units around the query's reference point `ref` `[B, K, 3]` projected
-    into every view (as the decoder's deformable attention samples around it), floored at
-    `PRIOR_FLOOR`; views that do not see the point get the floor.
+    The prior of query j for token i in view v is a Gaussian in token units around the
+    query's reference point projected into v (where the decoder's deformable attention will
+    sample), `-|p_jv - p_i|^2 / (2 sigma^2)`, or `PRIOR_FLOOR` when v does not see the point.
+    Expanding the square makes it the dot product of the query features
+    `[row / s2, col / s2, -(row^2 + col^2) / (2 s2), 1]` (s2 = sigma^2; `[0, 0, PRIOR_FLOOR, 0]`
+    where unseen) with the token features `[r, c, 1, -(r^2 + c^2) / (2 s2)]`, so the prior joins
+    the content logits in the same matmul instead of costing passes over `[K, N]`.
 
     Args:
+        ref: reference points `[B, K, 3]` (metric, ego frame).
         pos: grid positions (row, col) of the active tokens, `[B * V, N, 2]`.
         grid: the token grid (rows, cols) of one image.
-    """
-    b, k = ref.shape[:2]
-    v = cams.views
-    uv, valid = project_points(ref.float(), cams)  # [B, V, K, 2] in [-1, 1], [B, V, K]
-    rows, cols = grid
-    # Token (r, c) has its centre at normalised ((c + 0.5) / cols, (r + 0.5) / rows).
-    col = (uv[..., 0] + 1) / 2 * cols - 0.5
-    row = (uv[..., 1] + 1) / 2 * rows - 0.5
-    p = pos.view(b, v, -1, 2).to(col.dtype)  # [B, V, N, 2]
-    d2 = (row.unsqueeze(-1) - p[..., 0].unsqueeze(2)) ** 2 + (
-        col.unsqueeze(-1) - p[..., 1].unsqueeze(2)
-    ) ** 2  # [B, V, K, N]
-    prior = (-d2 / (2 * sigma**2)).clamp(min=PRIOR_FLOOR)
-    prior = prior.masked_fill(~valid.unsqueeze(-1), PRIOR_FLOOR)
-    return prior.permute(0, 2, 1, 3).reshape(b, k, -1)
-
-
-def log_mean_attention(logits: Tensor) -> Tensor:
-    """`log r_i = log(1/K sum_j A_{j->i})` with `A = softmax(logits)` over the last axis.
-
-    Args:
-        logits: attention logits `[B, K, M]` of K queries over M tokens.
 
     Returns:
-        `[B, M]`; `exp` of it sums to 1 over the M tokens.
+        query features `[B * V, K, 4]` and token features `[B * V, N, 4]`.
     """
-    log_attn = torch.log_softmax(logits, -1)
-    return torch.logsumexp(log_attn, 1) - math.log(logits.shape[1])
+    b, k = ref.shape[:2]
+    uv, valid = project_points(ref.float(), cams)  # [B, V, K, 2] in [-1, 1], [B, V, K]
+    rows, cols = grid
+    # In token units: token (r, c) spans [c, c + 1) x [r, r + 1) less half a token.
+    col = (uv[..., 0] + 1) / 2 * cols - 0.5
+    row = (uv[..., 1] + 1) / 2 * rows - 0.5
+    inv = 1.0 / sigma**2
+    seen = valid.to(col.dtype)
+    q_geo = torch.stack(
+        [
+            row * inv * seen,
+            col * inv * seen,
+            torch.where(valid, -(row**2 + col**2) * (inv / 2), torch.full_like(row, PRIOR_FLOOR)),
+            seen,
+        ],
+        -1,
+    ).flatten(0, 1)  # [B * V, K, 4]
+    p = pos.to(col.dtype)
+    r, c = p[..., 0], p[..., 1]
+    k_geo = torch.stack([r, c, torch.ones_like(r), -(r**2 + c**2) * (inv / 2)], -1)
+    return q_geo, k_geo
+
+
+def mean_attention(logits: Tensor) -> Tensor:
+    """`r_i = 1/K sum_j A_{j->i}`, with `A_j` the softmax of query j's logits over all views.
+
+    Args:
+        logits: `[B, V, K, N]` attention logits of K queries over the N tokens of V views.
+
+    Returns:
+        `[B, V, N]`, summing to 1 over each sample's V x N tokens.
+    """
+    k = logits.shape[2]
+    top = logits.detach().amax(dim=(1, 3), keepdim=True)  # [B, 1, K, 1]
+    e = torch.exp(logits - top)
+    # Each query's row sums to 1 after dividing by its total; their mean is one matmul.
+    weight = 1.0 / (k * e.sum(dim=(1, 3)))  # [B, K]
+    return torch.einsum("bvkn,bk->bvn", e, weight)
 
 
 class TokenRelevance(nn.Module):
@@ -143,8 +162,9 @@ class TokenRelevance(nn.Module):
 
     `A_{j->i} = softmax_i((W_q q_j) . (W_k x_i) / sqrt(d) + prior_ji)` over all tokens of all
     views of a sample at once (a query attends where it is seen; a per-view softmax would
-    force every query to spend attention in every view), then `r_i = 1/K sum_j A_{j->i}`. All
-    views go through one matmul.
+    force every query to spend attention in every view), then `r_i = 1/K sum_j A_{j->i}`. The
+    prior (`prior_features`) rides in the same batched matmul as the content, one for all
+    views.
 
     Args:
         token_dim: token width C.
@@ -158,19 +178,6 @@ class TokenRelevance(nn.Module):
         self.q_proj = nn.Linear(query_dim, attn_dim)
         self.k_proj = nn.Linear(token_dim, attn_dim)
         self.sigma = sigma
-
-    def logits(
-        self,
-        tokens: Tensor,
-        queries: Tensor,
-        prior: Tensor | None = None,
-    ) -> Tensor:
-        """Attention logits `[B, K, V * N]` of queries `[B, K, D]` over tokens `[B * V, N, C]`."""
-        b = queries.shape[0]
-        keys = self.k_proj(tokens.detach()).reshape(b, -1, self.k_proj.out_features)
-        q = self.q_proj(queries.detach())
-        logits = torch.einsum("bkd,bmd->bkm", q, keys) / math.sqrt(q.shape[-1])
-        return logits if prior is None else logits + prior
 
     def forward(
         self,
@@ -187,11 +194,19 @@ class TokenRelevance(nn.Module):
             queries: the top-K relevant queries `[B, K, D]`, at reference points `ref` `[B, K, 3]`.
             cams: the batch's calibration (None: no geometric prior).
         """
-        prior = None
+        b, k = queries.shape[:2]
+        bv, n = tokens.shape[:2]
+        q = self.q_proj(queries.detach()) / math.sqrt(self.q_proj.out_features)  # [B, K, d]
+        q = q.unsqueeze(1).expand(b, bv // b, k, -1).flatten(0, 1)  # [B * V, K, d]
+        keys = self.k_proj(tokens.detach())  # [B * V, N, d]
         if cams is not None and self.sigma > 0:
-            prior = attention_prior(ref, pos, cams, grid, self.sigma)
-        log_r = log_mean_attention(self.logits(tokens, queries, prior))  # [B, V * N]
-        return log_r.view(tokens.shape[:2])
+            q_geo, k_geo = prior_features(ref, pos, cams, grid, self.sigma)
+            q, keys = torch.cat([q, q_geo], -1), torch.cat([keys, k_geo], -1)
+        logits = torch.bmm(q, keys.transpose(1, 2))  # [B * V, K, N]
+        r = mean_attention(logits.view(b, bv // b, k, n))  # [B, V, N]
+        # Scores are log-probabilities for Gumbel routing; the clamp keeps log finite where a
+        # token got no attention at all (exp underflow).
+        return torch.log(r.clamp(min=1e-30)).view(bv, n)
 
 
 def batch_cameras(batch: dict[str, Any] | None, views: int) -> Cameras | None:
@@ -216,8 +231,8 @@ __all__ = [
     "EgoEmbedding",
     "QueryRelevanceHead",
     "TokenRelevance",
-    "attention_prior",
     "batch_cameras",
     "ego_motion",
-    "log_mean_attention",
+    "mean_attention",
+    "prior_features",
 ]

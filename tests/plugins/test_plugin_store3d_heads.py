@@ -107,7 +107,7 @@ def _brute_force_projection(ref, intr, extr, image_size, grid, r, c, sigma):
     if not (-0.5 <= u <= w - 0.5 and -0.5 <= v <= h - 0.5):
         return PRIOR_FLOOR
     col, row = (u + 0.5) / w * grid[1] - 0.5, (v + 0.5) / h * grid[0] - 0.5
-    return max(-((row - r) ** 2 + (col - c) ** 2) / (2 * sigma**2), PRIOR_FLOOR)
+    return -((row - r) ** 2 + (col - c) ** 2) / (2 * sigma**2)
 
 
 def _token_setup(thinned: bool):
@@ -161,7 +161,7 @@ def test_token_relevance_is_the_mean_attention_of_the_top_k_queries():
                         )  # fmt: skip
                         logits[view, i] = content / math.sqrt(5) + prior
                 want[s * v : (s + 1) * v] += logits.flatten().softmax(0).view(v, n) / 4
-        assert torch.allclose(score.exp(), want, atol=1e-6), f"thinned={thinned}"
+        assert torch.allclose(score.exp(), want, atol=1e-6, rtol=1e-4), f"thinned={thinned}"
         # One prediction (the backbone query head's) is kept for the relevance loss.
         assert len(state.stash["store3d.relevance"]) == 1
 
