@@ -82,8 +82,8 @@ class LocalGlobalScorer(nn.Module):
         self.predictors = nn.ModuleDict({str(layer): PredictorLG(dim) for layer in layers})
 
     def forward(self, stream: Stream, ctx: SiteContext, state: SparsityState) -> Scores:
-        predictor = self.predictors[str(ctx.layer)]
-        return Scores(score=predictor.keep_log_prob(stream.x))
+        log_probs = self.predictors[str(ctx.layer)](stream.x)  # [B, N, 2]
+        return Scores(score=log_probs[..., KEEP])
 
 
 def predictor_sites(depth: int, count: int = 3) -> list[int]:
