@@ -128,12 +128,31 @@ class TokenGeometry:
         """The window layout of the windowed layers."""
         return WindowLayout.build(self.pos, self.grid, self.window)
 
+    def _rope_tables(self, span: int) -> tuple[Tensor, Tensor]:
+        """RoPE tables `[B, N, d]` of the stream's tokens, looked up in tables of the grid.
+
+        One cos/sin per grid cell rather than per token of every image: a lookup is a copy.
+        """
+        assert self.rotary is not None
+        rows, cols = self.grid
+        cells = torch.stack(
+            torch.meshgrid(
+                torch.arange(rows, device=self.pos.device),
+                torch.arange(cols, device=self.pos.device),
+                indexing="ij",
+            ),
+            -1,
+        ).view(-1, 2)
+        cos, sin = self.rotary.tables(cells, span, self.dtype)  # [rows * cols, d]
+        flat = self.pos[..., 0] * cols + self.pos[..., 1]  # [B, N]
+        return cos[flat], sin[flat]
+
     @cached_property
     def rope_global(self) -> tuple[Tensor, Tensor] | None:
         """RoPE tables `[B, 1, N, d]` for global layers (the grid's long side maps to ref_grid)."""
         if self.rotary is None:
             return None
-        cos, sin = self.rotary.tables(self.pos, max(self.grid), self.dtype)
+        cos, sin = self._rope_tables(max(self.grid))
         return cos.unsqueeze(1), sin.unsqueeze(1)
 
     @cached_property
@@ -141,7 +160,7 @@ class TokenGeometry:
         """RoPE tables `[G, 1, M, d]` in window layout for windowed layers."""
         if self.rotary is None:
             return None
-        cos, sin = self.rotary.tables(self.pos, self.window, self.dtype)
+        cos, sin = self._rope_tables(self.window)
         return self.windows.group(cos).unsqueeze(1), self.windows.group(sin).unsqueeze(1)
 
 

@@ -356,7 +356,9 @@ class SparseViT(nn.Module):
                 f"strategy {type(strategy).__name__} finished the backbone with {stream.count} of "
                 f"{stream.total} tokens; its buffer must restore every position"
             )
-        dense = stream.scatter_dense()  # [B * V, N, C]
+        # Buffers restore the original order, so the scatter is usually an identity: skip it.
+        in_order = bool((stream.index == torch.arange(stream.total, device=x.device)).all())
+        dense = stream.x if in_order else stream.scatter_dense()  # [B * V, N, C]
         return dense.transpose(1, 2).reshape(x.shape[0], -1, *grid)
 
     def grid_geometry(self, batch: int, grid: tuple[int, int], like: Tensor) -> GridGeometry:
