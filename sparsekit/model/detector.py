@@ -164,9 +164,8 @@ class Detector(nn.Module):
             generator: seeded randomness for routers and denoising noise.
         """
         self.validate_batch(batch)
-        images = batch["images"]
-        b, v = images.shape[:2]
-        images = (images.flatten(0, 1).float() - self.pixel_mean) / self.pixel_std
+        images = batch["images"].flatten(0, 1).float()  # [B * V, 3, H, W]
+        images = (images - self.pixel_mean) / self.pixel_std
         memory = self.memory.read(batch)
         queries, keys = self.initial_queries(memory)
         state = SparsityState()

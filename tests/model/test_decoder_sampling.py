@@ -165,3 +165,34 @@ def test_stored_queries_come_back_complete_with_their_last_prediction() -> None:
     assert final.count == 16
     assert torch.equal(final.index[0], torch.arange(16))
     assert state.fractions == {"decoder.0": 1.0, "decoder.1": 0.5, "decoder.2": 1.0}
+
+
+def test_denoising_queries_never_leak_into_the_matching_queries() -> None:
+    decoder = tiny_decoder(layers=2)
+    dense = Strategy(StrategyConfig(), spec(2))
+    torch.manual_seed(1)
+    cams = forward_camera(views=2)
+    features = [torch.randn(2, 16, 8, 16), torch.randn(2, 16, 4, 8)]
+    ref = torch.rand(1, 16, 3) * 10 + torch.tensor([5.0, -5.0, -1.0])
+    queries = Stream.dense(torch.randn(1, 16, 32), {"ref": ref})
+    extra = Stream.dense(torch.randn(1, 6, 32), {"ref": ref[:, :6] + 0.5})
+    groups = torch.arange(6) // 3
+    mask = groups[:, None] != groups[None, :]
+
+    def site(i: int, stream: Stream) -> SiteContext:
+        return SiteContext("decoder", i, spec(2), queries=stream)
+
+    _, final, _ = decoder(queries, None, features, cams, dense, SparsityState(), site)
+    _, final_dn, extra_out = decoder(
+        queries, None, features, cams, dense, SparsityState(), site, extra, mask
+    )
+    assert torch.allclose(final.x, final_dn.x, atol=1e-5)
+    assert [o.logits.shape[1] for o in extra_out] == [6, 6]
+    # The second group cannot see the first: changing group 0 leaves group 1 alone.
+    moved = Stream.dense(extra.x.clone(), {"ref": extra.fields["ref"]})
+    moved.x[:, :3] += 1.0
+    _, _, moved_out = decoder(
+        queries, None, features, cams, dense, SparsityState(), site, moved, mask
+    )
+    assert torch.allclose(moved_out[-1].logits[:, 3:], extra_out[-1].logits[:, 3:], atol=1e-5)
+    assert not torch.allclose(moved_out[-1].logits[:, :3], extra_out[-1].logits[:, :3])
