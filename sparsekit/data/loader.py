@@ -78,7 +78,9 @@ class MultiViewDataset(Dataset):
             s = base[0, 0]
             size = (round(src_hw[1] * s), round(src_hw[0] * s))
             arrays = [cv2.resize(a, size, interpolation=cv2.INTER_AREA) for a in arrays]
-            pre = np.diag([size[0] / src_hw[1], size[1] / src_hw[0], 1.0])
+            sx, sy = size[0] / src_hw[1], size[1] / src_hw[0]
+            # cv2.resize maps pixel centres as u' = s (u + 0.5) - 0.5.
+            pre = np.array([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0, 0, 1.0]])
             intrinsics = pre @ intrinsics
             base = fit_affine(arrays[0].shape[:2], out_hw)
         affine, flip = base, False

@@ -6,6 +6,7 @@ import json
 import shutil
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -216,3 +217,30 @@ def test_corrupt_table_names_the_file(exported, tmp_path):
     with pytest.raises(UserError, match="unreadable JSON") as err:
         read_nuscenes(root, "v1.0-mini")
     assert err.value.file.endswith("sample.json") and err.value.key == "sample"
+
+
+def test_large_images_are_resized_to_the_width_and_cropped_from_the_top(exported, tmp_path):
+    """Like nuScenes' 1600x900 frames: shrink to the detector's width, keep the bottom rows."""
+    root = copy_of(exported, tmp_path)
+    pad = 40  # extra sky rows on top of each doubled image
+
+    def enlarge(rows):
+        for r in rows:
+            k = np.array(r["camera_intrinsic"])
+            # A 2x upscale maps pixel centres u -> 2u + 0.5.
+            k[:2] *= 2
+            k[:2, 2] += 0.5
+            k[1, 2] += pad
+            r["camera_intrinsic"] = k.tolist()
+
+    edit_table(root, "calibrated_sensor", enlarge)
+    for path in (root / "samples").rglob("*.jpg"):
+        big = cv2.resize(cv2.imread(str(path)), None, fx=2, fy=2, interpolation=cv2.INTER_LINEAR)
+        cv2.imwrite(
+            str(path), np.concatenate([np.full((pad, big.shape[1], 3), 200, np.uint8), big])
+        )
+    small = MultiViewDataset(read_nuscenes(exported, "v1.0-mini"), (64, 176))[0]
+    large = MultiViewDataset(read_nuscenes(root, "v1.0-mini"), (64, 176))[0]
+    k0, k1 = small["intrinsics"], large["intrinsics"]
+    np.testing.assert_allclose(k1, k0, rtol=1e-5, atol=1e-3)
+    assert (large["images"] - small["images"]).abs().mean() < 0.05
