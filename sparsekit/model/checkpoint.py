@@ -73,8 +73,12 @@ def read_state_dict(path: str | Path) -> dict[str, Tensor]:
             state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:  # any reader failure is a bad file, reported as such
         raise UserError(f"cannot read checkpoint: {err}", file=str(path)) from err
-    while isinstance(state, dict) and len(state) == 1 and next(iter(state)) in _WRAPPERS:
-        state = next(iter(state.values()))
+    # Training checkpoints nest the weights: {"model": {...}, "optimizer": {...}, ...}.
+    while isinstance(state, dict):
+        inner = next((state[k] for k in _WRAPPERS if isinstance(state.get(k), dict)), None)
+        if inner is None:
+            break
+        state = inner
     if not isinstance(state, dict) or not all(isinstance(v, Tensor) for v in state.values()):
         raise UserError("checkpoint holds no state dict of tensors", file=str(path))
     return {_timm_name(k): v for k, v in state.items()}

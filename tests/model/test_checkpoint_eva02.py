@@ -101,7 +101,7 @@ def test_round_trip_through_the_timm_layout_gives_identical_outputs(tmp_path):
         for block in source.blocks:
             block.attn.qkv.bias[DIM : 2 * DIM] = 0  # the timm layout has no key bias
     path = tmp_path / "eva02.pth"
-    torch.save({"model": export_timm(source)}, path)
+    torch.save({"model": export_timm(source), "epoch": torch.tensor(3)}, path)
     target = SparseViT(config(rope=True)).eval()
     report = load_eva02(target, path)
     assert report.missing == [] and report.unexpected == ["cls_token"] and report.resized == []
