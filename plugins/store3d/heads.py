@@ -31,6 +31,7 @@ class EgoEmbedding(nn.Module):
         self.mlp = nn.Sequential(nn.Linear(EGO_MOTION_DIM, dim), nn.GELU(), nn.Linear(dim, dim))
 
     def forward(self, motion: Tensor) -> Tensor:
+        """`e_t` `[B, E]` of motions `[B, 3]`."""
         return self.mlp(motion)
 
 
