@@ -70,7 +70,10 @@ LISTED = (
 
 def collate(samples: list[dict[str, Any]]) -> dict[str, Any]:
     """Stack per-sample dicts into THE batch format (variable-length fields become lists)."""
-    batch: dict[str, Any] = {k: torch.stack([s[k] for s in samples]) for k in STACKED}
+    # numpy copies in one thread; torch.stack's threaded copy stalls on a busy machine.
+    batch: dict[str, Any] = {
+        k: torch.from_numpy(np.stack([s[k].numpy() for s in samples])) for k in STACKED
+    }
     batch.update({k: [s[k] for s in samples] for k in LISTED})
     return batch
 
