@@ -272,11 +272,12 @@ class SceneRenderer:
         lo, hi = uv.min(axis=1), uv.max(axis=1)
         onscreen = partial | ((hi[:, 0] >= 0) & (hi[:, 1] >= 0) & (lo[:, 0] <= w) & (lo[:, 1] <= h))
         fixed = list(_fixed_point(uv, w))
-        polys = list(uv)  # [4, 2] per kept face, replaced below where the face is clipped
+        polys = list(uv.astype(np.float32))  # [4, 2] per face; replaced where it is clipped
         for j in np.flatnonzero(partial):
             clipped = _clip_near(faces[pi[j], fi[j]])
-            polys[j] = _project(clipped, k_t)
-            fixed[j] = _fixed_point(polys[j], w)
+            projected = _project(clipped, k_t)
+            fixed[j] = _fixed_point(projected, w)
+            polys[j] = projected.astype(np.float32)
         haze = haze_fraction(dist[pi, fi])[:, None]
         rgb = face_rgb[pi, fi] * (1 - haze) + HAZE_RGB * haze
         edge = (rgb * 0.6).tolist()
@@ -300,9 +301,9 @@ class SceneRenderer:
             o = owners[j]
             cv2.fillConvexPoly(ids, pts, o + 1, cv2.LINE_8, _SHIFT)
             if o >= 0:
-                hulls.setdefault(o, []).append(polys[j].astype(np.float32))
-        for o, polys in hulls.items():
-            hull = cv2.convexHull(np.concatenate(polys))
+                hulls.setdefault(o, []).append(polys[j])
+        for o, parts in hulls.items():
+            hull = cv2.convexHull(np.concatenate(parts))
             inter, _ = cv2.intersectConvexConvex(hull.reshape(-1, 2), bounds)
             area[o] = max(inter, 0.0)
         return image, ids, area
