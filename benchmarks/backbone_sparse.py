@@ -128,6 +128,12 @@ def block_figures(model: SparseViT, spec: DetectorSpec, rows: int, repeats: int)
         "dense grid": lambda: block.forward_grid(dense_x, dense_geometry, is_global=False)
     }
     notes: dict[str, str] = {}
+
+    def prebuilt(pos: torch.Tensor) -> TokenGeometry:
+        geometry = TokenGeometry(pos, grid, window, model.rotary, dense_x.dtype)
+        _ = geometry.windows, geometry.rope_window  # built now, as before a run of blocks
+        return geometry
+
     for keep in (1.0, 0.5, 0.25):
         for router in ("topk", "window"):
             if keep == 1.0 and router == "window":
@@ -139,8 +145,14 @@ def block_figures(model: SparseViT, spec: DetectorSpec, rows: int, repeats: int)
                 geometry = TokenGeometry(pos, grid, window, model.rotary, x.dtype)
                 return block(x, geometry, is_global=False)
 
+            built = prebuilt(pos)
+
+            def sparse_prebuilt(x=x, geometry=built) -> object:
+                return block(x, geometry, is_global=False)
+
             name = f"sparse {router:6s} keep {keep:.2f}"
             fns[name] = sparse
+            fns[name + " *"] = sparse_prebuilt
             layout = TokenGeometry(pos, grid, window, None, x.dtype).windows
             notes[name] = (
                 f"G={layout.groups} M={layout.slots} padding {layout.padding_fraction:5.1%}"
@@ -158,8 +170,10 @@ def block_figures(model: SparseViT, spec: DetectorSpec, rows: int, repeats: int)
     with torch.inference_mode():
         timing = interleaved_timing(fns, repeats, "dense grid")
     print(f"\n2. one windowed block, {rows} images of grid {grid[0]}x{grid[1]}, window {window}")
+    print("   (* = window layout and RoPE tables prebuilt, as the model shares them between sites)")
     for name, (t, ratio) in timing.items():
-        print(f"   {name:26s} {t * 1e3:8.2f} ms  {ratio:5.3f}x dense  {notes.get(name, '')}")
+        note = notes.get(name.removesuffix(" *"), "")
+        print(f"   {name:28s} {t * 1e3:8.2f} ms  {ratio:5.3f}x dense  {note}")
 
 
 def main() -> None:
