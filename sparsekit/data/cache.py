@@ -7,7 +7,6 @@ run) leave either the old state or the new one.
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
 import os
@@ -22,12 +21,6 @@ def config_hash(values: dict[str, Any]) -> str:
     """A short stable hash of a JSON-serialisable mapping (key order does not matter)."""
     text = json.dumps(values, sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
-
-
-def dataclass_hash(obj: Any, fields: tuple[str, ...]) -> str:
-    """`config_hash` of the named fields of a dataclass instance."""
-    values = dataclasses.asdict(obj)
-    return config_hash({k: values[k] for k in fields})
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
