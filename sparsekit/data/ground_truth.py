@@ -14,7 +14,6 @@ from pathlib import Path
 import numpy as np
 
 from sparsekit.data.scene import SceneRecord
-from sparsekit.data.world import EGO_SIZE
 
 
 @dataclass
@@ -50,20 +49,9 @@ class SampleTruth:
     def corridor_inputs(self) -> tuple[np.ndarray, np.ndarray]:
         """Ego `(11, 5)` and agents `(M, 11, 5)` `[x, y, length, width, yaw]` for
         `sparsekit.eval.relevance_labels` (sizes from the boxes and `EGO_SIZE`)."""
-        ego = np.concatenate(
-            [
-                self.ego_future[:, :2],
-                np.broadcast_to(EGO_SIZE, (len(self.ego_future), 2)),
-                self.ego_future[:, 2:],
-            ],
-            axis=-1,
-        )
-        m, t = self.future.shape[:2]
-        size = np.broadcast_to(self.boxes[:, None, 3:5], (m, t, 2))
-        agents = np.concatenate([self.future[..., :2], size, self.future[..., 2:]], axis=-1)
-        # A NaN pose must make the whole row absent, sizes included.
-        agents[np.isnan(self.future).any(axis=-1)] = np.nan
-        return ego.astype(np.float64), agents.astype(np.float64)
+        from sparsekit.eval.relevance import sample_corridors
+
+        return sample_corridors(self.boxes, self.future, self.ego_future)
 
 
 def samples(scenes: list[SceneRecord]) -> Iterator[SampleTruth]:
@@ -87,12 +75,10 @@ def samples(scenes: list[SceneRecord]) -> Iterator[SampleTruth]:
 
 def relevance(truth: SampleTruth, margin: float | None = None) -> np.ndarray:
     """`(M,)` planning relevance of the sample's boxes (nuScenes-R, `sparsekit.eval`)."""
-    from sparsekit.eval import D_MIN, relevance_labels
+    from sparsekit.eval.relevance import D_MIN, sample_relevance
 
-    if len(truth.boxes) == 0:
-        return np.zeros(0, dtype=bool)
-    ego, agents = truth.corridor_inputs()
-    return relevance_labels(ego, agents, D_MIN if margin is None else margin)
+    margin = D_MIN if margin is None else margin
+    return sample_relevance(truth.boxes, truth.future, truth.ego_future, margin)
 
 
 def ground_truth_results(
