@@ -82,9 +82,8 @@ def listing(grid: Any, shard: tuple[int, int] | None, out: Path | None) -> str:
     lines.append(f"{'run':<{width}}  {'row':<{row_width}}  seed  {status}overrides")
     for r in runs:
         mark = f"{'done' if r.id in done else 'todo':<8}" if done is not None else ""
-        lines.append(
-            f"{r.id:<{width}}  {r.row:<{row_width}}  {r.seed:<4}  {mark}{' '.join(r.overrides)}"
-        )
+        changes = " ".join(r.overrides) or "(the grid's recipe)"
+        lines.append(f"{r.id:<{width}}  {r.row:<{row_width}}  {r.seed:<4}  {mark}{changes}")
     return "\n".join(lines)
 
 

@@ -116,14 +116,8 @@ def expand(spec: GridSpec, here: Path, file: str, overrides: list[str], init: Pa
             row_recipe(spec, row, here, file, key, overrides, seed, f"{row.name}-s{seed}", init)
             for seed in spec.seeds
         ]
-        # The bench recipe takes the row's resolved strategy (also when it comes from a row
-        # recipe rather than the row's own keys); seeds do not change a strategy.
-        strategy = to_table(recipes[0].strategy)
-        if row.bench_recipe:
-            bench = load_bench(here, row.bench_recipe, {}, spec, file, f"{key}.bench_recipe")
-        else:
-            bench = load_bench(here, spec.bench.recipe, strategy, spec, file, key)
-        bench = dataclasses.replace(bench, name=row.name)
+        strategy = to_table(recipes[0].strategy)  # seeds do not change a strategy
+        bench = row_bench(spec, row, here, file, key, strategy["name"])
         for seed, recipe in zip(spec.seeds, recipes, strict=True):
             runs.append(
                 Run(
@@ -176,6 +170,23 @@ def row_recipe(
             file=file,
             key=".".join(p for p in (key, err.key) if p),
         ) from None
+
+
+def row_bench(spec: GridSpec, row: RowSpec, here: Path, file: str, key: str, trains: str) -> Recipe:
+    """The row's bench recipe: its `bench_recipe` or the grid's, with the row's own strategy
+    keys over it (not the resolved tiny table: token sites differ between presets). It must
+    time the strategy the row trains."""
+    source = row.bench_recipe or spec.bench.recipe
+    where = f"{key}.bench_recipe" if row.bench_recipe else key
+    bench = load_bench(here, source, row.strategy, spec, file, where)
+    if bench.strategy.name != trains:
+        raise UserError(
+            f"(row {row.name!r}) the bench recipe times {bench.strategy.name!r} but the row "
+            f"trains {trains!r}; give the row a bench_recipe or strategy.name",
+            file=file,
+            key=where,
+        )
+    return dataclasses.replace(bench, name=row.name)
 
 
 def load_bench(
@@ -291,7 +302,7 @@ def shard_runs(runs: list[Run], shard: tuple[int, int] | None) -> list[Run]:
 
 def _path(here: Path, value: str) -> Path:
     p = Path(value).expanduser()
-    return p if p.is_absolute() else here / p
+    return (p if p.is_absolute() else here / p).resolve()
 
 
 def _existing(here: Path, value: str, file: str, key: str) -> Path:

@@ -41,7 +41,7 @@ class RowSummary:
 def run_values(record: dict[str, Any]) -> dict[str, float]:
     """The tabulated quantities of one run record (metrics, keep ratios, speed)."""
     metrics = record.get("metrics", {})
-    bench = record.get("bench", {})
+    bench = record.get("bench") or {}
     out = {k: float(v) for k, v in metrics.items() if isinstance(v, (int, float))}
     if bench:
         out["latency_ms"] = float(bench["latency_ms"]["total"])
@@ -173,6 +173,7 @@ def markdown_report(records: list[dict[str, Any]], title: str) -> str:
     rows = summarize(records)
     seeds = sorted({s for r in rows for s in r.seeds})
     bench = next((r["bench"] for r in records if r.get("bench")), {})
+    untimed = sum(1 for r in records if not r.get("bench"))
     ref = reference_row(rows)
     lines = [
         f"# {title}",
@@ -185,7 +186,8 @@ def markdown_report(records: list[dict[str, Any]], title: str) -> str:
         lines.append(
             f"Speed on the benchmark preset: batch 1, median of {bench.get('repeats')} "
             f"interleaved repeats with dense in the same process, {bench.get('threads')} threads, "
-            f"device {bench.get('device')}."
+            f"device {bench.get('device')}"
+            + (f"; {untimed} runs not timed (bench.seeds)." if untimed else ".")
         )
     lines += ["", "## Accuracy and speed (Table 4)", "", table4(rows), ""]
     ablation = table5(rows)
@@ -214,7 +216,7 @@ def csv_rows(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
             {f"strategy.{k}": v for k, v in flatten(strategy).items() if k not in ("name", "tkr")}
         )
         flat.update(run_values(r))
-        bench = r.get("bench", {})
+        bench = r.get("bench") or {}
         if bench:
             flat.update(
                 {f"latency_ms.{k}": bench["latency_ms"][k] for k in ("backbone", "decoder")}

@@ -186,7 +186,8 @@ def execute_run(
     trained = time.monotonic()
     summary = evaluate(recipe, folder / FINAL, folder / "eval", progress=progress)
     evaluated = time.monotonic()
-    bench = bench_run(run, grid.spec.bench, progress)
+    timed = not grid.spec.bench.seeds or run.seed in grid.spec.bench.seeds
+    bench = bench_run(run, grid.spec.bench, progress) if timed else None
     done = time.monotonic()
     return {
         "run": run.id,
@@ -250,9 +251,9 @@ def _anonymous(recipe: Recipe) -> str:
 def summary_line(record: dict[str, Any]) -> str:
     """One line per finished run: accuracy, speed, wall time."""
     m, b = record["metrics"], record["bench"]
+    speed = f"{b['latency_ms']['total']:.1f} ms, {b['speedup']:.2f}x dense" if b else "not timed"
     return (
         f"{record['run']}: NDS {m['NDS']:.4f} mAP {m['mAP']:.4f} NDS_RA {m['NDS_RA']:.4f} "
         f"mAP_RA {m['mAP_RA']:.4f} NDS_RM {m['NDS_RM']:.4f} | mkr {m['mkr']:.2f} | "
-        f"{b['latency_ms']['total']:.1f} ms, {b['speedup']:.2f}x dense | "
-        f"{record['seconds']['total']:.0f} s"
+        f"{speed} | {record['seconds']['total']:.0f} s"
     )

@@ -41,6 +41,9 @@ class BenchSpec:
         repeats: timed interleaved rounds.
         warmup: untimed rounds first.
         threads: torch threads while timing (0: leave as is).
+        seeds: time only the runs of these seeds (empty: every run). Timing uses random
+            weights, so it does not depend on the seed; timing one seed per row saves the
+            bench time of the others (their speed cells then come from the timed seeds).
     """
 
     recipe: str = ""
@@ -48,6 +51,7 @@ class BenchSpec:
     repeats: int = 5
     warmup: int = 1
     threads: int = 0
+    seeds: list[int] = field(default_factory=list)
 
     def validate(self) -> None:
         if self.repeats < 1:
@@ -83,7 +87,9 @@ class RowSpec:
             replaces its `[strategy]` table; the same one merges key by key.
         finetune: `[train]` keys of this row, over the grid's `[finetune]`.
         set: further `key.path=value` overrides of this row's recipe.
-        bench_recipe: a bench recipe used as is, instead of `[bench] recipe` + `strategy`.
+        bench_recipe: the row's bench recipe instead of `[bench] recipe`; the row's
+            `strategy` keys go over either (the row's `recipe` does not: token sites of the
+            tiny and the benchmark presets differ).
         note: free text shown in the tables (e.g. "v1: flat schedule").
     """
 
@@ -154,6 +160,13 @@ def check_spec(spec: GridSpec, file: str) -> None:
         raise UserError("empty; give at least one seed, e.g. [0]", file=file, key="seeds")
     if len(set(spec.seeds)) != len(spec.seeds):
         raise UserError(f"{spec.seeds} repeats a seed; give each once", file=file, key="seeds")
+    unknown = sorted(set(spec.bench.seeds) - set(spec.seeds))
+    if unknown:
+        raise UserError(
+            f"{unknown} not in seeds {spec.seeds}; time some of the grid's seeds",
+            file=file,
+            key="bench.seeds",
+        )
     seen: dict[str, int] = {}
     for i, row in enumerate(spec.rows):
         if row.name in seen:

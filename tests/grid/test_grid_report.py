@@ -118,3 +118,11 @@ def test_csv_has_one_line_per_run_with_the_rows_keys_metrics_and_wall_times():
     assert (third["strategy"], third["tkr"], third["strategy.buffer"]) == ("random", "0.5", "drop")
     assert (third["NDS"], third["latency_ms"], third["speedup"]) == ("0.36", "500.0", "1.5")
     assert third["seconds.train"] == "1.0"
+
+
+def test_runs_not_timed_leave_speed_cells_to_the_timed_seeds():
+    records = grid_records()
+    records[3]["bench"] = None  # bench.seeds = [0]
+    line = table4(summarize(records)).splitlines()[3]
+    assert line.endswith("| 500.0 | 2.00 | 1.50x |")
+    assert "1 runs not timed (bench.seeds)." in markdown_report(records, "abl")

@@ -62,6 +62,36 @@ def test_bench_recipe_takes_the_row_strategy_beside_a_dense_one(tmp_path):
     assert run.bench.name == "random-0.5"
 
 
+def test_a_row_recipe_trains_its_strategy_and_its_own_keys_go_over_the_bench(tmp_path):
+    (tmp_path / "store.toml").write_text(
+        f'base = "{MICRO}"\n[strategy]\nname = "store3d"\ntkr = 0.3\n[strategy.tokens]\n'
+        "layers = [0, 1]\n"
+    )
+    (tmp_path / "bench-store.toml").write_text(
+        f'base = "{MICRO}"\n[strategy]\nname = "store3d"\ntkr = 0.3\n'
+    )
+    rows = (
+        '[[rows]]\nname = "s"\nrecipe = "store.toml"\nbench_recipe = "bench-store.toml"\n'
+        'strategy = { buffer = "remove" }\n'
+    )
+    run = load_grid(write_grid(tmp_path, HEADER + rows)).runs[0]
+    assert (run.recipe.strategy.tkr, run.recipe.strategy.buffer) == (0.3, "remove")
+    assert list(run.recipe.strategy.tokens.layers) == [0, 1]
+    assert run.bench.strategy.buffer == "remove"
+    assert list(run.bench.strategy.tokens.layers) == []  # the bench recipe's own sites
+
+
+def test_a_bench_recipe_of_another_strategy_than_the_row_trains_is_refused(tmp_path):
+    (tmp_path / "store.toml").write_text(f'base = "{MICRO}"\n[strategy]\nname = "store3d"\n')
+    rows = '[[rows]]\nname = "s"\nrecipe = "store.toml"\n'
+    with pytest.raises(UserError) as info:
+        load_grid(write_grid(tmp_path, HEADER + rows))
+    assert info.value.line().endswith(
+        "rows[0]: (row 's') the bench recipe times 'dense' but the row trains 'store3d'; give "
+        "the row a bench_recipe or strategy.name"
+    )
+
+
 def test_an_existing_checkpoint_is_used_relative_to_the_grid_file(tmp_path):
     (tmp_path / "ckpt").mkdir()
     (tmp_path / "ckpt" / "dense.pt").write_bytes(b"")
@@ -128,6 +158,7 @@ BAD_TOP = [
     ('name = "t"', 'name = "t"\nreferense = "dense"', "referense: unknown key; did you mean"),
     ('name = "t"', 'name = "t"\nreference = "nope"', "reference: 'nope' is not a row"),
     ("repeats = 1", "repeats = 0", "bench.repeats: 0 is below 1"),
+    ("warmup = 0", "warmup = 0\nseeds = [5]", "bench.seeds: [5] not in seeds [0]"),
     (f'recipe = "{MICRO}"\nseeds', 'recipe = "missing.toml"\nseeds', "recipe: file 'missing"),
     (
         f'[pretrain]\nrecipe = "{MICRO}"',
