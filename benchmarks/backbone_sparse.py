@@ -2,7 +2,7 @@
 
 Usage:
     .venv/bin/python benchmarks/backbone_sparse.py [--preset tiny] [--views 6]
-        [--size 128x352] [--repeats 15] [--threads 2] [--backward]
+        [--size 128x352] [--repeats 15] [--threads 2] [--backward] [--clock wall|cpu]
 
 Prints, per figure, the median time over interleaved repeats (every variant once per round,
 so machine noise hits all alike) and the median of the per-round ratio to the dense baseline,
@@ -47,9 +47,11 @@ from sparsekit.sparsity import (
 from sparsekit.sparsity.routers import top_k_split
 from sparsekit.sparsity.stream import Stream
 
+CLOCKS = {"wall": time.perf_counter, "cpu": time.process_time}
+
 
 def interleaved_timing(
-    fns: dict[str, Callable[[], object]], repeats: int, baseline: str
+    fns: dict[str, Callable[[], object]], repeats: int, baseline: str, clock: Callable[[], float]
 ) -> dict[str, tuple[float, float]]:
     """Per function: median seconds per call, and median over rounds of its time over the
     baseline's in the same round (robust to load that drifts between rounds).
@@ -61,10 +63,10 @@ def interleaved_timing(
     names = list(fns)
     for round_ in range(repeats + 1):
         for name in names if round_ % 2 else reversed(names):
-            start = time.perf_counter()
+            start = clock()
             fns[name]()
             if round_:
-                times[name].append(time.perf_counter() - start)
+                times[name].append(clock() - start)
     base = times[baseline]
     return {
         name: (
@@ -119,7 +121,9 @@ def kept_positions(router: str, keep: float, rows: int, spec: DetectorSpec) -> t
     return torch.gather(pos, 1, kept.unsqueeze(-1).expand(-1, -1, 2))
 
 
-def block_figures(model: SparseViT, spec: DetectorSpec, rows: int, repeats: int) -> None:
+def block_figures(
+    model: SparseViT, spec: DetectorSpec, rows: int, repeats: int, clock: Callable[[], float]
+) -> None:
     block = model.blocks[next(i for i in range(len(model.blocks)) if i not in model.global_layers)]
     c, window, grid = model.config.dim, model.config.window, spec.grid
     dense_x = torch.randn(rows, *grid, c)
@@ -168,7 +172,7 @@ def block_figures(model: SparseViT, spec: DetectorSpec, rows: int, repeats: int)
 
                 fns[f"restore-dense keep {keep:.2f}"] = restored
     with torch.inference_mode():
-        timing = interleaved_timing(fns, repeats, "dense grid")
+        timing = interleaved_timing(fns, repeats, "dense grid", clock)
     print(f"\n2. one windowed block, {rows} images of grid {grid[0]}x{grid[1]}, window {window}")
     print("   (* = window layout and RoPE tables prebuilt, as the model shares them between sites)")
     for name, (t, ratio) in timing.items():
@@ -184,7 +188,14 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=15)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--backward", action="store_true", help="time forward + backward")
+    parser.add_argument(
+        "--clock",
+        choices=sorted(CLOCKS),
+        default="wall",
+        help="wall time, or this process's CPU time (steadier on a shared machine)",
+    )
     args = parser.parse_args()
+    clock = CLOCKS[args.clock]
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     size = tuple(int(s) for s in args.size.split("x"))
@@ -195,7 +206,8 @@ def main() -> None:
     mode = "forward + backward" if args.backward else "forward (inference mode)"
     print(
         f"preset {args.preset}, {args.views} views at {size[0]}x{size[1]}, grid {spec.grid}, "
-        f"window {spec.window}, {args.threads} threads, {mode}, median of {args.repeats}"
+        f"window {spec.window}, {args.threads} threads, {mode}, median of {args.repeats}, "
+        f"{args.clock} clock"
     )
 
     variants: dict[str, Strategy | None] = {
@@ -212,7 +224,7 @@ def main() -> None:
         for name, s in variants.items()
     }
     with contextlib.nullcontext() if args.backward else torch.inference_mode():
-        timing = interleaved_timing(fns, args.repeats, "dense path")
+        timing = interleaved_timing(fns, args.repeats, "dense path", clock)
         flops = {name: count_flops(fn) for name, fn in fns.items()}
     print("\n1. whole backbone (time ratio: median over rounds of variant / dense path)")
     for name, (t, ratio) in timing.items():
@@ -220,7 +232,7 @@ def main() -> None:
             f"   {name:18s} {t * 1e3:9.2f} ms  {ratio:6.3f}x time  "
             f"{flops[name] / 1e9:8.2f} GFLOP  {flops[name] / flops['dense path']:5.3f}x FLOPs"
         )
-    block_figures(model, spec, args.views, args.repeats)
+    block_figures(model, spec, args.views, args.repeats, clock)
 
 
 if __name__ == "__main__":
