@@ -141,21 +141,25 @@ def prior_features(
     return q_geo, k_geo
 
 
-def mean_attention(logits: Tensor) -> Tensor:
+def mean_attention(logits: Tensor, samples: int) -> Tensor:
     """`r_i = 1/K sum_j A_{j->i}`, with `A_j` the softmax of query j's logits over all views.
 
     Args:
-        logits: `[B, V, K, N]` attention logits of K queries over the N tokens of V views.
+        logits: `[B * V, K, N]` attention logits of K queries over the N tokens of each view.
+        samples: B.
 
     Returns:
-        `[B, V, N]`, summing to 1 over each sample's V x N tokens.
+        `[B * V, N]`, summing to 1 over each sample's V x N tokens.
     """
-    k = logits.shape[2]
-    top = logits.detach().amax(dim=(1, 3), keepdim=True)  # [B, 1, K, 1]
-    e = torch.exp(logits - top)
-    # Each query's row sums to 1 after dividing by its total; their mean is one matmul.
+    bv, k, n = logits.shape
+    views = bv // samples
+    grouped = logits.view(samples, views, k, n)
+    top = grouped.detach().amax(dim=(1, 3), keepdim=True)  # [B, 1, K, 1]
+    e = torch.exp(grouped - top)
+    # Each query's row sums to 1 after dividing by its total; their mean is one batched matmul.
     weight = 1.0 / (k * e.sum(dim=(1, 3)))  # [B, K]
-    return torch.einsum("bvkn,bk->bvn", e, weight)
+    weight = weight.unsqueeze(1).expand(samples, views, k).reshape(bv, 1, k)
+    return torch.bmm(weight, e.view(bv, k, n)).view(bv, n)
 
 
 class TokenRelevance(nn.Module):
@@ -163,9 +167,9 @@ class TokenRelevance(nn.Module):
 
     `A_{j->i} = softmax_i((W_q q_j) . (W_k x_i) / sqrt(d) + prior_ji)` over all tokens of all
     views of a sample at once (a query attends where it is seen; a per-view softmax would
-    force every query to spend attention in every view), then `r_i = 1/K sum_j A_{j->i}`. The
-    prior (`prior_features`) rides in the same batched matmul as the content, one for all
-    views.
+    force every query to spend attention in every view), then `r_i = 1/K sum_j A_{j->i}`. One
+    batched matmul covers all views; the prior (`prior_features`) is added by a second,
+    4-deep one, and the mean over queries is a third.
 
     Args:
         token_dim: token width C.
@@ -196,18 +200,19 @@ class TokenRelevance(nn.Module):
             cams: the batch's calibration (None: no geometric prior).
         """
         b, k = queries.shape[:2]
-        bv, n = tokens.shape[:2]
+        bv = tokens.shape[0]
         q = self.q_proj(queries.detach()) / math.sqrt(self.q_proj.out_features)  # [B, K, d]
-        q = q.unsqueeze(1).expand(b, bv // b, k, -1).flatten(0, 1)  # [B * V, K, d]
+        q = q.unsqueeze(1).expand(b, bv // b, k, -1).reshape(bv, k, -1)  # [B * V, K, d]
         keys = self.k_proj(tokens.detach())  # [B * V, N, d]
+        logits = torch.bmm(q, keys.transpose(1, 2))  # [B * V, K, N]: all views at once
         if cams is not None and self.sigma > 0:
             q_geo, k_geo = prior_features(ref, pos, cams, grid, self.sigma)
-            q, keys = torch.cat([q, q_geo], -1), torch.cat([keys, k_geo], -1)
-        logits = torch.bmm(q, keys.transpose(1, 2))  # [B * V, K, N]
-        r = mean_attention(logits.view(b, bv // b, k, n))  # [B, V, N]
+            # In place: the content matmul's output is not needed for its backward.
+            logits = logits.baddbmm_(q_geo, k_geo.transpose(1, 2))
+        r = mean_attention(logits, b)  # [B * V, N]
         # Scores are log-probabilities for Gumbel routing; the clamp keeps log finite where a
         # token got no attention at all (exp underflow).
-        return torch.log(r.clamp(min=1e-30)).view(bv, n)
+        return torch.log(r.clamp(min=1e-30))
 
 
 def batch_cameras(batch: dict[str, Any] | None, views: int) -> Cameras | None:
