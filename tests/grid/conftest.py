@@ -1,105 +1,13 @@
-"""Grid test helpers: grid files over the micro recipe, and run records made by hand."""
+"""Grid test fixtures."""
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
 
 import pytest
-
-MICRO = Path(__file__).resolve().parent / "micro.toml"
-
-HEADER = f"""\
-name = "t"
-recipe = "{MICRO}"
-seeds = [0]
-
-[pretrain]
-recipe = "{MICRO}"
-
-[bench]
-recipe = "{MICRO}"
-repeats = 1
-warmup = 0
-"""
-
-ROWS = """
-[[rows]]
-name = "dense"
-strategy = { name = "dense" }
-
-[[rows]]
-name = "random-0.5"
-strategy = { name = "random", tkr = 0.5 }
-"""
 
 
 @pytest.fixture(scope="session")
 def scene_cache(tmp_path_factory) -> Path:
     """One synthetic-scene cache for every grid test (scenes are generated once)."""
     return tmp_path_factory.mktemp("scenes")
-
-
-def write_grid(folder: Path, text: str, name: str = "grid.toml") -> Path:
-    """A grid file in `folder`."""
-    path = folder / name
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(text, encoding="utf-8")
-    return path
-
-
-def record(
-    row: str,
-    seed: int,
-    *,
-    strategy: dict[str, Any] | None = None,
-    row_index: int = 0,
-    reference: bool = False,
-    nds: float = 0.4,
-    map_: float = 0.3,
-    latency: float = 500.0,
-    speedup: float = 1.0,
-    sha: str = "abc",
-    finished_at: str = "2026-01-01T00:00:00+00:00",
-    note: str = "",
-) -> dict[str, Any]:
-    """A results.jsonl record as the runner writes it, with chosen numbers."""
-    strategy = strategy or {"name": "dense", "tkr": 1.0}
-    return {
-        "run": f"{row}-s{seed}",
-        "row": row,
-        "row_index": row_index,
-        "seed": seed,
-        "grid": "t",
-        "reference": reference,
-        "note": note,
-        "strategy": strategy,
-        "overrides": [],
-        "metrics": {
-            "NDS": nds,
-            "mAP": map_,
-            "NDS_RA": nds / 2,
-            "mAP_RA": map_ / 2,
-            "NDS_RM": nds / 4,
-            "mAP_RM": map_ / 4,
-            "mkr": strategy.get("tkr", 1.0),
-            "query_keep": 1.0,
-        },
-        "bench": {
-            "latency_ms": {"backbone": latency / 2, "decoder": latency / 4, "total": latency},
-            "dense_latency_ms": {"backbone": 0.0, "decoder": 0.0, "total": latency * speedup},
-            "speedup": speedup,
-            "gflops": {"backbone": 1.0, "decoder": 0.5, "total": 1.5},
-            "dense_gflops": {"backbone": 2.0, "decoder": 0.5, "total": 2.5},
-            "mkr": strategy.get("tkr", 1.0),
-            "query_keep": 1.0,
-            "buffer_bytes": 0,
-            "peak_mem_bytes": 1,
-            "repeats": 1,
-            "threads": 2,
-            "device": "cpu",
-        },
-        "seconds": {"train": 1.0, "eval": 1.0, "bench": 1.0, "total": 3.0},
-        "config_sha": sha,
-        "finished_at": finished_at,
-    }

@@ -5,7 +5,7 @@ from __future__ import annotations
 import csv
 import io
 
-from conftest import record
+from grid_builders import record
 
 from sparsekit.grid.report import (
     csv_text,

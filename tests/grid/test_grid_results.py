@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 
 import pytest
-from conftest import record
+from grid_builders import record
 
 from sparsekit.errors import UserError
 from sparsekit.grid.results import append_result, merge_results, read_results

@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import HEADER, ROWS, write_grid
+from grid_builders import HEADER, ROWS, write_grid
 
 from sparsekit.cli import main
 from sparsekit.grid.results import read_results

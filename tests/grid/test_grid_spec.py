@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import pytest
-from conftest import HEADER, MICRO, ROWS, write_grid
+from grid_builders import HEADER, MICRO, ROWS, write_grid
 
 from sparsekit.errors import UserError
 from sparsekit.grid.expand import load_grid, merge_strategy, parse_shard, shard_runs
@@ -205,7 +205,7 @@ def test_list_prints_each_run_with_its_row_seed_and_overrides(tmp_path, cli):
 
 
 def test_list_of_a_shard_with_out_marks_finished_runs(tmp_path, cli):
-    from conftest import record
+    from grid_builders import record
 
     from sparsekit.grid.results import append_result
 
