@@ -266,9 +266,13 @@ def toml_value(value: Any) -> str:
 
 
 def config_sha(recipe: Recipe, bench: Recipe, dense: Recipe, timing: BenchSpec) -> str:
-    """A short hash of the run's resolved recipes and timing settings, paths left out (the
-    checkpoint path differs between machines, the run does not)."""
-    portable = dataclasses.replace(recipe, train=dataclasses.replace(recipe.train, init=""))
+    """A short hash of the run's resolved recipes and timing settings, machine-local paths
+    left out (the checkpoint and scene-cache paths differ between machines, the run does not)."""
+    portable = dataclasses.replace(
+        recipe,
+        train=dataclasses.replace(recipe.train, init=""),
+        data=dataclasses.replace(recipe.data, cache_dir=""),
+    )
     text = "\n".join(
         [
             portable.to_toml(),

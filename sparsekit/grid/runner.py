@@ -121,8 +121,8 @@ def pretrained_checkpoint(grid: Grid, out: Path, nproc: int) -> Path:
 
 
 def check_same_recipe(folder: Path, recipe: Recipe) -> None:
-    """A run folder started by an earlier attempt must hold the same recipe (checkpoint paths
-    aside), else resuming it would mix two configurations."""
+    """A run folder started by an earlier attempt must hold the same recipe (checkpoint and
+    scene-cache paths aside), else resuming it would mix two configurations."""
     path = folder / "recipe.toml"
     if not path.is_file():
         return
@@ -130,6 +130,7 @@ def check_same_recipe(folder: Path, recipe: Recipe) -> None:
     def portable(text: str) -> dict[str, Any]:
         table = tomllib.loads(text)
         table.get("train", {}).pop("init", None)
+        table.get("data", {}).pop("cache_dir", None)
         return table
 
     if portable(path.read_text(encoding="utf-8")) != portable(recipe.to_toml()):

@@ -102,9 +102,10 @@ def test_an_existing_checkpoint_is_used_relative_to_the_grid_file(tmp_path):
     assert grid.runs[0].recipe.train.init == str(grid.pretrain_checkpoint)
 
 
-def test_config_sha_ignores_the_output_folder_but_not_the_row(tmp_path):
+def test_config_sha_ignores_machine_local_paths_but_not_the_row(tmp_path):
     path = write_grid(tmp_path, HEADER + ROWS)
-    a, b = load_grid(path, out=tmp_path / "a"), load_grid(path, out=tmp_path / "b")
+    a = load_grid(path, ['data.cache_dir="/x"'], out=tmp_path / "a")
+    b = load_grid(path, ['data.cache_dir="/y"'], out=tmp_path / "b")
     assert [r.config_sha for r in a.runs] == [r.config_sha for r in b.runs]
     changed = write_grid(tmp_path, HEADER + ROWS.replace("0.5 }", "0.4 }"), "other.toml")
     assert load_grid(changed).runs[1].config_sha != a.runs[1].config_sha
