@@ -209,7 +209,9 @@ class Detector(nn.Module):
         if not dec.denoise:
             return None
         targets = self.targets(batch)
-        made = denoise_queries(targets, dec.dn_groups, dec.dn_noise, self.cfg.pc_range, generator)
+        made = denoise_queries(
+            targets, dec.dn_groups, dec.dn_noise, self.cfg.pc_range, generator, dec.num_queries
+        )
         if made is None:
             return None
         ref, labels, target_boxes, group_mask = made

@@ -113,12 +113,14 @@ def denoise_queries(
     noise: float,
     pc_range: tuple[float, ...],
     generator: torch.Generator | None = None,
+    budget: int | None = None,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor] | None:
     """Denoising queries from noised ground truth (DN-DETR, as StreamPETR's `prepare_for_dn`).
 
     Each of `groups` copies of every target gets its centre moved by up to `noise` half-sizes
     per axis; a copy moved further than `DN_SPLIT` (in half-sizes) must predict background.
-    Samples are padded to the same count.
+    Samples are padded to the same count. With a `budget` (StreamPETR: the number of
+    matching queries), crowded scenes get fewer groups, at least one.
 
     Returns:
         None without targets; else metric reference points `[B, E, 3]`, labels `[B, E]`
@@ -128,6 +130,8 @@ def denoise_queries(
     most = max(len(t.labels) for t in targets)
     if most == 0:
         return None
+    if budget is not None:
+        groups = max(1, min(groups, budget // most))
     b, e = len(targets), groups * most
     device = targets[0].boxes.device
     ref = torch.zeros(b, e, 3, device=device)

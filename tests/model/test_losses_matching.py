@@ -134,3 +134,11 @@ def test_denoising_loss_ignores_padding_and_regresses_positives_only() -> None:
     cls_targets[0, 2] = 1.0
     expected = 2.0 * sigmoid_focal_loss(torch.zeros(2, 10), cls_targets, 0.25, 2.0)
     assert torch.allclose(losses["dn_cls"], expected)
+
+
+def test_crowded_scenes_get_fewer_denoising_groups_within_the_budget() -> None:
+    boxes = encode_boxes(torch.tensor([box(float(i), 0.0) for i in range(8)]))
+    targets = [Targets(labels=torch.zeros(8, dtype=torch.long), boxes=boxes)]
+    ref, labels, _, mask = denoise_queries(targets, groups=10, noise=1.0, pc_range=PC_RANGE,
+                                           budget=20)  # fmt: skip
+    assert ref.shape == (1, 16, 3) and mask.shape == (16, 16)  # 2 groups of 8
