@@ -3,6 +3,7 @@
 Usage:
     .venv/bin/python benchmarks/backbone_sparse.py [--preset tiny] [--views 6]
         [--size 128x352] [--repeats 15] [--threads 2] [--backward] [--clock wall|cpu]
+        [--keep1-only]
 
 Prints, per figure, the median time over interleaved repeats (every variant once per round,
 so machine noise hits all alike) and the median of the per-round ratio to the dense baseline,
@@ -189,6 +190,11 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--backward", action="store_true", help="time forward + backward")
     parser.add_argument(
+        "--keep1-only",
+        action="store_true",
+        help="only the dense path against the sparse path at keep 1.0 (for many repeats)",
+    )
+    parser.add_argument(
         "--clock",
         choices=sorted(CLOCKS),
         default="wall",
@@ -214,7 +220,7 @@ def main() -> None:
         "dense path": None,
         "sparse keep 1.00": Strategy(StrategyConfig(), spec),
     }
-    for keep in (0.5, 0.25):
+    for keep in () if args.keep1_only else (0.5, 0.25):
         variants[f"topk    keep {keep:.2f}"] = thinning(spec, RandomRouter(), keep)
         variants[f"window  keep {keep:.2f}"] = thinning(spec, WindowTopKRouter(), keep)
     fns = {
@@ -232,7 +238,8 @@ def main() -> None:
             f"   {name:18s} {t * 1e3:9.2f} ms  {ratio:6.3f}x time  "
             f"{flops[name] / 1e9:8.2f} GFLOP  {flops[name] / flops['dense path']:5.3f}x FLOPs"
         )
-    block_figures(model, spec, args.views, args.repeats, clock)
+    if not args.keep1_only:
+        block_figures(model, spec, args.views, args.repeats, clock)
 
 
 if __name__ == "__main__":
