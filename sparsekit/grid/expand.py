@@ -106,9 +106,6 @@ def load_grid(path: str | Path, overrides: list[str] = (), out: Path | None = No
 def expand(spec: GridSpec, here: Path, file: str, overrides: list[str], init: Path) -> list[Run]:
     """Every row at every seed, in row-major order, each recipe validated."""
     dense_bench = load_bench(here, spec.bench.recipe, {"name": "dense"}, spec, file, "bench")
-    reference = spec.reference or next(
-        (r.name for r in spec.rows if r.strategy.get("name", "dense") == "dense"), ""
-    )
     runs = []
     for i, row in enumerate(spec.rows):
         key = f"rows[{i}]"
@@ -130,11 +127,17 @@ def expand(spec: GridSpec, here: Path, file: str, overrides: list[str], init: Pa
                     dense_bench=dense_bench,
                     overrides=tuple(row_overrides(row)),
                     strategy=strategy,
-                    reference=row.name == reference,
+                    reference=False,
                     note=row.note,
                     config_sha=config_sha(recipe, bench, dense_bench, spec.bench),
                 )
             )
+    # The reference: the row named, else the first that trains dense (whether its strategy
+    # comes from the row's keys or from its recipe).
+    reference = spec.reference or next(
+        (r.row for r in runs if r.recipe.strategy.name == "dense"), ""
+    )
+    runs = [dataclasses.replace(r, reference=r.row == reference) for r in runs]
     return runs
 
 
