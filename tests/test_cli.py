@@ -42,11 +42,14 @@ def test_every_package_folder_is_declared_in_pyproject():
     import tomllib
 
     root = Path(__file__).resolve().parents[1]
-    declared = set(
-        tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]
-    )
+    tool = tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]
+    declared = set(tool["packages"])
     found = {
         ".".join(p.parent.relative_to(root).parts)
         for p in (root / "sparsekit").rglob("__init__.py")
+    }
+    found |= {
+        ".".join(("sparsekit_plugins", *p.parent.relative_to(root / "plugins").parts))
+        for p in (root / "plugins").rglob("__init__.py")
     }
     assert found <= declared, f"add {sorted(found - declared)} to [tool.setuptools] packages"

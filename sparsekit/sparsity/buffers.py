@@ -68,10 +68,10 @@ class DropBuffer(_StashBuffer):
 
 @dataclass
 class _Merged:
-    rest: Stream
+    source: Stream
+    routing: Routing
     groups: Tensor
     rep_in: Tensor
-    kept: int
 
 
 class MergeBuffer:
@@ -79,18 +79,25 @@ class MergeBuffer:
 
     The representatives (one per group, e.g. per window) are appended to the kept items and go
     through the block; afterwards each merged item receives its representative's residual
-    (output minus input) and the stream is complete again (ToC3D / ToMe-style unmerge).
-    Weights are the softmax of the scores within each group, i.e. probabilities when scores
-    are log-probabilities.
+    (output minus input) and the stream is the one before the split again, with new features
+    (ToC3D / ToMe-style unmerge). Weights are the softmax of the scores within each group,
+    i.e. probabilities when scores are log-probabilities. Groups without a merged item in any
+    row get no representative.
     """
 
     def split(
         self, stream: Stream, routing: Routing, scores: Tensor, state: SparsityState, key: str
     ) -> Stream:
         rest = stream.gather(routing.rest)
-        b, _, c = rest.x.shape
+        b = rest.x.shape[0]
         groups = routing.groups if routing.groups is not None else torch.zeros_like(routing.rest)
         g = routing.num_groups
+        # Only groups that merge something somewhere: an empty window's representative would
+        # be a zero token attending (and attended to) for nothing.
+        present = torch.zeros(g, dtype=torch.bool, device=groups.device)
+        present[groups.flatten()] = True
+        groups = (torch.cumsum(present, 0) - 1)[groups]
+        g = int(present.sum())
         logits = torch.gather(scores, 1, routing.rest).float()
         # Softmax within each group: subtract the group's max for stability.
         gmax = torch.full((b, g), -torch.inf, device=logits.device).scatter_reduce(
@@ -111,20 +118,23 @@ class MergeBuffer:
         # Representatives sit outside the dense layout: their indices start at `total`.
         rep_index = stream.total + torch.arange(g, device=scores.device).expand(b, g)
         reps = Stream(x=rep_x, index=rep_index, total=stream.total, fields=fields)
-        state.stash[key] = _Merged(
-            rest=rest, groups=groups, rep_in=rep_x, kept=routing.keep.shape[1]
-        )
+        state.stash[key] = _Merged(source=stream, routing=routing, groups=groups, rep_in=rep_x)
         return kept_stream(stream, routing).concat(reps)
 
     def after_block(self, stream: Stream, state: SparsityState, key: str) -> Stream:
         merged = state.stash.pop(key, None)
         if merged is None:
             return stream
-        k = merged.kept
-        kept = stream.gather(_positions(stream, 0, k))
+        source, routing = merged.source, merged.routing
+        k = routing.keep.shape[1]
         delta = stream.x[:, k:] - merged.rep_in
-        rest = merged.rest.with_x(merged.rest.x + gather_rows(delta, merged.groups))
-        return kept.concat(rest).sorted()
+        rest_x = gather_rows(source.x, routing.rest) + gather_rows(delta, merged.groups)
+        # Scatter straight back into the pre-split order: no concatenation, no sort.
+        c = stream.x.shape[-1]
+        out = stream.x.new_empty(source.x.shape[0], source.count, c)
+        out = out.scatter(1, routing.keep.unsqueeze(-1).expand(-1, -1, c), stream.x[:, :k])
+        out = out.scatter(1, routing.rest.unsqueeze(-1).expand(-1, -1, c), rest_x)
+        return source.with_x(out)
 
     def reactivate(self, stream: Stream, state: SparsityState, key: str) -> Stream:
         return stream
@@ -138,11 +148,6 @@ def _group_sum(values: Tensor, groups: Tensor, num_groups: int) -> Tensor:
     out = values.new_zeros(values.shape[0], num_groups, *values.shape[2:])
     idx = groups.reshape(*groups.shape, *[1] * (values.dim() - 2)).expand_as(values)
     return out.scatter_add(1, idx, values)
-
-
-def _positions(stream: Stream, start: int, stop: int) -> Tensor:
-    b = stream.x.shape[0]
-    return torch.arange(start, stop, device=stream.x.device).expand(b, stop - start)
 
 
 __all__ = ["DropBuffer", "MergeBuffer", "StoreBuffer", "kept_stream", "stash_bytes"]
