@@ -108,7 +108,7 @@ def merge(folders: list[Path], out: Path) -> int:
         sources.append((str(out), read_results(own)))
     records = merge_results(sources)
     write_results(own, records)
-    grid = next((r.get("grid") for r in records if r.get("grid")), out.name)
+    grid = next((str(r["grid"]) for r in records if r.get("grid")), out.name)
     print(f"merged {len(records)} runs from {len(folders)} folders into {own}", file=sys.stderr)
     publish(records, out, grid)
     return 0

@@ -66,7 +66,9 @@ class Grid:
         return self.spec.name or self.path.stem
 
 
-def load_grid(path: str | Path, overrides: list[str] = (), out: Path | None = None) -> Grid:
+def load_grid(
+    path: str | Path, overrides: list[str] | tuple[str, ...] = (), out: Path | None = None
+) -> Grid:
     """Read and validate a grid file and every run it expands to, before any work starts.
 
     Args:

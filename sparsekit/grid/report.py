@@ -91,8 +91,8 @@ def relative_change(value: float | None, reference: float | None) -> str:
 
 def reference_row(rows: list[RowSummary]) -> RowSummary | None:
     """The row relative changes refer to: the one marked, else the first dense one."""
-    marked = [r for r in rows if r.reference]
-    return (marked or [r for r in rows if r.strategy == "dense"] or [None])[0]
+    candidates = [r for r in rows if r.reference] or [r for r in rows if r.strategy == "dense"]
+    return candidates[0] if candidates else None
 
 
 def markdown_table(head: list[str], body: list[list[str]]) -> str:
@@ -172,7 +172,7 @@ def markdown_report(records: list[dict[str, Any]], title: str) -> str:
     """results.md: how the numbers were made, Table 4, and Table 5 where there are switches."""
     rows = summarize(records)
     seeds = sorted({s for r in rows for s in r.seeds})
-    bench = next((r["bench"] for r in records if r.get("bench")), {})
+    bench: dict[str, Any] = next((r["bench"] for r in records if r.get("bench")), {})
     untimed = sum(1 for r in records if not r.get("bench"))
     ref = reference_row(rows)
     lines = [
