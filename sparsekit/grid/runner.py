@@ -144,6 +144,7 @@ def check_same_recipe(folder: Path, recipe: Recipe) -> None:
 def train_recipe(recipe: Recipe, folder: Path, nproc: int) -> Path:
     """Train into `folder`, continuing from its `last.pt` if an earlier attempt left one;
     under `torchrun` when `nproc` > 1."""
+    check_enough_scenes(recipe, nproc)
     resume = (folder / LAST).is_file()
     if nproc <= 1:
         from sparsekit.train.loop import train
@@ -165,6 +166,21 @@ def train_recipe(recipe: Recipe, folder: Path, nproc: int) -> Path:
             file=str(folder),
         )
     return folder / FINAL
+
+
+def check_enough_scenes(recipe: Recipe, nproc: int) -> None:
+    """Refuse a synthetic split with fewer scenes than stream slots: the loader then yields
+    no batch and the training loop would wait for one forever (a workaround in the grid; the
+    loader itself does not say so)."""
+    data, slots = recipe.data, recipe.train.batch_size * nproc
+    if data.source == "synthetic" and data.order == "stream" and data.train_scenes < slots:
+        raise UserError(
+            f"{data.train_scenes} train scenes feed fewer than the {slots} stream slots "
+            f"(train.batch_size {recipe.train.batch_size} x {nproc} processes); raise "
+            "data.train_scenes or lower the batch size or --nproc",
+            file=recipe.source,
+            key="data.train_scenes",
+        )
 
 
 def execute_run(

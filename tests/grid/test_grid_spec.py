@@ -230,3 +230,12 @@ def test_a_fresh_grid_into_a_non_empty_folder_is_refused_naming_resume(tmp_path,
     assert code == 2
     assert err.startswith(f"error: {tmp_path / 'out'}: ")
     assert "--resume" in err
+
+
+def test_fewer_scenes_than_stream_slots_is_refused_before_training(tmp_path):
+    from sparsekit.grid.runner import check_enough_scenes
+
+    run = load_grid(write_grid(tmp_path, HEADER + ROWS)).runs[0]  # 1 scene, batch 1
+    check_enough_scenes(run.recipe, nproc=1)
+    with pytest.raises(UserError, match="1 train scenes feed fewer than the 2 stream slots"):
+        check_enough_scenes(run.recipe, nproc=2)
