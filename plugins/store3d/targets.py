@@ -70,20 +70,12 @@ def corridor_relevance(boxes: Tensor, future: Tensor, ego_future: Tensor, d_min:
         d_min: corridor margin in metres.
     """
     # Imported here so the detection variant needs neither the data nor the eval package.
-    from sparsekit.data.world import EGO_SIZE
-    from sparsekit.eval.relevance import relevance_labels
+    from sparsekit.eval.relevance import sample_relevance
 
-    m, t = future.shape[:2]
-    if m == 0:
-        return torch.zeros(0, dtype=torch.bool)
-    f = future.detach().cpu().double().numpy()
-    size = boxes[:, 3:5].detach().cpu().double().numpy()
-    agents = np.concatenate(
-        [f[..., :2], np.broadcast_to(size[:, None], (m, t, 2)), f[..., 2:3]], -1
-    )  # [M, T, 5] = x, y, l, w, yaw
-    e = ego_future.detach().cpu().double().numpy()
-    ego = np.concatenate([e[:, :2], np.broadcast_to(np.array(EGO_SIZE), (t, 2)), e[:, 2:3]], -1)
-    return torch.from_numpy(relevance_labels(ego, agents, d_min))
+    def numpy(t: Tensor) -> np.ndarray:
+        return t.detach().cpu().double().numpy()
+
+    return torch.from_numpy(sample_relevance(numpy(boxes), numpy(future), numpy(ego_future), d_min))
 
 
 def plan_gt_relevance(targets: dict[str, Any], d_min: float) -> list[Tensor]:
