@@ -1,34 +1,36 @@
-"""`sparsekit demo`: the main job on the embedded synthetic data."""
+"""`sparsekit demo [--out DIR]`: the demo grid on the embedded synthetic data.
+
+Runs `recipes/grids/demo.toml` (dense, random and store3d fine-tuned from the shipped dense
+tiny checkpoint, evaluated, and timed on the benchmark preset), resuming whatever an earlier
+demo in the same folder finished, then prints the table and the path of the plot.
+"""
 
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
-import torch
+from sparsekit.commands.check import add_set_option
+from sparsekit.errors import UserError
 
-from sparsekit import registry
-from sparsekit.testing.conformance import SPEC, run_pass
+DEMO = Path(__file__).resolve().parents[2] / "recipes" / "grids" / "demo.toml"
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--strategy", default="random", help="a registered strategy")
-    parser.add_argument("--tkr", type=float, default=0.5, help="total keep ratio")
+    parser.add_argument("--out", type=Path, default=Path("runs/demo"), help="default runs/demo")
+    parser.add_argument("--grid", type=Path, default=DEMO, help="default recipes/grids/demo.toml")
+    add_set_option(parser)
 
 
 def run(args: argparse.Namespace) -> int:
-    cls = registry.get(args.strategy)
-    config = cls.config_class(name=args.strategy, tkr=args.tkr)
-    config.validate()
-    torch.manual_seed(0)
-    strategy = cls(config, SPEC)
-    result = run_pass(strategy, training=False, identity=False)
-    print(
-        f"strategy {args.strategy} at tkr {args.tkr} on a synthetic stream "
-        f"({SPEC.views} views, {SPEC.grid[0]}x{SPEC.grid[1]} tokens, {SPEC.num_queries} queries)"
-    )
-    for site, count in result.counts.items():
-        kind = site.split(".")[0]
-        print(f"  {site:<12} kept {count:>4} / {result.totals[kind]}")
-    for kind in ("backbone", "decoder"):
-        print(f"  mean keep ratio {kind}: {result.state.mean_fraction(kind):.3f}")
+    from sparsekit.commands.grid import publish
+    from sparsekit.grid.expand import load_grid
+    from sparsekit.grid.runner import GridOptions, run_grid
+
+    if not args.grid.is_file():
+        raise UserError("demo grid not found; run from a sparsekit checkout", file=str(args.grid))
+    grid = load_grid(args.grid, args.overrides, out=args.out)
+    resume = args.out.is_dir() and any(args.out.iterdir())
+    records = run_grid(grid, GridOptions(args.out, resume, None, None, progress=True))
+    publish(records, args.out, grid.name)
     return 0
