@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 
 def wrap_angle(angle: np.ndarray | float) -> np.ndarray:
@@ -46,42 +47,19 @@ def matrix_yaw(matrix: np.ndarray) -> np.ndarray:
 
 def yaw_quaternion(yaw: np.ndarray | float) -> np.ndarray:
     """Quaternions `[..., 4]` ([w, x, y, z]) of rotations about +z."""
-    half = np.asarray(yaw, dtype=np.float64) / 2
-    zero = np.zeros_like(half)
-    return np.stack([np.cos(half), zero, zero, np.sin(half)], axis=-1)
+    yaw = np.asarray(yaw, dtype=np.float64)
+    quat = Rotation.from_euler("z", yaw.reshape(-1)).as_quat(scalar_first=True)
+    return quat.reshape(*yaw.shape, 4)
 
 
 def quaternion_matrix(q: np.ndarray) -> np.ndarray:
     """Rotation matrices `[..., 3, 3]` of quaternions `[..., 4]` ([w, x, y, z], any norm)."""
     q = np.asarray(q, dtype=np.float64)
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    w, x, y, z = np.moveaxis(q, -1, 0)
-    rows = [
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ]
-    return np.stack([np.stack(r, axis=-1) for r in rows], axis=-2)
+    matrices = Rotation.from_quat(q.reshape(-1, 4), scalar_first=True).as_matrix()
+    return matrices.reshape(*q.shape[:-1], 3, 3)
 
 
 def matrix_quaternion(rotation: np.ndarray) -> np.ndarray:
     """The quaternion [w, x, y, z] (w >= 0) of one rotation matrix [3, 3]."""
-    m = np.asarray(rotation, dtype=np.float64)
-    trace = m[0, 0] + m[1, 1] + m[2, 2]
-    # Pick the numerically largest component first (Shepperd's method).
-    cands = np.array([trace, m[0, 0], m[1, 1], m[2, 2]])
-    i = int(np.argmax(cands))
-    if i == 0:
-        s = 2 * np.sqrt(1 + trace)
-        c = [s / 4, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
-    elif i == 1:
-        s = 2 * np.sqrt(1 + m[0, 0] - m[1, 1] - m[2, 2])
-        c = [(m[2, 1] - m[1, 2]) / s, s / 4, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s]
-    elif i == 2:
-        s = 2 * np.sqrt(1 + m[1, 1] - m[0, 0] - m[2, 2])
-        c = [(m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, s / 4, (m[1, 2] + m[2, 1]) / s]
-    else:
-        s = 2 * np.sqrt(1 + m[2, 2] - m[0, 0] - m[1, 1])
-        c = [(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, s / 4]
-    q = np.array(c)
+    q = Rotation.from_matrix(np.asarray(rotation, dtype=np.float64)).as_quat(scalar_first=True)
     return q if q[0] >= 0 else -q

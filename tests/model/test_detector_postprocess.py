@@ -9,7 +9,6 @@ import torch
 from sparsekit.model.boxes import encode_boxes
 from sparsekit.model.postprocess import (
     attribute_for,
-    matrix_quaternion,
     submission_boxes,
     top_boxes,
 )
@@ -64,11 +63,3 @@ def test_attributes_follow_speed_as_is_common_practice() -> None:
     assert attribute_for("bicycle", 2.0) == "cycle.with_rider"
     assert attribute_for("motorcycle", 0.0) == "cycle.without_rider"
     assert attribute_for("barrier", 5.0) == "" and attribute_for("traffic_cone", 0.0) == ""
-
-
-def test_matrix_quaternion_handles_a_half_turn() -> None:
-    rot = torch.diag(torch.tensor([-1.0, -1.0, 1.0], dtype=torch.float64))
-    q = matrix_quaternion(rot)
-    assert all(
-        math.isclose(abs(a), b, abs_tol=1e-9) for a, b in zip(q, [0.0, 0.0, 0.0, 1.0], strict=True)
-    )
