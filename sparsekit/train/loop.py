@@ -173,7 +173,10 @@ class Trainer:
                 raise UserError(
                     "an epoch of the train split holds no full batch; give data.train_scenes at "
                     f"least train.batch_size x processes ({self.recipe.train.batch_size} x "
-                    f"{self.world.size})", file=self.recipe.source, key="data.train_scenes")
+                    f"{self.world.size})",
+                    file=self.recipe.source,
+                    key="data.train_scenes",
+                )
             self.position.epoch += 1
             self.position.batch = 0
 
