@@ -94,7 +94,11 @@ def recipe_from_table(data: dict[str, Any], *, file: str) -> Recipe:
                 cls, data_table if key == "data" else tables.get(key, {}), file=file, prefix=key
             )
     check_consistency(values["model"], values["data"], file=file)
-    return Recipe(**values, source=file)
+    recipe = Recipe(**values, source=file)
+    if recipe.train.init:
+        # Written out absolute, so the resolved recipe in a run folder still finds it.
+        recipe.train.init = str(recipe.resolve_path(recipe.train.init).resolve())
+    return recipe
 
 
 def model_table(table: Any, *, file: str) -> Any:

@@ -178,3 +178,11 @@ def test_shipped_recipes_are_valid():
     assert recipes
     for path in recipes:
         load_recipe(path)
+
+
+def test_init_checkpoint_is_resolved_against_the_recipe_file(tmp_path):
+    path = write(tmp_path, "sub/r.toml", '[train]\ninit = "../ck/dense.pt"\n')
+    r = load_recipe(path)
+    assert r.train.init == str((tmp_path / "ck" / "dense.pt").resolve())
+    r.write(tmp_path / "run" / "recipe.toml")
+    assert load_recipe(tmp_path / "run" / "recipe.toml").train.init == r.train.init
