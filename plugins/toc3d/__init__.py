@@ -92,8 +92,6 @@ class ToC3DConfig(SparseConfig):
             stage) replace it.
         history: memory queries that guide the scores (the newest ones).
         relevance_weight: weight of the Gaussian focal loss on the token scores.
-        pc_range: range `(x0, y0, z0, x1, y1, z1)` that normalises the history queries'
-            reference points for their position encoding (the detector's `pc_range`).
         queries: ToC3D thins image tokens only; must stay disabled.
     """
 
@@ -101,7 +99,6 @@ class ToC3DConfig(SparseConfig):
     schedule: Literal["auto", "fast", "faster"] = "auto"
     history: int = 64
     relevance_weight: float = 5.0
-    pc_range: tuple[float, ...] = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)
     queries: StreamPlan = field(default_factory=lambda: StreamPlan(enabled=False))
 
     def validate(self) -> None:
@@ -121,12 +118,6 @@ class ToC3DConfig(SparseConfig):
             raise ValueError(f"history: {self.history} is below 1; use e.g. 64")
         if self.relevance_weight < 0:
             raise ValueError(f"relevance_weight: {self.relevance_weight} is negative; use e.g. 5")
-        lo, hi = self.pc_range[:3], self.pc_range[3:]
-        if len(self.pc_range) != 6 or any(a >= b for a, b in zip(lo, hi, strict=True)):
-            raise ValueError(
-                f"pc_range: {list(self.pc_range)} is not [x0, y0, z0, x1, y1, z1] with each "
-                "minimum below its maximum"
-            )
 
     def stage_ratios(self) -> tuple[float, ...]:
         """The keep ratio of each stage (see the module docstring for `auto`)."""
@@ -179,7 +170,7 @@ class ToC3DScorer(nn.Module):
         c, d = spec.backbone_dim, spec.decoder_dim
         self.first_frame = nn.ModuleList(PredictorLG(c) for _ in starts)
         self.guided = nn.ModuleList(
-            HistoryTokenScorer(c, d, config.history, config.pc_range) for _ in starts
+            HistoryTokenScorer(c, d, config.history, spec.pc_range) for _ in starts
         )
 
     def stage_of(self, layer: int) -> int:

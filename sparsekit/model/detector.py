@@ -96,6 +96,7 @@ class Detector(nn.Module):
             decoder_layers=dec.layers,
             decoder_dim=dec.dim,
             num_queries=dec.num_queries,
+            pc_range=tuple(cfg.pc_range),
         )
         self.fpn = SimpleFeaturePyramid(
             cfg.vit.dim, cfg.fpn_dim, tuple(cfg.fpn_scales), in_stride=cfg.vit.patch

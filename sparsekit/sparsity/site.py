@@ -27,6 +27,7 @@ class DetectorSpec:
         decoder_layers: number of decoder layers; sites `decoder.0 .. decoder.{n-1}`.
         decoder_dim: query width D.
         num_queries: queries entering the decoder (initialised + propagated).
+        pc_range: detection range `(x0, y0, z0, x1, y1, z1)` in metres, ego frame.
     """
 
     backbone_layers: int
@@ -38,6 +39,7 @@ class DetectorSpec:
     decoder_layers: int
     decoder_dim: int
     num_queries: int
+    pc_range: tuple[float, ...] = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)
 
     def layers(self, kind: SiteKind) -> int:
         """Number of sites of one kind."""

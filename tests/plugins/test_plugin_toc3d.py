@@ -62,7 +62,6 @@ def test_grid_is_restored_after_every_block():
         ({"schedule": "fast", "tokens": StreamPlan(ratios=[0.6, 0.5, 0.5])}, "schedule"),
         ({"history": 0}, "history"),
         ({"relevance_weight": -1.0}, "relevance_weight"),
-        ({"pc_range": (0.0, 0.0, 0.0, -1.0, 1.0, 1.0)}, "pc_range"),
     ],
 )
 def test_config_rejects_bad_values_naming_the_key(keys, field):
@@ -263,3 +262,9 @@ def test_detector_trains_with_toc3d_and_reads_history_from_the_second_frame():
         assert bool(guided.abs().sum() > 0) == uses_history
         assert bool(first.abs().sum() > 0) != uses_history
         assert out.state.fractions["backbone.1"] < 1.0
+
+
+def test_history_queries_are_normalised_by_the_detectors_range():
+    spec = dataclasses.replace(SPEC, pc_range=(-30.0, -20.0, -3.0, 30.0, 20.0, 2.0))
+    scorer = build(spec, tkr=0.5).policies["backbone"].scorer
+    assert all(g.queries.pc_range == spec.pc_range for g in scorer.guided)

@@ -186,3 +186,16 @@ def test_init_checkpoint_is_resolved_against_the_recipe_file(tmp_path):
     assert r.train.init == str((tmp_path / "ck" / "dense.pt").resolve())
     r.write(tmp_path / "run" / "recipe.toml")
     assert load_recipe(tmp_path / "run" / "recipe.toml").train.init == r.train.init
+
+
+def test_detection_range_must_have_each_minimum_below_its_maximum(tmp_path):
+    text = '[model]\npreset = "tiny"\npc_range = [0.0, 0.0, 0.0, -1.0, 1.0, 1.0]\n'
+    err = error_of(write(tmp_path, "r.toml", text))
+    assert err.key == "model.pc_range" and "minimum below its maximum" in err.message
+
+
+def test_the_detector_spec_carries_the_models_range():
+    from sparsekit.model.detector import Detector
+
+    cfg = DetectorConfig.preset("tiny")
+    assert Detector(cfg).spec.pc_range == tuple(cfg.pc_range)
