@@ -16,8 +16,8 @@ import cv2
 import numpy as np
 
 from sparsekit.data.world import EGO_SIZE
+from sparsekit.eval.relevance import sample_relevance
 from sparsekit.model.postprocess import top_boxes
-from sparsekit.train.evaluate import sample_relevance
 from sparsekit.viz.bev import BevPanel, BevScene, write_bev
 from sparsekit.viz.cameras import camera_page, camera_view, view_layout, view_name
 from sparsekit.viz.capture import RecordedSample
