@@ -7,8 +7,8 @@ interaction corridor comes within `d_min` of the ego's over H = 5 s (nuScenes-R 
 
 The detector hands `Strategy.losses` the targets `{"batch", "matches", "gt_inside", ...}`
 (`Detector.losses`): `matches` per sample `(query positions [m], gt positions [m])` into the
-dense query layout and into the ground truth inside the detection range, `gt_inside` per sample
-the mask `[M_b]` of the batch's boxes that made that ground truth.
+dense query layout and into the training ground truth (boxes inside the detection range that a
+camera sees), `gt_inside` per sample the mask `[M_b]` of the batch's boxes that made it.
 """
 
 from __future__ import annotations

@@ -27,6 +27,14 @@ class DecoderConfig:
         view_slots: cameras each sampling point reads, the first that see it (2 covers the
             overlaps of a nuScenes-like rig; more only costs time).
         num_init_queries: queries from learned anchors.
+        image_queries: how many of the `num_init_queries` take their reference points from
+            the images instead of their anchors: the best peaks of a per-token 2D centre head,
+            lifted to 3D by its predicted depth (`proposals.py`; MV2D / Far3D style). 0 turns
+            the head off (StreamPETR's queries).
+        image_prior: add the centre head's class logits at an image query's peak (detached)
+            to that query's class logits in every layer, so that it starts from the heat
+            map's confidence and the decoder learns a correction (two-stage DETRs score their
+            proposals alike).
         num_propagated: memory queries of the previous frame that join the queries (top-K).
         memory_frames: frames the FIFO memory holds, each `num_propagated` queries; all but
             the newest frame are extra keys in self-attention.
@@ -44,6 +52,8 @@ class DecoderConfig:
     offset_scale: float = 1.0
     view_slots: int = 2
     num_init_queries: int = 644
+    image_queries: int = 0
+    image_prior: bool = False
     num_propagated: int = 256
     memory_frames: int = 4
     denoise: bool = False
@@ -69,6 +79,11 @@ class DecoderConfig:
         ):
             if getattr(self, key) < 1:
                 raise ValueError(f"{key}: {getattr(self, key)} is below 1; use a positive integer")
+        if not 0 <= self.image_queries <= self.num_init_queries:
+            raise ValueError(
+                f"image_queries: {self.image_queries} is outside [0, num_init_queries = "
+                f"{self.num_init_queries}]"
+            )
         if self.num_propagated < 0:
             raise ValueError(f"num_propagated: {self.num_propagated} is negative; use 0 or more")
         if self.dim % self.heads:
@@ -92,6 +107,11 @@ class LossConfig:
         code_weights: per-coordinate L1 weights of the encoded box
             `[x, y, z, log l, log w, log h, sin, cos, vx, vy]`.
         dn_weight: weight of the denoising losses relative to the matched ones.
+        proposal_weight: weight of the image-lifted queries' centre-head losses (heat map,
+            depth, offset; only with `decoder.image_queries`).
+        skip_unseen: train only on boxes that some camera sees (`num_pts > 0` in the batch),
+            as StreamPETR trains on boxes with lidar or radar points; the evaluation drops
+            the others too, and a box no image shows cannot be learnt from the images.
     """
 
     cls_weight: float = 2.0
@@ -102,6 +122,8 @@ class LossConfig:
     match_l1: float = 0.25
     code_weights: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2)
     dn_weight: float = 1.0
+    proposal_weight: float = 1.0
+    skip_unseen: bool = True
 
     def validate(self) -> None:
         if len(self.code_weights) != 10:
@@ -109,7 +131,14 @@ class LossConfig:
                 f"code_weights: {len(self.code_weights)} values; give 10, one per encoded "
                 "coordinate [x, y, z, log l, log w, log h, sin, cos, vx, vy]"
             )
-        for key in ("cls_weight", "l1_weight", "match_cls", "match_l1", "dn_weight"):
+        for key in (
+            "cls_weight",
+            "l1_weight",
+            "match_cls",
+            "match_l1",
+            "dn_weight",
+            "proposal_weight",
+        ):
             if getattr(self, key) < 0:
                 raise ValueError(f"{key}: {getattr(self, key)} is negative; use 0 or more")
 
@@ -158,6 +187,7 @@ class DetectorConfig:
                     dropout=0.0,
                     points=4,
                     num_init_queries=200,
+                    image_queries=100,
                     num_propagated=100,
                     memory_frames=2,
                 ),

@@ -11,6 +11,8 @@ strategy may thin them at the sites `decoder.<i>` before each layer. Fields of t
   these make the final predictions of the complete query set.
 - `"context"` `[B, Q, D]`: the query's deformable cross-attention output at the last layer it
   went through (SToRe3D's query relevance head reads `[x || context]`).
+- `"score_prior"` `[B, Q, K]` (optional): logits added to the query's class logits in every
+  layer (the image queries' heat-map scores, `DecoderConfig.image_prior`).
 """
 
 from __future__ import annotations
@@ -267,6 +269,9 @@ class Decoder(nn.Module):
             logits, boxes = self.predict(i, out, ref)
             new_ref = boxes[..., CENTER].detach()
             n = stream.count
+            prior = stream.fields.get("score_prior")
+            if prior is not None:
+                logits = torch.cat([logits[:, :n] + prior, logits[:, n:]], 1)
             if ex is not None:
                 ex = replace(ex, x=out[:, n:], fields={**ex.fields, "ref": new_ref[:, n:]})
                 extra_out.append(LayerOutput(logits[:, n:], boxes[:, n:], ex.index))

@@ -25,6 +25,14 @@ from sparsekit.model.fpn import SimpleFeaturePyramid
 from sparsekit.model.losses import Targets, denoise_loss, denoise_queries, set_loss
 from sparsekit.model.memory import MemoryState, MotionNorm, QueryMemory
 from sparsekit.model.postprocess import submission_boxes, top_boxes
+from sparsekit.model.proposals import (
+    FOCAL_PRIOR_LOGIT,
+    ProposalHead,
+    Proposals,
+    lift_proposals,
+    proposal_losses,
+    proposal_targets,
+)
 from sparsekit.model.vit import SparseViT
 from sparsekit.sparsity import DetectorSpec, SiteContext, SparsityState, Strategy, Stream
 from sparsekit.sparsity.site import SiteKind
@@ -64,6 +72,7 @@ class DetectorOutput:
         state: the pass's sparsity state (strategy losses, keep fractions, buffers).
         memory: the temporal memory as this frame read it.
         denoising: denoising queries and their predictions (training with `denoise` only).
+        proposals: the 2D centre head's predictions (with `decoder.image_queries` only).
     """
 
     layers: list[LayerOutput]
@@ -73,6 +82,7 @@ class DetectorOutput:
     state: SparsityState
     memory: MemoryState
     denoising: Denoising | None = None
+    proposals: Proposals | None = None
 
 
 class Detector(nn.Module):
@@ -98,6 +108,12 @@ class Detector(nn.Module):
             num_queries=dec.num_queries,
             pc_range=tuple(cfg.pc_range),
         )
+        rows, cols = self.spec.grid
+        if dec.image_queries > cfg.views * rows * cols:
+            raise ValueError(
+                f"image_queries: {dec.image_queries} exceeds the {cfg.views * rows * cols} "
+                "image tokens a sample has; use at most that many"
+            )
         self.fpn = SimpleFeaturePyramid(
             cfg.vit.dim, cfg.fpn_dim, tuple(cfg.fpn_scales), in_stride=cfg.vit.patch
         )
@@ -108,6 +124,12 @@ class Detector(nn.Module):
         self.anchors = nn.Parameter(torch.rand(dec.num_init_queries, 3))
         self.pseudo_anchors = nn.Parameter(torch.rand(dec.num_propagated, 3))
         self.query_init = PointEmbedding(dec.dim)
+        self.proposals = (
+            ProposalHead(cfg.vit.dim, cfg.fpn_dim, self.num_classes)
+            if dec.image_queries > 0
+            else None
+        )
+        self.proposal_embed = nn.Linear(cfg.vit.dim, dec.dim) if dec.image_queries > 0 else None
         self.motion = MotionNorm(dec.dim)
         self.memory = QueryMemory(dec.dim, dec.num_propagated, dec.memory_frames)
         self.strategy = strategy if strategy is not None else Strategy(StrategyConfig(), self.spec)
@@ -189,6 +211,10 @@ class Detector(nn.Module):
         cams = Cameras(
             batch["intrinsics"].float(), batch["extrinsics"].float(), self.cfg.image_size
         )
+        proposals = None
+        if self.proposals is not None:
+            proposals = self.proposals(features, self.cfg.views, self.cfg.vit.patch)
+            queries = self.image_queries(queries, proposals, cams, features)
         dn = self._denoising(batch, generator) if self.training else None
         extra, extra_mask = dn[0] if dn is not None else (None, None)
         layers, final, extra_out = self.decoder(
@@ -200,7 +226,36 @@ class Detector(nn.Module):
         if dn is not None:
             denoising = dn[1]
             denoising.layers = extra_out
-        return DetectorOutput(layers, logits, boxes, final, state, memory, denoising)
+        return DetectorOutput(layers, logits, boxes, final, state, memory, denoising, proposals)
+
+    def image_queries(
+        self, queries: Stream, proposals: Proposals, cams: Cameras, features: Tensor
+    ) -> Stream:
+        """Queries whose first `image_queries` take the lifted heat-map peaks as reference
+        points; their content is `MLP(PE(p))` of the new point plus a projection of the peak
+        token's feature (`features` `[B * V, C, h, w]`, the backbone's map)."""
+        n = self.cfg.decoder.image_queries
+        pc = self.cfg.pc_range
+        points, _, flat = lift_proposals(proposals, cams, n, pc)
+        b = points.shape[0]
+        tokens = features.flatten(2).transpose(1, 2).reshape(b, -1, features.shape[1])
+        picked = torch.gather(tokens, 1, flat.unsqueeze(-1).expand(-1, -1, tokens.shape[-1]))
+        assert self.proposal_embed is not None
+        content = self.query_init(normalize_points(points, pc).clamp(0.0, 1.0))
+        content = content + self.proposal_embed(picked)
+        x = torch.cat([content, queries.x[:, n:].expand(b, -1, -1)], 1)
+        ref = torch.cat([points, queries.fields["ref"][:, n:].expand(b, -1, -1)], 1)
+        fields = {**queries.fields, "ref": ref}
+        if self.cfg.decoder.image_prior:
+            k = proposals.logits.shape[-1]
+            picked_logits = torch.gather(
+                proposals.logits.detach().flatten(1, 2), 1, flat.unsqueeze(-1).expand(-1, -1, k)
+            )
+            # Relative to the heads' 1% start, so an untrained heat map shifts nothing.
+            prior = x.new_zeros(b, x.shape[1], k)
+            prior[:, :n] = picked_logits - FOCAL_PRIOR_LOGIT
+            fields["score_prior"] = prior
+        return Stream.dense(x, fields)
 
     def _denoising(
         self, batch: Mapping[str, Any], generator: torch.Generator | None
@@ -220,18 +275,30 @@ class Detector(nn.Module):
         return (Stream.dense(x, {"ref": ref}), group_mask), Denoising(labels, target_boxes)
 
     def targets(self, batch: Mapping[str, Any]) -> list[Targets]:
-        """Ground truth per sample inside the detection range, encoded for the losses."""
+        """Ground truth per sample that the losses train on (`target_mask`), encoded."""
         if "boxes" not in batch or "labels" not in batch:
             raise UserError(
                 "the batch has no 'boxes'/'labels'; training needs ground truth", key="boxes"
             )
         out = []
-        for boxes, labels in zip(batch["boxes"], batch["labels"], strict=True):
-            inside = self.inside_range(boxes)
-            boxes = boxes[inside].float().to(self.anchors.device)
-            labels = labels[inside].long().to(self.anchors.device)
+        for keep, boxes, labels in zip(
+            self.target_masks(batch), batch["boxes"], batch["labels"], strict=True
+        ):
+            boxes = boxes[keep].float().to(self.anchors.device)
+            labels = labels[keep].long().to(self.anchors.device)
             out.append(Targets(labels=labels, boxes=encode_boxes(boxes)))
         return out
+
+    def target_masks(self, batch: Mapping[str, Any]) -> list[Tensor]:
+        """Per sample, which of the batch's boxes are training targets: centre inside the
+        detection range and, with `loss.skip_unseen`, seen by some camera (`num_pts > 0`)."""
+        masks = []
+        for i, boxes in enumerate(batch["boxes"]):
+            keep = self.inside_range(boxes)
+            if self.cfg.loss.skip_unseen and "num_pts" in batch:
+                keep = keep & (torch.as_tensor(batch["num_pts"][i]) > 0)
+            masks.append(keep)
+        return masks
 
     def inside_range(self, boxes: Tensor) -> Tensor:
         """Which boxes `[M, 9]` have their centre inside the detection range (in x and y)."""
@@ -248,7 +315,7 @@ class Detector(nn.Module):
         what they finally predict. Strategy losses come from `strategy.losses(state, targets)`
         with targets `{"batch", "output", "gt": list[Targets], "matches": per sample
         (query positions, gt positions) of the final matching, "gt_inside": per sample the
-        boolean mask of the batch's boxes inside the detection range}`.
+        boolean mask of the batch's boxes that made "gt" (`target_masks`)}`.
         """
         gt = self.targets(batch)
         num_gt = max(1.0, float(sum(len(t.labels) for t in gt)))
@@ -264,9 +331,19 @@ class Detector(nn.Module):
             for i, layer in enumerate(dn.layers):
                 losses = denoise_loss(layer.logits, layer.boxes, dn.labels, dn.boxes, cfg)
                 terms.update({f"layer{i}.{k}": v for k, v in losses.items()})
-        inside = [self.inside_range(boxes) for boxes in batch["boxes"]]
+        masks = self.target_masks(batch)
+        if out.proposals is not None:
+            cams = Cameras(
+                batch["intrinsics"].float(), batch["extrinsics"].float(), self.cfg.image_size
+            )
+            boxes = [b[m] for b, m in zip(batch["boxes"], masks, strict=True)]
+            labels = [c[m] for c, m in zip(batch["labels"], masks, strict=True)]
+            goal = proposal_targets(
+                boxes, labels, cams, out.proposals.grid, out.proposals.stride, self.num_classes
+            )
+            terms.update(proposal_losses(out.proposals, goal, cfg.proposal_weight))
         targets = {"batch": batch, "output": out, "gt": gt, "matches": matches,
-                   "gt_inside": inside}  # fmt: skip
+                   "gt_inside": masks}  # fmt: skip
         for name, value in self.strategy.losses(out.state, targets).items():
             terms[f"strategy.{name}"] = value
         terms["loss"] = torch.stack([v for v in terms.values()]).sum()

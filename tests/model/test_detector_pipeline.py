@@ -34,7 +34,7 @@ def small_config(**decoder: object) -> DetectorConfig:
     cfg = DetectorConfig.preset("tiny")
     vit = replace(cfg.vit, depth=4, global_layers=(1, 3))
     dec = replace(cfg.decoder, dim=64, ffn_dim=128, num_init_queries=40, num_propagated=20,
-                  **decoder)  # fmt: skip
+                  image_queries=20, **decoder)  # fmt: skip
     return replace(cfg, image_size=(H, W), fpn_dim=64, vit=vit, decoder=dec)
 
 

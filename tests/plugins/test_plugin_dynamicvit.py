@@ -158,7 +158,7 @@ def test_detector_trains_with_dynamicvit():
     cfg = DetectorConfig.preset("tiny")
     vit = dataclasses.replace(cfg.vit, depth=4, global_layers=(1, 3))
     decoder = dataclasses.replace(cfg.decoder, dim=64, ffn_dim=128, num_init_queries=40,
-                                  num_propagated=20)  # fmt: skip
+                                  num_propagated=20, image_queries=20)  # fmt: skip
     cfg = dataclasses.replace(cfg, image_size=(64, 96), fpn_dim=64, vit=vit, decoder=decoder)
     torch.manual_seed(0)
     detector = Detector(cfg)

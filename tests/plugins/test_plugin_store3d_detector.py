@@ -16,7 +16,7 @@ from sparsekit.model.detector import Detector
 def small_config() -> DetectorConfig:
     """The tiny preset on two cameras at 64 x 192 with 60 queries: a fast real detector."""
     cfg = DetectorConfig.preset("tiny")
-    decoder = replace(cfg.decoder, num_init_queries=40, num_propagated=20)
+    decoder = replace(cfg.decoder, num_init_queries=40, num_propagated=20, image_queries=20)
     return replace(cfg, views=2, image_size=(64, 192), decoder=decoder)
 
 

@@ -233,7 +233,7 @@ def tiny_detector(strategy_keys: dict) -> Detector:
     cfg = dataclasses.replace(
         cfg, image_size=(64, 96), fpn_dim=64, vit=vit,
         decoder=dataclasses.replace(cfg.decoder, dim=64, ffn_dim=128, num_init_queries=40,
-                                    num_propagated=64),
+                                    num_propagated=64, image_queries=20),
     )  # fmt: skip
     torch.manual_seed(0)
     detector = Detector(cfg)

@@ -43,6 +43,7 @@ layers = 3
 heads = 2
 ffn_dim = 64
 num_init_queries = 20
+image_queries = 10
 num_propagated = 10
 
 [data]

@@ -1,0 +1,248 @@
+"""Image-lifted queries: a per-token 2D centre head whose best peaks, lifted to 3D by a
+predicted depth, become reference points of decoder queries (as MV2D and Far3D seed queries
+from 2D detections, and as StreamPETR's auxiliary 2D head supervises the image features).
+
+The head reads the backbone's dense map (`[B * V, C, h, w]`, stride `patch`) and predicts per
+token: a logit per class (is the projected centre of a box of that class in this cell), the log
+of the centre's depth along the camera's z axis, and the centre's sub-cell offset. It is trained
+by CenterNet's recipe: per class a Gaussian heat map around each visible box's projected centre
+(Gaussian focal loss), with depth and offset supervised at the centre cell. The peaks of the
+heat maps (cells that are the maximum of their 3x3 neighbourhood, CenterNet's NMS) of all views
+of a sample, best first, are unprojected with the camera's calibration into the ego frame; those
+points replace the learned anchors of the first `image_queries` queries, whose content adds a
+projection of the token's feature to the point's embedding. Queries so start where the images
+show objects, knowing what the image shows there; the decoder refines from there instead of
+searching, and the dense, every-token supervision of the heat map teaches the backbone what
+objects look like much faster than one-to-one matching alone.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from sparsekit.model.deformable import MIN_DEPTH, Cameras
+from sparsekit.sparsity.losses import gaussian_focal_loss
+
+# Depth the untrained head predicts everywhere (metres): the middle of a 51.2 m range.
+PRIOR_DEPTH = 20.0
+# Class logit the untrained head predicts everywhere: 1% (RetinaNet's focal-loss start).
+FOCAL_PRIOR_LOGIT = -math.log((1 - 0.01) / 0.01)
+
+
+@dataclass
+class Proposals:
+    """Per-token predictions of the centre head.
+
+    Attributes:
+        logits: `[B, V, N, K]` class logits (N = rows * cols tokens per view).
+        log_depth: `[B, V, N]` log of the centre's camera-z depth in metres.
+        offset: `[B, V, N, 2]` the centre's (du, dv) from the cell centre, in cells.
+        grid: (rows, cols) of each view's token map.
+        stride: pixels per token.
+    """
+
+    logits: Tensor
+    log_depth: Tensor
+    offset: Tensor
+    grid: tuple[int, int]
+    stride: int
+
+
+class ProposalHead(nn.Module):
+    """3x3 convolution, ReLU, then 1x1 to class logits, log depth and offset per token."""
+
+    def __init__(self, dim: int, hidden: int, num_classes: int) -> None:
+        super().__init__()
+        self.num_classes = num_classes
+        self.conv = nn.Conv2d(dim, hidden, 3, padding=1)
+        self.out = nn.Conv2d(hidden, num_classes + 3, 1)
+        with torch.no_grad():
+            self.out.weight.mul_(0.1)
+            self.out.bias.zero_()
+            self.out.bias[:num_classes] = FOCAL_PRIOR_LOGIT
+            self.out.bias[num_classes] = math.log(PRIOR_DEPTH)
+
+    def forward(self, features: Tensor, views: int, stride: int) -> Proposals:
+        """Predictions for features `[B * V, C, h, w]` of `views` cameras per sample."""
+        bv, _, h, w = features.shape
+        k = self.num_classes
+        out = self.out(F.relu(self.conv(features)))  # [B * V, K + 3, h, w]
+        out = out.view(bv // views, views, k + 3, h * w)
+        return Proposals(
+            logits=out[:, :, :k].transpose(-1, -2),
+            log_depth=out[:, :, k],
+            offset=out[:, :, k + 1 :].transpose(-1, -2).tanh() * 0.5,
+            grid=(h, w),
+            stride=stride,
+        )
+
+
+@dataclass
+class ProposalTargets:
+    """What the centre head should predict.
+
+    Attributes:
+        heat: `[B, V, N, K]` per class a Gaussian heat map, exactly 1 at each box's centre cell.
+        log_depth: `[B, V, N]` log depth of the box owning each centre cell (0 elsewhere).
+        offset: `[B, V, N, 2]` sub-cell offset of that box's centre (0 elsewhere).
+        centre: `[B, V, N]` True at centre cells.
+    """
+
+    heat: Tensor
+    log_depth: Tensor
+    offset: Tensor
+    centre: Tensor
+
+
+def camera_points(points: Tensor, cams: Cameras) -> Tensor:
+    """Ego-frame points `[B, M, 3]` in every camera's frame: `[B, V, M, 3]`."""
+    rot = cams.extrinsics[..., :3, :3]
+    trans = cams.extrinsics[..., :3, 3]
+    return torch.einsum("bvij,bmj->bvmi", rot, points) + trans.unsqueeze(2)
+
+
+def proposal_targets(
+    boxes: list[Tensor],
+    labels: list[Tensor],
+    cams: Cameras,
+    grid: tuple[int, int],
+    stride: int,
+    num_classes: int,
+) -> ProposalTargets:
+    """Targets from each sample's training boxes `[M, >=6]` (ego frame, `[x, y, z, l, w, h,
+    ...]`) and their class ids `[M]`.
+
+    A box counts in every view where its centre projects inside the image in front of the
+    camera. Its Gaussian's standard deviation is a third of the box's projected radius, at
+    least half a cell (CenterNet's rule in spirit). Where two centres share a cell, the nearer
+    box owns the depth and offset.
+    """
+    b, v = cams.intrinsics.shape[:2]
+    rows, cols = grid
+    h, w = cams.image_size
+    device = cams.intrinsics.device
+    heat = torch.zeros(b, v, rows * cols, num_classes, device=device)
+    log_depth = torch.zeros(b, v, rows * cols, device=device)
+    offset = torch.zeros(b, v, rows * cols, 2, device=device)
+    centre = torch.zeros(b, v, rows * cols, dtype=torch.bool, device=device)
+    cy, cx = torch.meshgrid(
+        torch.arange(rows, device=device, dtype=torch.float32),
+        torch.arange(cols, device=device, dtype=torch.float32),
+        indexing="ij",
+    )
+    for i, (sample, label) in enumerate(zip(boxes, labels, strict=True)):
+        if len(sample) == 0:
+            continue
+        sample = sample.float().to(device)
+        label = label.long().to(device)
+        cam = camera_points(sample[None, :, :3], Cameras(
+            cams.intrinsics[i : i + 1], cams.extrinsics[i : i + 1], cams.image_size
+        ))[0]  # [V, M, 3]  # fmt: skip
+        z = cam[..., 2]
+        pix = torch.einsum("vij,vmj->vmi", cams.intrinsics[i], cam)
+        uv = pix[..., :2] / z.clamp(min=MIN_DEPTH).unsqueeze(-1)
+        inside = (z > MIN_DEPTH) & (uv[..., 0] >= -0.5) & (uv[..., 0] < w - 0.5)
+        inside &= (uv[..., 1] >= -0.5) & (uv[..., 1] < h - 0.5)
+        # Cell coordinates: the image spans [-0.5, W - 0.5] px, cells are `stride` wide.
+        gx = (uv[..., 0] + 0.5) / stride
+        gy = (uv[..., 1] + 0.5) / stride
+        focal = cams.intrinsics[i, :, 0, 0].unsqueeze(-1)  # [V, 1]
+        radius = focal * sample[:, 3:5].max(-1).values / 2 / z.clamp(min=MIN_DEPTH) / stride
+        sigma = (radius / 3).clamp(min=0.5)
+        d2 = (cx.flatten() + 0.5 - gx.unsqueeze(-1)) ** 2 + (
+            cy.flatten() + 0.5 - gy.unsqueeze(-1)
+        ) ** 2
+        bump = torch.exp(-d2 / (2 * sigma.unsqueeze(-1) ** 2)) * inside.unsqueeze(-1)  # [V, M, N]
+        per_class = torch.zeros(v, len(sample), rows * cols, num_classes, device=device)
+        per_class[:, torch.arange(len(sample), device=device), :, label] = bump.transpose(0, 1)
+        heat[i] = per_class.max(1).values
+        col = gx.floor().clamp(0, cols - 1).long()
+        row = gy.floor().clamp(0, rows - 1).long()
+        cell = row * cols + col  # [V, M]
+        # The nearest box whose centre falls in a cell owns it.
+        depth = torch.where(inside, z, torch.full_like(z, math.inf))
+        nearest = torch.full((v, rows * cols), math.inf, device=device)
+        nearest = nearest.scatter_reduce(1, cell, depth, "amin")
+        owner = inside & (depth == nearest.gather(1, cell))
+        vi, mi = owner.nonzero(as_tuple=True)
+        ci = cell[vi, mi]
+        heat[i, vi, ci, label[mi]] = 1.0
+        centre[i, vi, ci] = True
+        log_depth[i, vi, ci] = z[vi, mi].log()
+        offset[i, vi, ci, 0] = gx[vi, mi] - col[vi, mi].float() - 0.5
+        offset[i, vi, ci, 1] = gy[vi, mi] - row[vi, mi].float() - 0.5
+    return ProposalTargets(heat, log_depth, offset, centre)
+
+
+def proposal_losses(props: Proposals, targets: ProposalTargets, weight: float) -> dict[str, Tensor]:
+    """Gaussian focal loss on the heat maps, L1 on log depth and offset at centre cells."""
+    heat = gaussian_focal_loss(props.logits, targets.heat)
+    pos = targets.centre
+    n = pos.sum().clamp(min=1)
+    depth = (props.log_depth - targets.log_depth).abs()[pos].sum() / n
+    offset = (props.offset - targets.offset).abs()[pos].sum() / n
+    return {
+        "proposal.heat": weight * heat,
+        "proposal.depth": weight * depth,
+        "proposal.offset": weight * offset,
+    }
+
+
+def peak_scores(props: Proposals) -> Tensor:
+    """Each cell's best class probability where it is a 3x3 local maximum, else 0: `[B, V, N]`."""
+    b, v, n, _ = props.logits.shape
+    rows, cols = props.grid
+    score = props.logits.detach().amax(-1).sigmoid().view(b * v, 1, rows, cols)
+    peak = F.max_pool2d(score, 3, stride=1, padding=1) == score
+    return (score * peak).view(b, v, n)
+
+
+@torch.no_grad()
+def lift_proposals(
+    props: Proposals, cams: Cameras, count: int, pc_range: tuple[float, ...]
+) -> tuple[Tensor, Tensor, Tensor]:
+    """The `count` best heat-map peaks of each sample's views, lifted into the ego frame.
+
+    Returns:
+        metric points `[B, count, 3]` clamped into the detection range, their scores
+        `[B, count]` (0 for cells taken after the peaks ran out), and their flat indices
+        `[B, count]` into the views' tokens (`view * N + cell`).
+    """
+    b, v, n, _ = props.logits.shape
+    rows, cols = props.grid
+    scores, flat = peak_scores(props).flatten(1).topk(min(count, v * n), dim=1)
+    view, cell = flat // n, flat % n
+    row, col = (cell // cols).float(), (cell % cols).float()
+    off = torch.gather(props.offset.flatten(1, 2), 1, flat.unsqueeze(-1).expand(-1, -1, 2))
+    depth = torch.gather(props.log_depth.flatten(1), 1, flat).clamp(max=8.0).exp()
+    u = (col + 0.5 + off[..., 0]) * props.stride - 0.5
+    vv = (row + 0.5 + off[..., 1]) * props.stride - 0.5
+    pix = torch.stack([u, vv, torch.ones_like(u)], -1) * depth.unsqueeze(-1)  # [B, k, 3]
+    k_inv = torch.linalg.inv(cams.intrinsics.float())  # [B, V, 3, 3]
+    ego_from_cam = torch.linalg.inv(cams.extrinsics.float())  # [B, V, 4, 4]
+    batch = torch.arange(b, device=flat.device).unsqueeze(-1)
+    cam = torch.einsum("bkij,bkj->bki", k_inv[batch, view], pix)
+    pose = ego_from_cam[batch, view]  # [B, k, 4, 4]
+    ego = torch.einsum("bkij,bkj->bki", pose[..., :3, :3], cam) + pose[..., :3, 3]
+    lo = ego.new_tensor(pc_range[:3])
+    hi = ego.new_tensor(pc_range[3:])
+    return torch.maximum(torch.minimum(ego, hi), lo), scores, flat
+
+
+__all__ = [
+    "FOCAL_PRIOR_LOGIT",
+    "PRIOR_DEPTH",
+    "ProposalHead",
+    "ProposalTargets",
+    "Proposals",
+    "camera_points",
+    "lift_proposals",
+    "peak_scores",
+    "proposal_losses",
+    "proposal_targets",
+]
