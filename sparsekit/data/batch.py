@@ -14,6 +14,9 @@ extrinsics          float32 [B, V, 4, 4]        camera-from-ego: maps ego-frame 
 ego_pose            float64 [B, 4, 4]           global-from-ego (nuScenes ego: +x forward,
                                                 +y left, +z up)
 timestamp           float64 [B]                 seconds
+prev_ego_pose       float64 [B, 4, 4]           the previous keyframe's ego pose (the sample's
+                                                own at frame 0): ego motion as inference has it
+prev_timestamp      float64 [B]                 the previous keyframe's time (own at frame 0)
 scene               list[str] (B)               scene name
 frame               long [B]                    index of the keyframe in its scene; 0 starts
                                                 a scene (reset the temporal memory)
@@ -54,7 +57,17 @@ import torch
 
 from sparsekit.data.config import AugmentConfig
 
-STACKED = ("images", "intrinsics", "extrinsics", "ego_pose", "timestamp", "frame", "ego_future")
+STACKED = (
+    "images",
+    "intrinsics",
+    "extrinsics",
+    "ego_pose",
+    "timestamp",
+    "prev_ego_pose",
+    "prev_timestamp",
+    "frame",
+    "ego_future",
+)
 LISTED = (
     "scene",
     "sample_token",
@@ -149,6 +162,8 @@ def flip_sample(sample: dict[str, Any], width: int) -> dict[str, Any]:
     out["intrinsics"] = k
     out["images"] = sample["images"].flip(-1)
     out["ego_pose"] = sample["ego_pose"] @ _MIRROR
+    if "prev_ego_pose" in sample:
+        out["prev_ego_pose"] = sample["prev_ego_pose"] @ _MIRROR
     boxes = sample["boxes"].clone()
     boxes[:, 1], boxes[:, 6], boxes[:, 8] = -boxes[:, 1], -boxes[:, 6], -boxes[:, 8]
     out["boxes"] = boxes

@@ -61,6 +61,11 @@ class DataConfig:
         val_split: scene names for validation in a nuScenes dataset ("" = the last 20%).
         order: training sample order: "stream" (each batch slot walks consecutive frames of a
             scene, for temporal training) or "shuffle" (independent frames).
+        clip_frames: with order "stream", cut every scene into clips of this many consecutive
+            frames (at a random phase each epoch) and walk the clips in random order, so the
+            temporal memory trains on short sequences while consecutive steps still see
+            different scenes (at batch 1 whole scenes give 20 near-identical steps in a row).
+            0 walks whole scenes (StreamPETR at batch 16 and more).
         augment: training augmentation.
     """
 
@@ -79,6 +84,7 @@ class DataConfig:
     train_split: str = ""
     val_split: str = ""
     order: Literal["stream", "shuffle"] = "stream"
+    clip_frames: int = 0
     augment: AugmentConfig = field(default_factory=AugmentConfig)
 
     def validate(self) -> None:
@@ -86,6 +92,10 @@ class DataConfig:
             raise ValueError(f"source: {self.source!r}; use 'synthetic' or 'nuscenes'")
         if self.order not in ("stream", "shuffle"):
             raise ValueError(f"order: {self.order!r}; use 'stream' or 'shuffle'")
+        if self.clip_frames < 0:
+            raise ValueError(
+                f"clip_frames: {self.clip_frames} is negative; use 0 (whole scenes) or more"
+            )
         for key in ("train_scenes", "val_scenes", "frames_per_scene"):
             if getattr(self, key) < 1:
                 raise ValueError(f"{key}: {getattr(self, key)} is below 1; use a positive integer")

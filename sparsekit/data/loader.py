@@ -100,6 +100,11 @@ class MultiViewDataset(Dataset):
             "extrinsics": torch.as_tensor(scene.extrinsics[f], dtype=torch.float32),
             "ego_pose": torch.as_tensor(scene.ego_pose[f], dtype=torch.float64),
             "timestamp": torch.tensor(float(scene.timestamps[f]), dtype=torch.float64),
+            # The previous keyframe's pose and time (the frame's own at a scene's start).
+            "prev_ego_pose": torch.as_tensor(scene.ego_pose[max(f - 1, 0)], dtype=torch.float64),
+            "prev_timestamp": torch.tensor(
+                float(scene.timestamps[max(f - 1, 0)]), dtype=torch.float64
+            ),
             "scene": scene.name,
             "frame": torch.tensor(f, dtype=torch.long),
             "sample_token": scene.sample_tokens[f],
@@ -122,8 +127,11 @@ def _offsets(lengths: list[int]) -> np.ndarray:
 class StreamBatchSampler(Sampler[list[int]]):
     """Batches whose slot k walks consecutive frames of one scene, then of the next.
 
-    Scenes are dealt to the `batch_size * world_size` slots of all processes from one
-    (per-epoch shuffled) queue; a slot whose scene ends takes the next scene in the queue.
+    With `clip_frames`, each scene is first cut into clips of that many consecutive frames,
+    starting at a random phase each epoch (the first clip may be shorter), and the clips take
+    the scenes' place. Scenes (or clips) are dealt to the `batch_size * world_size` slots of
+    all processes from one (per-epoch shuffled) queue; a slot whose scene ends takes the next
+    one in the queue.
     The epoch ends when a slot finds the queue empty, so every batch is full.
 
     Args:
@@ -133,6 +141,7 @@ class StreamBatchSampler(Sampler[list[int]]):
         seed: seeds the shuffle (with the epoch).
         rank: this process's index.
         world_size: number of processes.
+        clip_frames: frames per clip (0: whole scenes).
     """
 
     def __init__(
@@ -144,8 +153,10 @@ class StreamBatchSampler(Sampler[list[int]]):
         seed: int = 0,
         rank: int = 0,
         world_size: int = 1,
+        clip_frames: int = 0,
     ) -> None:
         self.lengths, self.batch_size = list(scene_lengths), batch_size
+        self.clip_frames = clip_frames
         self.shuffle, self.seed, self.rank, self.world_size = shuffle, seed, rank, world_size
         self.epoch = 0
 
@@ -153,19 +164,33 @@ class StreamBatchSampler(Sampler[list[int]]):
         """Use the scene order of epoch `epoch` (as DistributedSampler does)."""
         self.epoch = epoch
 
-    def _batches(self) -> list[list[int]]:
-        order = np.arange(len(self.lengths))
-        if self.shuffle:
-            order = np.random.default_rng([self.seed, self.epoch]).permutation(order)
+    def _runs(self, rng: np.random.Generator) -> list[list[int]]:
+        """The runs of consecutive dataset indices the slots walk: scenes, or their clips."""
         starts = _offsets(self.lengths)
-        queue = list(order)
+        runs = []
+        for s, n in enumerate(self.lengths):
+            frames = list(range(starts[s], starts[s] + n))
+            if not self.clip_frames:
+                runs.append(frames)
+                continue
+            phase = int(rng.integers(self.clip_frames)) if self.shuffle else 0
+            cuts = [0, *range(phase or self.clip_frames, n, self.clip_frames), n]
+            runs += [frames[a:b] for a, b in zip(cuts, cuts[1:], strict=False) if b > a]
+        return runs
+
+    def _batches(self) -> list[list[int]]:
+        rng = np.random.default_rng([self.seed, self.epoch])
+        runs = self._runs(rng)
+        order = np.arange(len(runs))
+        if self.shuffle:
+            order = rng.permutation(order)
+        queue = [runs[i] for i in order]
         slots = self.batch_size * self.world_size
         current: list[list[int]] = []
         for _ in range(slots):
             if not queue:
                 return []
-            s = queue.pop(0)
-            current.append(list(range(starts[s], starts[s + 1])))
+            current.append(list(queue.pop(0)))
         batches = []
         while True:
             batches.append([frames.pop(0) for frames in current])
@@ -176,8 +201,7 @@ class StreamBatchSampler(Sampler[list[int]]):
                             b[self.rank * self.batch_size : (self.rank + 1) * self.batch_size]
                             for b in batches
                         ]
-                    s = queue.pop(0)
-                    current[k] = list(range(starts[s], starts[s + 1]))
+                    current[k] = list(queue.pop(0))
 
     def __iter__(self) -> Iterator[list[int]]:
         return iter(self._batches())
@@ -244,7 +268,12 @@ def train_loader(
     dataset = MultiViewDataset(scenes, (cfg.image_height, cfg.image_width), cfg.augment)
     if cfg.order == "stream":
         sampler: Sampler[list[int]] = StreamBatchSampler(
-            dataset.scene_lengths(), batch_size, seed=seed, rank=rank, world_size=world_size
+            dataset.scene_lengths(),
+            batch_size,
+            seed=seed,
+            rank=rank,
+            world_size=world_size,
+            clip_frames=cfg.clip_frames,
         )
     else:
         sampler = ShuffleBatchSampler(

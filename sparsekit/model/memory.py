@@ -95,6 +95,7 @@ class QueryMemory:
         self.dim, self.top_k, self.frames = dim, top_k, frames
         self._slots: dict[str, Tensor] | None = None
         self._scenes: list[str] = []
+        self._frames: list[int] = []
 
     @property
     def size(self) -> int:
@@ -105,9 +106,11 @@ class QueryMemory:
         """Forget everything (e.g. before evaluation)."""
         self._slots = None
         self._scenes = []
+        self._frames = []
 
     def read(self, batch: Mapping[str, Any]) -> MemoryState:
-        """The memory in the batch's ego frames; resets the elements that start a scene.
+        """The memory in the batch's ego frames; resets the elements that start a scene, come
+        from another scene than the slot's last frame, or do not follow that frame directly.
 
         Uses `ego_pose` `[B, 4, 4]`, `timestamp` `[B]`, `scene` list[str], `frame` `[B]`.
         """
@@ -116,12 +119,22 @@ class QueryMemory:
         if self._slots is None or self._slots["x"].shape[0] != b:
             self._slots = self._empty(b, device)
             self._scenes = list(batch["scene"])
-        fresh = torch.as_tensor(batch["frame"], device=device) == 0
+            self._frames = [-1] * b
+        frames = [int(f) for f in torch.as_tensor(batch["frame"]).tolist()]
+        if len(self._frames) != b:  # a memory restored from before frames were kept
+            self._frames = [f - 1 for f in frames]
+        fresh = torch.tensor([f == 0 for f in frames], device=device)
         changed = torch.tensor(
-            [new != old for new, old in zip(batch["scene"], self._scenes, strict=True)],
+            [
+                new != old or f != last + 1
+                for new, old, f, last in zip(
+                    batch["scene"], self._scenes, frames, self._frames, strict=True
+                )
+            ],
             device=device,
         )
         self._scenes = list(batch["scene"])
+        self._frames = frames
         keep = ~(fresh | changed)
         self._slots = {
             k: v * keep.view(-1, *[1] * (v.dim() - 1)).to(v.dtype) for k, v in self._slots.items()
@@ -185,12 +198,14 @@ class QueryMemory:
         return {
             "slots": dict(self._slots) if self._slots is not None else None,
             "scenes": list(self._scenes),
+            "frames": list(self._frames),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore what `state_dict` returned."""
         self._slots = dict(state["slots"]) if state["slots"] is not None else None
         self._scenes = list(state["scenes"])
+        self._frames = list(state.get("frames", []))
 
     def _empty(self, b: int, device: torch.device) -> dict[str, Tensor]:
         m = self.size

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import numpy as np
+import torch
+
 from sparsekit.data.loader import ShuffleBatchSampler, StreamBatchSampler, train_loader, val_loader
 
 
@@ -15,6 +18,22 @@ def test_stream_slots_walk_consecutive_frames_and_start_scenes_at_frame_zero():
         for prev, cur in zip(walk, walk[1:], strict=False):
             assert cur == prev + 1 or cur in starts
         assert walk[0] in starts
+
+
+def test_clips_cut_scenes_into_short_runs_of_consecutive_frames_in_random_order():
+    lengths = [7, 5, 6]
+    scenes = [range(0, 7), range(7, 12), range(12, 18)]
+    sampler = StreamBatchSampler(lengths, 1, seed=3, clip_frames=3)
+    clips = sampler._runs(np.random.default_rng([3, 0]))
+    assert sum(len(c) for c in clips) == 18 and max(len(c) for c in clips) == 3
+    for clip in clips:
+        assert clip == list(range(clip[0], clip[0] + len(clip)))  # consecutive frames
+        assert any(set(clip) <= set(r) for r in scenes)  # of one scene
+    walk = [b[0] for b in sampler]
+    assert sorted(walk) == list(range(18))  # every frame once per epoch
+    scene_of = [next(i for i, r in enumerate(scenes) if w in r) for w in walk]
+    switches = sum(a != b for a, b in zip(scene_of, scene_of[1:], strict=False))
+    assert switches > len(scenes) - 1  # clips of different scenes interleave
 
 
 def test_stream_sampler_shards_slots_across_processes_without_overlap():
@@ -44,3 +63,13 @@ def test_train_loader_streams_and_val_loader_walks_every_frame_in_order(tiny_con
     assert frames == [[0, 0], [1, 1], [2, 2], [3, 3]]
     val = list(val_loader(tiny_config, scenes=tiny_train))
     assert [int(b["frame"][0]) for b in val] == [0, 1, 2, 3, 0, 1, 2, 3]
+
+
+def test_samples_carry_the_previous_keyframe_pose_for_ego_motion(tiny_config, tiny_train):
+    val = list(val_loader(tiny_config, scenes=tiny_train))
+    assert torch.equal(val[0]["prev_ego_pose"], val[0]["ego_pose"])  # a scene's first frame
+    assert torch.equal(val[0]["prev_timestamp"], val[0]["timestamp"])
+    for prev, cur in zip(val[:3], val[1:4], strict=True):
+        assert torch.equal(cur["prev_ego_pose"], prev["ego_pose"])
+        assert torch.equal(cur["prev_timestamp"], prev["timestamp"])
+    assert cur["prev_ego_pose"].dtype == torch.float64 and cur["prev_ego_pose"].shape == (1, 4, 4)

@@ -64,6 +64,20 @@ def test_frame_zero_empties_the_memory_even_in_the_same_scene() -> None:
     assert not memory.read(frame(1.0, pose(0.0, 0.0, 0.0), 0)).valid.any()
 
 
+def test_a_gap_in_the_frames_of_one_scene_empties_the_memory() -> None:
+    memory = QueryMemory(dim=4, top_k=1, frames=2)
+    first = frame(0.0, pose(0.0, 0.0, 0.0), 4)
+    memory.read(first)
+    push_one(memory, first, [10.0, 0.0, 0.0], [0.0, 0.0])
+    assert not memory.read(frame(2.0, pose(0.0, 0.0, 0.0), 8)).valid.any()
+    # ... and the memory restored from a checkpoint knows where the slot was.
+    memory.read(first)
+    push_one(memory, first, [10.0, 0.0, 0.0], [0.0, 0.0])
+    restored = QueryMemory(dim=4, top_k=1, frames=2)
+    restored.load_state_dict(memory.state_dict())
+    assert restored.read(frame(0.5, pose(0.0, 0.0, 0.0), 5)).valid[0, 0]
+
+
 def test_fifo_keeps_the_newest_frames_first() -> None:
     memory = QueryMemory(dim=4, top_k=1, frames=2)
     for i in range(3):

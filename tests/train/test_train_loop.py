@@ -149,6 +149,6 @@ def test_eval_writes_the_metrics_of_the_data_issue(cache, tmp_path, cli):
 def test_too_few_scenes_for_a_batch_is_a_user_error_not_a_hang(cache, tmp_path):
     from sparsekit.errors import UserError
 
-    recipe = load_recipe(MICRO, ["data.train_scenes=1", "train.batch_size=2"])
+    recipe = load_recipe(MICRO, ["data.train_scenes=1", "data.clip_frames=0", "train.batch_size=2"])
     with pytest.raises(UserError, match="no full batch"):
         train(recipe, tmp_path)
