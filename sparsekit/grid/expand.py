@@ -7,6 +7,8 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -64,6 +66,18 @@ class Grid:
     @property
     def name(self) -> str:
         return self.spec.name or self.path.stem
+
+
+@contextmanager
+def named_in_grid(what: str, file: str, key: str) -> Iterator[None]:
+    """Re-raise a recipe's `UserError` as the grid's: `what` names the row or recipe, the key
+    is the grid's `key` followed by the recipe's."""
+    try:
+        yield
+    except UserError as err:
+        raise UserError(
+            f"{what} {err.message}", file=file, key=".".join(p for p in (key, err.key) if p)
+        ) from None
 
 
 def load_grid(
@@ -160,7 +174,7 @@ def row_recipe(
     source = _existing(
         here, row.recipe or spec.recipe, file, f"{key}.recipe" if row.recipe else "recipe"
     )
-    try:
+    with named_in_grid(f"(row {row.name!r}, recipe {source.name})", file, key):
         data = apply_overrides(resolve_chain(source), spec.set)
         data = merge_strategy(data, row.strategy)
         train = deep_merge(deep_merge(data.get("train", {}), spec.finetune), row.finetune)
@@ -169,12 +183,6 @@ def row_recipe(
         data["train"] = {**data.get("train", {}), "init": str(init)}
         data.update(seed=seed, name=run_id)
         return recipe_from_table(data, file=str(source))
-    except UserError as err:
-        raise UserError(
-            f"(row {row.name!r}, recipe {source.name}) {err.message}",
-            file=file,
-            key=".".join(p for p in (key, err.key) if p),
-        ) from None
 
 
 def row_bench(spec: GridSpec, row: RowSpec, here: Path, file: str, key: str, trains: str) -> Recipe:
@@ -199,30 +207,18 @@ def load_bench(
 ) -> Recipe:
     """A bench recipe: the file with the bench `set` and a row's strategy keys over it."""
     source = _existing(here, recipe, file, key if key.endswith("recipe") else "bench.recipe")
-    try:
+    with named_in_grid(f"(bench recipe {source.name})", file, key):
         data = merge_strategy(apply_overrides(resolve_chain(source), spec.bench.set), strategy)
         return recipe_from_table(data, file=str(source))
-    except UserError as err:
-        raise UserError(
-            f"(bench recipe {source.name}) {err.message}",
-            file=file,
-            key=".".join(p for p in (key, err.key) if p),
-        ) from None
 
 
 def load_part(here: Path, recipe: str, overrides: list[str], file: str, key: str) -> Recipe:
     """A recipe named by the grid, with overrides, errors naming the grid's key."""
     source = _existing(here, recipe, file, key)
-    try:
+    with named_in_grid(f"(recipe {source.name})", file, key):
         return recipe_from_table(
             apply_overrides(resolve_chain(source), overrides), file=str(source)
         )
-    except UserError as err:
-        raise UserError(
-            f"(recipe {source.name}) {err.message}",
-            file=file,
-            key=".".join(p for p in (key, err.key) if p),
-        ) from None
 
 
 def merge_strategy(data: dict[str, Any], strategy: dict[str, Any]) -> dict[str, Any]:
