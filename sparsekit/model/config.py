@@ -188,6 +188,7 @@ class DetectorConfig:
                     points=4,
                     num_init_queries=200,
                     image_queries=100,
+                    image_prior=True,
                     num_propagated=100,
                     memory_frames=2,
                 ),

@@ -185,9 +185,11 @@ def test_presets_follow_the_paper_and_the_tiny_budget() -> None:
         assert (cfg.decoder.num_init_queries, cfg.decoder.num_propagated) == (644, 256)
         assert cfg.decoder.num_queries == 900 and cfg.image_size == (320, 800)
         assert cfg.decoder.denoise and cfg.decoder.dn_groups == 10
+        assert cfg.decoder.image_queries == 0  # StreamPETR's queries, as the paper
     tiny = DetectorConfig.preset("tiny")
     assert (tiny.decoder.layers, tiny.decoder.dim, tiny.decoder.num_queries) == (3, 128, 300)
     assert not tiny.decoder.denoise
+    assert (tiny.decoder.image_queries, tiny.decoder.image_prior) == (100, True)
     with pytest.raises(ValueError, match="preset"):
         DetectorConfig.preset("vit-h")
 
