@@ -33,6 +33,7 @@ from sparsekit.model.boxes import (
 )
 from sparsekit.model.config import DecoderConfig
 from sparsekit.model.deformable import Cameras, MultiViewDeformableAttention, mosaic
+from sparsekit.model.proposals import FOCAL_PRIOR_LOGIT
 from sparsekit.sparsity import SiteContext, SparsityState, Strategy, Stream
 
 
@@ -189,10 +190,9 @@ class Decoder(nn.Module):
             [_head(cfg.dim, ENCODED_DIM, norm=False) for _ in range(cfg.layers)]
         )
         # Focal-loss prior: every query starts at 1% foreground probability.
-        prior = -math.log((1 - 0.01) / 0.01)
         for head in self.cls_heads:
             last = head[-1]  # type: ignore[index]
-            nn.init.constant_(last.bias, prior)
+            nn.init.constant_(last.bias, FOCAL_PRIOR_LOGIT)
 
     def position_of(self, ref: Tensor) -> Tensor:
         """Position embedding `[..., D]` of metric reference points `[..., 3]`."""

@@ -213,6 +213,8 @@ class Detector(nn.Module):
         )
         proposals = None
         if self.proposals is not None:
+            # The backbone's sites saw these queries at their anchors; from here on the first
+            # `image_queries` stand where the images show objects.
             proposals = self.proposals(features, self.cfg.views, self.cfg.vit.patch)
             queries = self.image_queries(queries, proposals, cams, features)
         dn = self._denoising(batch, generator) if self.training else None
@@ -275,7 +277,7 @@ class Detector(nn.Module):
         return (Stream.dense(x, {"ref": ref}), group_mask), Denoising(labels, target_boxes)
 
     def targets(self, batch: Mapping[str, Any]) -> list[Targets]:
-        """Ground truth per sample that the losses train on (`target_mask`), encoded."""
+        """Ground truth per sample that the losses train on (`target_masks`), encoded."""
         if "boxes" not in batch or "labels" not in batch:
             raise UserError(
                 "the batch has no 'boxes'/'labels'; training needs ground truth", key="boxes"
