@@ -19,6 +19,12 @@ What is reproduced (DYZhang09/ToC3D, `backbones/toc3d_eva_vit.py`, `backbones/to
   A stage is scored once, at its first block, as in ToC3D; since the grid comes back complete
   after every block, every block of the stage keeps the same tokens, so the split is made once
   and reused (`StagePolicy`). Global blocks are routed within the windows of windowed ones.
+  Within a stage the unmerge is carried instead of repeated: a representative is the
+  weighted mean of its merged tokens (weights summing to 1), and each block adds the same
+  residual to all of them, so re-merging after an unmerge gives back exactly the
+  representative's output. The stream therefore stays thinned from a stage's first block to
+  its last, and the merged tokens receive the sum of the stage's residuals once, at its end:
+  the same result as restoring the grid after every block, at a third of the copies.
 - Schedules: `fast = [0.7, 0.5, 0.5]` (tkr 0.5), `faster = [0.5, 0.4, 0.3]` (tkr 0.3), chosen
   with `schedule`; `auto` takes `fast` for tkr >= 0.5 and `faster` below, scaled so that the
   last stage keeps exactly `tkr` (exact for 0.5 and 0.3; tkr 0.1 gives `[1/6, 2/15, 0.1]`,
@@ -211,6 +217,7 @@ class _StageSplit:
     routing: Routing
     scores: Tensor
     pos: Tensor | None = None
+    carried: Tensor | None = None  # index of the thinned stream the last block left as is
 
 
 class StagePolicy(StreamPolicy):
@@ -229,6 +236,12 @@ class StagePolicy(StreamPolicy):
             return stream
         stage = self.scorer.stage_of(ctx.layer)
         split = state.stash.get(STAGE_SPLIT)
+        if split is not None and split.carried is not None:
+            if stream.index is split.carried and (split.stage, split.keep) == (stage, keep):
+                return stream  # still thinned by the stage's split (see `exit_at`)
+            # Handed another stream than the one left thinned: forget that split's merge.
+            state.stash.pop(ctx.kind, None)
+            split.carried = None
         if split is None or (split.stage, split.keep) != (stage, keep):
             scores = self.score(stream, ctx, state)
             for name, value in scores.losses.items():
@@ -239,6 +252,21 @@ class StagePolicy(StreamPolicy):
         if split.pos is None:
             split.pos = out.fields["pos"]
         return replace(out, fields={**out.fields, "pos": split.pos})
+
+    def exit_at(self, stream: Stream, ctx: SiteContext, state: SparsityState) -> Stream:
+        """After block `ctx.layer`: keep the stream thinned when the next block belongs to the
+        same stage with the same count, else unmerge (merged tokens get the residuals)."""
+        split = state.stash.get(STAGE_SPLIT)
+        nxt = ctx.layer + 1
+        if split is not None and ctx.kind in state.stash and nxt < ctx.spec.backbone_layers:
+            ratio = self.schedule.keep_ratio_at(nxt, ctx.step if ctx.training else None)
+            keep = keep_count(ratio, stream.total) if ratio is not None else None
+            if self.scorer.stage_of(nxt) == split.stage and keep == split.keep:
+                split.carried = stream.index
+                return stream
+        if split is not None:
+            split.carried = None
+        return self.buffer.after_block(stream, state, ctx.kind)
 
 
 class ToC3DStrategy(ComposedStrategy):
@@ -255,6 +283,13 @@ class ToC3DStrategy(ComposedStrategy):
             buffer=MergeBuffer(),
             schedule=schedule,
         )
+
+    def exit(self, stream: Stream, ctx: SiteContext, state: SparsityState) -> Stream:
+        if ctx.kind != "backbone":
+            return stream
+        policy = self.policies["backbone"]
+        assert isinstance(policy, StagePolicy)
+        return policy.exit_at(stream, ctx, state)
 
     def losses(self, state: SparsityState, targets: dict[str, Any]) -> dict[str, Tensor]:
         """The scorers' losses and the Gaussian focal relevance loss of every stage."""

@@ -268,3 +268,51 @@ def test_history_queries_are_normalised_by_the_detectors_range():
     spec = dataclasses.replace(SPEC, pc_range=(-30.0, -20.0, -3.0, 30.0, 20.0, 2.0))
     scorer = build(spec, tkr=0.5).policies["backbone"].scorer
     assert all(g.queries.pc_range == spec.pc_range for g in scorer.guided)
+
+
+@pytest.mark.parametrize("training", [False, True])
+def test_carrying_the_unmerge_through_a_stage_equals_unmerging_after_every_block(training):
+    from sparsekit_plugins.toc3d import StagePolicy
+
+    cfg = DetectorConfig.preset("tiny")
+    vit = dataclasses.replace(cfg.vit, depth=6, global_layers=(2, 5))
+    cfg = dataclasses.replace(cfg, image_size=(64, 192), vit=vit)
+    torch.manual_seed(0)
+    detector = Detector(cfg).train(training)
+    config = ToC3DConfig(tkr=0.5)
+    config.validate()
+    detector.strategy = ToC3DStrategy(config, detector.spec)
+    images = torch.rand(6, 3, 64, 192, generator=torch.Generator().manual_seed(1))
+
+    def features(carry: bool) -> tuple[torch.Tensor, int]:
+        policy = detector.strategy.policies["backbone"]
+        splits = []
+        original = StagePolicy.exit_at
+
+        def exit_at(self, stream, ctx, state):
+            out = (
+                original(self, stream, ctx, state)
+                if carry
+                else (self.buffer.after_block(stream, state, ctx.kind))
+            )
+            splits.append(out.count < out.total)
+            return out
+
+        policy.exit_at = exit_at.__get__(policy)
+        try:
+            state = SparsityState()
+
+            def context(i: int) -> SiteContext:
+                return SiteContext(kind="backbone", layer=i, spec=detector.spec,
+                                   training=training, step=10**6, generator=None, batch={},
+                                   queries=None, memory=None)  # fmt: skip
+
+            out = detector.backbone(images, detector.strategy, state, context)
+        finally:
+            del policy.exit_at
+        return out, sum(splits)
+
+    carried, thinned_exits = features(carry=True)
+    per_block, _ = features(carry=False)
+    assert thinned_exits > 0  # the stream really stayed thinned between blocks
+    assert torch.allclose(carried, per_block, atol=1e-5, rtol=1e-4)
