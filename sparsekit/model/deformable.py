@@ -46,6 +46,24 @@ class Cameras:
         return self.intrinsics.shape[1]
 
 
+def pixel_coordinates(
+    points: Tensor, intrinsics: Tensor, extrinsics: Tensor
+) -> tuple[Tensor, Tensor]:
+    """Ego-frame points `[B, N, 3]` in every view: OpenCV pixels `[B, V, N, 2]` and the depth
+    along each camera's z axis `[B, V, N]` (pixels of points closer than `MIN_DEPTH` are
+    meaningless; check the depth).
+
+    Args:
+        intrinsics: `[B, V, 3, 3]` pixel-from-camera; extrinsics: `[B, V, 4, 4]` camera-from-ego.
+    """
+    rot = extrinsics[..., :3, :3]
+    trans = extrinsics[..., :3, 3]
+    cam = torch.einsum("bvij,bnj->bvni", rot, points) + trans.unsqueeze(2)
+    pix = torch.einsum("bvij,bvnj->bvni", intrinsics, cam)
+    depth = pix[..., 2]
+    return pix[..., :2] / depth.clamp(min=MIN_DEPTH).unsqueeze(-1), depth
+
+
 def project_points(points: Tensor, cams: Cameras) -> tuple[Tensor, Tensor]:
     """Ego-frame points `[B, N, 3]` into every view.
 
@@ -54,12 +72,7 @@ def project_points(points: Tensor, cams: Cameras) -> tuple[Tensor, Tensor]:
             (align_corners False: -1 and 1 are the image's outer edges); invalid ones at -2.
         valid: `[B, V, N]` whether the point lies in front of the camera and inside its image.
     """
-    rot = cams.extrinsics[..., :3, :3]
-    trans = cams.extrinsics[..., :3, 3]
-    cam = torch.einsum("bvij,bnj->bvni", rot, points) + trans.unsqueeze(2)
-    pix = torch.einsum("bvij,bvnj->bvni", cams.intrinsics, cam)
-    depth = pix[..., 2]
-    uv = pix[..., :2] / depth.clamp(min=MIN_DEPTH).unsqueeze(-1)
+    uv, depth = pixel_coordinates(points, cams.intrinsics, cams.extrinsics)
     h, w = cams.image_size
     # Pixel centres sit at integer coordinates (OpenCV), so the image spans [-0.5, W - 0.5].
     grid = torch.stack([(uv[..., 0] + 0.5) / w, (uv[..., 1] + 0.5) / h], -1) * 2.0 - 1.0
@@ -190,6 +203,7 @@ __all__ = [
     "MultiViewDeformableAttention",
     "mosaic",
     "mosaic_grid",
+    "pixel_coordinates",
     "project_points",
     "ring_offsets",
 ]

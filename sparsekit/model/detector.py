@@ -37,6 +37,7 @@ from sparsekit.model.vit import SparseViT
 from sparsekit.sparsity import DetectorSpec, SiteContext, SparsityState, Strategy, Stream
 from sparsekit.sparsity.site import SiteKind
 from sparsekit.sparsity.strategy import StrategyConfig
+from sparsekit.sparsity.stream import gather_rows
 
 # ImageNet statistics: the ViT expects normalised pixels; batches carry [0, 1].
 _MEAN = (0.485, 0.456, 0.406)
@@ -208,9 +209,7 @@ class Detector(nn.Module):
 
         features = self.backbone(images, self.strategy, state, backbone_site)
         levels = self.fpn(features)
-        cams = Cameras(
-            batch["intrinsics"].float(), batch["extrinsics"].float(), self.cfg.image_size
-        )
+        cams = self.cameras(batch)
         proposals = None
         if self.proposals is not None:
             # The backbone's sites saw these queries at their anchors; from here on the first
@@ -241,21 +240,17 @@ class Detector(nn.Module):
         points, _, flat = lift_proposals(proposals, cams, n, pc)
         b = points.shape[0]
         tokens = features.flatten(2).transpose(1, 2).reshape(b, -1, features.shape[1])
-        picked = torch.gather(tokens, 1, flat.unsqueeze(-1).expand(-1, -1, tokens.shape[-1]))
         assert self.proposal_embed is not None
         content = self.query_init(normalize_points(points, pc).clamp(0.0, 1.0))
-        content = content + self.proposal_embed(picked)
+        content = content + self.proposal_embed(gather_rows(tokens, flat))
         x = torch.cat([content, queries.x[:, n:].expand(b, -1, -1)], 1)
         ref = torch.cat([points, queries.fields["ref"][:, n:].expand(b, -1, -1)], 1)
         fields = {**queries.fields, "ref": ref}
         if self.cfg.decoder.image_prior:
-            k = proposals.logits.shape[-1]
-            picked_logits = torch.gather(
-                proposals.logits.detach().flatten(1, 2), 1, flat.unsqueeze(-1).expand(-1, -1, k)
-            )
+            picked = gather_rows(proposals.logits.detach().flatten(1, 2), flat)
             # Relative to the heads' 1% start, so an untrained heat map shifts nothing.
-            prior = x.new_zeros(b, x.shape[1], k)
-            prior[:, :n] = picked_logits - FOCAL_PRIOR_LOGIT
+            prior = x.new_zeros(b, x.shape[1], picked.shape[-1])
+            prior[:, :n] = picked - FOCAL_PRIOR_LOGIT
             fields["score_prior"] = prior
         return Stream.dense(x, fields)
 
@@ -276,24 +271,31 @@ class Detector(nn.Module):
         x = self.query_init(normalize_points(ref, self.cfg.pc_range).clamp(0.0, 1.0))
         return (Stream.dense(x, {"ref": ref}), group_mask), Denoising(labels, target_boxes)
 
-    def targets(self, batch: Mapping[str, Any]) -> list[Targets]:
-        """Ground truth per sample that the losses train on (`target_masks`), encoded."""
-        if "boxes" not in batch or "labels" not in batch:
-            raise UserError(
-                "the batch has no 'boxes'/'labels'; training needs ground truth", key="boxes"
-            )
+    def targets(self, batch: Mapping[str, Any], masks: list[Tensor] | None = None) -> list[Targets]:
+        """Ground truth per sample that the losses train on (`target_masks`, unless the masks
+        are given), encoded."""
+        if masks is None:
+            masks = self.target_masks(batch)
         out = []
-        for keep, boxes, labels in zip(
-            self.target_masks(batch), batch["boxes"], batch["labels"], strict=True
-        ):
+        for keep, boxes, labels in zip(masks, batch["boxes"], batch["labels"], strict=True):
             boxes = boxes[keep].float().to(self.anchors.device)
             labels = labels[keep].long().to(self.anchors.device)
             out.append(Targets(labels=labels, boxes=encode_boxes(boxes)))
         return out
 
+    def cameras(self, batch: Mapping[str, Any]) -> Cameras:
+        """The batch's calibration for the decoder and the centre head."""
+        return Cameras(
+            batch["intrinsics"].float(), batch["extrinsics"].float(), self.cfg.image_size
+        )
+
     def target_masks(self, batch: Mapping[str, Any]) -> list[Tensor]:
         """Per sample, which of the batch's boxes are training targets: centre inside the
         detection range and, with `loss.skip_unseen`, seen by some camera (`num_pts > 0`)."""
+        if "boxes" not in batch or "labels" not in batch:
+            raise UserError(
+                "the batch has no 'boxes'/'labels'; training needs ground truth", key="boxes"
+            )
         masks = []
         for i, boxes in enumerate(batch["boxes"]):
             keep = self.inside_range(boxes)
@@ -319,7 +321,8 @@ class Detector(nn.Module):
         (query positions, gt positions) of the final matching, "gt_inside": per sample the
         boolean mask of the batch's boxes that made "gt" (`target_masks`)}`.
         """
-        gt = self.targets(batch)
+        masks = self.target_masks(batch)
+        gt = self.targets(batch, masks)
         num_gt = max(1.0, float(sum(len(t.labels) for t in gt)))
         cfg = self.cfg.loss
         terms: dict[str, Tensor] = {}
@@ -333,15 +336,16 @@ class Detector(nn.Module):
             for i, layer in enumerate(dn.layers):
                 losses = denoise_loss(layer.logits, layer.boxes, dn.labels, dn.boxes, cfg)
                 terms.update({f"layer{i}.{k}": v for k, v in losses.items()})
-        masks = self.target_masks(batch)
         if out.proposals is not None:
-            cams = Cameras(
-                batch["intrinsics"].float(), batch["extrinsics"].float(), self.cfg.image_size
-            )
             boxes = [b[m] for b, m in zip(batch["boxes"], masks, strict=True)]
             labels = [c[m] for c, m in zip(batch["labels"], masks, strict=True)]
             goal = proposal_targets(
-                boxes, labels, cams, out.proposals.grid, out.proposals.stride, self.num_classes
+                boxes,
+                labels,
+                self.cameras(batch),
+                out.proposals.grid,
+                out.proposals.stride,
+                self.num_classes,
             )
             terms.update(proposal_losses(out.proposals, goal, cfg.proposal_weight))
         targets = {"batch": batch, "output": out, "gt": gt, "matches": matches,

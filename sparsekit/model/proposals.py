@@ -25,8 +25,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from sparsekit.model.deformable import MIN_DEPTH, Cameras
+from sparsekit.model.deformable import MIN_DEPTH, Cameras, pixel_coordinates
 from sparsekit.sparsity.losses import gaussian_focal_loss
+from sparsekit.sparsity.stream import gather_rows
 
 # Depth the untrained head predicts everywhere (metres): the middle of a 51.2 m range.
 PRIOR_DEPTH = 20.0
@@ -99,13 +100,6 @@ class ProposalTargets:
     centre: Tensor
 
 
-def camera_points(points: Tensor, cams: Cameras) -> Tensor:
-    """Ego-frame points `[B, M, 3]` in every camera's frame: `[B, V, M, 3]`."""
-    rot = cams.extrinsics[..., :3, :3]
-    trans = cams.extrinsics[..., :3, 3]
-    return torch.einsum("bvij,bmj->bvmi", rot, points) + trans.unsqueeze(2)
-
-
 def proposal_targets(
     boxes: list[Tensor],
     labels: list[Tensor],
@@ -140,12 +134,10 @@ def proposal_targets(
             continue
         sample = sample.float().to(device)
         label = label.long().to(device)
-        cam = camera_points(sample[None, :, :3], Cameras(
-            cams.intrinsics[i : i + 1], cams.extrinsics[i : i + 1], cams.image_size
-        ))[0]  # [V, M, 3]  # fmt: skip
-        z = cam[..., 2]
-        pix = torch.einsum("vij,vmj->vmi", cams.intrinsics[i], cam)
-        uv = pix[..., :2] / z.clamp(min=MIN_DEPTH).unsqueeze(-1)
+        uv, z = pixel_coordinates(
+            sample[None, :, :3], cams.intrinsics[i : i + 1], cams.extrinsics[i : i + 1]
+        )
+        uv, z = uv[0], z[0]  # [V, M, 2], [V, M]
         inside = (z > MIN_DEPTH) & (uv[..., 0] >= -0.5) & (uv[..., 0] < w - 0.5)
         inside &= (uv[..., 1] >= -0.5) & (uv[..., 1] < h - 0.5)
         # Cell coordinates: the image spans [-0.5, W - 0.5] px, cells are `stride` wide.
@@ -158,9 +150,9 @@ def proposal_targets(
             cy.flatten() + 0.5 - gy.unsqueeze(-1)
         ) ** 2
         bump = torch.exp(-d2 / (2 * sigma.unsqueeze(-1) ** 2)) * inside.unsqueeze(-1)  # [V, M, N]
-        per_class = torch.zeros(v, len(sample), rows * cols, num_classes, device=device)
-        per_class[:, torch.arange(len(sample), device=device), :, label] = bump.transpose(0, 1)
-        heat[i] = per_class.max(1).values
+        # Per class, the largest bump of its boxes (bumps are >= 0, so zeros start the max).
+        source = bump.transpose(1, 2)  # [V, N, M]
+        heat[i] = heat[i].scatter_reduce(2, label.expand_as(source), source, "amax")
         col = gx.floor().clamp(0, cols - 1).long()
         row = gy.floor().clamp(0, rows - 1).long()
         cell = row * cols + col  # [V, M]
@@ -218,8 +210,8 @@ def lift_proposals(
     scores, flat = peak_scores(props).flatten(1).topk(min(count, v * n), dim=1)
     view, cell = flat // n, flat % n
     row, col = (cell // cols).float(), (cell % cols).float()
-    off = torch.gather(props.offset.flatten(1, 2), 1, flat.unsqueeze(-1).expand(-1, -1, 2))
-    depth = torch.gather(props.log_depth.flatten(1), 1, flat).clamp(max=8.0).exp()
+    off = gather_rows(props.offset.flatten(1, 2), flat)
+    depth = gather_rows(props.log_depth.flatten(1), flat).clamp(max=8.0).exp()
     u = (col + 0.5 + off[..., 0]) * props.stride - 0.5
     vv = (row + 0.5 + off[..., 1]) * props.stride - 0.5
     pix = torch.stack([u, vv, torch.ones_like(u)], -1) * depth.unsqueeze(-1)  # [B, k, 3]
@@ -240,7 +232,6 @@ __all__ = [
     "ProposalHead",
     "ProposalTargets",
     "Proposals",
-    "camera_points",
     "lift_proposals",
     "peak_scores",
     "proposal_losses",
