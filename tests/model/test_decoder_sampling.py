@@ -6,11 +6,11 @@ import math
 
 import torch
 import torch.nn.functional as F
+from rig import forward_camera
 
 from sparsekit.model.config import DecoderConfig
 from sparsekit.model.decoder import Decoder, MemoryKeys
 from sparsekit.model.deformable import (
-    Cameras,
     MultiViewDeformableAttention,
     mosaic,
     mosaic_grid,
@@ -32,15 +32,6 @@ from sparsekit.sparsity import (
 )
 
 PC_RANGE = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)
-
-
-def forward_camera(views: int = 1, h: int = 32, w: int = 64) -> Cameras:
-    """Cameras at the ego origin looking along ego +x (OpenCV axes), focal 32 px."""
-    k = torch.tensor([[32.0, 0.0, (w - 1) / 2], [0.0, 32.0, (h - 1) / 2], [0.0, 0.0, 1.0]])
-    ext = torch.eye(4)
-    # camera x = -ego y, camera y = -ego z, camera z = ego x
-    ext[:3, :3] = torch.tensor([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
-    return Cameras(k.expand(1, views, 3, 3), ext.expand(1, views, 4, 4), (h, w))
 
 
 def test_point_on_the_optical_axis_projects_to_the_image_centre() -> None:

@@ -6,6 +6,7 @@ import math
 from dataclasses import replace
 
 import pytest
+import rig
 import torch
 
 from sparsekit.model.boxes import normalize_points
@@ -26,12 +27,9 @@ from sparsekit.sparsity import SiteContext, SparsityState
 PC_RANGE = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)
 
 
-def forward_camera(views: int = 1, h: int = 64, w: int = 128) -> Cameras:
-    """Cameras at the ego origin looking along ego +x (OpenCV axes), focal 64 px."""
-    k = torch.tensor([[64.0, 0.0, (w - 1) / 2], [0.0, 64.0, (h - 1) / 2], [0.0, 0.0, 1.0]])
-    ext = torch.eye(4)
-    ext[:3, :3] = torch.tensor([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
-    return Cameras(k.expand(1, views, 3, 3), ext.expand(1, views, 4, 4), (h, w))
+def forward_camera(views: int = 1) -> Cameras:
+    """64x128 px cameras looking along ego +x, focal 64 px: token grid 4x8 at stride 16."""
+    return rig.forward_camera(views, h=64, w=128, focal=64.0)
 
 
 def box(x: float, y: float, z: float = 0.0, size: float = 2.0) -> list[float]:
