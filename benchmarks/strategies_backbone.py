@@ -24,44 +24,20 @@ import contextlib
 import statistics
 import time
 from collections.abc import Callable
-from typing import Any
 
 import torch
 
 from sparsekit import registry
+from sparsekit.bench.measure import HookClock
 from sparsekit.model.flops import count_flops
 from sparsekit.model.memory import MemoryState, QueryMemory
 from sparsekit.model.vit import SparseViT, ViTConfig
-from sparsekit.sparsity import DetectorSpec, SiteContext, SparsityState, Strategy, Stream
+from sparsekit.sparsity import DetectorSpec, SiteContext, SparsityState, Strategy
 from sparsekit.sparsity.strategy import StrategyConfig
 
 # Wall clock by default; `--clock cpu` reads this thread's CPU time (with one thread, robust
-# to other processes competing for the cores).
+# to other processes competing for the cores). The hook share is always wall time.
 CLOCK: Callable[[], float] = time.perf_counter
-
-
-class TimedStrategy(Strategy):
-    """Delegates to a strategy and adds up the wall time spent in its hooks."""
-
-    def __init__(self, inner: Strategy) -> None:
-        super().__init__(inner.config, inner.spec)
-        self.inner = inner
-        self.seconds = 0.0
-
-    def _timed(self, hook: Callable[..., Stream], *args: Any) -> Stream:
-        start = CLOCK()
-        out = hook(*args)
-        self.seconds += CLOCK() - start
-        return out
-
-    def enter(self, stream: Stream, ctx: SiteContext, state: SparsityState) -> Stream:
-        return self._timed(self.inner.enter, stream, ctx, state)
-
-    def exit(self, stream: Stream, ctx: SiteContext, state: SparsityState) -> Stream:
-        return self._timed(self.inner.exit, stream, ctx, state)
-
-    def finish(self, stream: Stream, ctx: SiteContext, state: SparsityState) -> Stream:
-        return self._timed(self.inner.finish, stream, ctx, state)
 
 
 def steady_memory(dim: int, slots: int = 256) -> MemoryState:
@@ -82,7 +58,7 @@ def steady_memory(dim: int, slots: int = 256) -> MemoryState:
 
 
 def backbone_call(
-    model: SparseViT, images: torch.Tensor, strategy: TimedStrategy, memory: MemoryState,
+    model: SparseViT, images: torch.Tensor, strategy: Strategy, memory: MemoryState,
     train: bool,
 ) -> Callable[[], None]:  # fmt: skip
     def call() -> None:
@@ -102,7 +78,7 @@ def backbone_call(
 
 
 def interleaved_medians(
-    fns: dict[str, Callable[[], None]], timers: dict[str, TimedStrategy], repeats: int
+    fns: dict[str, Callable[[], None]], timers: dict[str, HookClock], repeats: int
 ) -> tuple[dict[str, float], dict[str, float]]:
     """Median seconds per call and median seconds inside the strategy, round-robin (`CLOCK`)."""
     wall: dict[str, list[float]] = {name: [] for name in fns}
@@ -145,14 +121,15 @@ def main() -> None:
     images = torch.randn(args.views, 3, *size)
     memory = steady_memory(args.query_dim)
 
-    timers = {"dense": TimedStrategy(Strategy(StrategyConfig(), spec))}
+    strategies = {"dense": Strategy(StrategyConfig(), spec)}
     for name in args.strategies:
         cls = registry.get(name)
         for tkr in args.tkr:
             config = cls.config_class(tkr=tkr)
             config.validate()
-            timers[f"{name} {tkr:.2f}"] = TimedStrategy(cls(config, spec))
-    fns = {k: backbone_call(model, images, s, memory, args.train) for k, s in timers.items()}
+            strategies[f"{name} {tkr:.2f}"] = cls(config, spec)
+    timers = {k: HookClock(s) for k, s in strategies.items()}
+    fns = {k: backbone_call(model, images, s, memory, args.train) for k, s in strategies.items()}
     mode = "forward + backward, training" if args.train else "forward, inference mode"
     print(f"preset {args.preset}, batch 1 x {args.views} views at {size[0]}x{size[1]}, grid "
           f"{spec.grid}, window {spec.window}, {args.threads} threads, {mode}, "

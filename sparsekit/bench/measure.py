@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import statistics
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,6 +19,7 @@ from sparsekit.bench.memory import peak_forward_bytes
 from sparsekit.model.detector import Detector
 from sparsekit.model.flops import register_cpu_attention_flops
 from sparsekit.recipe import Recipe
+from sparsekit.sparsity.strategy import Strategy
 from sparsekit.train.build import build_detector, load_weights
 
 PARTS = ("backbone", "decoder")
@@ -50,6 +51,39 @@ class PartTimer:
         return hook
 
 
+class HookClock:
+    """Wall time spent inside a strategy's site hooks (`enter`, `exit`, `finish`): its
+    scoring, routing, splitting, merging and restoring.
+
+    Wraps the hooks of one strategy instance in place; a hook that calls another counts once.
+    `seconds` accumulates until reset.
+    """
+
+    HOOKS = ("enter", "exit", "finish")
+
+    def __init__(self, strategy: Strategy) -> None:
+        self.seconds = 0.0
+        self._depth = 0
+        for name in self.HOOKS:
+            setattr(strategy, name, self._timed(getattr(strategy, name)))
+
+    def _timed(self, hook: Callable[..., Any]) -> Callable[..., Any]:
+        def timed(*args: Any, **kwargs: Any) -> Any:
+            if self._depth:
+                return hook(*args, **kwargs)
+            self._depth += 1
+            _synchronize()
+            start = time.perf_counter()
+            try:
+                return hook(*args, **kwargs)
+            finally:
+                _synchronize()
+                self.seconds += time.perf_counter() - start
+                self._depth -= 1
+
+        return timed
+
+
 def _synchronize() -> None:
     if torch.cuda.is_available():
         torch.cuda.synchronize()
@@ -62,9 +96,10 @@ class Subject:
     recipe: Recipe
     model: Detector
     timer: PartTimer
+    hooks: HookClock
     frame: int = 0
     samples: dict[str, list[float]] = field(
-        default_factory=lambda: {"total": [], **{p: [] for p in PARTS}}
+        default_factory=lambda: {"total": [], **{p: [] for p in PARTS}, "strategy": []}
     )
     last_state: Any = None
 
@@ -73,6 +108,7 @@ class Subject:
         batch = bench_batch(self.recipe.model, self.frame)
         batch = {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
         self.frame += 1
+        self.hooks.seconds = 0.0
         _synchronize()
         start = time.perf_counter()
         out = self.model(batch)
@@ -86,6 +122,7 @@ class Subject:
         self.samples["total"].append(total)
         for part in PARTS:
             self.samples[part].append(self.timer.seconds[part])
+        self.samples["strategy"].append(self.hooks.seconds)
 
 
 def build_subject(recipe: Recipe, checkpoint: Path | None, device: torch.device) -> Subject:
@@ -94,7 +131,7 @@ def build_subject(recipe: Recipe, checkpoint: Path | None, device: torch.device)
     if checkpoint is not None:
         load_weights(model, checkpoint)
     model.eval().to(device)
-    return Subject(recipe, model, PartTimer(model))
+    return Subject(recipe, model, PartTimer(model), HookClock(model.strategy))
 
 
 def count_part_flops(subject: Subject, device: torch.device) -> dict[str, float]:

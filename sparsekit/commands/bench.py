@@ -69,20 +69,25 @@ def run(args: argparse.Namespace) -> int:
 
 
 def print_table(rows: list[dict]) -> None:
-    """A readable table with speed-ups against the first recipe."""
+    """A readable table against the first recipe: wall-clock and FLOP speed-ups, their ratio
+    (1.0: the sparsity computed is the sparsity obtained) and the strategy's own cost (time in
+    its site hooks: scoring, routing, buffers) as a share of the first recipe's latency."""
     base = rows[0]["latency_ms"]["total"]
+    base_flops = rows[0]["gflops"]["total"]
     head = (
         f"{'recipe':<28} {'strategy':<10} {'tkr':>5} {'mkr':>5} {'qkeep':>5} "
         f"{'backbone':>9} {'decoder':>8} {'total ms':>9} {'speed-up':>8} {'GFLOPs':>8} "
-        f"{'buffer MB':>9} {'peak MB':>8}"
+        f"{'FLOP x':>7} {'wall/FLOP':>9} {'hooks %':>7} {'buffer MB':>9} {'peak MB':>8}"
     )
     print(head)
     for r in rows:
         lat = r["latency_ms"]
+        speed, flop_speed = base / lat["total"], base_flops / r["gflops"]["total"]
         print(
             f"{r['name'][:28]:<28} {r['strategy']:<10} {r['tkr']:>5.2f} {r['mkr']:>5.2f} "
             f"{r['query_keep']:>5.2f} {lat['backbone']:>9.1f} {lat['decoder']:>8.1f} "
-            f"{lat['total']:>9.1f} {base / lat['total']:>7.2f}x {r['gflops']['total']:>8.1f} "
+            f"{lat['total']:>9.1f} {speed:>7.2f}x {r['gflops']['total']:>8.1f} "
+            f"{flop_speed:>6.2f}x {speed / flop_speed:>9.2f} {lat['strategy'] / base:>7.1%} "
             f"{r['buffer_bytes'] / 1e6:>9.2f} {r['peak_mem_bytes'] / 1e6:>8.1f}"
         )
     print(
