@@ -169,15 +169,27 @@ def train_recipe(recipe: Recipe, folder: Path, nproc: int) -> Path:
 
 
 def check_enough_scenes(recipe: Recipe, nproc: int) -> None:
-    """Refuse a synthetic split with fewer scenes than stream slots: the loader then yields
-    no batch and the training loop would wait for one forever (a workaround in the grid; the
-    loader itself does not say so)."""
-    data, slots = recipe.data, recipe.train.batch_size * nproc
-    if data.source == "synthetic" and data.order == "stream" and data.train_scenes < slots:
+    """Refuse a synthetic stream-order split that yields no full batch for `nproc` processes,
+    before any process starts (under torchrun the trainer's own refusal would only show as a
+    failed child). Asks the loader's own sampler, so clips that fill the slots pass."""
+    from sparsekit.data.loader import StreamBatchSampler
+
+    data, batch = recipe.data, recipe.train.batch_size
+    if data.source != "synthetic" or data.order != "stream":
+        return
+    sampler = StreamBatchSampler(
+        [data.frames_per_scene] * data.train_scenes,
+        batch,
+        seed=recipe.seed,
+        world_size=nproc,
+        clip_frames=data.clip_frames,
+    )
+    if len(sampler) == 0:
+        unit = f"clips of {data.clip_frames} frames" if data.clip_frames else "scenes"
         raise UserError(
-            f"{data.train_scenes} train scenes feed fewer than the {slots} stream slots "
-            f"(train.batch_size {recipe.train.batch_size} x {nproc} processes); raise "
-            "data.train_scenes or lower the batch size or --nproc",
+            f"{data.train_scenes} train scenes of {data.frames_per_scene} frames, as {unit}, "
+            f"fill none of the {batch * nproc} stream slots (train.batch_size {batch} x {nproc} "
+            "processes); raise data.train_scenes or lower the batch size or --nproc",
             file=recipe.source,
             key="data.train_scenes",
         )

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 from grid_builders import HEADER, MICRO, ROWS, write_grid
 
@@ -232,10 +234,22 @@ def test_a_fresh_grid_into_a_non_empty_folder_is_refused_naming_resume(tmp_path,
     assert "--resume" in err
 
 
-def test_fewer_scenes_than_stream_slots_is_refused_before_training(tmp_path):
+def test_a_split_that_fills_no_stream_slot_is_refused_before_training(tmp_path):
     from sparsekit.grid.runner import check_enough_scenes
 
-    run = load_grid(write_grid(tmp_path, HEADER + ROWS)).runs[0]  # 1 scene, batch 1
-    check_enough_scenes(run.recipe, nproc=1)
-    with pytest.raises(UserError, match="1 train scenes feed fewer than the 2 stream slots"):
-        check_enough_scenes(run.recipe, nproc=2)
+    run = load_grid(write_grid(tmp_path, HEADER + ROWS)).runs[0]  # 1 scene of 2 frames, batch 1
+    whole = dataclasses.replace(
+        run.recipe, data=dataclasses.replace(run.recipe.data, clip_frames=0)
+    )
+    check_enough_scenes(whole, nproc=1)
+    with pytest.raises(
+        UserError, match="1 train scenes of 2 frames, as scenes, fill none of the 2"
+    ):
+        check_enough_scenes(whole, nproc=2)
+    # Cut into clips of one frame, the one scene fills both slots of two processes.
+    clips = dataclasses.replace(
+        run.recipe, data=dataclasses.replace(run.recipe.data, clip_frames=1)
+    )
+    check_enough_scenes(clips, nproc=2)
+    with pytest.raises(UserError, match="as clips of 1 frames, fill none of the 3"):
+        check_enough_scenes(clips, nproc=3)
