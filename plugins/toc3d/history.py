@@ -79,6 +79,14 @@ class HistoryQueries(nn.Module):
 class HistoryTokenScorer(nn.Module):
     """Keep/drop log-probabilities `[B * V, N, 2]` of tokens from their affinity to history queries.
 
+    ToC3D's scores are `log_softmax(A (s Q P(x)) + a)`: the tokens projected to the query
+    width (`P`, a linear layer), their scaled dot products with the Q history queries, and a
+    linear aggregation `A` of those Q affinities into two logits. Every step is linear in the
+    token, so the three maps fold into one `[C, 2]` map per sample, computed from the queries
+    before the tokens are touched: `A s Q W_P` (and the bias `A s Q b_P + a`). Each token then
+    costs `2C` multiply-adds instead of `C D + D Q + 2Q` (about 100x fewer at ViT-B widths),
+    with the same function and the same gradients, up to float rounding.
+
     Args:
         dim: token width C.
         query_dim: memory width D.
@@ -100,10 +108,14 @@ class HistoryTokenScorer(nn.Module):
         queries = self.queries(memory.newest(self.num_queries))  # [B, <=Q, D]
         queries = F.pad(queries, (0, 0, 0, self.num_queries - queries.shape[1]))
         b, (rows, n) = queries.shape[0], x.shape[:2]
+        # Per sample: the aggregation of the scaled affinities, as a map of projected tokens.
+        per_query = self.scale * torch.einsum("bqd,kq->bdk", queries, self.aggregate.weight)
+        weight = torch.einsum("dc,bdk->bck", self.proj.weight, per_query)  # [B, C, 2]
+        bias = self.proj.bias @ per_query + self.aggregate.bias  # [B, 2]
         # Rows are sample-major (B x V images); one product per sample covers all its views.
-        tokens = self.proj(x).reshape(b, rows // b * n, -1)  # [B, V * N, D]
-        affinity = torch.einsum("bnd,bqd->bnq", tokens, queries) * self.scale
-        return F.log_softmax(self.aggregate(affinity), -1).view(rows, n, 2)
+        tokens = x.reshape(b, rows // b * n, -1)  # [B, V * N, C]
+        logits = torch.baddbmm(bias.unsqueeze(1).to(x.dtype), tokens, weight.to(x.dtype))
+        return F.log_softmax(logits, -1).view(rows, n, 2)
 
 
 __all__ = [

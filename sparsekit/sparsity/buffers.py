@@ -83,13 +83,17 @@ class MergeBuffer:
     (ToC3D / ToMe-style unmerge). Weights are the softmax of the scores within each group,
     i.e. probabilities when scores are log-probabilities. Groups without a merged item in any
     row get no representative.
+
+    Both directions are one batched product with a `[G, N]` matrix per row (the merge
+    weights, and the group membership), which reads the features once instead of gathering,
+    weighting and scattering them; G is small (windows per image), so the products cost a
+    fraction of a block.
     """
 
     def split(
         self, stream: Stream, routing: Routing, scores: Tensor, state: SparsityState, key: str
     ) -> Stream:
-        rest = stream.gather(routing.rest)
-        b = rest.x.shape[0]
+        b, n = stream.x.shape[:2]
         groups = routing.groups if routing.groups is not None else torch.zeros_like(routing.rest)
         g = routing.num_groups
         # Only groups that merge something somewhere: an empty window's representative would
@@ -105,13 +109,14 @@ class MergeBuffer:
         )
         w = torch.exp(logits - torch.gather(gmax, 1, groups))
         wsum = torch.zeros(b, g, device=w.device).scatter_add(1, groups, w)
-        w = (w / torch.gather(wsum, 1, groups)).to(rest.x.dtype)
-        rep_x = _group_sum(rest.x * w.unsqueeze(-1), groups, g)
+        w = w / torch.gather(wsum, 1, groups)
+        # Row b of `weights` `[B, G, N]`: each merged item's weight in its group's column.
+        weights = w.new_zeros(b, g * n).scatter(1, groups * n + routing.rest, w).view(b, g, n)
+        rep_x = torch.bmm(weights.to(stream.x.dtype), stream.x)
         fields = {}
-        for name, value in rest.fields.items():
-            summed = _group_sum(
-                value.to(w.dtype) * w.view(b, -1, *[1] * (value.dim() - 2)), groups, g
-            )
+        for name, value in stream.fields.items():
+            summed = torch.bmm(weights, value.reshape(b, n, -1).to(weights.dtype))
+            summed = summed.view(b, g, *value.shape[2:])
             fields[name] = (
                 summed.round().to(value.dtype) if not value.is_floating_point() else summed
             )
@@ -126,14 +131,16 @@ class MergeBuffer:
         if merged is None:
             return stream
         source, routing = merged.source, merged.routing
-        k = routing.keep.shape[1]
-        delta = stream.x[:, k:] - merged.rep_in
-        rest_x = gather_rows(source.x, routing.rest) + gather_rows(delta, merged.groups)
-        # Scatter straight back into the pre-split order: no concatenation, no sort.
-        c = stream.x.shape[-1]
-        out = stream.x.new_empty(source.x.shape[0], source.count, c)
-        out = out.scatter(1, routing.keep.unsqueeze(-1).expand(-1, -1, c), stream.x[:, :k])
-        out = out.scatter(1, routing.rest.unsqueeze(-1).expand(-1, -1, c), rest_x)
+        b, n = source.x.shape[:2]
+        k, g = routing.keep.shape[1], merged.rep_in.shape[1]
+        delta = stream.x[:, k:] - merged.rep_in  # [B, G, C]: each representative's residual
+        # Merged items: their input plus their group's residual (`member` `[B, N, G]` one-hot);
+        # kept items: overwritten with what the block made of them.
+        member = delta.new_zeros(b, n * g)
+        member = member.scatter(1, routing.rest * g + merged.groups, 1.0).view(b, n, g)
+        out = source.x + torch.bmm(member, delta)
+        c = out.shape[-1]
+        out.scatter_(1, routing.keep.unsqueeze(-1).expand(-1, -1, c), stream.x[:, :k].to(out.dtype))
         return source.with_x(out)
 
     def reactivate(self, stream: Stream, state: SparsityState, key: str) -> Stream:
@@ -141,13 +148,6 @@ class MergeBuffer:
 
     def restore(self, stream: Stream, state: SparsityState, key: str) -> Stream:
         return self.after_block(stream, state, key).sorted()
-
-
-def _group_sum(values: Tensor, groups: Tensor, num_groups: int) -> Tensor:
-    """Sum of `values` `[B, N, ...]` per group id `[B, N]`: `[B, G, ...]`."""
-    out = values.new_zeros(values.shape[0], num_groups, *values.shape[2:])
-    idx = groups.reshape(*groups.shape, *[1] * (values.dim() - 2)).expand_as(values)
-    return out.scatter_add(1, idx, values)
 
 
 __all__ = ["DropBuffer", "MergeBuffer", "StoreBuffer", "kept_stream", "stash_bytes"]

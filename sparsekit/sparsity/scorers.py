@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 
-import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from sparsekit.sparsity.site import SiteContext, SparsityState
@@ -59,7 +59,15 @@ class PredictorLG(nn.Module):
         else:
             w = active.to(rest.dtype).unsqueeze(-1)
             context = (rest * w).sum(1, keepdim=True) / w.sum(1, keepdim=True).clamp(min=1e-6)
-        return self.head(torch.cat([local, context.expand(-1, x.shape[1], -1)], -1))
+        # The head's first layer on `[local || context]`, without concatenating: the context's
+        # half of the product is one row per image, broadcast over its tokens.
+        first = self.head[0]
+        assert isinstance(first, nn.Linear)
+        weight = first.weight
+        out = F.linear(local, weight[:, : self.local]) + F.linear(
+            context, weight[:, self.local :], first.bias
+        )
+        return self.head[1:](out)
 
     def keep_log_prob(self, x: Tensor, active: Tensor | None = None) -> Tensor:
         """The keep log-probability `[B, N]` of each token (a score: higher keeps)."""

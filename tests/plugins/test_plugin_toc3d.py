@@ -3,6 +3,7 @@ import math
 
 import pytest
 import torch
+import torch.nn.functional as F
 from sparsekit_plugins.toc3d import RELEVANCE, ToC3DConfig, ToC3DStrategy
 from sparsekit_plugins.toc3d.targets import (
     box_corners,
@@ -104,6 +105,29 @@ def test_history_branch_is_used_exactly_for_samples_with_memory(history_for, tra
     for row in range(4):
         want = guided[row] if history_for[row // SPEC.views] else first[row]
         assert torch.allclose(got[row], want, atol=1e-6), f"row {row}"
+
+
+def test_folded_history_scores_equal_toc3d_step_by_step_with_their_gradients():
+    """Projection, affinity to the history queries and aggregation, computed as ToC3D does."""
+    torch.manual_seed(0)
+    scorer = build(tkr=0.5).policies["backbone"].scorer.guided[0]
+    for p in scorer.parameters():  # off their zero / identity initialisation
+        p.data.add_(0.1 * torch.randn_like(p))
+    memory = two_sample_memory([True, True])
+    tokens = synthetic_streams(SPEC, 2, 0)[0].x.detach().requires_grad_(True)
+
+    queries = scorer.queries(memory.newest(scorer.num_queries))
+    queries = F.pad(queries, (0, 0, 0, scorer.num_queries - queries.shape[1]))
+    projected = scorer.proj(tokens).reshape(2, -1, SPEC.decoder_dim)  # [B, V * N, D]
+    affinity = torch.einsum("bnd,bqd->bnq", projected, queries) / SPEC.decoder_dim**0.5
+    want = F.log_softmax(scorer.aggregate(affinity), -1).view(tokens.shape[0], -1, 2)
+    got = scorer(tokens, memory)
+    assert torch.allclose(got, want, atol=1e-5)
+    weights = torch.randn_like(want)
+    grads_want = torch.autograd.grad((want * weights).sum(), [tokens, *scorer.parameters()])
+    grads_got = torch.autograd.grad((got * weights).sum(), [tokens, *scorer.parameters()])
+    for a, b in zip(grads_got, grads_want, strict=True):
+        assert torch.allclose(a, b, atol=1e-5, rtol=1e-4)
 
 
 def test_without_memory_the_first_frame_predictor_scores():

@@ -21,6 +21,22 @@ def test_predictor_layers_follow_dynamicvit():
     assert widths == [(16, 16), (16, 8), (8, 4), (4, 2)]
 
 
+def test_predictor_equals_dynamicvits_concatenated_form():
+    """`head(cat([local, mean(global)]))` as `PredictorLG` writes it, gradients included."""
+    torch.manual_seed(0)
+    predictor = PredictorLG(16)
+    x = torch.randn(2, 5, 16, requires_grad=True)
+    h = predictor.embed(x)
+    context = h[..., 8:].mean(1, keepdim=True).expand(-1, 5, -1)
+    want = predictor.head(torch.cat([h[..., :8], context], -1))
+    got = predictor(x)
+    assert torch.allclose(got, want, atol=1e-6)
+    w = torch.randn_like(want)
+    (g_want,) = torch.autograd.grad((want * w).sum(), x)
+    (g_got,) = torch.autograd.grad((got * w).sum(), x)
+    assert torch.allclose(g_got, g_want, atol=1e-6)
+
+
 def test_global_half_reads_only_active_tokens():
     torch.manual_seed(0)
     predictor = PredictorLG(16)
