@@ -178,23 +178,25 @@ class MultiViewDeformableAttention(nn.Module):
         logits = logits.masked_fill(~mask, torch.finfo(logits.dtype).min)
         weights = logits.permute(0, 1, 3, 2, 4, 5).flatten(3).softmax(-1)
         weights = weights.view(b, q, nh, p, lv, sv) * mask.permute(0, 1, 3, 2, 4, 5)
-        # -> [B, heads, 1, L, Q, P * S], aligned with the samples below.
-        weights = weights.permute(0, 2, 4, 1, 3, 5).reshape(b, nh, 1, lv, q, p * sv)
+        # -> [B, heads, 1, L, P * S, Q], aligned with the samples below.
+        weights = weights.permute(0, 2, 4, 3, 5, 1).reshape(b, nh, 1, lv, p * sv, q)
         out = query.new_zeros(b, nh, c // nh, q)
         for i, level in enumerate(mosaics):
             width = level.shape[-1] // v - 1
             g = mosaic_grid(slot_grid, slot, width, v).view(b, q, p * sv, 2)
             g = torch.where(ok.view(b, q, p * sv, 1), g, torch.full_like(g, -2.0))
             # Heads as batch rows: the CPU kernels run faster on fewer channels at a time.
+            # Samples laid out `[.., P * S, Q]`: the weighted sum then adds whole rows of Q
+            # (several times faster than reducing a short innermost axis of P * S).
             s = F.grid_sample(
                 level.reshape(b * nh, c // nh, *level.shape[-2:]),
-                g.repeat_interleave(nh, 0),
+                g.transpose(1, 2).repeat_interleave(nh, 0),
                 mode="bilinear",
                 padding_mode="zeros",
                 align_corners=False,
             )
-            # [B * heads, C / heads, Q, P * S] -> [B, heads, ...], weighted where it lies.
-            out = out + (s.view(b, nh, c // nh, q, p * sv) * weights[:, :, :, i]).sum(-1)
+            # [B * heads, C / heads, P * S, Q] -> [B, heads, ...], weighted where it lies.
+            out = out + (s.view(b, nh, c // nh, p * sv, q) * weights[:, :, :, i]).sum(-2)
         return self.output_proj(out.flatten(1, 2).transpose(1, 2))
 
 
