@@ -31,9 +31,6 @@ class DecoderConfig:
             the images instead of their anchors: the best peaks of a per-token 2D centre head,
             lifted to 3D by its predicted depth (`proposals.py`; MV2D / Far3D style). 0 turns
             the head off (StreamPETR's queries).
-        proposal_reach: cells around each centre that also train the centre head's depth and
-            offset (0: the centre cell only, as CenterNet), so a peak one cell off still
-            lifts to the object.
         image_prior: add the centre head's class logits at an image query's peak (detached)
             to that query's class logits in every layer, so that it starts from the heat
             map's confidence and the decoder learns a correction (two-stage DETRs score their
@@ -56,7 +53,6 @@ class DecoderConfig:
     view_slots: int = 2
     num_init_queries: int = 644
     image_queries: int = 0
-    proposal_reach: int = 0
     image_prior: bool = False
     num_propagated: int = 256
     memory_frames: int = 4
@@ -90,8 +86,6 @@ class DecoderConfig:
             )
         if self.num_propagated < 0:
             raise ValueError(f"num_propagated: {self.num_propagated} is negative; use 0 or more")
-        if not 0 <= self.proposal_reach <= 3:
-            raise ValueError(f"proposal_reach: {self.proposal_reach} is outside [0, 3]; use e.g. 1")
         if self.dim % self.heads:
             raise ValueError(f"heads: {self.heads} does not divide dim {self.dim}; use a divisor")
         if self.dim % 2:

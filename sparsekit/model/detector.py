@@ -126,7 +126,7 @@ class Detector(nn.Module):
         self.pseudo_anchors = nn.Parameter(torch.rand(dec.num_propagated, 3))
         self.query_init = PointEmbedding(dec.dim)
         self.proposals = (
-            ProposalHead(cfg.vit.dim, cfg.fpn_dim, self.num_classes, dec.proposal_reach)
+            ProposalHead(cfg.vit.dim, cfg.fpn_dim, self.num_classes)
             if dec.image_queries > 0
             else None
         )
@@ -346,7 +346,6 @@ class Detector(nn.Module):
                 out.proposals.grid,
                 out.proposals.stride,
                 self.num_classes,
-                self.cfg.decoder.proposal_reach,
             )
             terms.update(proposal_losses(out.proposals, goal, cfg.proposal_weight))
         targets = {"batch": batch, "output": out, "gt": gt, "matches": matches,

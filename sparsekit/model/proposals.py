@@ -55,20 +55,11 @@ class Proposals:
 
 
 class ProposalHead(nn.Module):
-    """3x3 convolution, ReLU, then 1x1 to class logits, log depth and offset per token.
+    """3x3 convolution, ReLU, then 1x1 to class logits, log depth and offset per token."""
 
-    Args:
-        dim: input channels (the backbone's width).
-        hidden: channels of the 3x3 convolution.
-        num_classes: K.
-        reach: cells around a centre that also regress it (`proposal_targets`); offsets span
-            `reach + 0.5` cells either way.
-    """
-
-    def __init__(self, dim: int, hidden: int, num_classes: int, reach: int = 0) -> None:
+    def __init__(self, dim: int, hidden: int, num_classes: int) -> None:
         super().__init__()
         self.num_classes = num_classes
-        self.offset_range = reach + 0.5
         self.conv = nn.Conv2d(dim, hidden, 3, padding=1)
         self.out = nn.Conv2d(hidden, num_classes + 3, 1)
         with torch.no_grad():
@@ -86,7 +77,7 @@ class ProposalHead(nn.Module):
         return Proposals(
             logits=out[:, :, :k].transpose(-1, -2),
             log_depth=out[:, :, k],
-            offset=out[:, :, k + 1 :].transpose(-1, -2).tanh() * self.offset_range,
+            offset=out[:, :, k + 1 :].transpose(-1, -2).tanh() * 0.5,
             grid=(h, w),
             stride=stride,
         )
@@ -98,18 +89,15 @@ class ProposalTargets:
 
     Attributes:
         heat: `[B, V, N, K]` per class a Gaussian heat map, exactly 1 at each box's centre cell.
-        log_depth: `[B, V, N]` log depth of the box owning each regressing cell (0 elsewhere).
-        offset: `[B, V, N, 2]` that box's centre from the cell's centre, in cells (0 elsewhere).
+        log_depth: `[B, V, N]` log depth of the box owning each centre cell (0 elsewhere).
+        offset: `[B, V, N, 2]` sub-cell offset of that box's centre (0 elsewhere).
         centre: `[B, V, N]` True at centre cells.
-        regress: `[B, V, N]` True where depth and offset are trained: the centre cells and,
-            with `reach`, the cells around them.
     """
 
     heat: Tensor
     log_depth: Tensor
     offset: Tensor
     centre: Tensor
-    regress: Tensor
 
 
 def proposal_targets(
@@ -119,7 +107,6 @@ def proposal_targets(
     grid: tuple[int, int],
     stride: int,
     num_classes: int,
-    reach: int = 0,
 ) -> ProposalTargets:
     """Targets from each sample's training boxes `[M, >=6]` (ego frame, `[x, y, z, l, w, h,
     ...]`) and their class ids `[M]`.
@@ -128,12 +115,6 @@ def proposal_targets(
     camera. Its Gaussian's standard deviation is a third of the box's projected radius, at
     least half a cell (CenterNet's rule in spirit). Where two centres share a cell, the nearer
     box owns the depth and offset.
-
-    With `reach` r, the cells up to r rows and columns from a centre cell also regress that
-    box's depth and its centre's offset from them (FCOS-style dense regression), so that a
-    heat-map peak one cell off still lifts to the right point; CenterNet trains the centre
-    cell only (r = 0). A cell claimed by several boxes goes to a centre over a neighbour, then
-    to the nearer box.
     """
     b, v = cams.intrinsics.shape[:2]
     rows, cols = grid
@@ -143,11 +124,6 @@ def proposal_targets(
     log_depth = torch.zeros(b, v, rows * cols, device=device)
     offset = torch.zeros(b, v, rows * cols, 2, device=device)
     centre = torch.zeros(b, v, rows * cols, dtype=torch.bool, device=device)
-    regress = torch.zeros_like(centre)
-    steps = torch.arange(-reach, reach + 1, device=device)
-    dr, dc = (t.flatten() for t in torch.meshgrid(steps, steps, indexing="ij"))  # [C]
-    # Claims of neighbours rank after every centre's (depths stay far below this).
-    rank = (dr != 0) | (dc != 0)
     cy, cx = torch.meshgrid(
         torch.arange(rows, device=device, dtype=torch.float32),
         torch.arange(cols, device=device, dtype=torch.float32),
@@ -177,32 +153,28 @@ def proposal_targets(
         # Per class, the largest bump of its boxes (bumps are >= 0, so zeros start the max).
         source = bump.transpose(1, 2)  # [V, N, M]
         heat[i] = heat[i].scatter_reduce(2, label.expand_as(source), source, "amax")
-        # Each box claims its centre cell and the cells within `reach` of it: [V, M, C].
-        row = gy.floor().clamp(0, rows - 1).long().unsqueeze(-1) + dr
-        col = gx.floor().clamp(0, cols - 1).long().unsqueeze(-1) + dc
-        claims = inside.unsqueeze(-1) & (row >= 0) & (row < rows) & (col >= 0) & (col < cols)
-        cell = (row.clamp(0, rows - 1) * cols + col.clamp(0, cols - 1)).flatten(1)
-        key = torch.where(claims, z.unsqueeze(-1) + 1e6 * rank, math.inf).flatten(1)
-        best = torch.full((v, rows * cols), math.inf, device=device)
-        best = best.scatter_reduce(1, cell, key, "amin")
-        owner = claims & (key == best.gather(1, cell)).view_as(claims)
-        vi, mi, ni = owner.nonzero(as_tuple=True)
-        ci = cell.view_as(claims)[vi, mi, ni]
-        regress[i, vi, ci] = True
+        col = gx.floor().clamp(0, cols - 1).long()
+        row = gy.floor().clamp(0, rows - 1).long()
+        cell = row * cols + col  # [V, M]
+        # The nearest box whose centre falls in a cell owns it.
+        depth = torch.where(inside, z, torch.full_like(z, math.inf))
+        nearest = torch.full((v, rows * cols), math.inf, device=device)
+        nearest = nearest.scatter_reduce(1, cell, depth, "amin")
+        owner = inside & (depth == nearest.gather(1, cell))
+        vi, mi = owner.nonzero(as_tuple=True)
+        ci = cell[vi, mi]
+        heat[i, vi, ci, label[mi]] = 1.0
+        centre[i, vi, ci] = True
         log_depth[i, vi, ci] = z[vi, mi].log()
-        offset[i, vi, ci, 0] = gx[vi, mi] - col[vi, mi, ni].float() - 0.5
-        offset[i, vi, ci, 1] = gy[vi, mi] - row[vi, mi, ni].float() - 0.5
-        at_centre = ~rank[ni]
-        vc, mc, cc = vi[at_centre], mi[at_centre], ci[at_centre]
-        heat[i, vc, cc, label[mc]] = 1.0
-        centre[i, vc, cc] = True
-    return ProposalTargets(heat, log_depth, offset, centre, regress)
+        offset[i, vi, ci, 0] = gx[vi, mi] - col[vi, mi].float() - 0.5
+        offset[i, vi, ci, 1] = gy[vi, mi] - row[vi, mi].float() - 0.5
+    return ProposalTargets(heat, log_depth, offset, centre)
 
 
 def proposal_losses(props: Proposals, targets: ProposalTargets, weight: float) -> dict[str, Tensor]:
-    """Gaussian focal loss on the heat maps, L1 on log depth and offset where they regress."""
+    """Gaussian focal loss on the heat maps, L1 on log depth and offset at centre cells."""
     heat = gaussian_focal_loss(props.logits, targets.heat)
-    pos = targets.regress
+    pos = targets.centre
     n = pos.sum().clamp(min=1)
     depth = (props.log_depth - targets.log_depth).abs()[pos].sum() / n
     offset = (props.offset - targets.offset).abs()[pos].sum() / n

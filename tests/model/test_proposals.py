@@ -98,53 +98,6 @@ def test_lifting_perfect_predictions_recovers_every_visible_centre() -> None:
     assert bool((scores > 0.99).all())
 
 
-def test_with_reach_the_cells_around_a_centre_regress_it_and_lift_to_it() -> None:
-    cams = forward_camera()  # grid 4x8
-    target = torch.tensor([box(10.0, 0.0)])
-    t = proposal_targets([target], [torch.tensor([0])], cams, (4, 8), 16, K, reach=1)
-    # Centre cell 20 (row 2, col 4) and its eight neighbours; the heat peak stays at 20.
-    want = sorted(r * 8 + c for r in (1, 2, 3) for c in (3, 4, 5))
-    assert t.regress[0, 0].nonzero().flatten().tolist() == want
-    assert t.centre[0, 0].nonzero().flatten().tolist() == [20]
-    assert torch.allclose(t.log_depth[0, 0, want], torch.full((9,), math.log(10.0)))
-    # The centre sits on the corner of cell 20 (offset -0.5, -0.5 from its middle).
-    assert torch.allclose(t.offset[0, 0, 19], torch.tensor([0.5, -0.5]), atol=1e-6)
-    assert torch.allclose(t.offset[0, 0, 29], torch.tensor([-1.5, -1.5]), atol=1e-6)
-    # A head whose peak lands on a neighbour cell still lifts to the box's centre.
-    logits = torch.full((1, 1, 32, K), -10.0)
-    logits[0, 0, 29, 0] = 5.0
-    off_peak = Proposals(logits, t.log_depth, t.offset, (4, 8), 16)
-    points, _, _ = lift_proposals(off_peak, cams, 1, PC_RANGE)
-    assert torch.allclose(points[0, 0], target[0, :3], atol=1e-4)
-
-
-def test_a_centre_claim_wins_a_cell_over_a_nearer_boxs_neighbour_claim() -> None:
-    cams = forward_camera()
-    # Near box centred in cell 20; a far box one cell to its right (cell 21).
-    near = box(10.0, 0.0)
-    far = box(40.0, -40.0 * 16 / 64)  # 16 px right of the axis at 40 m: col 5
-    t = proposal_targets(
-        [torch.tensor([near, far])], [torch.tensor([0, 1])], cams, (4, 8), 16, K, reach=1
-    )
-    assert t.centre[0, 0].nonzero().flatten().tolist() == [20, 21]
-    assert math.isclose(float(t.log_depth[0, 0, 21]), math.log(40.0), rel_tol=1e-5)
-    # Cells both boxes claim as neighbours go to the nearer one.
-    assert math.isclose(float(t.log_depth[0, 0, 13]), math.log(10.0), rel_tol=1e-5)
-    assert math.isclose(float(t.log_depth[0, 0, 22]), math.log(40.0), rel_tol=1e-5)
-
-
-def test_the_heads_offsets_span_the_reach() -> None:
-    torch.manual_seed(0)
-    head = ProposalHead(8, 16, K, reach=1)
-    with torch.no_grad():
-        head.out.weight.mul_(1000.0)
-    props = head(torch.randn(1, 8, 4, 8), views=1, stride=16)
-    top = float(props.offset.detach().abs().max())
-    assert 1.0 < top <= 1.5
-    with pytest.raises(ValueError, match="proposal_reach: 4 is outside"):
-        DecoderConfig(proposal_reach=4).validate()
-
-
 def test_lifted_points_are_clamped_into_the_detection_range() -> None:
     cams = forward_camera()
     t = targets_of(torch.tensor([box(10.0, 0.0)]), cams)
