@@ -20,11 +20,15 @@ def kept_stream(stream: Stream, routing: Routing) -> Stream:
 
 
 def stash_bytes(state: SparsityState) -> int:
-    """Bytes of features currently held in the pass's buffers."""
+    """Bytes of features currently held in the pass's buffers: stored streams, and for a
+    merge the stream before the split and its representatives' inputs (kept for the unmerge)."""
     total = 0
     for entries in state.stash.values():
         if isinstance(entries, list):
             total += sum(s.x.numel() * s.x.element_size() for s in entries if isinstance(s, Stream))
+        elif isinstance(entries, _Merged):
+            for t in (entries.source.x, entries.rep_in):
+                total += t.numel() * t.element_size()
     return total
 
 
@@ -124,6 +128,7 @@ class MergeBuffer:
         rep_index = stream.total + torch.arange(g, device=scores.device).expand(b, g)
         reps = Stream(x=rep_x, index=rep_index, total=stream.total, fields=fields)
         state.stash[key] = _Merged(source=stream, routing=routing, groups=groups, rep_in=rep_x)
+        state.peak_buffer_bytes = max(state.peak_buffer_bytes, stash_bytes(state))
         return kept_stream(stream, routing).concat(reps)
 
     def after_block(self, stream: Stream, state: SparsityState, key: str) -> Stream:

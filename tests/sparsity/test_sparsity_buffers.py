@@ -76,6 +76,8 @@ def test_merge_buffer_builds_score_weighted_representatives_and_unmerges_residua
     back = buf.after_block(out, state, "t")
     assert back.index.tolist() == [[0, 1, 2, 3]]
     assert torch.allclose(back.x.squeeze(-1), torch.tensor([[11.0, 102.0, 104.0, 108.0]]))
+    # It held the stream before the split (4 items) and one representative's input, float32.
+    assert state.peak_buffer_bytes == (4 + 1) * 1 * 4
 
 
 def test_merge_buffer_merges_per_group():
