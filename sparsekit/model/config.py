@@ -177,7 +177,10 @@ class DetectorConfig:
             return cls(
                 image_size=(128, 352),
                 fpn_dim=128,
-                fpn_scales=(2.0, 1.0, 0.5),
+                # One stride-16 level and two points per query: a step costs 0.23 s instead
+                # of 0.35 s, and half as many steps again in 30 minutes beat the finer
+                # sampling (mAP 0.180 against 0.152, `checkpoints/README.md`).
+                fpn_scales=(1.0,),
                 vit=ViTConfig.preset("tiny"),
                 decoder=DecoderConfig(
                     dim=128,
@@ -185,7 +188,7 @@ class DetectorConfig:
                     heads=4,
                     ffn_dim=512,
                     dropout=0.0,
-                    points=4,
+                    points=2,
                     num_init_queries=200,
                     image_queries=100,
                     image_prior=True,
