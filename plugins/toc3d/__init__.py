@@ -77,7 +77,6 @@ from sparsekit.sparsity import (
     WindowTopKRouter,
 )
 from sparsekit.sparsity.plan import SparseConfig, StreamPlan
-from sparsekit.sparsity.schedules import keep_count
 from sparsekit.sparsity.scorers import KEEP, PredictorLG, predictor_sites
 
 from .history import HistoryTokenScorer
@@ -230,9 +229,8 @@ class StagePolicy(StreamPolicy):
     """
 
     def enter(self, stream: Stream, ctx: SiteContext, state: SparsityState) -> Stream:
-        ratio = self.schedule.keep_ratio_at(ctx.layer, ctx.step if ctx.training else None)
-        keep = keep_count(ratio, stream.total) if ratio is not None else stream.count
-        if keep >= stream.count:
+        keep = self.keep_at(ctx.layer, ctx, stream.total)
+        if keep is None or keep >= stream.count:
             return stream
         stage = self.scorer.stage_of(ctx.layer)
         split = state.stash.get(STAGE_SPLIT)
@@ -259,8 +257,7 @@ class StagePolicy(StreamPolicy):
         split = state.stash.get(STAGE_SPLIT)
         nxt = ctx.layer + 1
         if split is not None and ctx.kind in state.stash and nxt < ctx.spec.backbone_layers:
-            ratio = self.schedule.keep_ratio_at(nxt, ctx.step if ctx.training else None)
-            keep = keep_count(ratio, stream.total) if ratio is not None else None
+            keep = self.keep_at(nxt, ctx, stream.total)
             if self.scorer.stage_of(nxt) == split.stage and keep == split.keep:
                 split.carried = stream.index
                 return stream

@@ -104,18 +104,22 @@ class StreamPolicy(nn.Module):
         key = ctx.kind
         if self.schedule.reactivate_at == ctx.layer:
             stream = self.buffer.reactivate(stream, state, key)
-        ratio = self.schedule.keep_ratio_at(ctx.layer, ctx.step if ctx.training else None)
-        if ratio is not None:
-            keep = keep_count(ratio, stream.total)
-            if keep < stream.count:
-                scores = self.score(stream, ctx, state)
-                for name, value in scores.losses.items():
-                    state.add_loss(name, value)
-                routing = self.router.route(scores.score, keep, stream, ctx)
-                if routing.mask is not None:
-                    state.masks.setdefault(key, []).append(routing.mask)
-                stream = self.buffer.split(stream, routing, scores.score, state, key)
+        keep = self.keep_at(ctx.layer, ctx, stream.total)
+        if keep is not None and keep < stream.count:
+            scores = self.score(stream, ctx, state)
+            for name, value in scores.losses.items():
+                state.add_loss(name, value)
+            routing = self.router.route(scores.score, keep, stream, ctx)
+            if routing.mask is not None:
+                state.masks.setdefault(key, []).append(routing.mask)
+            stream = self.buffer.split(stream, routing, scores.score, state, key)
         return stream
+
+    def keep_at(self, layer: int, ctx: SiteContext, total: int) -> int | None:
+        """Items of a `total`-item layout to keep at site `layer` (None: not a site): the
+        warm-up's ratio in training, the target's at inference."""
+        ratio = self.schedule.keep_ratio_at(layer, ctx.step if ctx.training else None)
+        return keep_count(ratio, total) if ratio is not None else None
 
     def score(self, stream: Stream, ctx: SiteContext, state: SparsityState) -> Scores:
         if self.scorer is None:
