@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 import pytest
+import torch
 
 from sparsekit.bench import measure as measure_module
 from sparsekit.bench.measure import HookClock
@@ -60,7 +61,7 @@ def test_hook_clock_counts_each_outermost_hook_once(monkeypatch) -> None:
     spec = DetectorSpec(1, 4, (0,), 2, (2, 2), 1, 1, 4, 4)
     strategy = _Nested(StrategyConfig(), spec)
     clock = HookClock(strategy)
-    stream = Stream.dense(measure_module.torch.zeros(1, 4, 4))
+    stream = Stream.dense(torch.zeros(1, 4, 4))
     ctx = SiteContext("backbone", 0, spec)
     out = strategy.enter(stream, ctx, SparsityState())
     assert out is stream
