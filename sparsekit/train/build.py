@@ -51,9 +51,10 @@ def read_checkpoint(path: Path) -> dict[str, Any]:
     return data if "model" in data else {"model": data}
 
 
-def load_weights(detector: Detector, path: Path) -> None:
-    """Initialise from a checkpoint. A dense checkpoint has no strategy weights: those stay
-    freshly initialised; any other missing or unexpected key is an error."""
+def load_weights(detector: Detector, path: Path) -> set[str]:
+    """Initialise from a checkpoint; returns the names of the entries it provided. A dense
+    checkpoint has no strategy weights: those stay freshly initialised; any other missing or
+    unexpected key is an error."""
     state = read_checkpoint(path)["model"]
     own = detector.state_dict()
     for key, value in state.items():
@@ -79,3 +80,4 @@ def load_weights(detector: Detector, path: Path) -> None:
     fresh = [k for k in result.missing_keys if k.startswith("strategy.")]
     if fresh:
         log.info("%s: %d strategy parameters start fresh", path, len(fresh))
+    return set(state) & set(own)

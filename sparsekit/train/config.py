@@ -19,6 +19,9 @@ class TrainConfig:
         grad_clip: max gradient norm (0 disables clipping).
         bf16: autocast the forward pass to bfloat16.
         init: checkpoint to start from (a path relative to the recipe, or empty for scratch).
+        init_lr_scale: learning-rate multiplier of the parameters `init` provides; those it
+            lacks (a strategy's new scorers) train at the full `lr`. DynamicViT fine-tunes its
+            pretrained backbone at 0.01 of the predictors' rate (`bone_lr_scale`).
         log_every: steps between `metrics.jsonl` lines.
         checkpoint_every: steps between checkpoints.
         max_minutes: stop early after this much wall-clock training (0: no limit).
@@ -35,6 +38,7 @@ class TrainConfig:
     grad_clip: float = 35.0
     bf16: bool = False
     init: str = ""
+    init_lr_scale: float = 1.0
     log_every: int = 10
     checkpoint_every: int = 200
     max_minutes: float = 0.0
@@ -47,6 +51,11 @@ class TrainConfig:
                 raise ValueError(f"{key}: {getattr(self, key)} is below 1; use a positive integer")
         if self.lr <= 0:
             raise ValueError(f"lr: {self.lr} is not positive; use e.g. 4e-4")
+        if not 0 < self.init_lr_scale <= 1:
+            raise ValueError(
+                f"init_lr_scale: {self.init_lr_scale} is outside (0, 1]; use e.g. 0.01 to keep "
+                "the pretrained weights nearly fixed, 1 to train all at lr"
+            )
         if not 0 <= self.min_lr_ratio <= 1:
             raise ValueError(f"min_lr_ratio: {self.min_lr_ratio} is outside [0, 1]")
         for key in (

@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Collection, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -37,17 +37,29 @@ def lr_factor(step: int, warmup: int, total: int, floor: float) -> float:
     return floor + (1.0 - floor) * 0.5 * (1.0 + math.cos(math.pi * progress))
 
 
-def parameter_groups(model: nn.Module, weight_decay: float) -> list[dict[str, Any]]:
-    """AdamW groups: no weight decay on norms, biases, embeddings and anchors (1-D or tables)."""
-    decay, no_decay = [], []
+def parameter_groups(
+    model: nn.Module,
+    weight_decay: float,
+    lr: float,
+    pretrained: Collection[str] = (),
+    pretrained_lr_scale: float = 1.0,
+) -> list[dict[str, Any]]:
+    """AdamW groups: no weight decay on norms, biases, embeddings and anchors (1-D or tables);
+    the parameters named in `pretrained` at `lr * pretrained_lr_scale`, the others at `lr`.
+    Empty groups are left out."""
+    groups: dict[tuple[bool, bool], list[nn.Parameter]] = {}
     for name, p in model.named_parameters():
         if not p.requires_grad:
             continue
         flat = p.dim() < 2 or "anchor" in name or "pos_embed" in name
-        (no_decay if flat else decay).append(p)
+        groups.setdefault((flat, name in pretrained), []).append(p)
     return [
-        {"params": decay, "weight_decay": weight_decay},
-        {"params": no_decay, "weight_decay": 0.0},
+        {
+            "params": params,
+            "weight_decay": 0.0 if flat else weight_decay,
+            "lr": lr * (pretrained_lr_scale if loaded else 1.0),
+        }
+        for (flat, loaded), params in sorted(groups.items())
     ]
 
 
@@ -81,14 +93,18 @@ class Trainer:
         self.recipe, self.out, self.batches, self.world = recipe, out, batches, world
         cfg = recipe.train
         self.model: Detector = build_detector(recipe)
+        loaded: set[str] = set()
         if cfg.init:
-            load_weights(self.model, recipe.resolve_path(cfg.init))
+            loaded = load_weights(self.model, recipe.resolve_path(cfg.init))
         self.net: nn.Module = self.model
         if world.size > 1:
             # Strategies skip scorers at some sites, so not every parameter gets a gradient.
             self.net = nn.parallel.DistributedDataParallel(self.model, find_unused_parameters=True)
         self.optimizer = torch.optim.AdamW(
-            parameter_groups(self.model, cfg.weight_decay), lr=cfg.lr, betas=(0.9, 0.999)
+            parameter_groups(self.model, cfg.weight_decay, cfg.lr, loaded, cfg.init_lr_scale),
+            lr=cfg.lr,
+            betas=(0.9, 0.999),
+            fused=True,
         )
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(
             self.optimizer,

@@ -152,3 +152,43 @@ def test_too_few_scenes_for_a_batch_is_a_user_error_not_a_hang(cache, tmp_path):
     recipe = load_recipe(MICRO, ["data.train_scenes=1", "data.clip_frames=0", "train.batch_size=2"])
     with pytest.raises(UserError, match="no full batch"):
         train(recipe, tmp_path)
+
+
+def test_init_lr_scale_slows_the_pretrained_weights_not_the_new_scorers(cache, tmp_path):
+    from sparsekit.train.data import train_batches
+    from sparsekit.train.distributed import World
+    from sparsekit.train.loop import Trainer
+
+    init = train(load_recipe(MICRO, ["train.steps=2"]), tmp_path / "dense")
+    recipe = load_recipe(
+        MICRO,
+        [
+            "strategy.name=dynamicvit",
+            "strategy.tkr=0.5",
+            f"train.init={init}",
+            "train.init_lr_scale=0.01",
+            "train.lr=1e-3",
+            "train.weight_decay=0.0",
+            "train.lr_warmup_steps=0",
+        ],
+    )
+    trainer = Trainer(recipe, tmp_path / "ft", train_batches(recipe, 0, 1), World(0, 1))
+    before = {k: v.detach().clone() for k, v in trainer.model.named_parameters()}
+    trainer.step(next(trainer.stream()))
+    moved = {
+        k: (v.detach() - before[k]).abs().max().item() for k, v in trainer.model.named_parameters()
+    }
+    new = [k for k in moved if k.startswith("strategy.")]
+    old = [k for k in moved if not k.startswith("strategy.")]
+    assert new and old
+    # Adam's first step moves a parameter by lr * g / (|g| + eps): at most the group's lr
+    # (up to float32 rounding of the weights).
+    assert max(moved[k] for k in old) <= 1e-5 * 1.02
+    assert max(moved[k] for k in new) > 1e-4
+
+
+def test_init_lr_scale_outside_its_range_is_a_user_error(cli, tmp_path):
+    code, _, err = cli(
+        "train", str(MICRO), "--out", str(tmp_path), "--set", "train.init_lr_scale=0"
+    )
+    assert code == 2 and "init_lr_scale" in err and "(0, 1]" in err
