@@ -19,6 +19,9 @@ What is reproduced (raoyongming/DynamicViT, `models/dyvit.py`, `losses.py`):
   exact count the hard mask always meets its ratio, so the loss reads the soft keep
   probabilities: `mean(p_keep_i)` is the expected kept fraction of the dense layout at site i
   (removed tokens count 0), and `rho_i` is the scheduled ratio at that step of the warm-up.
+- Learning rates: DynamicViT trains the pretrained backbone at `bone_lr_scale = 0.01` of the
+  new predictors' rate (`optim_factory.py`). Recipes say it with `[train] init_lr_scale`
+  (the tiny recipes: predictors at 1e-3, the detector at 0.02 of it).
 - Inference: plain top-k, tokens really removed.
 - Drop buffer: the dense layout for the feature pyramid takes each dropped token's features
   from the block before which it was dropped (`DropBuffer`).
