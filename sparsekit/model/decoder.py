@@ -32,7 +32,12 @@ from sparsekit.model.boxes import (
     normalize_points,
 )
 from sparsekit.model.config import DecoderConfig
-from sparsekit.model.deformable import Cameras, MultiViewDeformableAttention, mosaic
+from sparsekit.model.deformable import (
+    Cameras,
+    FeatureTable,
+    MultiViewDeformableAttention,
+    feature_table,
+)
 from sparsekit.model.proposals import FOCAL_PRIOR_LOGIT
 from sparsekit.sparsity import SiteContext, SparsityState, Strategy, Stream
 
@@ -99,14 +104,14 @@ class DecoderLayer(nn.Module):
         pos: Tensor,
         ref: Tensor,
         memory: MemoryKeys | None,
-        mosaics: list[Tensor],
+        table: FeatureTable,
         cams: Cameras,
         attn_mask: Tensor | None = None,
     ) -> tuple[Tensor, Tensor]:
         """Updated queries `[B, Q, D]` and their cross-attention context `[B, Q, D]`.
 
         Args:
-            mosaics: per level the views' feature maps side by side (`deformable.mosaic`).
+            table: every level's feature maps as rows (`deformable.feature_table`).
             attn_mask: optional `[Q, Q + M]` boolean, True where attention is forbidden
                 (denoising groups).
         """
@@ -122,7 +127,7 @@ class DecoderLayer(nn.Module):
             q, k, v, key_padding_mask=pad, attn_mask=attn_mask, need_weights=False
         )[0]
         x = self.norms[0](x + self.dropout(attn))
-        context = self.cross_attn(x + pos, ref, mosaics, cams)
+        context = self.cross_attn(x + pos, ref, table, cams)
         x = self.norms[1](x + self.dropout(context))
         x = self.norms[2](x + self.dropout(self.ffn(x)))
         return x, context
@@ -252,7 +257,7 @@ class Decoder(nn.Module):
             outputs of the extra queries.
         """
         stream = self.prepare(queries)
-        mosaics = [mosaic(level, cams.views) for level in features]
+        table = feature_table(features, cams.views, self.cfg.heads)
         outputs: list[LayerOutput] = []
         extra_out: list[LayerOutput] = []
         ex = extra
@@ -265,7 +270,7 @@ class Decoder(nn.Module):
                 mask = _joint_mask(x.shape[1], ex.x.shape[1], memory, extra_mask).to(x.device)
                 x = torch.cat([x, ex.x], 1)
                 ref = torch.cat([ref, ex.fields["ref"]], 1)
-            out, context = layer(x, self.position_of(ref), ref, memory, mosaics, cams, mask)
+            out, context = layer(x, self.position_of(ref), ref, memory, table, cams, mask)
             logits, boxes = self.predict(i, out, ref)
             new_ref = boxes[..., CENTER].detach()
             n = stream.count

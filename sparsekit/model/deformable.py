@@ -1,4 +1,4 @@
-"""Multi-view multi-scale deformable cross-attention, in pure PyTorch (`grid_sample`).
+"""Multi-view multi-scale deformable cross-attention, in pure PyTorch.
 
 Each query places a few 3D sampling points around its reference point (learned offsets in
 metres), projects them into every camera with its calibration, and samples every level of
@@ -8,10 +8,12 @@ The samples are mixed with weights that are a softmax over views x levels x poin
 camera or outside its image get weight zero.
 
 A point is seen by one camera, two where fields of view overlap, so sampling all V views
-wastes most of the work. Each point samples only its first `view_slots` valid views; to do
-that in one `grid_sample` per level, the views of a sample are laid side by side in a
-*mosaic* with one zero column between them, which makes bilinear sampling at a view's edge
-identical to zeros padding.
+wastes most of the work: each point samples only its first `view_slots` valid views.
+Sampling is `grid_sample`'s bilinear interpolation (zeros padding, `align_corners=False`),
+written as one weighted gather: the four taps of every sample, times its attention weight,
+summed by `F.embedding_bag` over the rows of a per-head table of all levels' features
+(`FeatureTable`). That is the same sum as sampling each level and then weighting, in one
+kernel instead of a `grid_sample`, a product and a reduction per level.
 """
 
 from __future__ import annotations
@@ -96,18 +98,94 @@ def ring_offsets(points: int, radius: float) -> Tensor:
     return out
 
 
-def mosaic(level: Tensor, views: int) -> Tensor:
-    """Views `[B*V, C, h, w]` side by side: `[B, C, h, V * (w + 1)]`, a zero column after each."""
-    bv, c, h, w = level.shape
-    padded = F.pad(level, (0, 1))  # [B*V, C, h, w + 1]
-    return padded.view(bv // views, views, c, h, w + 1).permute(0, 2, 3, 1, 4).flatten(3)
+@dataclass
+class FeatureTable:
+    """Every pyramid level of every view of a batch as rows of one table, per head.
+
+    Attributes:
+        rows: `[heads * N, C / heads]`: head h's channels of position `(b, v, y, x)` of level l
+            at row `h * N + starts[l] + ((b * V + v) * h_l + y) * w_l + x`.
+        shapes: `(h_l, w_l)` of each level.
+        starts: first row of each level within a head's block.
+        views: cameras V per sample.
+        heads: attention heads (blocks of rows).
+    """
+
+    rows: Tensor
+    shapes: list[tuple[int, int]]
+    starts: list[int]
+    views: int
+    heads: int
+
+    @property
+    def per_head(self) -> int:
+        """Rows per head, N."""
+        return self.rows.shape[0] // self.heads
 
 
-def mosaic_grid(grid: Tensor, view: Tensor, width: int, views: int) -> Tensor:
-    """Per-view normalised coordinates `[..., 2]` of view ids `[...]` into a level's mosaic."""
-    px = (grid[..., 0] + 1) * (width / 2) - 0.5 + view * (width + 1)  # mosaic pixel centres
-    gx = (px + 0.5) * (2.0 / (views * (width + 1))) - 1
-    return torch.stack([gx, grid[..., 1]], -1)
+def feature_table(features: list[Tensor], views: int, heads: int) -> FeatureTable:
+    """The table of per-level maps `[B*V, C, h_l, w_l]` (batch-major, views inside)."""
+    blocks, shapes, starts, n = [], [], [], 0
+    for level in features:
+        bv, c, h, w = level.shape
+        block = level.view(bv, heads, c // heads, h, w).permute(1, 0, 3, 4, 2)
+        blocks.append(block.reshape(heads, bv * h * w, c // heads))
+        shapes.append((h, w))
+        starts.append(n)
+        n += bv * h * w
+    rows = torch.cat(blocks, 1).reshape(heads * n, -1)
+    return FeatureTable(rows, shapes, starts, views, heads)
+
+
+def bilinear_taps(grid: Tensor, sample: Tensor, table: FeatureTable) -> tuple[Tensor, Tensor]:
+    """Rows and weights of the four bilinear taps of every sample on every level.
+
+    Args:
+        grid: `[..., 2]` normalised coordinates in a view (`grid_sample`'s, align_corners
+            False); taps outside the map get weight zero (zeros padding).
+        sample: `[...]` the sample's row offset `b * V + v` (its batch item and view).
+
+    Returns:
+        rows `[..., L, 4]` within a head's block and weights `[..., L, 4]`.
+    """
+    rows, weights = [], []
+    for (h, w), start in zip(table.shapes, table.starts, strict=True):
+        x = ((grid[..., 0] + 1) * w - 1) / 2
+        y = ((grid[..., 1] + 1) * h - 1) / 2
+        x0, y0 = x.floor(), y.floor()
+        fx, fy = x - x0, y - y0
+        xs = torch.stack([x0, x0 + 1, x0, x0 + 1], -1).long()
+        ys = torch.stack([y0, y0, y0 + 1, y0 + 1], -1).long()
+        wx = torch.stack([1 - fx, fx, 1 - fx, fx], -1)
+        wy = torch.stack([1 - fy, 1 - fy, fy, fy], -1)
+        inside = (xs >= 0) & (xs < w) & (ys >= 0) & (ys < h)
+        flat = (sample.unsqueeze(-1) * h + ys.clamp(0, h - 1)) * w + xs.clamp(0, w - 1)
+        rows.append(start + flat)
+        weights.append(wx * wy * inside)
+    return torch.stack(rows, -2), torch.stack(weights, -2)
+
+
+def weighted_sample(table: FeatureTable, grid: Tensor, sample: Tensor, weights: Tensor) -> Tensor:
+    """Per head, the weighted sum of bilinear samples over samples and levels: `[..., C]`.
+
+    Args:
+        grid: `[..., K, 2]` normalised coordinates of K samples in their views.
+        sample: `[..., K]` each sample's row offset `b * V + v`.
+        weights: `[..., heads, L, K]` the weight of each sample on each level, per head.
+    """
+    lead, heads = grid.shape[:-2], table.heads
+    rows, taps = bilinear_taps(grid, sample, table)  # [..., K, L, 4]
+    rows = rows.transpose(-3, -2).unsqueeze(-4)  # [..., 1, L, K, 4]
+    offset = torch.arange(heads, device=rows.device).view(heads, 1, 1, 1) * table.per_head
+    taps = taps.transpose(-3, -2).unsqueeze(-4) * weights.unsqueeze(-1)  # [..., heads, L, K, 4]
+    bags = math.prod(lead) * heads
+    out = F.embedding_bag(
+        (rows + offset).reshape(bags, -1),
+        table.rows,
+        per_sample_weights=taps.reshape(bags, -1).to(table.rows.dtype),
+        mode="sum",
+    )  # [bags, C / heads]
+    return out.view(*lead, -1)
 
 
 class MultiViewDeformableAttention(nn.Module):
@@ -153,15 +231,14 @@ class MultiViewDeformableAttention(nn.Module):
         nn.init.zeros_(self.weights.weight)
         nn.init.zeros_(self.weights.bias)
 
-    def forward(self, query: Tensor, ref: Tensor, mosaics: list[Tensor], cams: Cameras) -> Tensor:
+    def forward(self, query: Tensor, ref: Tensor, table: FeatureTable, cams: Cameras) -> Tensor:
         """Context `[B, Q, D]` for queries `[B, Q, D]` (with position) at metric refs `[B, Q, 3]`.
 
         Args:
-            mosaics: per level the views' maps side by side, `[B, C, h_l, V * (w_l + 1)]`
-                (see `mosaic`).
+            table: the feature maps of every level and view (`feature_table`, built once per
+                frame with this layer's `heads`).
         """
         b, q, _ = query.shape
-        c = mosaics[0].shape[1]
         v, lv, p, nh, sv = self.views, self.levels, self.points, self.heads, self.view_slots
         points = ref.unsqueeze(2) + self.offsets(query).view(b, q, p, 3)  # [B, Q, P, 3]
         grid, valid = project_points(points.reshape(b, q * p, 3), cams)
@@ -178,33 +255,23 @@ class MultiViewDeformableAttention(nn.Module):
         logits = logits.masked_fill(~mask, torch.finfo(logits.dtype).min)
         weights = logits.permute(0, 1, 3, 2, 4, 5).flatten(3).softmax(-1)
         weights = weights.view(b, q, nh, p, lv, sv) * mask.permute(0, 1, 3, 2, 4, 5)
-        # -> [B, heads, 1, L, P * S, Q], aligned with the samples below.
-        weights = weights.permute(0, 2, 4, 3, 5, 1).reshape(b, nh, 1, lv, p * sv, q)
-        out = query.new_zeros(b, nh, c // nh, q)
-        for i, level in enumerate(mosaics):
-            width = level.shape[-1] // v - 1
-            g = mosaic_grid(slot_grid, slot, width, v).view(b, q, p * sv, 2)
-            g = torch.where(ok.view(b, q, p * sv, 1), g, torch.full_like(g, -2.0))
-            # Heads as batch rows: the CPU kernels run faster on fewer channels at a time.
-            # Samples laid out `[.., P * S, Q]`: the weighted sum then adds whole rows of Q
-            # (several times faster than reducing a short innermost axis of P * S).
-            s = F.grid_sample(
-                level.reshape(b * nh, c // nh, *level.shape[-2:]),
-                g.transpose(1, 2).repeat_interleave(nh, 0),
-                mode="bilinear",
-                padding_mode="zeros",
-                align_corners=False,
-            )
-            # [B * heads, C / heads, P * S, Q] -> [B, heads, ...], weighted where it lies.
-            out = out + (s.view(b, nh, c // nh, p * sv, q) * weights[:, :, :, i]).sum(-2)
-        return self.output_proj(out.flatten(1, 2).transpose(1, 2))
+        item = torch.arange(b, device=slot.device).view(b, 1, 1, 1) * v
+        out = weighted_sample(
+            table,
+            slot_grid.reshape(b, q, p * sv, 2),
+            (item + slot).reshape(b, q, p * sv),
+            weights.permute(0, 1, 2, 4, 3, 5).reshape(b, q, nh, lv, p * sv),
+        )
+        return self.output_proj(out)
 
 
 __all__ = [
     "Cameras",
+    "FeatureTable",
     "MultiViewDeformableAttention",
-    "mosaic",
-    "mosaic_grid",
+    "bilinear_taps",
+    "feature_table",
+    "weighted_sample",
     "pixel_coordinates",
     "project_points",
     "ring_offsets",

@@ -1,4 +1,4 @@
-"""The decoder's cross-attention: projection into cameras, mosaic sampling, and the layer stack."""
+"""The decoder's cross-attention: projection into cameras, table sampling, and the layer stack."""
 
 from __future__ import annotations
 
@@ -12,9 +12,9 @@ from sparsekit.model.config import DecoderConfig
 from sparsekit.model.decoder import Decoder, MemoryKeys
 from sparsekit.model.deformable import (
     MultiViewDeformableAttention,
-    mosaic,
-    mosaic_grid,
+    feature_table,
     project_points,
+    weighted_sample,
 )
 from sparsekit.sparsity import (
     ComposedStrategy,
@@ -49,28 +49,78 @@ def test_point_one_metre_left_at_ten_metres_lands_focal_over_ten_pixels_left() -
     assert math.isclose(float(u), 31.5 - 3.2, abs_tol=1e-4)
 
 
-def test_mosaic_sampling_equals_sampling_each_view_with_zeros_padding() -> None:
+def table_sample(features, views, heads, grid, view, weights):
+    """Weighted bilinear samples `[B, Q, C]` through the table: grid `[B, Q, K, 2]`, view ids
+    `[B, Q, K]`, weights `[B, Q, heads, L, K]`."""
+    b = grid.shape[0]
+    item = torch.arange(b).view(b, 1, 1) * views
+    return weighted_sample(feature_table(features, views, heads), grid, item + view, weights)
+
+
+def per_view_sample(features, views, heads, grid, view, weights):
+    """The same sum the plain way: `grid_sample` of each view and level, then weighted."""
+    b, q, k, _ = grid.shape
+    c = features[0].shape[1]
+    out = torch.zeros(b, q, heads, c // heads, dtype=grid.dtype)
+    for lvl, f in enumerate(features):
+        maps = f.view(b, views, heads, c // heads, *f.shape[-2:])
+        for i in range(b):
+            for v in range(views):
+                here = view[i] == v  # [Q, K]
+                g = torch.where(here[..., None], grid[i], torch.full_like(grid[i], -3.0))
+                s = F.grid_sample(
+                    maps[i, v].reshape(1, c, *f.shape[-2:]),
+                    g.view(1, q * k, 1, 2),
+                    mode="bilinear",
+                    padding_mode="zeros",
+                    align_corners=False,
+                ).view(heads, c // heads, q, k)
+                w = weights[i, :, :, lvl] * here[:, None]  # [Q, heads, K]
+                out[i] = out[i] + torch.einsum("hcqk,qhk->qhc", s, w)
+    return out.reshape(b, q, c)
+
+
+def test_table_sampling_equals_grid_sample_per_view_with_zeros_padding() -> None:
     torch.manual_seed(0)
-    views, c, h, w = 3, 5, 6, 7
-    maps = torch.randn(views, c, h, w)
-    # Include points just inside the edges, where bilinear sampling reaches the padding.
-    grid = torch.rand(1, views, 40, 2) * 2 - 1
-    grid[0, :, 0] = torch.tensor([-0.999, -0.999])
-    grid[0, :, 1] = torch.tensor([0.999, 0.999])
-    per_view = F.grid_sample(maps, grid[0].unsqueeze(2), align_corners=False)  # [V, C, 40, 1]
-    view = torch.arange(views).view(1, views, 1).expand(1, views, 40)
-    g = mosaic_grid(grid, view, w, views).view(1, views * 40, 1, 2)
-    joint = F.grid_sample(mosaic(maps, views), g, align_corners=False).view(c, views, 40)
-    assert torch.allclose(joint.permute(1, 0, 2), per_view[..., 0], atol=1e-5)
+    b, views, heads, c, q, k = 2, 3, 2, 6, 9, 5
+    features = [torch.randn(b * views, c, 6, 7), torch.randn(b * views, c, 3, 4)]
+    grid = torch.rand(b, q, k, 2) * 2.4 - 1.2  # some samples off the map, some at its edges
+    grid[0, 0, 0] = torch.tensor([-0.999, -0.999])
+    grid[0, 0, 1] = torch.tensor([0.999, 0.999])
+    view = torch.randint(0, views, (b, q, k))
+    weights = torch.rand(b, q, heads, 2, k)
+    expected = per_view_sample(features, views, heads, grid, view, weights)
+    assert torch.allclose(
+        table_sample(features, views, heads, grid, view, weights), expected, atol=1e-5
+    )
+
+
+def test_table_sampling_has_grid_samples_gradients() -> None:
+    torch.manual_seed(1)
+    b, views, heads, c, q, k = 1, 2, 2, 4, 5, 3
+    features = [torch.randn(b * views, c, 5, 6, dtype=torch.float64, requires_grad=True)]
+    grid = (torch.rand(b, q, k, 2, dtype=torch.float64) * 1.8 - 0.9).requires_grad_()
+    view = torch.randint(0, views, (b, q, k))
+    weights = torch.rand(b, q, heads, 1, k, dtype=torch.float64, requires_grad=True)
+    upstream = torch.randn(b, q, c, dtype=torch.float64)
+    inputs = [*features, grid, weights]
+    mine = torch.autograd.grad(
+        (table_sample(features, views, heads, grid, view, weights) * upstream).sum(), inputs
+    )
+    plain = torch.autograd.grad(
+        (per_view_sample(features, views, heads, grid, view, weights) * upstream).sum(), inputs
+    )
+    for a, e in zip(mine, plain, strict=True):
+        assert torch.allclose(a, e, atol=1e-10)
 
 
 def test_queries_seen_by_no_camera_get_no_image_context() -> None:
     torch.manual_seed(0)
     attn = MultiViewDeformableAttention(16, 8, 2, 1, 1, 4, offset_scale=0.5)
     cams = forward_camera()
-    maps = [mosaic(torch.randn(1, 8, 4, 8), 1)]
+    table = feature_table([torch.randn(1, 8, 4, 8)], 1, 2)
     behind = torch.tensor([[[-20.0, 0.0, 0.0]]])
-    out = attn(torch.randn(1, 1, 16), behind, maps, cams)
+    out = attn(torch.randn(1, 1, 16), behind, table, cams)
     assert torch.allclose(out[0, 0], attn.output_proj.bias)
 
 
@@ -81,7 +131,8 @@ def test_context_depends_on_the_features_at_the_projected_point() -> None:
     # A single point on the optical axis samples the map's centre only.
     level = torch.zeros(1, 8, 32, 64)
     level[..., 15:17, 31:33] = 1.0
-    out = attn(torch.zeros(1, 1, 16), torch.tensor([[[10.0, 0.0, 0.0]]]), [mosaic(level, 1)], cams)
+    table = feature_table([level], 1, 2)
+    out = attn(torch.zeros(1, 1, 16), torch.tensor([[[10.0, 0.0, 0.0]]]), table, cams)
     expected = attn.output_proj(torch.ones(8))
     assert torch.allclose(out[0, 0], expected, atol=1e-5)
 
