@@ -36,7 +36,7 @@ from sparsekit.model.deformable import (
     Cameras,
     FeatureTable,
     MultiViewDeformableAttention,
-    feature_table,
+    sampling_maps,
 )
 from sparsekit.model.proposals import FOCAL_PRIOR_LOGIT
 from sparsekit.sparsity import SiteContext, SparsityState, Strategy, Stream
@@ -104,14 +104,15 @@ class DecoderLayer(nn.Module):
         pos: Tensor,
         ref: Tensor,
         memory: MemoryKeys | None,
-        table: FeatureTable,
+        maps: FeatureTable | list[Tensor],
         cams: Cameras,
         attn_mask: Tensor | None = None,
     ) -> tuple[Tensor, Tensor]:
         """Updated queries `[B, Q, D]` and their cross-attention context `[B, Q, D]`.
 
         Args:
-            table: every level's feature maps as rows (`deformable.feature_table`).
+            maps: every level's feature maps, as the cross-attention samples them
+                (`deformable.sampling_maps`).
             attn_mask: optional `[Q, Q + M]` boolean, True where attention is forbidden
                 (denoising groups).
         """
@@ -127,7 +128,7 @@ class DecoderLayer(nn.Module):
             q, k, v, key_padding_mask=pad, attn_mask=attn_mask, need_weights=False
         )[0]
         x = self.norms[0](x + self.dropout(attn))
-        context = self.cross_attn(x + pos, ref, table, cams)
+        context = self.cross_attn(x + pos, ref, maps, cams)
         x = self.norms[1](x + self.dropout(context))
         x = self.norms[2](x + self.dropout(self.ffn(x)))
         return x, context
@@ -257,7 +258,7 @@ class Decoder(nn.Module):
             outputs of the extra queries.
         """
         stream = self.prepare(queries)
-        table = feature_table(features, cams.views, self.cfg.heads)
+        maps = sampling_maps(features, cams.views, self.cfg.heads)
         outputs: list[LayerOutput] = []
         extra_out: list[LayerOutput] = []
         ex = extra
@@ -270,7 +271,7 @@ class Decoder(nn.Module):
                 mask = _joint_mask(x.shape[1], ex.x.shape[1], memory, extra_mask).to(x.device)
                 x = torch.cat([x, ex.x], 1)
                 ref = torch.cat([ref, ex.fields["ref"]], 1)
-            out, context = layer(x, self.position_of(ref), ref, memory, table, cams, mask)
+            out, context = layer(x, self.position_of(ref), ref, memory, maps, cams, mask)
             logits, boxes = self.predict(i, out, ref)
             new_ref = boxes[..., CENTER].detach()
             n = stream.count

@@ -10,10 +10,17 @@ camera or outside its image get weight zero.
 A point is seen by one camera, two where fields of view overlap, so sampling all V views
 wastes most of the work: each point samples only its first `view_slots` valid views.
 Sampling is `grid_sample`'s bilinear interpolation (zeros padding, `align_corners=False`),
-written as one weighted gather: the four taps of every sample, times its attention weight,
-summed by `F.embedding_bag` over the rows of a per-head table of all levels' features
-(`FeatureTable`). That is the same sum as sampling each level and then weighting, in one
-kernel instead of a `grid_sample`, a product and a reduction per level.
+in one of two forms that give the same values and gradients (`sampling_maps` picks):
+
+- without autograd (evaluation, benchmarks), one weighted gather per layer: the four taps of
+  every sample, times its attention weight, summed by `F.embedding_bag` over the rows of a
+  per-head table of all levels' features (`FeatureTable`). One kernel instead of a
+  `grid_sample`, a product and a reduction per level (a layer of the benchmark preset:
+  14.6 ms instead of 23.3).
+- with autograd (training), one `grid_sample` per level on a *mosaic* of the views laid side
+  by side with one zero column between them (which makes bilinear sampling at a view's edge
+  identical to zeros padding): on the CPU `embedding_bag`'s backward sorts its indices and
+  costs more than `grid_sample`'s.
 """
 
 from __future__ import annotations
@@ -137,6 +144,28 @@ def feature_table(features: list[Tensor], views: int, heads: int) -> FeatureTabl
     return FeatureTable(rows, shapes, starts, views, heads)
 
 
+def mosaic(level: Tensor, views: int) -> Tensor:
+    """Views `[B*V, C, h, w]` side by side: `[B, C, h, V * (w + 1)]`, a zero column after each."""
+    bv, c, h, w = level.shape
+    padded = F.pad(level, (0, 1))  # [B*V, C, h, w + 1]
+    return padded.view(bv // views, views, c, h, w + 1).permute(0, 2, 3, 1, 4).flatten(3)
+
+
+def mosaic_grid(grid: Tensor, view: Tensor, width: int, views: int) -> Tensor:
+    """Per-view normalised coordinates `[..., 2]` of view ids `[...]` into a level's mosaic."""
+    px = (grid[..., 0] + 1) * (width / 2) - 0.5 + view * (width + 1)  # mosaic pixel centres
+    gx = (px + 0.5) * (2.0 / (views * (width + 1))) - 1
+    return torch.stack([gx, grid[..., 1]], -1)
+
+
+def sampling_maps(features: list[Tensor], views: int, heads: int) -> FeatureTable | list[Tensor]:
+    """What the cross-attention samples, from per-level maps `[B*V, C, h_l, w_l]`: the feature
+    table when no gradient is needed, else the levels' mosaics (see the module docstring)."""
+    if torch.is_grad_enabled():
+        return [mosaic(level, views) for level in features]
+    return feature_table(features, views, heads)
+
+
 def bilinear_taps(grid: Tensor, sample: Tensor, table: FeatureTable) -> tuple[Tensor, Tensor]:
     """Rows and weights of the four bilinear taps of every sample on every level.
 
@@ -146,22 +175,24 @@ def bilinear_taps(grid: Tensor, sample: Tensor, table: FeatureTable) -> tuple[Te
         sample: `[...]` the sample's row offset `b * V + v` (its batch item and view).
 
     Returns:
-        rows `[..., L, 4]` within a head's block and weights `[..., L, 4]`.
+        rows `[..., L, 4]` (int32) within a head's block and weights `[..., L, 4]`.
     """
     rows, weights = [], []
+    sample = sample.to(torch.int32).unsqueeze(-1)
     for (h, w), start in zip(table.shapes, table.starts, strict=True):
         x = ((grid[..., 0] + 1) * w - 1) / 2
         y = ((grid[..., 1] + 1) * h - 1) / 2
         x0, y0 = x.floor(), y.floor()
         fx, fy = x - x0, y - y0
-        xs = torch.stack([x0, x0 + 1, x0, x0 + 1], -1).long()
-        ys = torch.stack([y0, y0, y0 + 1, y0 + 1], -1).long()
+        xs = torch.stack([x0, x0 + 1, x0, x0 + 1], -1)
+        ys = torch.stack([y0, y0, y0 + 1, y0 + 1], -1)
         wx = torch.stack([1 - fx, fx, 1 - fx, fx], -1)
         wy = torch.stack([1 - fy, 1 - fy, fy, fy], -1)
         inside = (xs >= 0) & (xs < w) & (ys >= 0) & (ys < h)
-        flat = (sample.unsqueeze(-1) * h + ys.clamp(0, h - 1)) * w + xs.clamp(0, w - 1)
-        rows.append(start + flat)
-        weights.append(wx * wy * inside)
+        col = xs.clamp(0, w - 1).to(torch.int32)
+        row = ys.clamp(0, h - 1).to(torch.int32)
+        rows.append((sample * h + row) * w + col + start)
+        weights.append(torch.where(inside, wx * wy, 0.0))
     return torch.stack(rows, -2), torch.stack(weights, -2)
 
 
@@ -171,16 +202,18 @@ def weighted_sample(table: FeatureTable, grid: Tensor, sample: Tensor, weights: 
     Args:
         grid: `[..., K, 2]` normalised coordinates of K samples in their views.
         sample: `[..., K]` each sample's row offset `b * V + v`.
-        weights: `[..., heads, L, K]` the weight of each sample on each level, per head.
+        weights: `[..., heads, K, L]` the weight of each sample on each level, per head.
     """
     lead, heads = grid.shape[:-2], table.heads
     rows, taps = bilinear_taps(grid, sample, table)  # [..., K, L, 4]
-    rows = rows.transpose(-3, -2).unsqueeze(-4)  # [..., 1, L, K, 4]
-    offset = torch.arange(heads, device=rows.device).view(heads, 1, 1, 1) * table.per_head
-    taps = taps.transpose(-3, -2).unsqueeze(-4) * weights.unsqueeze(-1)  # [..., heads, L, K, 4]
+    # Bags of (item, head): the order of entries inside a bag does not matter, so the taps
+    # broadcast over heads without moving the large index tensor.
+    offset = torch.arange(heads, device=rows.device, dtype=rows.dtype) * table.per_head
+    rows = rows.unsqueeze(-4) + offset.view(heads, 1, 1, 1)  # [..., heads, K, L, 4]
+    taps = taps.unsqueeze(-4) * weights.unsqueeze(-1)
     bags = math.prod(lead) * heads
     out = F.embedding_bag(
-        (rows + offset).reshape(bags, -1),
+        rows.reshape(bags, -1),
         table.rows,
         per_sample_weights=taps.reshape(bags, -1).to(table.rows.dtype),
         mode="sum",
@@ -231,11 +264,13 @@ class MultiViewDeformableAttention(nn.Module):
         nn.init.zeros_(self.weights.weight)
         nn.init.zeros_(self.weights.bias)
 
-    def forward(self, query: Tensor, ref: Tensor, table: FeatureTable, cams: Cameras) -> Tensor:
+    def forward(
+        self, query: Tensor, ref: Tensor, maps: FeatureTable | list[Tensor], cams: Cameras
+    ) -> Tensor:
         """Context `[B, Q, D]` for queries `[B, Q, D]` (with position) at metric refs `[B, Q, 3]`.
 
         Args:
-            table: the feature maps of every level and view (`feature_table`, built once per
+            maps: the feature maps of every level and view (`sampling_maps`, built once per
                 frame with this layer's `heads`).
         """
         b, q, _ = query.shape
@@ -255,14 +290,45 @@ class MultiViewDeformableAttention(nn.Module):
         logits = logits.masked_fill(~mask, torch.finfo(logits.dtype).min)
         weights = logits.permute(0, 1, 3, 2, 4, 5).flatten(3).softmax(-1)
         weights = weights.view(b, q, nh, p, lv, sv) * mask.permute(0, 1, 3, 2, 4, 5)
-        item = torch.arange(b, device=slot.device).view(b, 1, 1, 1) * v
-        out = weighted_sample(
-            table,
-            slot_grid.reshape(b, q, p * sv, 2),
-            (item + slot).reshape(b, q, p * sv),
-            weights.permute(0, 1, 2, 4, 3, 5).reshape(b, q, nh, lv, p * sv),
-        )
+        if isinstance(maps, FeatureTable):
+            item = torch.arange(b, device=slot.device).view(b, 1, 1, 1) * v
+            out = weighted_sample(
+                maps,
+                slot_grid.reshape(b, q, p * sv, 2),
+                (item + slot).reshape(b, q, p * sv),
+                weights.permute(0, 1, 2, 3, 5, 4).reshape(b, q, nh, p * sv, lv),
+            )
+        else:
+            out = self._sample_mosaics(maps, slot_grid, slot, ok, weights)
         return self.output_proj(out)
+
+    def _sample_mosaics(
+        self, mosaics: list[Tensor], slot_grid: Tensor, slot: Tensor, ok: Tensor, weights: Tensor
+    ) -> Tensor:
+        """The weighted samples `[B, Q, C]` by `grid_sample` on each level's mosaic."""
+        b, q, p, sv = slot.shape
+        nh, lv, v = self.heads, self.levels, self.views
+        c = mosaics[0].shape[1]
+        # -> [B, heads, 1, L, P * S, Q], aligned with the samples below.
+        weights = weights.permute(0, 2, 4, 3, 5, 1).reshape(b, nh, 1, lv, p * sv, q)
+        out = weights.new_zeros(b, nh, c // nh, q)
+        for i, level in enumerate(mosaics):
+            width = level.shape[-1] // v - 1
+            g = mosaic_grid(slot_grid, slot, width, v).view(b, q, p * sv, 2)
+            g = torch.where(ok.view(b, q, p * sv, 1), g, torch.full_like(g, -2.0))
+            # Heads as batch rows: the CPU kernels run faster on fewer channels at a time.
+            # Samples laid out `[.., P * S, Q]`: the weighted sum then adds whole rows of Q
+            # (several times faster than reducing a short innermost axis of P * S).
+            s = F.grid_sample(
+                level.reshape(b * nh, c // nh, *level.shape[-2:]),
+                g.transpose(1, 2).repeat_interleave(nh, 0),
+                mode="bilinear",
+                padding_mode="zeros",
+                align_corners=False,
+            )
+            # [B * heads, C / heads, P * S, Q] -> [B, heads, ...], weighted where it lies.
+            out = out + (s.view(b, nh, c // nh, p * sv, q) * weights[:, :, :, i]).sum(-2)
+        return out.flatten(1, 2).transpose(1, 2)
 
 
 __all__ = [
@@ -271,8 +337,11 @@ __all__ = [
     "MultiViewDeformableAttention",
     "bilinear_taps",
     "feature_table",
-    "weighted_sample",
+    "mosaic",
+    "mosaic_grid",
     "pixel_coordinates",
     "project_points",
     "ring_offsets",
+    "sampling_maps",
+    "weighted_sample",
 ]

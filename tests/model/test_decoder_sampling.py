@@ -13,7 +13,10 @@ from sparsekit.model.decoder import Decoder, MemoryKeys
 from sparsekit.model.deformable import (
     MultiViewDeformableAttention,
     feature_table,
+    mosaic,
+    mosaic_grid,
     project_points,
+    sampling_maps,
     weighted_sample,
 )
 from sparsekit.sparsity import (
@@ -51,7 +54,7 @@ def test_point_one_metre_left_at_ten_metres_lands_focal_over_ten_pixels_left() -
 
 def table_sample(features, views, heads, grid, view, weights):
     """Weighted bilinear samples `[B, Q, C]` through the table: grid `[B, Q, K, 2]`, view ids
-    `[B, Q, K]`, weights `[B, Q, heads, L, K]`."""
+    `[B, Q, K]`, weights `[B, Q, heads, K, L]`."""
     b = grid.shape[0]
     item = torch.arange(b).view(b, 1, 1) * views
     return weighted_sample(feature_table(features, views, heads), grid, item + view, weights)
@@ -75,7 +78,7 @@ def per_view_sample(features, views, heads, grid, view, weights):
                     padding_mode="zeros",
                     align_corners=False,
                 ).view(heads, c // heads, q, k)
-                w = weights[i, :, :, lvl] * here[:, None]  # [Q, heads, K]
+                w = weights[i, :, :, :, lvl] * here[:, None]  # [Q, heads, K]
                 out[i] = out[i] + torch.einsum("hcqk,qhk->qhc", s, w)
     return out.reshape(b, q, c)
 
@@ -88,7 +91,7 @@ def test_table_sampling_equals_grid_sample_per_view_with_zeros_padding() -> None
     grid[0, 0, 0] = torch.tensor([-0.999, -0.999])
     grid[0, 0, 1] = torch.tensor([0.999, 0.999])
     view = torch.randint(0, views, (b, q, k))
-    weights = torch.rand(b, q, heads, 2, k)
+    weights = torch.rand(b, q, heads, k, 2)
     expected = per_view_sample(features, views, heads, grid, view, weights)
     assert torch.allclose(
         table_sample(features, views, heads, grid, view, weights), expected, atol=1e-5
@@ -101,7 +104,7 @@ def test_table_sampling_has_grid_samples_gradients() -> None:
     features = [torch.randn(b * views, c, 5, 6, dtype=torch.float64, requires_grad=True)]
     grid = (torch.rand(b, q, k, 2, dtype=torch.float64) * 1.8 - 0.9).requires_grad_()
     view = torch.randint(0, views, (b, q, k))
-    weights = torch.rand(b, q, heads, 1, k, dtype=torch.float64, requires_grad=True)
+    weights = torch.rand(b, q, heads, k, 1, dtype=torch.float64, requires_grad=True)
     upstream = torch.randn(b, q, c, dtype=torch.float64)
     inputs = [*features, grid, weights]
     mine = torch.autograd.grad(
@@ -112,6 +115,42 @@ def test_table_sampling_has_grid_samples_gradients() -> None:
     )
     for a, e in zip(mine, plain, strict=True):
         assert torch.allclose(a, e, atol=1e-10)
+
+
+def test_mosaic_sampling_equals_sampling_each_view_with_zeros_padding() -> None:
+    torch.manual_seed(0)
+    views, c, h, w = 3, 5, 6, 7
+    maps = torch.randn(views, c, h, w)
+    # Include points just inside the edges, where bilinear sampling reaches the padding.
+    grid = torch.rand(1, views, 40, 2) * 2 - 1
+    grid[0, :, 0] = torch.tensor([-0.999, -0.999])
+    grid[0, :, 1] = torch.tensor([0.999, 0.999])
+    per_view = F.grid_sample(maps, grid[0].unsqueeze(2), align_corners=False)  # [V, C, 40, 1]
+    view = torch.arange(views).view(1, views, 1).expand(1, views, 40)
+    g = mosaic_grid(grid, view, w, views).view(1, views * 40, 1, 2)
+    joint = F.grid_sample(mosaic(maps, views), g, align_corners=False).view(c, views, 40)
+    assert torch.allclose(joint.permute(1, 0, 2), per_view[..., 0], atol=1e-5)
+
+
+def test_the_table_and_the_mosaics_give_the_layer_the_same_context_and_gradients() -> None:
+    torch.manual_seed(2)
+    attn = MultiViewDeformableAttention(16, 8, 2, 2, 2, 4, offset_scale=2.0, view_slots=2)
+    torch.nn.init.normal_(attn.weights.weight, std=0.5)
+    cams = forward_camera(views=2, h=32, w=64)
+    features = [torch.randn(2, 8, 8, 16, requires_grad=True), torch.randn(2, 8, 4, 8)]
+    query = torch.randn(1, 12, 16)
+    ref = torch.rand(1, 12, 3) * torch.tensor([20.0, 8.0, 2.0]) + torch.tensor([4.0, -4.0, -1.0])
+    with torch.no_grad():
+        table = sampling_maps(features, 2, 2)
+    mosaics = sampling_maps(features, 2, 2)
+    assert not isinstance(mosaics, type(table))
+    a, b = attn(query, ref, table, cams), attn(query, ref, mosaics, cams)
+    assert torch.allclose(a, b, atol=1e-5)
+    upstream = torch.randn_like(a)
+    ga = torch.autograd.grad((a * upstream).sum(), [attn.weights.weight, attn.offsets.weight])
+    gb = torch.autograd.grad((b * upstream).sum(), [attn.weights.weight, attn.offsets.weight])
+    for x, y in zip(ga, gb, strict=True):
+        assert torch.allclose(x, y, atol=1e-4)
 
 
 def test_queries_seen_by_no_camera_get_no_image_context() -> None:
