@@ -16,7 +16,7 @@ in one of two forms that give the same values and gradients (`sampling_maps` pic
   every sample, times its attention weight, summed by `F.embedding_bag` over the rows of a
   per-head table of all levels' features (`FeatureTable`). One kernel instead of a
   `grid_sample`, a product and a reduction per level (a layer of the benchmark preset:
-  14.6 ms instead of 23.3).
+  13.4 ms instead of 20.6).
 - with autograd (training), one `grid_sample` per level on a *mosaic* of the views laid side
   by side with one zero column between them (which makes bilinear sampling at a view's edge
   identical to zeros padding): on the CPU `embedding_bag`'s backward sorts its indices and
@@ -114,14 +114,12 @@ class FeatureTable:
             at row `h * N + starts[l] + ((b * V + v) * h_l + y) * w_l + x`.
         shapes: `(h_l, w_l)` of each level.
         starts: first row of each level within a head's block.
-        views: cameras V per sample.
         heads: attention heads (blocks of rows).
     """
 
     rows: Tensor
     shapes: list[tuple[int, int]]
     starts: list[int]
-    views: int
     heads: int
 
     @property
@@ -130,7 +128,7 @@ class FeatureTable:
         return self.rows.shape[0] // self.heads
 
 
-def feature_table(features: list[Tensor], views: int, heads: int) -> FeatureTable:
+def feature_table(features: list[Tensor], heads: int) -> FeatureTable:
     """The table of per-level maps `[B*V, C, h_l, w_l]` (batch-major, views inside)."""
     blocks, shapes, starts, n = [], [], [], 0
     for level in features:
@@ -141,7 +139,7 @@ def feature_table(features: list[Tensor], views: int, heads: int) -> FeatureTabl
         starts.append(n)
         n += bv * h * w
     rows = torch.cat(blocks, 1).reshape(heads * n, -1)
-    return FeatureTable(rows, shapes, starts, views, heads)
+    return FeatureTable(rows, shapes, starts, heads)
 
 
 def mosaic(level: Tensor, views: int) -> Tensor:
@@ -163,7 +161,7 @@ def sampling_maps(features: list[Tensor], views: int, heads: int) -> FeatureTabl
     table when no gradient is needed, else the levels' mosaics (see the module docstring)."""
     if torch.is_grad_enabled():
         return [mosaic(level, views) for level in features]
-    return feature_table(features, views, heads)
+    return feature_table(features, heads)
 
 
 def bilinear_taps(grid: Tensor, sample: Tensor, table: FeatureTable) -> tuple[Tensor, Tensor]:

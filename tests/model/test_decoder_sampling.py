@@ -57,7 +57,7 @@ def table_sample(features, views, heads, grid, view, weights):
     `[B, Q, K]`, weights `[B, Q, heads, K, L]`."""
     b = grid.shape[0]
     item = torch.arange(b).view(b, 1, 1) * views
-    return weighted_sample(feature_table(features, views, heads), grid, item + view, weights)
+    return weighted_sample(feature_table(features, heads), grid, item + view, weights)
 
 
 def per_view_sample(features, views, heads, grid, view, weights):
@@ -157,7 +157,7 @@ def test_queries_seen_by_no_camera_get_no_image_context() -> None:
     torch.manual_seed(0)
     attn = MultiViewDeformableAttention(16, 8, 2, 1, 1, 4, offset_scale=0.5)
     cams = forward_camera()
-    table = feature_table([torch.randn(1, 8, 4, 8)], 1, 2)
+    table = feature_table([torch.randn(1, 8, 4, 8)], 2)
     behind = torch.tensor([[[-20.0, 0.0, 0.0]]])
     out = attn(torch.randn(1, 1, 16), behind, table, cams)
     assert torch.allclose(out[0, 0], attn.output_proj.bias)
@@ -170,7 +170,7 @@ def test_context_depends_on_the_features_at_the_projected_point() -> None:
     # A single point on the optical axis samples the map's centre only.
     level = torch.zeros(1, 8, 32, 64)
     level[..., 15:17, 31:33] = 1.0
-    table = feature_table([level], 1, 2)
+    table = feature_table([level], 2)
     out = attn(torch.zeros(1, 1, 16), torch.tensor([[[10.0, 0.0, 0.0]]]), table, cams)
     expected = attn.output_proj(torch.ones(8))
     assert torch.allclose(out[0, 0], expected, atol=1e-5)
