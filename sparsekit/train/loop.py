@@ -46,13 +46,15 @@ def parameter_groups(
 ) -> list[dict[str, Any]]:
     """AdamW groups: no weight decay on norms, biases, embeddings and anchors (1-D or tables);
     the parameters named in `pretrained` at `lr * pretrained_lr_scale`, the others at `lr`.
-    Empty groups are left out."""
+    Empty groups are left out; at scale 1 there are only the two weight-decay groups (the
+    layout of checkpoints written before the scale existed, which `--resume` then reads)."""
+    split = pretrained_lr_scale != 1.0
     groups: dict[tuple[bool, bool], list[nn.Parameter]] = {}
     for name, p in model.named_parameters():
         if not p.requires_grad:
             continue
         flat = p.dim() < 2 or "anchor" in name or "pos_embed" in name
-        groups.setdefault((flat, name in pretrained), []).append(p)
+        groups.setdefault((flat, split and name in pretrained), []).append(p)
     return [
         {
             "params": params,
