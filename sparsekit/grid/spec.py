@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from sparsekit.errors import UserError
+from sparsekit.recipe.schema import check_seed
 from sparsekit.recipe.validate import build
 from sparsekit.train.config import TrainConfig
 
@@ -158,6 +159,8 @@ def check_spec(spec: GridSpec, file: str) -> None:
         )
     if not spec.seeds:
         raise UserError("empty; give at least one seed, e.g. [0]", file=file, key="seeds")
+    for i, seed in enumerate(spec.seeds):
+        check_seed(seed, file=file, key=f"seeds[{i}]")
     if len(set(spec.seeds)) != len(spec.seeds):
         raise UserError(f"{spec.seeds} repeats a seed; give each once", file=file, key="seeds")
     unknown = sorted(set(spec.bench.seeds) - set(spec.seeds))

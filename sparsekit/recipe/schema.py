@@ -63,6 +63,12 @@ class Recipe:
 # Top-level tables other than [strategy], and the dataclass each is validated into.
 SECTIONS: dict[str, type] = {"model": DetectorConfig, "data": DataConfig, "train": TrainConfig}
 
+# Seeds feed numpy's SeedSequence (non-negative only) and torch generators after scaling
+# (`seed * 7919 + ...` must stay below 2^64), so they are kept to 32 bits.
+SEED_MAX = 2**32 - 1
+# Threads and DataLoader workers beyond this overflow torch or fork without end.
+PROCESS_MAX = 1024
+
 
 def recipe_from_table(data: dict[str, Any], *, file: str) -> Recipe:
     """Validate a resolved recipe table completely: every key, type and range."""
@@ -94,6 +100,16 @@ def recipe_from_table(data: dict[str, Any], *, file: str) -> Recipe:
                 cls, data_table if key == "data" else tables.get(key, {}), file=file, prefix=key
             )
     check_consistency(values["model"], values["data"], file=file)
+    check_seed(values.get("seed", 0), file=file, key="seed")
+    check_seed(values["data"].seed, file=file, key="data.seed")
+    for key in ("threads", "workers"):
+        count = getattr(values["train"], key)
+        if count > PROCESS_MAX:
+            raise UserError(
+                f"{count} is too many; use 0 (the default) to {PROCESS_MAX}",
+                file=file,
+                key=f"train.{key}",
+            )
     recipe = Recipe(**values, source=file)
     if recipe.train.init:
         # Written out absolute, so the resolved recipe in a run folder still finds it.
@@ -126,6 +142,12 @@ def check_consistency(model: DetectorConfig, data: DataConfig, *, file: str) -> 
             file=file,
             key="data.image_height/image_width",
         )
+
+
+def check_seed(seed: int, *, file: str, key: str) -> None:
+    """A seed every random generator of a run accepts: 0 to `SEED_MAX`."""
+    if not 0 <= seed <= SEED_MAX:
+        raise UserError(f"{seed} is outside [0, {SEED_MAX}]; use e.g. 0", file=file, key=key)
 
 
 def strategy_config(table: Any, *, file: str) -> StrategyConfig:
@@ -181,4 +203,11 @@ def atomic_write_text(path: Path, text: str) -> None:
         raise
 
 
-__all__ = ["Recipe", "SECTIONS", "atomic_write_text", "load_recipe", "recipe_from_table"]
+__all__ = [
+    "Recipe",
+    "SECTIONS",
+    "atomic_write_text",
+    "check_seed",
+    "load_recipe",
+    "recipe_from_table",
+]

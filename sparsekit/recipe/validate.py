@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import math
 import types
 import typing
 from typing import Any, Literal, TypeVar, get_args, get_origin
@@ -11,6 +12,9 @@ from typing import Any, Literal, TypeVar, get_args, get_origin
 from sparsekit.errors import UserError
 
 T = TypeVar("T")
+
+# TOML integers are 64-bit signed; a longer one cannot be written back or reach torch.
+INT_RANGE = (-(2**63), 2**63 - 1)
 
 
 def build(cls: type[T], data: dict[str, Any], *, file: str, prefix: str = "") -> T:
@@ -76,7 +80,11 @@ def _type_name(tp: Any) -> str:
         return "one of " + ", ".join(repr(a) for a in get_args(tp))
     if origin in (list, tuple):
         args = [a for a in get_args(tp) if a is not Ellipsis]
+        if origin is tuple and args and Ellipsis not in get_args(tp):
+            return f"an array of {len(args)} values, each {_type_name(args[0])}"
         return f"an array of {_type_name(args[0])}" if args else "an array"
+    if origin is dict:
+        return "a table"
     if origin in (typing.Union, types.UnionType):
         return " or ".join(_type_name(a) for a in get_args(tp) if a is not type(None))
     if dataclasses.is_dataclass(tp):
@@ -109,6 +117,8 @@ def _convert(tp: Any, value: Any, *, file: str, path: str) -> Any:
         if not isinstance(value, list):
             raise wrong()
         args = get_args(tp)
+        if origin is tuple and args and Ellipsis not in args and len(value) != len(args):
+            raise wrong()
         item_tp = args[0] if args else Any
         items = [_convert(item_tp, v, file=file, path=f"{path}[{i}]") for i, v in enumerate(value)]
         return tuple(items) if origin is tuple else items
@@ -128,10 +138,18 @@ def _convert(tp: Any, value: Any, *, file: str, path: str) -> Any:
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
             raise wrong()
+        if not INT_RANGE[0] <= value <= INT_RANGE[1]:
+            raise UserError(
+                f"{value} does not fit a 64-bit integer; use a value in [-2^63, 2^63)",
+                file=file,
+                key=path,
+            )
         return value
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise wrong()
+        if not math.isfinite(value):
+            raise UserError(f"got {value}; expected a finite number", file=file, key=path)
         return float(value)
     if tp is str:
         if not isinstance(value, str):
