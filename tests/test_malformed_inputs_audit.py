@@ -74,3 +74,85 @@ def test_a_seed_outside_32_bits_is_refused_before_training(cli, tmp_path, overri
 def test_absurd_thread_and_worker_counts_are_refused(cli, tmp_path, key):
     code, _, err = cli("check", recipe(tmp_path), "--set", f"train.{key}=100000000000")
     assert code == 2 and f"train.{key}: 100000000000 is too many" in one_error_line(err)
+
+
+# --- grids and their outputs ----------------------------------------------------------------
+
+MICRO = ROOT / "tests" / "grid" / "micro.toml"
+RECORD = '{"run": "dense-s0", "row": "dense", "row_index": 0, "seed": 0}'
+
+
+def grid_file(tmp_path: Path, seeds: str = "[0]") -> str:
+    path = tmp_path / "grid.toml"
+    path.write_text(
+        f'recipe = "{MICRO}"\nseeds = {seeds}\n[pretrain]\nrecipe = "{MICRO}"\n'
+        f'[bench]\nrecipe = "{MICRO}"\n[[rows]]\nname = "dense"\n',
+        encoding="utf-8",
+    )
+    return str(path)
+
+
+def test_a_negative_grid_seed_is_refused_before_any_run(cli, tmp_path):
+    code, _, err = cli("grid", grid_file(tmp_path, "[0, -1]"), "--list")
+    assert code == 2 and "seeds[1]: -1 is outside" in one_error_line(err)
+
+
+def test_resuming_over_a_corrupt_results_line_keeps_the_old_grid_file(cli, tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "grid.toml").write_text("# the grid this output was made with\n")
+    (out / "results.jsonl").write_text(f'{RECORD}\n{{"run": "x", tr\n{RECORD}\n')
+    code, _, err = cli("grid", grid_file(tmp_path), "--out", str(out), "--resume", "--quiet")
+    assert code == 2 and "results.jsonl: line 2 is not JSON" in one_error_line(err)
+    assert (out / "grid.toml").read_text() == "# the grid this output was made with\n"
+
+
+@pytest.mark.parametrize(
+    ("content", "message"),
+    [
+        (b"\xff\xfe\n", "cannot read (UnicodeDecodeError)"),
+        (b'{"run": ["a"], "row": "dense"}\n', "line 1: run is ['a']"),
+        (b'{"run": "dense-s0", "row": "dense", "row_index": "x"}\n', "line 1: row_index is 'x'"),
+        (b'{"run": "dense-s0"}\n', "line 1 is not a run record (no 'row')"),
+    ],
+)
+def test_a_results_file_that_grid_did_not_write_is_named(cli, tmp_path, content, message):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "results.jsonl").write_bytes(content)
+    code, _, err = cli("grid", grid_file(tmp_path), "--out", str(out), "--list")
+    assert code == 2 and message in one_error_line(err) and "results.jsonl" in err
+
+
+def test_a_complete_last_record_without_its_newline_is_kept(tmp_path):
+    from sparsekit.grid.results import append_result, read_results
+
+    path = tmp_path / "results.jsonl"
+    path.write_text(RECORD)  # hand-edited: the editor dropped the final newline
+    append_result(path, {"run": "b-s0", "row": "b"})
+    assert [r["run"] for r in read_results(path)] == ["dense-s0", "b-s0"]
+
+
+@pytest.mark.parametrize("merging", [False, True])
+def test_an_out_that_is_a_file_is_refused(cli, tmp_path, merging):
+    out = tmp_path / "out"
+    out.write_text("not a folder")
+    if merging:
+        shard = tmp_path / "shard"
+        shard.mkdir()
+        (shard / "results.jsonl").write_text(RECORD + "\n")
+        args = ["--merge", str(shard)]
+    else:
+        args = [grid_file(tmp_path), "--quiet"]
+    code, _, err = cli("grid", *args, "--out", str(out))
+    assert code == 2 and "exists and is not a folder" in one_error_line(err)
+    assert out.read_text() == "not a folder"
+
+
+def test_merging_records_without_a_row_is_refused_before_writing(cli, tmp_path):
+    shard = tmp_path / "shard"
+    shard.mkdir()
+    (shard / "results.jsonl").write_text('{"run": "dense-s0"}\n')
+    code, _, err = cli("grid", "--merge", str(shard), "--out", str(tmp_path / "m"))
+    assert code == 2 and "no 'row'" in one_error_line(err)
+    assert not (tmp_path / "m").exists()

@@ -94,7 +94,9 @@ def listing(grid: Any, shard: tuple[int, int] | None, out: Path | None) -> str:
 def merge(folders: list[Path], out: Path) -> int:
     """Combine results of shard outputs (deduplicated by run id) and write the tables."""
     from sparsekit.grid.results import RESULTS, merge_results, read_results, write_results
+    from sparsekit.grid.runner import check_out
 
+    check_out(out, resume=True)  # merging adds to what OUT holds; it must be a folder
     sources = []
     for folder in folders:
         path = folder / RESULTS

@@ -19,16 +19,26 @@ RESULTS = "results.jsonl"
 
 
 def cut_torn_tail(path: Path) -> None:
-    """Truncate `path` after its last newline (a line torn by a kill has none)."""
-    if not path.exists():
+    """Truncate `path` after its last newline (a line torn by a kill has none); a complete
+    record that only lacks its newline (a hand-edited file) gets the newline instead."""
+    if not path.is_file():
         return
     data = path.read_bytes()
     end = data.rfind(b"\n") + 1
-    if end != len(data):
-        with open(path, "r+b") as f:
+    if end == len(data):
+        return
+    try:
+        whole = isinstance(json.loads(data[end:]), dict)
+    except ValueError:  # JSONDecodeError, or bytes that are not UTF-8
+        whole = False
+    with open(path, "r+b") as f:
+        if whole:
+            f.seek(0, os.SEEK_END)
+            f.write(b"\n")
+        else:
             f.truncate(end)
-            f.flush()
-            os.fsync(f.fileno())
+        f.flush()
+        os.fsync(f.fileno())
 
 
 def append_result(path: Path, record: dict[str, Any]) -> None:
@@ -51,7 +61,14 @@ def read_results(path: Path) -> list[dict[str, Any]]:
     error (something other than this module wrote there)."""
     if not path.exists():
         return []
-    lines = path.read_text(encoding="utf-8").split("\n")
+    try:
+        lines = path.read_text(encoding="utf-8").split("\n")
+    except (OSError, UnicodeDecodeError) as err:
+        raise UserError(
+            f"cannot read ({err.__class__.__name__}); results.jsonl is a UTF-8 file of one JSON "
+            "object per line, written by `sparsekit grid`",
+            file=str(path),
+        ) from None
     records = []
     for number, line in enumerate(lines, start=1):
         if not line.strip():
@@ -66,10 +83,41 @@ def read_results(path: Path) -> list[dict[str, Any]]:
                 "per line)",
                 file=str(path),
             ) from None
-        if not isinstance(record, dict) or "run" not in record:
-            raise UserError(f"line {number} is not a run record (no 'run')", file=str(path))
+        check_record(record, f"line {number}", str(path))
         records.append(record)
     return records
+
+
+# The fields the tables read, and the types they must have where present.
+RECORD_FIELDS: dict[str, tuple[type, ...]] = {
+    "run": (str,),
+    "row": (str,),
+    "row_index": (int,),
+    "seed": (int,),
+    "strategy": (dict,),
+    "metrics": (dict,),
+    "bench": (dict, type(None)),
+    "config_sha": (str,),
+    "finished_at": (str,),
+}
+REQUIRED_FIELDS = ("run", "row")
+
+
+def check_record(record: Any, where: str, file: str) -> None:
+    """A run record as `sparsekit grid` writes it: an object with `run` and `row`, and the
+    fields the tables read of the right type."""
+    if not isinstance(record, dict):
+        raise UserError(f"{where} is not a run record (a JSON object)", file=file)
+    missing = [k for k in REQUIRED_FIELDS if k not in record]
+    if missing:
+        raise UserError(f"{where} is not a run record (no {missing[0]!r})", file=file)
+    for key, types in RECORD_FIELDS.items():
+        value = record.get(key)
+        if key in record and (not isinstance(value, types) or isinstance(value, bool)):
+            valid = " or ".join("null" if t is type(None) else t.__name__ for t in types)
+            raise UserError(
+                f"{where}: {key} is {value!r}; a run record has {valid} there", file=file
+            )
 
 
 def finished_ids(records: list[dict[str, Any]]) -> set[str]:

@@ -50,7 +50,9 @@ class GridOptions:
 
 
 def check_out(out: Path, resume: bool) -> None:
-    """Refuse to write a fresh grid over an existing one."""
+    """Refuse to write a fresh grid over an existing one, or into a file."""
+    if out.exists() and not out.is_dir():
+        raise UserError("exists and is not a folder; give a folder for --out", file=str(out))
     if not resume and out.exists() and any(out.iterdir()):
         raise UserError(
             "folder exists and is not empty; add --resume to continue the grid in it, or give "
@@ -65,13 +67,14 @@ def run_grid(grid: Grid, options: GridOptions) -> list[dict[str, Any]]:
 
     out = options.out
     check_out(out, options.resume)
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out / "grid.toml", grid.path.read_text(encoding="utf-8"))
     results = out / RESULTS
-    cut_torn_tail(results)
+    # Everything already in `out` is checked before anything there is written.
     done = {r["run"]: r for r in read_results(results)}
     runs = shard_runs(grid.runs, options.shard)
     check_finished_match(runs, done, results)
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / "grid.toml", grid.path.read_text(encoding="utf-8"))
+    cut_torn_tail(results)
     pending = [r for r in runs if r.id not in done]
     nproc = options.nproc or grid.spec.launch.nproc_per_node
     init = pretrained_checkpoint(grid, out, nproc) if pending else None

@@ -42,7 +42,7 @@ def test_the_next_append_cuts_a_torn_line_away(tmp_path):
 
 def test_a_bad_line_before_the_last_is_an_error_naming_it(tmp_path):
     path = tmp_path / "results.jsonl"
-    path.write_text('{"run": "a-s0"}\nnot json\n{"run": "b-s0"}\n')
+    path.write_text('{"run": "a-s0", "row": "a"}\nnot json\n{"run": "b-s0", "row": "b"}\n')
     with pytest.raises(UserError, match="line 2 is not JSON"):
         read_results(path)
 
