@@ -156,3 +156,35 @@ def test_merging_records_without_a_row_is_refused_before_writing(cli, tmp_path):
     code, _, err = cli("grid", "--merge", str(shard), "--out", str(tmp_path / "m"))
     assert code == 2 and "no 'row'" in one_error_line(err)
     assert not (tmp_path / "m").exists()
+
+
+# --- checkpoints and run folders ------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("content", "message"),
+    [
+        ([1, 2, 3], "holds a list, not a checkpoint"),
+        ("tensor", "holds a Tensor, not a checkpoint"),
+        ({"model": [1, 2]}, "model: holds a list, not a state dict"),
+        ({"model": {"anchors": "zeros"}}, "anchors: holds a str, not a tensor"),
+    ],
+)
+def test_a_checkpoint_that_is_not_a_state_dict_is_named(cli, tmp_path, content, message):
+    import torch
+
+    path = tmp_path / "c.pt"
+    torch.save(torch.zeros(3) if content == "tensor" else content, path)
+    code, _, err = cli("eval", recipe(tmp_path), "--checkpoint", str(path), "--out", "unused")
+    assert code == 2 and f"c.pt: {message}" in one_error_line(err)
+
+
+def test_training_into_a_trained_run_without_resume_keeps_its_weights(cli, tmp_path):
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "final.pt").write_bytes(b"weights")
+    (out / "recipe.toml").write_text("# the run's recipe\n")
+    code, _, err = cli("train", recipe(tmp_path), "--out", str(out))
+    assert code == 2 and "holds a trained run (final.pt)" in one_error_line(err)
+    assert (out / "final.pt").read_bytes() == b"weights"
+    assert (out / "recipe.toml").read_text() == "# the run's recipe\n"

@@ -6,7 +6,11 @@ import argparse
 from pathlib import Path
 
 from sparsekit.commands.check import add_set_option
+from sparsekit.errors import UserError
 from sparsekit.recipe import load_recipe
+
+# What a finished or interrupted run leaves that a fresh start would overwrite.
+TRAINED = ("last.pt", "final.pt")
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -20,6 +24,20 @@ def run(args: argparse.Namespace) -> int:
     from sparsekit.train.loop import train
 
     recipe = load_recipe(args.recipe, args.overrides)
+    check_out(args.out, args.resume)
     final = train(recipe, args.out, resume=args.resume)
     print(f"trained {recipe.name}: {final}")
     return 0
+
+
+def check_out(out: Path, resume: bool) -> None:
+    """Refuse a run folder that is a file, or one holding trained weights without --resume."""
+    if out.exists() and not out.is_dir():
+        raise UserError("exists and is not a folder; give a folder for --out", file=str(out))
+    found = [name for name in TRAINED if (out / name).is_file()]
+    if found and not resume:
+        raise UserError(
+            f"holds a trained run ({', '.join(found)}); add --resume to continue it, or give a "
+            "new --out",
+            file=str(out),
+        )

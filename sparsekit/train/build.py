@@ -36,6 +36,11 @@ def spec_of(recipe: Recipe) -> DetectorSpec:
     return build_detector(recipe).spec
 
 
+_VALID_CHECKPOINT = (
+    "give a checkpoint written by sparsekit train (or a state dict saved with torch.save)"
+)
+
+
 def read_checkpoint(path: Path) -> dict[str, Any]:
     """A checkpoint written by `sparsekit train` (or a bare state dict), loaded safely."""
     if not path.is_file():
@@ -44,11 +49,30 @@ def read_checkpoint(path: Path) -> dict[str, Any]:
         data = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:  # torch raises many kinds for a corrupt file
         raise UserError(
-            f"cannot read checkpoint ({type(err).__name__}); give a checkpoint written by "
-            "sparsekit train (or a state dict saved with torch.save)",
+            f"cannot read checkpoint ({type(err).__name__}); {_VALID_CHECKPOINT}",
             file=str(path),
         ) from None
-    return data if "model" in data else {"model": data}
+    if not isinstance(data, dict):
+        raise UserError(
+            f"holds a {type(data).__name__}, not a checkpoint; {_VALID_CHECKPOINT}",
+            file=str(path),
+        )
+    data = data if "model" in data else {"model": data}
+    state = data["model"]
+    if not isinstance(state, dict):
+        raise UserError(
+            f"holds a {type(state).__name__}, not a state dict; {_VALID_CHECKPOINT}",
+            file=str(path),
+            key="model",
+        )
+    bad = next((k for k, v in state.items() if not isinstance(v, torch.Tensor)), None)
+    if bad is not None:
+        raise UserError(
+            f"holds a {type(state[bad]).__name__}, not a tensor; {_VALID_CHECKPOINT}",
+            file=str(path),
+            key=str(bad),
+        )
+    return data
 
 
 def load_weights(detector: Detector, path: Path) -> set[str]:
