@@ -188,3 +188,32 @@ def test_training_into_a_trained_run_without_resume_keeps_its_weights(cli, tmp_p
     assert code == 2 and "holds a trained run (final.pt)" in one_error_line(err)
     assert (out / "final.pt").read_bytes() == b"weights"
     assert (out / "recipe.toml").read_text() == "# the run's recipe\n"
+
+
+# --- command-line options -------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("args", "field"),
+    [
+        (["bench", "{recipe}", "--threads", "-1"], "--threads"),
+        (["bench", "{recipe}", "--device", "foo"], "--device"),
+        (["relevance", "{recipe}", "--out", "unused", "--margin", "nan"], "--margin"),
+        (["viz", "unused", "--sample", "0", "--out", "unused", "--score", "nan"], "--score"),
+        (["metrics", "--gt", "g.json", "--pred", "p.json", "--ra-radius", "nan"], "--ra-radius"),
+        (["data", "prepare", "{recipe}", "--workers", "-3"], "--workers"),
+    ],
+)
+def test_a_bad_option_value_is_named_before_any_work(cli, tmp_path, args, field):
+    path = recipe(tmp_path)
+    code, _, err = cli(*[a.replace("{recipe}", path) for a in args])
+    assert code == 2 and one_error_line(err).startswith(f"error: {field}: ")
+
+
+def test_export_refuses_to_overwrite_a_dataset(cli, tmp_path):
+    tables = tmp_path / "ds" / "v1.0-mini"
+    tables.mkdir(parents=True)
+    (tables / "scene.json").write_text("[]")
+    code, _, err = cli("data", "export", recipe(tmp_path), "--out", str(tmp_path / "ds"))
+    assert code == 2 and "already holds v1.0-mini" in one_error_line(err)
+    assert (tables / "scene.json").read_text() == "[]"

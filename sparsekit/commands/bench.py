@@ -41,6 +41,11 @@ def run(args: argparse.Namespace) -> int:
             f"--repeats {args.repeats} / --warmup {args.warmup}; use repeats >= 1 and warmup >= 0",
             file="--repeats",
         )
+    if args.threads < 0:
+        raise UserError(
+            f"{args.threads} is negative; use 0 (torch's choice) or more", key="--threads"
+        )
+    check_device(args.device)
     if args.threads:
         torch.set_num_threads(args.threads)
     recipes = [load_recipe(p, args.overrides) for p in args.recipes]
@@ -66,6 +71,18 @@ def run(args: argparse.Namespace) -> int:
         write_sweep_plot(rows, args.sweep, plot)
         print(f"plot: {plot}")
     return 0
+
+
+def check_device(name: str) -> None:
+    """A torch device this machine has."""
+    try:
+        device = torch.device(name)
+    except RuntimeError:
+        raise UserError(f"{name!r} is not a device; use cpu or cuda", key="--device") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise UserError(f"{name!r}: this machine has no CUDA device; use cpu", key="--device")
+    if device.type not in ("cpu", "cuda"):
+        raise UserError(f"{name!r}: only cpu and cuda are supported", key="--device")
 
 
 def print_table(rows: list[dict]) -> None:

@@ -28,6 +28,23 @@ def configure(parser: argparse.ArgumentParser) -> None:
     add_set_option(parser)
 
 
+def check_export_out(out: Path | None, version: str) -> None:
+    """An export goes into a new dataset folder: never over another dataset's tables."""
+    from sparsekit.errors import UserError
+
+    if out is None:
+        raise UserError("export needs --out DIR", key="--out")
+    if out.exists() and not out.is_dir():
+        raise UserError("exists and is not a folder; give a folder for --out", file=str(out))
+    tables = out / version
+    if tables.exists() and (not tables.is_dir() or any(tables.iterdir())):
+        raise UserError(
+            f"already holds {version}; give a new --out (or delete it) so that no dataset is "
+            "overwritten",
+            file=str(tables),
+        )
+
+
 def run(args: argparse.Namespace) -> int:
     """Prepare or export; mistakes surface as UserError to the CLI."""
     from sparsekit.data.loader import load_split
@@ -35,8 +52,10 @@ def run(args: argparse.Namespace) -> int:
     from sparsekit.errors import UserError
 
     recipe = load_recipe(args.recipe, args.overrides)
-    if args.action == "export" and args.out is None:
-        raise UserError("export needs --out DIR", key="--out")
+    if args.workers < 0:
+        raise UserError(f"{args.workers} is negative; use 0 (all CPUs) or more", key="--workers")
+    if args.action == "export":
+        check_export_out(args.out, args.version)
     splits = ["train", "val"] if args.split == "all" else [args.split]
     scenes = []
     for split in splits:

@@ -14,6 +14,7 @@ import math
 import sys
 import warnings
 
+from sparsekit.errors import UserError
 from sparsekit.eval.detection import TP_METRICS, TP_SUMMARY_NAMES, evaluate
 from sparsekit.eval.nuscenes_r import RelevantArea, evaluate_all
 
@@ -48,6 +49,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Evaluate and print; input mistakes surface as `UserError` to the CLI."""
+    if not 0 < args.ra_radius < math.inf:
+        raise UserError(
+            f"{args.ra_radius} is not a radius; use a positive number of metres, e.g. 20",
+            key="--ra-radius",
+        )
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         if args.nuscenes_r:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -47,10 +48,10 @@ def run(args: argparse.Namespace) -> int:
     )
 
     margin = D_MIN if args.margin is None else args.margin
-    if margin < 0 or not 0 < args.percentile < 100:
+    if not 0 <= margin < math.inf or not 0 < args.percentile < 100:
         raise UserError(
-            f"--margin {margin} / --percentile {args.percentile}; use a margin >= 0 "
-            "and a percentile in (0, 100)",
+            f"--margin {margin} / --percentile {args.percentile}; use a finite margin "
+            ">= 0 and a percentile in (0, 100)",
             file="--margin",
         )
     recipe = load_recipe(args.recipe, args.overrides)

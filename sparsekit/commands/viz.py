@@ -31,6 +31,8 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(
             f"{args.scale} is negative; use 0 (automatic) or a factor >= 1", key="--scale"
         )
+    if not 0 <= args.score <= 1:
+        raise UserError(f"{args.score} is not a score; use one in [0, 1], e.g. 0.3", key="--score")
     recipe, checkpoint = open_run(args.run_dir)
     sample = record_sample(recipe, checkpoint, args.sample)
     try:
