@@ -147,9 +147,9 @@ def test_the_readme_plugin_example_installs_and_conforms(tmp_path, cli_process):
     code = next(b for lang, b in blocks if lang == "python" and "NormStrategy" in b)
     pkg = tmp_path / "pkg"
     (pkg / "sparsekit_norm").mkdir(parents=True)
+    assert "[build-system]" in project  # builds offline with the environment's setuptools
     (pkg / "pyproject.toml").write_text(
-        '[build-system]\nrequires = ["setuptools"]\nbuild-backend = "setuptools.build_meta"\n'
-        + project.replace('dependencies = ["sparsekit"]', "dependencies = []")
+        project.replace('dependencies = ["sparsekit"]', "dependencies = []")
     )
     (pkg / "sparsekit_norm" / "__init__.py").write_text(code)
     site = tmp_path / "site"
