@@ -3,6 +3,8 @@ field, before any work starts, and nothing already written is lost."""
 
 from __future__ import annotations
 
+import json
+import shutil
 from pathlib import Path
 
 import pytest
@@ -217,3 +219,73 @@ def test_export_refuses_to_overwrite_a_dataset(cli, tmp_path):
     code, _, err = cli("data", "export", recipe(tmp_path), "--out", str(tmp_path / "ds"))
     assert code == 2 and "already holds v1.0-mini" in one_error_line(err)
     assert (tables / "scene.json").read_text() == "[]"
+
+
+# --- nuScenes tables ------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory) -> Path:
+    """A one-frame nuScenes export of the synthetic world (train and val scene)."""
+    from sparsekit.cli import main
+
+    root = tmp_path_factory.mktemp("nuscenes")
+    tiny = [f"data.cache_dir={root / 'cache'}", "data.train_scenes=1", "data.val_scenes=1"]
+    tiny += ["data.frames_per_scene=2"]
+    sets = [a for s in tiny for a in ("--set", s)]
+    assert main(["data", "export", str(TINY), "--out", str(root / "ds"), *sets]) == 0
+    return root / "ds"
+
+
+def spoil_first(table: str, change):
+    def spoil(tables: Path) -> None:
+        path = tables / f"{table}.json"
+        rows = json.loads(path.read_text())
+        change(rows)
+        path.write_text(json.dumps(rows))
+
+    return spoil
+
+
+def link_back(rows: list) -> None:
+    rows[1]["next"] = rows[0]["token"]  # the second sample of the train scene loops back
+
+
+@pytest.mark.parametrize(
+    ("spoil", "table", "message"),
+    [
+        (spoil_first("sample", lambda r: r.__setitem__(0, 7)), "sample", "sample[0]: got int"),
+        (spoil_first("sensor", lambda r: r[0].pop("channel")), "sensor", ".channel: missing"),
+        (
+            spoil_first("sample_annotation", lambda r: r[0].__setitem__("rotation", [1, 0, 0])),
+            "sample_annotation",
+            ".rotation: got [1, 0, 0]; expected a non-zero quaternion",
+        ),
+        (
+            spoil_first("sample_annotation", lambda r: r[0].__setitem__("num_lidar_pts", "x")),
+            "sample_annotation",
+            ".num_lidar_pts: got 'x'; expected a count",
+        ),
+        (
+            spoil_first("sample", lambda r: r[0].__setitem__("timestamp", "noon")),
+            "sample",
+            ".timestamp: got 'noon'",
+        ),
+        (spoil_first("sample", link_back), "sample", "next links of scene"),
+        (
+            spoil_first(
+                "calibrated_sensor", lambda r: [c.__setitem__("camera_intrinsic", [1]) for c in r]
+            ),
+            "calibrated_sensor",
+            "camera_intrinsic [1] is not a 3x3 matrix",
+        ),
+    ],
+)
+def test_a_malformed_nuscenes_table_is_named(cli, tmp_path, dataset, spoil, table, message):
+    root = tmp_path / "ds"
+    shutil.copytree(dataset, root)
+    spoil(root / "v1.0-mini")
+    nuscenes = ["--set", "data.source=nuscenes", "--set", f"data.nuscenes_root={root}"]
+    code, _, err = cli("data", "prepare", str(TINY), *nuscenes)
+    line = one_error_line(err)
+    assert code == 2 and f"{table}.json: " in line and message in line

@@ -11,6 +11,7 @@ devkit derives them (centre difference of the neighbouring annotations, at most 
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 from typing import Any
 
@@ -40,6 +41,98 @@ REQUIRED = (
 MAX_VELOCITY_GAP = 1.5  # seconds, as in the devkit's box_velocity
 
 
+def _is_text(v: Any) -> bool:
+    return isinstance(v, str)
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _is_vector(v: Any, n: int, finite: bool = True) -> bool:
+    ok = isinstance(v, list) and len(v) == n
+    ok = ok and all(isinstance(x, int | float) and not isinstance(x, bool) for x in v)
+    return ok and (not finite or all(map(math.isfinite, v)))
+
+
+def _is_quaternion(v: Any) -> bool:
+    return _is_vector(v, 4) and any(v)
+
+
+# What a field the reader uses must hold: a check and the words for a valid value.
+KINDS = {
+    "text": (_is_text, "a string"),
+    "number": (_is_number, "a finite number"),
+    "count": (lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= 0, "a count >= 0"),
+    "vec3": (lambda v: _is_vector(v, 3), "3 finite numbers"),
+    "velocity": (lambda v: _is_vector(v, 3, finite=False), "3 numbers [vx, vy, vz] (NaN allowed)"),
+    "quaternion": (_is_quaternion, "a non-zero quaternion [w, x, y, z] of finite numbers"),
+    "texts": (lambda v: isinstance(v, list) and all(map(_is_text, v)), "a list of strings"),
+}
+# The fields each table's records need (every record has a `token` too), and optional ones.
+FIELDS: dict[str, dict[str, str]] = {
+    "attribute": {"name": "text"},
+    "calibrated_sensor": {"sensor_token": "text", "translation": "vec3", "rotation": "quaternion"},
+    "category": {"name": "text"},
+    "ego_pose": {"translation": "vec3", "rotation": "quaternion"},
+    "instance": {"category_token": "text"},
+    "log": {},
+    "sample": {"timestamp": "number", "next": "text"},
+    "sample_annotation": {
+        "sample_token": "text",
+        "instance_token": "text",
+        "translation": "vec3",
+        "size": "vec3",
+        "rotation": "quaternion",
+    },
+    "sample_data": {
+        "sample_token": "text",
+        "calibrated_sensor_token": "text",
+        "ego_pose_token": "text",
+        "filename": "text",
+    },
+    "scene": {"name": "text", "first_sample_token": "text"},
+    "sensor": {"channel": "text"},
+}
+OPTIONAL: dict[str, dict[str, str]] = {
+    "sample_annotation": {
+        "velocity": "velocity",
+        "num_lidar_pts": "count",
+        "num_radar_pts": "count",
+        "prev": "text",
+        "next": "text",
+        "attribute_tokens": "texts",
+    },
+}
+
+
+def check_records(rows: list[Any], table: str, file: str) -> None:
+    """Every record of `table` an object with a string `token` and the fields the reader uses,
+    each of the right kind; the first that is not is named by its token (else its position)
+    and field."""
+    needed = {"token": "text", **FIELDS[table]}
+    optional = OPTIONAL.get(table, {})
+    for i, row in enumerate(rows):
+        if not isinstance(row, dict):
+            raise UserError(
+                f"got {type(row).__name__}; expected a record object",
+                file=file,
+                key=f"{table}[{i}]",
+            )
+        token = row.get("token")
+        where = f"{table} {token}" if _is_text(token) else f"{table}[{i}]"
+        for field, kind in (*needed.items(), *optional.items()):
+            if field not in row:
+                if field in optional:
+                    continue
+                raise UserError("missing", file=file, key=f"{where}.{field}")
+            check, valid = KINDS[kind]
+            if not check(row[field]):
+                raise UserError(
+                    f"got {row[field]!r}; expected {valid}", file=file, key=f"{where}.{field}"
+                )
+
+
 class Tables:
     """The JSON tables of one dataset version, each indexed by token."""
 
@@ -64,6 +157,7 @@ class Tables:
             raise UserError(f"unreadable JSON: {err}", file=str(path), key=name) from None
         if not isinstance(rows, list):
             raise UserError("expected a JSON list of records", file=str(path), key=name)
+        check_records(rows, name, str(path))
         return rows
 
     def get(self, table: str, token: str, *, referrer: str) -> dict[str, Any]:
@@ -109,15 +203,8 @@ def _box(
 ) -> tuple[np.ndarray, float]:
     """Ego-frame box row (velocity filled later) and the annotation's global yaw."""
     key = f"sample_annotation {ann['token']}"
-    size = np.asarray(ann.get("size", []), dtype=np.float64)
-    centre = np.asarray(ann.get("translation", []), dtype=np.float64)
-    if size.shape != (3,) or centre.shape != (3,) or not np.all(np.isfinite(np.r_[size, centre])):
-        raise UserError(
-            f"size {ann.get('size')} / translation {ann.get('translation')} is not "
-            "three finite numbers",
-            file=t.path("sample_annotation"),
-            key=key,
-        )
+    size = np.asarray(ann["size"], dtype=np.float64)
+    centre = np.asarray(ann["translation"], dtype=np.float64)
     if np.any(size <= 0):
         raise UserError(
             f"size {ann['size']} has a non-positive entry; sizes are [w, l, h] > 0",
@@ -125,12 +212,6 @@ def _box(
             key=key,
         )
     rot = quaternion_matrix(np.array(ann["rotation"], dtype=np.float64))
-    if not np.all(np.isfinite(rot)):
-        raise UserError(
-            f"rotation {ann['rotation']} is not a quaternion",
-            file=t.path("sample_annotation"),
-            key=key,
-        )
     p = ego_from_world @ np.append(centre, 1.0)
     yaw = matrix_yaw(ego_from_world[:3, :3] @ rot)
     w, l, h = size
@@ -150,6 +231,18 @@ def _velocity(t: Tables, ann: dict[str, Any], time_of: dict[str, float]) -> np.n
     diff = np.asarray(last["translation"]) - np.asarray(first["translation"])
     limit = 2 * MAX_VELOCITY_GAP if prev and nxt else MAX_VELOCITY_GAP
     return diff / dt if 0 < dt <= limit else np.full(3, np.nan)
+
+
+def _intrinsic(t: Tables, cs: dict[str, Any]) -> np.ndarray:
+    """A camera's 3x3 intrinsic matrix."""
+    k = cs.get("camera_intrinsic")
+    if not (isinstance(k, list) and len(k) == 3 and all(_is_vector(r, 3) for r in k)):
+        raise UserError(
+            f"camera_intrinsic {k!r} is not a 3x3 matrix of finite numbers",
+            file=t.path("calibrated_sensor"),
+            key=f"calibrated_sensor {cs['token']}",
+        )
+    return np.asarray(k, dtype=np.float64)
 
 
 def _category_class(t: Tables, instance_token: str, referrer: str) -> int | None:
@@ -175,8 +268,16 @@ def read_scene(
     anns_of: dict[str, list[dict]],
 ) -> SceneRecord:
     """One scene's keyframes as a SceneRecord."""
-    samples, token = [], scene["first_sample_token"]
+    samples, token, seen = [], scene["first_sample_token"], set()
     while token:
+        if token in seen:
+            raise UserError(
+                f"the samples' next links of scene {scene['name']!r} loop back to {token!r}; "
+                "each scene's samples must form a chain",
+                file=t.path("sample"),
+                key=f"sample {samples[-1]['token']}.next",
+            )
+        seen.add(token)
         samples.append(t.get("sample", token, referrer=f"scene {scene['token']}"))
         token = samples[-1]["next"]
     time_of = {s["token"]: s["timestamp"] / 1e6 for s in samples}
@@ -210,7 +311,7 @@ def read_scene(
             )
             # camera <- camera-time ego <- global <- sample-time ego
             es.append(invert(_pose(cs)) @ invert(cam_ego) @ ego)
-            ks.append(np.asarray(cs["camera_intrinsic"], dtype=np.float64))
+            ks.append(_intrinsic(t, cs))
             image = t.root / sd["filename"]
             if not image.exists():
                 raise UserError("missing image", file=str(image), key=f"sample {s['token']}")
