@@ -289,3 +289,45 @@ def test_a_malformed_nuscenes_table_is_named(cli, tmp_path, dataset, spoil, tabl
     code, _, err = cli("data", "prepare", str(TINY), *nuscenes)
     line = one_error_line(err)
     assert code == 2 and f"{table}.json: " in line and message in line
+
+
+# --- box files ------------------------------------------------------------------------------
+
+BOX = {
+    "sample_token": "s1",
+    "translation": [1.0, 2.0, 1.0],
+    "size": [2.0, 4.0, 1.5],
+    "rotation": [1.0, 0.0, 0.0, 0.0],
+    "velocity": [0.0, 0.0],
+    "detection_name": "car",
+    "attribute_name": "",
+}
+
+
+@pytest.mark.parametrize(
+    ("extra", "field", "message"),
+    [
+        ({"results": {"s1": [BOX | {"num_pts": -5}]}}, "results.s1[0].num_pts", "a count"),
+        ({"results": {"s1": [BOX | {"num_pts": 1e300}]}}, "results.s1[0].num_pts", "a count"),
+        (
+            {
+                "bike_racks": {
+                    "s1": [
+                        {k: BOX[k] for k in ("translation", "size")} | {"rotation": [0, 0, 0, 0]}
+                    ]
+                }
+            },
+            "bike_racks.s1[0].rotation",
+            "non-zero quaternion",
+        ),
+    ],
+)
+def test_a_bad_ground_truth_value_is_named(cli, tmp_path, extra, field, message):
+    gt = {"meta": {}, "results": {"s1": [BOX]}} | extra
+    pred = {"meta": {}, "results": {"s1": [BOX | {"detection_score": 0.5}]}}
+    (tmp_path / "gt.json").write_text(json.dumps(gt))
+    (tmp_path / "pred.json").write_text(json.dumps(pred))
+    code, _, err = cli(
+        "metrics", "--gt", str(tmp_path / "gt.json"), "--pred", str(tmp_path / "pred.json")
+    )
+    assert code == 2 and f"gt.json: {field}: " in one_error_line(err) and message in err

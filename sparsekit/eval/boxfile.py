@@ -256,8 +256,11 @@ def _read_boxes(name: str, results: Mapping[str, Any], predictions: bool) -> Box
     else:
         score = np.full(len(flat), -1.0)
     num_pts = column("num_pts", None, default=-1)
-    integral = np.isfinite(num_pts) & (num_pts == np.round(num_pts))
-    _require(num_pts, integral, fail, "num_pts", "must be an integer")
+    given = np.array(["num_pts" in b for b in flat], dtype=bool)
+    integral = np.isfinite(num_pts) & (num_pts == np.round(num_pts)) & (num_pts < 2**62)
+    # -1 is "unknown" only as the default of a missing value; a file gives a count.
+    counts = integral & ((num_pts >= 0) | ~given)
+    _require(num_pts, counts, fail, "num_pts", "must be a count of points (an integer >= 0)")
     ego = _optional_column(flat, "ego_translation", 3, fail)
     flags = [b.get("relevant") for b in flat]
     relevant = np.full(len(flat), -1, dtype=np.int8)
@@ -364,6 +367,10 @@ def _read_bike_racks(name: str, data: Mapping[str, Any], tokens: tuple[str, ...]
             q = _fixed_vector(box.get("rotation"), 4, name, f"{key}.rotation")
             if (s <= 0).any():
                 raise UserError(f"must be positive, got {s.tolist()}", file=name, key=f"{key}.size")
+            if not q.any():
+                raise UserError(
+                    "must be a non-zero quaternion [w, x, y, z]", file=name, key=f"{key}.rotation"
+                )
             rows.append(np.concatenate([t, s, q]))
         out[token] = np.array(rows, dtype=float).reshape(-1, 10)
     return out
