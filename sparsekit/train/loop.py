@@ -263,19 +263,18 @@ def train(recipe: Recipe, out: Path, resume: bool = False) -> Path:
     try:
         if recipe.train.threads:
             torch.set_num_threads(recipe.train.threads)
+        if resume and not (out / LAST).is_file():
+            raise UserError(f"nothing to resume: no {LAST}; run without --resume", file=str(out))
         out.mkdir(parents=True, exist_ok=True)
-        if world.main:
-            atomic_write_text(out / "recipe.toml", recipe.to_toml())
         trainer = Trainer(recipe, out, train_batches(recipe, world.rank, world.size), world)
         if resume:
-            if not (out / LAST).is_file():
-                raise UserError(
-                    f"nothing to resume: no {LAST}; run without --resume", file=str(out)
-                )
             trainer.resume(out / LAST)
             trainer.trim_log()
         elif (out / "metrics.jsonl").exists() and world.main:
             (out / "metrics.jsonl").unlink()
+        # Only once the checkpoint has loaded: a failed --resume leaves the folder as it was.
+        if world.main:
+            atomic_write_text(out / "recipe.toml", recipe.to_toml())
         return trainer.run()
     finally:
         close_world(world)

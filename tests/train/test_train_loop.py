@@ -100,6 +100,15 @@ def test_resume_without_a_checkpoint_is_a_user_error(cache, tmp_path, cli):
     assert code == 2 and "nothing to resume" in err
 
 
+def test_a_failed_resume_leaves_the_run_folder_as_it_was(cache, tmp_path, cli):
+    (tmp_path / "recipe.toml").write_text("# the run's own recipe\n")
+    (tmp_path / LAST).write_bytes(b"not a checkpoint")
+    code, _, err = cli("train", str(MICRO), "--out", str(tmp_path), "--resume")
+    assert code == 2 and LAST in err
+    assert (tmp_path / "recipe.toml").read_text() == "# the run's own recipe\n"
+    assert (tmp_path / LAST).read_bytes() == b"not a checkpoint"
+
+
 def test_two_processes_train_with_torchrun_on_gloo(cache, tmp_path):
     env = {**os.environ, "SPARSEKIT_CACHE": str(cache), "OMP_NUM_THREADS": "1"}
     proc = subprocess.run(
