@@ -66,8 +66,6 @@ SECTIONS: dict[str, type] = {"model": DetectorConfig, "data": DataConfig, "train
 # Seeds feed numpy's SeedSequence (non-negative only) and torch generators after scaling
 # (`seed * 7919 + ...` must stay below 2^64), so they are kept to 32 bits.
 SEED_MAX = 2**32 - 1
-# Threads and DataLoader workers beyond this overflow torch or fork without end.
-PROCESS_MAX = 1024
 
 
 def recipe_from_table(data: dict[str, Any], *, file: str) -> Recipe:
@@ -102,14 +100,6 @@ def recipe_from_table(data: dict[str, Any], *, file: str) -> Recipe:
     check_consistency(values["model"], values["data"], file=file)
     check_seed(values.get("seed", 0), file=file, key="seed")
     check_seed(values["data"].seed, file=file, key="data.seed")
-    for key in ("threads", "workers"):
-        count = getattr(values["train"], key)
-        if count > PROCESS_MAX:
-            raise UserError(
-                f"{count} is too many; use 0 (the default) to {PROCESS_MAX}",
-                file=file,
-                key=f"train.{key}",
-            )
     recipe = Recipe(**values, source=file)
     if recipe.train.init:
         # Written out absolute, so the resolved recipe in a run folder still finds it.

@@ -4,6 +4,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+# Threads and DataLoader workers beyond this overflow torch or fork without end.
+PROCESS_MAX = 1024
+
 
 @dataclass
 class TrainConfig:
@@ -68,3 +71,8 @@ class TrainConfig:
         ):
             if getattr(self, key) < 0:
                 raise ValueError(f"{key}: {getattr(self, key)} is negative; use 0 or more")
+        for key in ("threads", "workers"):
+            if getattr(self, key) > PROCESS_MAX:
+                raise ValueError(
+                    f"{key}: {getattr(self, key)} is too many; use 0 (the default) to {PROCESS_MAX}"
+                )
