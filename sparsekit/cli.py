@@ -30,6 +30,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+# Commands whose long work a rerun with --resume continues.
+RESUMABLE = ("train", "grid")
+
+
 def build_parser(argv: list[str]) -> argparse.ArgumentParser:
     """The parser, with the sub-parser of the command named in `argv` configured."""
     parser = argparse.ArgumentParser(prog="sparsekit", description=__doc__.splitlines()[0])
@@ -55,7 +59,14 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {err.line()}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
+        hint = ""
+        if (
+            args.command in RESUMABLE
+            and getattr(args, "out", None)
+            and not getattr(args, "merge", None)
+        ):
+            hint = f"; continue with the same command and --resume (--out {args.out})"
+        print(f"interrupted{hint}", file=sys.stderr)
         return 130
     except BrokenPipeError:
         # The reader (e.g. `head`) went away; that is not an error of ours.

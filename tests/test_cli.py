@@ -53,3 +53,23 @@ def test_every_package_folder_is_declared_in_pyproject():
         for p in (root / "plugins").rglob("__init__.py")
     }
     assert found <= declared, f"add {sorted(found - declared)} to [tool.setuptools] packages"
+
+
+def test_an_interrupted_train_or_grid_says_how_to_resume(cli, monkeypatch, tmp_path):
+    import sparsekit.commands.grid
+    import sparsekit.commands.train
+
+    def interrupt(args):
+        raise KeyboardInterrupt
+
+    for module in (sparsekit.commands.train, sparsekit.commands.grid):
+        monkeypatch.setattr(module, "run", interrupt)
+    recipe = Path(__file__).parent / "train" / "micro.toml"
+    code, _, err = cli("train", str(recipe), "--out", str(tmp_path / "t"))
+    assert code == 130
+    assert (
+        err.strip()
+        == f"interrupted; continue with the same command and --resume (--out {tmp_path / 't'})"
+    )
+    code, _, err = cli("grid", "--merge", str(tmp_path / "a"), "--out", str(tmp_path / "m"))
+    assert (code, err.strip()) == (130, "interrupted")
