@@ -24,7 +24,7 @@ import numpy as np
 from sparsekit.classes import DETECTION_CLASSES
 from sparsekit.eval.boxfile import BoxTable, Source, load_box_file, with_relevance
 from sparsekit.eval.filters import EvalPair, apply_official_filters, pair_files
-from sparsekit.eval.matching import candidate_pairs, greedy_match
+from sparsekit.eval.matching import candidate_pairs, greedy_match, planar_norm
 
 TP_METRICS: tuple[str, ...] = ("trans_err", "scale_err", "orient_err", "vel_err", "attr_err")
 TP_SUMMARY_NAMES = {
@@ -165,8 +165,6 @@ def _match_errors(
     """Per prediction `(P,)` TP errors against its match; NaN where it has none."""
     hit = np.flatnonzero(match >= 0)
     g, p = match[hit], pred.select(hit)
-    diff = p.translation[:, :2] - gt.translation[g, :2]
-    vdiff = p.velocity - gt.velocity[g]
     inter = np.prod(np.minimum(p.size, gt.size[g]), axis=1)
     union = np.prod(p.size, axis=1) + np.prod(gt.size[g], axis=1) - inter
     periods = np.array([config.yaw_period.get(n, 2 * np.pi) for n in DETECTION_CLASSES])
@@ -175,8 +173,8 @@ def _match_errors(
     yaw = np.where(yaw > np.pi, yaw - 2 * np.pi, yaw)
     attr_gt = gt.attribute[g]
     values = {
-        "trans_err": np.sqrt(diff[:, 0] * diff[:, 0] + diff[:, 1] * diff[:, 1]),
-        "vel_err": np.sqrt(vdiff[:, 0] * vdiff[:, 0] + vdiff[:, 1] * vdiff[:, 1]),
+        "trans_err": planar_norm(p.translation[:, :2] - gt.translation[g, :2]),
+        "vel_err": planar_norm(p.velocity - gt.velocity[g]),
         "scale_err": 1.0 - inter / union,
         "orient_err": np.abs(yaw),
         "attr_err": np.where(attr_gt < 0, np.nan, 1.0 - (attr_gt == p.attribute)),

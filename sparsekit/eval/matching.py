@@ -23,6 +23,18 @@ import numpy as np
 _PAIR_CHUNK = 4_000_000
 
 
+def planar_norm(diff: np.ndarray) -> np.ndarray:
+    """Lengths `(N,)` of 2-vectors `(N, 2)`, rounded exactly as the devkit's `np.linalg.norm`.
+
+    The devkit takes `np.linalg.norm` of each difference, a BLAS dot product that may fuse the
+    multiply-adds (it does on x86 with FMA). `sqrt(dx * dx + dy * dy)` then differs in the last
+    bit for about one pair in twelve, which decides between two ground-truth boxes at the same
+    distance on paper. A stack of (1, 2) @ (2, 1) products runs the same dot routine.
+    """
+    d = np.ascontiguousarray(diff, dtype=np.float64)
+    return np.sqrt(np.matmul(d[:, None, :], d[:, :, None]).reshape(len(d)))
+
+
 def candidate_pairs(
     pred_key: np.ndarray,
     pred_xy: np.ndarray,
@@ -53,9 +65,7 @@ def candidate_pairs(
         p = np.repeat(np.arange(lo, hi), c)
         offset = np.arange(len(p)) - np.repeat(np.cumsum(c) - c, c)
         g = order[start[p] + offset]
-        diff = pred_xy[p] - gt_xy[g]
-        # sqrt of the sum of squares, like np.linalg.norm on the devkit's 2-vectors.
-        d = np.sqrt(diff[:, 0] * diff[:, 0] + diff[:, 1] * diff[:, 1])
+        d = planar_norm(pred_xy[p] - gt_xy[g])
         near = d < max_dist
         parts.append((p[near], g[near], d[near]))
         lo = hi

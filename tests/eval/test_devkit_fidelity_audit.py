@@ -40,6 +40,35 @@ def quiet_evaluate(gt, pred):
         return evaluate(gt, pred)
 
 
+# --- center_distance / velocity_l2: np.linalg.norm of the 2-vector difference ---------------
+
+
+def test_the_nearest_ground_truth_is_chosen_by_the_devkits_norm():
+    # Two cars equally far from the prediction on paper, 0.1 and 0.4 m off each axis. The devkit
+    # compares np.linalg.norm(pred - gt), a dot product whose rounding (fused multiply-adds in
+    # the BLAS) can make one of them nearer by an ulp; exact ties go to the earlier box. A second
+    # prediction, within 0.5 m of `a` only, shows which one the first took.
+    b_first, a = box("s0", 0.4, 0.1), box("s0", 0.1, 0.4)
+    preds = [box("s0", 0.0, 0.0, score=0.9), box("s0", 0.1, 0.75, score=0.8)]
+    d_b = np.linalg.norm(np.subtract([0.0, 0.0], [0.4, 0.1]))
+    d_a = np.linalg.norm(np.subtract([0.0, 0.0], [0.1, 0.4]))
+    m = evaluate(*files([b_first, a], preds))
+    # If the first takes `a`, the second misses: TP then FP, recall 1/2 at precision 1 then
+    # 1/2; grid points 11..49 at 1, point 50 at 1/2, none above. Otherwise both match.
+    expected = (39 * 0.9 + 0.4) / 90 / 0.9 if d_a < d_b else 1.0
+    assert m["label_aps"]["car"]["0.5"] == pytest.approx(expected, abs=1e-12)
+
+
+def test_translation_and_velocity_errors_are_the_devkits_norm_to_the_last_bit():
+    gt = box("s0", 0.0, 0.0, attribute="vehicle.parked")
+    pred = box("s0", 0.4, 0.7, velocity=(0.4, 0.7), attribute="vehicle.parked", score=0.5)
+    m = evaluate(*files([gt], [pred]))
+    # One match at recall 1: the error curve is that match's error at all 90 points 11..100.
+    expected = float(np.mean(np.full(90, np.linalg.norm(np.array([0.4, 0.7])))))
+    assert m["label_tp_errors"]["car"]["trans_err"] == expected
+    assert m["label_tp_errors"]["car"]["vel_err"] == expected
+
+
 # --- accumulate: ranking and greedy matching -------------------------------------------------
 
 
