@@ -55,6 +55,24 @@ class DetectionConfig:
     mean_ap_weight: float = 5.0
     yaw_period: Mapping[str, float] = field(default_factory=lambda: {"barrier": np.pi})
 
+    def __post_init__(self) -> None:
+        # The devkit asserts these too (DetectionConfig.__init__, calc_ap); without them the
+        # TP errors or the class ranges would be missing halfway through an evaluation.
+        if set(self.class_range) != set(DETECTION_CLASSES):
+            raise ValueError(
+                f"class_range must give exactly the classes {', '.join(DETECTION_CLASSES)}; "
+                f"got {', '.join(sorted(self.class_range))}"
+            )
+        if self.dist_th_tp not in self.dist_ths:
+            raise ValueError(
+                f"dist_th_tp {self.dist_th_tp} must be one of dist_ths {self.dist_ths}"
+            )
+        if not (0 <= self.min_recall <= 1 and 0 <= self.min_precision < 1):
+            raise ValueError(
+                f"min_recall must be in [0, 1] and min_precision in [0, 1), got "
+                f"{self.min_recall} and {self.min_precision}"
+            )
+
 
 DETECTION_CVPR_2019 = DetectionConfig(
     class_range={

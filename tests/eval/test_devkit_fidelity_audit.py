@@ -8,6 +8,7 @@ geometry of the nuScenes-R corridors.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import warnings
 
@@ -16,7 +17,7 @@ import pytest
 from eval_builders import box
 
 from sparsekit.eval.corridor import box_corners, corridor_distance
-from sparsekit.eval.detection import TP_SUMMARY_NAMES, evaluate
+from sparsekit.eval.detection import DETECTION_CVPR_2019, TP_SUMMARY_NAMES, evaluate
 from sparsekit.eval.filters import SkippedBoxesWarning
 from sparsekit.eval.nuscenes_r import RelevantArea, evaluate_all
 from sparsekit.eval.relevance import sample_corridor_distance
@@ -179,6 +180,19 @@ def test_summary_names_follow_the_devkit():
     assert list(m["tp_errors"]) == list(TP_SUMMARY_NAMES)
     assert all(m[short] == m["tp_errors"][long] for long, short in TP_SUMMARY_NAMES.items())
     assert list(m["label_aps"]["car"]) == ["0.5", "1.0", "2.0", "4.0"]
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        ({"dist_th_tp": 3.0}, "dist_th_tp 3.0 must be one of dist_ths"),
+        ({"class_range": {"car": 50}}, "class_range must give exactly the classes"),
+        ({"min_precision": 1.0}, "min_precision in"),
+    ],
+)
+def test_the_config_is_checked_as_the_devkit_asserts(change, message):
+    with pytest.raises(ValueError, match=message):
+        dataclasses.replace(DETECTION_CVPR_2019, **change)
 
 
 # --- filter_eval_boxes ----------------------------------------------------------------------
