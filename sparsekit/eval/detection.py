@@ -284,7 +284,10 @@ def summarize(
     )
     out = {"mAP": mean_ap, "NDS": float(nds)}
     out |= {TP_SUMMARY_NAMES[m]: errors[m] for m in TP_METRICS}
+    # The devkit's `metrics_summary.json` keys besides ours, so its readers read this too.
     return out | {
+        "mean_ap": mean_ap,
+        "nd_score": float(nds),
         "label_aps": {c: dict(v) for c, v in aps.items()},
         "mean_dist_aps": mean_dist_aps,
         "label_tp_errors": {c: dict(v) for c, v in tp_errors.items()},

@@ -180,6 +180,10 @@ def test_summary_names_follow_the_devkit():
     assert list(m["tp_errors"]) == list(TP_SUMMARY_NAMES)
     assert all(m[short] == m["tp_errors"][long] for long, short in TP_SUMMARY_NAMES.items())
     assert list(m["label_aps"]["car"]) == ["0.5", "1.0", "2.0", "4.0"]
+    # DetectionMetrics.serialize's keys are there too, so its readers read our summary.
+    devkit = {"label_aps", "mean_dist_aps", "mean_ap", "label_tp_errors", "tp_errors", "tp_scores"}
+    assert devkit | {"nd_score"} <= set(m)
+    assert (m["mean_ap"], m["nd_score"]) == (m["mAP"], m["NDS"])
 
 
 @pytest.mark.parametrize(
