@@ -7,18 +7,34 @@ What is reproduced (raoyongming/DynamicViT, `models/dyvit.py`, `losses.py`):
 - Keep rates `rho, rho^2, rho^3` of the dense layout (`GeometricSchedule`). The recipe's `tkr`
   is the final keep, so `rho = tkr ** (1 / sites)` (`tkr ** (1/3)` for three sites) unless the
   recipe sets `rho` itself; explicit `tokens.ratios` replace the geometric schedule.
-- Training: Gumbel hard selection with straight-through gradients. DynamicViT samples each
-  token's decision independently and masks dropped tokens out as attention keys; our backbone's
-  attention (`sparsekit/model/attention.py`) takes no external key mask, so that variant cannot
-  run without changing the backbone. We remove the tokens with the core's `GumbelTopKRouter`
-  instead: top-k on Gumbel-perturbed keep log-probabilities, the exact scheduled count, a
-  straight-through mask on the kept features. Removal is also the variant that makes training
-  cheaper (masking runs every block at full width, DynamicViT issue #38).
-- The ratio loss `sum_i (mean(p_keep_i) - rho_i)^2`, each term averaged over images and the
-  sum divided by the number of sites, times `ratio_weight = 2.0` (as `DiffPruningLoss`). With an
-  exact count the hard mask always meets its ratio, so the loss reads the soft keep
-  probabilities: `mean(p_keep_i)` is the expected kept fraction of the dense layout at site i
-  (removed tokens count 0), and `rho_i` is the scheduled ratio at that step of the warm-up.
+- Training, two variants (`train_mode`):
+  - `mask`, DynamicViT's own: each token's keep decision is an independent hard Gumbel-softmax
+    sample (straight-through) of the predictor's log-probabilities, multiplied by the previous
+    site's decision; no token is removed, and every later block weights the tokens as attention
+    keys by that policy (`sparsekit.model.attention.policy_attention`, DynamicViT's
+    `softmax_with_policy`: dropped tokens are masked out as keys, a token always sees itself).
+    The predictor's global half averages over the tokens the policy keeps. The dense layout
+    for the pyramid is `policy * x + sum_i dropped_i * x_i` (each token's features from the
+    site that dropped it, as the drop buffer gives at inference), so the policy's gradient
+    also flows through what the pyramid sees.
+  - `remove` (the default): the core's `GumbelTopKRouter`: top-k on Gumbel-perturbed keep
+    log-probabilities, the exact scheduled count, a straight-through mask on the kept
+    features; removed tokens leave the computation, which makes training cheaper (masking
+    runs every block at full width, DynamicViT issue #38) but gives the predictor no gradient
+    through removed tokens.
+
+  Measured on the tiny preset with the abl1 grid's protocol (300 fine-tune steps from the
+  shipped dense checkpoint, 150 of them warming up, seeds 0-2, NDS mean +- std): `mask`
+  0.2408 +- 0.0096 at TKR 0.5 and 0.2230 +- 0.0013 at 0.3, `remove` 0.2441 +- 0.0134 and
+  0.2312 +- 0.0126; a training step 290-356 ms against 233-244 ms (two threads, 40 steps,
+  alternating). Masking is no more accurate within 300 steps and is slower, so `remove` is
+  the default; `train_mode = "mask"` runs DynamicViT's own training.
+- The ratio loss `sum_i (mean(keep_i) - rho_i)^2`, each term averaged over images and the sum
+  divided by the number of sites, times `ratio_weight = 2.0` (as `DiffPruningLoss`); `rho_i` is
+  the scheduled ratio at that step of the warm-up. With `mask`, `keep_i` is the hard policy
+  (straight-through), as in DynamicViT. With `remove` the exact count always meets its ratio,
+  so the loss reads the soft keep probabilities: `mean(keep_i)` is the expected kept fraction
+  of the dense layout at site i (removed tokens count 0).
 - Learning rates: DynamicViT trains the pretrained backbone at `bone_lr_scale = 0.01` of the
   new predictors' rate (`optim_factory.py`). Recipes say it with `[train] init_lr_scale`
   (the tiny recipes: predictors at 1e-3, the detector at 0.02 of it).
@@ -32,12 +48,14 @@ need a teacher model the detector does not have. Queries are never touched.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from typing import Literal
 
 import torch
 from torch import nn
 
 from sparsekit.sparsity import (
+    KEY_POLICY,
     ComposedStrategy,
     DetectorSpec,
     DropBuffer,
@@ -53,7 +71,7 @@ from sparsekit.sparsity import (
     Warmup,
 )
 from sparsekit.sparsity.plan import SparseConfig, StreamPlan
-from sparsekit.sparsity.scorers import LocalGlobalScorer, predictor_sites
+from sparsekit.sparsity.scorers import KEEP, LocalGlobalScorer, predictor_sites
 
 
 @dataclass
@@ -64,6 +82,8 @@ class DynamicViTConfig(SparseConfig):
         rho: keep rate per site (site k keeps `rho ** k`); None derives it from `tkr`.
         tau: temperature of the Gumbel top-k relaxation in training.
         ratio_weight: weight of the ratio loss (DynamicViT: 2.0).
+        train_mode: `remove` (top-k removal in training too) or `mask` (DynamicViT's own:
+            dropped tokens masked out as attention keys); inference always removes.
         queries: DynamicViT thins image tokens only; must stay disabled.
     """
 
@@ -71,6 +91,7 @@ class DynamicViTConfig(SparseConfig):
     rho: float | None = None
     tau: float = 1.0
     ratio_weight: float = 2.0
+    train_mode: Literal["mask", "remove"] = "remove"
     queries: StreamPlan = field(default_factory=lambda: StreamPlan(enabled=False))
 
     def validate(self) -> None:
@@ -90,6 +111,8 @@ class DynamicViTConfig(SparseConfig):
             raise ValueError(f"tau: {self.tau!r} is not positive; use e.g. 1.0")
         if self.ratio_weight < 0:
             raise ValueError(f"ratio_weight: {self.ratio_weight!r} is negative; use e.g. 2.0")
+        if self.train_mode not in ("mask", "remove"):
+            raise ValueError(f"train_mode: {self.train_mode!r} is unknown; use 'mask' or 'remove'")
 
     def keep_schedule(self, spec: DetectorSpec) -> KeepSchedule:
         """Sites and keep ratios: `rho^k` at `L/4, L/2, 3L/4` unless the recipe says otherwise."""
@@ -134,6 +157,57 @@ class RatioLossScorer(nn.Module):
         return scores
 
 
+# The features each token had when the mask-mode policy dropped it (`MaskedPolicy`).
+FROZEN = "dynamicvit.frozen"
+
+
+class MaskedPolicy(StreamPolicy):
+    """DynamicViT's training: hard Gumbel-softmax keep decisions, tokens masked out as keys.
+
+    In training no token leaves the stream: the cumulative policy `[B, N]` travels as the
+    stream's `KEY_POLICY` field (the backbone's attention weights keys by it), and `finish`
+    builds the dense layout from each token's features at the site that dropped it. At
+    inference it is the plain `StreamPolicy` (top-k, tokens removed, drop buffer).
+    """
+
+    def __init__(self, scorer: RatioLossScorer, schedule: KeepSchedule, tau: float) -> None:
+        super().__init__(scorer, GumbelTopKRouter(tau), DropBuffer(), schedule)
+        self.tau = tau
+
+    def enter(self, stream: Stream, ctx: SiteContext, state: SparsityState) -> Stream:
+        if not ctx.training:
+            return super().enter(stream, ctx, state)
+        target = self.schedule.keep_ratio_at(ctx.layer, ctx.step)
+        if target is None or target >= 1.0:
+            return stream
+        scorer = self.scorer
+        assert isinstance(scorer, RatioLossScorer)
+        predictors = scorer.scorer.predictors  # type: ignore[union-attr]
+        prev = stream.fields.get(KEY_POLICY)
+        if prev is None:
+            prev = stream.x.new_ones(stream.x.shape[:2])
+        log_probs = predictors[str(ctx.layer)](stream.x, active=prev)  # [B, N, 2]
+        uniform = torch.rand(log_probs.shape, generator=ctx.generator, device=log_probs.device)
+        gumbel = -torch.log(-torch.log(uniform.clamp(1e-10, 1.0 - 1e-7)))
+        soft = ((log_probs + gumbel.to(log_probs.dtype)) / self.tau).softmax(-1)[..., KEEP]
+        hard = (soft > 0.5).to(soft.dtype)  # the argmax of two classes
+        policy = prev * (hard + (soft - soft.detach()))  # straight-through
+        dropped = (prev - policy).unsqueeze(-1)
+        state.stash[FROZEN] = state.stash.get(FROZEN, 0.0) + dropped * stream.x
+        if scorer.weight > 0:
+            loss = scorer.weight * torch.mean((policy.mean(1) - target) ** 2)
+            state.add_loss("ratio", loss)
+        return replace(stream, fields={**stream.fields, KEY_POLICY: policy})
+
+    def finish(self, stream: Stream, state: SparsityState, key: str) -> Stream:
+        policy = stream.fields.get(KEY_POLICY)
+        if policy is None:
+            return super().finish(stream, state, key)
+        fields = {k: v for k, v in stream.fields.items() if k != KEY_POLICY}
+        x = policy.unsqueeze(-1) * stream.x + state.stash.pop(FROZEN)
+        return replace(stream, x=x, fields=fields)
+
+
 class DynamicViTStrategy(ComposedStrategy):
     """DynamicViT: a local+global predictor drops image tokens at 1/4, 2/4, 3/4 of the depth."""
 
@@ -142,10 +216,21 @@ class DynamicViTStrategy(ComposedStrategy):
     def __init__(self, config: DynamicViTConfig, spec: DetectorSpec) -> None:
         super().__init__(config, spec)
         schedule = config.keep_schedule(spec)
-        scorer = LocalGlobalScorer(spec.backbone_dim, schedule.schedule.ratios())
-        self.policies["backbone"] = StreamPolicy(
-            scorer=RatioLossScorer(scorer, schedule, config.ratio_weight),
-            router=GumbelTopKRouter(config.tau),
-            buffer=DropBuffer(),
-            schedule=schedule,
-        )
+        predictors = LocalGlobalScorer(spec.backbone_dim, schedule.schedule.ratios())
+        scorer = RatioLossScorer(predictors, schedule, config.ratio_weight)
+        if config.train_mode == "mask":
+            self.policies["backbone"] = MaskedPolicy(scorer, schedule, config.tau)
+        else:
+            self.policies["backbone"] = StreamPolicy(
+                scorer=scorer,
+                router=GumbelTopKRouter(config.tau),
+                buffer=DropBuffer(),
+                schedule=schedule,
+            )
+
+    def enter(self, stream: Stream, ctx: SiteContext, state: SparsityState) -> Stream:
+        stream = super().enter(stream, ctx, state)
+        policy = stream.fields.get(KEY_POLICY)
+        if policy is not None:  # masked training: the share of tokens still kept
+            state.fractions[ctx.name] = float(policy.detach().mean())
+        return stream

@@ -180,22 +180,40 @@ class Attention(nn.Module):
         self.norm = nn.LayerNorm(dim) if inner_norm else nn.Identity()
         self.proj = nn.Linear(dim, dim)
 
-    def forward(self, x: Tensor, geometry: TokenGeometry, is_global: bool) -> Tensor:
-        """Attention over the stream's tokens `x` `[B, N, C]`; returns `[B, N, C]`."""
+    def forward(
+        self,
+        x: Tensor,
+        geometry: TokenGeometry,
+        is_global: bool,
+        key_policy: Tensor | None = None,
+    ) -> Tensor:
+        """Attention over the stream's tokens `x` `[B, N, C]`; returns `[B, N, C]`.
+
+        Args:
+            key_policy: optional `[B, N]` weights in [0, 1] of the tokens as keys (a token
+                always sees itself); see `policy_attention`.
+        """
         if is_global:
-            out = self.attend(self.qkv(x), geometry.rope_global, None)
-        elif (layout := geometry.windows).mask is None:
+            out = self.attend(self.qkv(x), geometry.rope_global, None, key_policy)
+            return self.proj(self.norm(out))
+        layout = geometry.windows
+        policy = None if key_policy is None else layout.group(key_policy.unsqueeze(-1))[..., 0]
+        if layout.mask is None:
             # Full windows: group the C-wide input (a third of the 3C-wide qkv's traffic, as
             # many rows), so the sparse path moves no more memory than the dense partition.
-            out = layout.ungroup(self.attend(self.qkv(layout.group(x)), geometry.rope_window, None))
+            out = self.attend(self.qkv(layout.group(x)), geometry.rope_window, None, policy)
         else:
             # Padded windows: project the tokens first, so no matrix product runs on padding.
             qkv = layout.group(self.qkv(x))  # [G, M, 3C]
-            out = layout.ungroup(self.attend(qkv, geometry.rope_window, layout.mask))
-        return self.proj(self.norm(out))
+            out = self.attend(qkv, geometry.rope_window, layout.mask, policy)
+        return self.proj(self.norm(layout.ungroup(out)))
 
     def attend(
-        self, qkv: Tensor, rope: tuple[Tensor, Tensor] | None, key_mask: Tensor | None
+        self,
+        qkv: Tensor,
+        rope: tuple[Tensor, Tensor] | None,
+        key_mask: Tensor | None,
+        key_policy: Tensor | None = None,
     ) -> Tensor:
         """Scaled dot-product attention inside each group of `qkv` `[G, M, 3C]`: `[G, M, C]`.
 
@@ -203,6 +221,7 @@ class Attention(nn.Module):
             qkv: projected queries, keys and values, grouped (an image, or a window).
             rope: RoPE tables broadcastable to `[G, heads, M, d]`, or None.
             key_mask: `[G, M]`, True where a key takes part; None when all do.
+            key_policy: `[G, M]` soft key weights (`policy_attention`), or None.
         """
         g, m, c3 = qkv.shape
         q, k, v = qkv.view(g, m, 3, self.heads, -1).permute(2, 0, 3, 1, 4).unbind(0)
@@ -211,7 +230,10 @@ class Attention(nn.Module):
             cos, sin = (t.to(q.dtype) for t in rope)
             q, k = apply_rope(q, cos, sin), apply_rope(k, cos, sin)
         mask = None if key_mask is None else key_mask[:, None, None, :]
-        out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)  # [G, heads, M, d]
+        if key_policy is None:
+            out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)  # [G, heads, M, d]
+        else:
+            out = policy_attention(q, k, v, key_policy, mask)
         return out.transpose(1, 2).reshape(g, m, c3 // 3)
 
     def forward_grid(self, x: Tensor, geometry: GridGeometry, is_global: bool) -> Tensor:
@@ -229,6 +251,40 @@ class Attention(nn.Module):
         out = self.attend(self.qkv(windows), geometry.rope_window, geometry.window_mask)
         out = unpartition_windows(out, window, b, hp, wp)[:, :h, :w]
         return self.proj(self.norm(out))
+
+
+# DynamicViT's `softmax_with_policy` epsilon.
+POLICY_EPS = 1e-6
+
+
+def policy_attention(
+    q: Tensor, k: Tensor, v: Tensor, policy: Tensor, mask: Tensor | None = None
+) -> Tensor:
+    """Attention whose keys are weighted by a differentiable keep policy (DynamicViT training).
+
+    DynamicViT's `softmax_with_policy` (raoyongming/DynamicViT, `models/dyvit.py`): the
+    exponentiated scores are multiplied by each key's policy `p_j` (1 on the diagonal: a token
+    always sees itself) and normalised with a small epsilon, `a_ij = (e_ij p_j + eps / N) /
+    (sum_j e_ij p_j + eps)`. With a hard 0/1 policy dropped tokens are masked out as keys, and
+    the policy's straight-through gradient tells the predictor what each key was worth.
+
+    Args:
+        q, k, v: `[G, heads, M, d]`.
+        policy: `[G, M]` key weights in [0, 1].
+        mask: optional `[G, 1, 1, M]` boolean, True where a key exists (padding is False).
+    """
+    m = q.shape[-2]
+    logits = (q @ k.transpose(-2, -1)) * q.shape[-1] ** -0.5  # [G, heads, M, M]
+    if mask is not None:
+        logits = logits.masked_fill(~mask, -torch.inf)
+    p = policy[:, None, None, :].to(torch.float32)
+    eye = torch.eye(m, dtype=p.dtype, device=p.device)
+    p = p + (1.0 - p) * eye
+    weights = (logits - logits.amax(-1, keepdim=True)).float().exp() * p
+    weights = (weights + POLICY_EPS / m) / (weights.sum(-1, keepdim=True) + POLICY_EPS)
+    if mask is not None:
+        weights = weights * mask
+    return weights.to(v.dtype) @ v
 
 
 class GridGeometry:
@@ -312,5 +368,6 @@ __all__ = [
     "TokenGeometry",
     "WindowLayout",
     "partition_windows",
+    "policy_attention",
     "unpartition_windows",
 ]

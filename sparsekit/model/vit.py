@@ -24,7 +24,7 @@ from sparsekit.model.attention import Attention, GridGeometry, TokenGeometry
 from sparsekit.model.rope import Rotary2D
 from sparsekit.sparsity.site import SiteContext, SparsityState
 from sparsekit.sparsity.strategy import Strategy
-from sparsekit.sparsity.stream import Stream
+from sparsekit.sparsity.stream import KEY_POLICY, Stream
 
 
 @dataclass
@@ -186,9 +186,17 @@ class Block(nn.Module):
         self.norm2 = nn.LayerNorm(config.dim)
         self.mlp = Mlp(config.dim, config.mlp_hidden, config.mlp, config.mlp_norm)
 
-    def forward(self, x: Tensor, geometry: TokenGeometry, is_global: bool) -> Tensor:
-        """The block on a stream's tokens `x` `[B, N, C]` at the positions of `geometry`."""
-        x = x + drop_path(self.attn(self.norm1(x), geometry, is_global), self.drop, self.training)
+    def forward(
+        self,
+        x: Tensor,
+        geometry: TokenGeometry,
+        is_global: bool,
+        key_policy: Tensor | None = None,
+    ) -> Tensor:
+        """The block on a stream's tokens `x` `[B, N, C]` at the positions of `geometry`
+        (`key_policy` `[B, N]`: optional soft weights of the tokens as attention keys)."""
+        attn = self.attn(self.norm1(x), geometry, is_global, key_policy)
+        x = x + drop_path(attn, self.drop, self.training)
         return x + drop_path(self.mlp(self.norm2(x)), self.drop, self.training)
 
     def forward_grid(self, x: Tensor, geometry: GridGeometry, is_global: bool) -> Tensor:
@@ -347,7 +355,8 @@ class SparseViT(nn.Module):
                 geometry = TokenGeometry(
                     stream.fields["pos"], grid, self.config.window, self.rotary, x.dtype
                 )
-            stream = stream.with_x(block(stream.x, geometry, i in self.global_layers))
+            policy = stream.fields.get(KEY_POLICY)
+            stream = stream.with_x(block(stream.x, geometry, i in self.global_layers, policy))
             stream = strategy.exit(stream, ctx, state)
         if ctx is not None:
             stream = strategy.finish(stream, ctx, state)

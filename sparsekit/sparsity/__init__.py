@@ -13,9 +13,10 @@ from sparsekit.sparsity.schedules import (
 )
 from sparsekit.sparsity.site import DetectorSpec, SiteContext, SparsityState
 from sparsekit.sparsity.strategy import ComposedStrategy, Strategy, StrategyConfig, StreamPolicy
-from sparsekit.sparsity.stream import Routing, Scores, Stream
+from sparsekit.sparsity.stream import KEY_POLICY, Routing, Scores, Stream
 
 __all__ = [
+    "KEY_POLICY",
     "Buffer",
     "ComposedStrategy",
     "DetectorSpec",

@@ -7,6 +7,9 @@ from dataclasses import dataclass, field, replace
 import torch
 from torch import Tensor
 
+# The token field by which a strategy weights tokens as attention keys (`Stream.fields`).
+KEY_POLICY = "key_policy"
+
 
 @dataclass
 class Stream:
@@ -18,7 +21,9 @@ class Stream:
         total: number of items in the dense layout (tokens per image, or queries).
         fields: per-item tensors that travel with `x`, each `[B, N, ...]`: grid positions
             `"pos"` `[B, N, 2]` (row, col) for tokens, reference points `"ref"` `[B, N, 3]` for
-            queries, anything else a model needs gathered alongside.
+            queries, `KEY_POLICY` `[B, N]` for tokens whose attention weights keys by a soft
+            keep policy (DynamicViT's masked training; the backbone passes it to every block),
+            anything else a model needs gathered alongside.
     """
 
     x: Tensor

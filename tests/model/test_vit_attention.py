@@ -160,3 +160,34 @@ def test_gradients_equal_those_of_brute_force_attention(is_global):
     ref = brute_attention(attn, x, pos, allowed, span)
     (ref_grad,) = torch.autograd.grad(ref.square().sum(), x)
     torch.testing.assert_close(grad, ref_grad, rtol=1e-9, atol=1e-9)
+
+
+@pytest.mark.parametrize("is_global", [False, True])
+def test_key_policy_masks_dropped_keys_and_every_token_still_sees_itself(is_global):
+    # DynamicViT's softmax_with_policy with a hard 0/1 policy is attention over the kept keys
+    # plus the query's own token (up to its epsilon of 1e-6).
+    torch.manual_seed(7)
+    grid, window, b, keep = (7, 10), 4, 2, 40  # partial windows: padding and policy together
+    attn = Attention(DIM, HEADS).double()
+    pos = random_subset(b, grid, keep, seed=8)
+    x = torch.randn(b, keep, DIM, dtype=torch.float64)
+    policy = (torch.rand(b, keep, generator=torch.Generator().manual_seed(9)) < 0.5).double()
+    geometry = TokenGeometry(pos, grid, window, Rotary2D(DIM // HEADS), torch.float64)
+    out = attn(x, geometry, is_global, key_policy=policy)
+    allowed = torch.ones(b, keep, keep, dtype=torch.bool) if is_global else same_window(pos, window)
+    allowed = allowed & (policy.bool().unsqueeze(1) | torch.eye(keep, dtype=torch.bool))
+    ref = brute_attention(attn, x, pos, allowed, max(grid) if is_global else window)
+    torch.testing.assert_close(out, ref, rtol=1e-4, atol=1e-4)
+    ones = attn(x, geometry, is_global, key_policy=torch.ones(b, keep, dtype=torch.float64))
+    torch.testing.assert_close(ones, attn(x, geometry, is_global), rtol=1e-5, atol=1e-5)
+
+
+def test_key_policy_gradient_reaches_the_dropped_keys():
+    # The predictor learns what a dropped key was worth: d(out)/d(policy_j) is not zero there.
+    attn = Attention(DIM, HEADS)
+    pos = grid_positions((4, 4)).expand(1, -1, -1)
+    geometry = TokenGeometry(pos, (4, 4), 4, None, torch.float32)
+    x = torch.randn(1, 16, DIM)
+    policy = torch.tensor([[1.0, 0.0] * 8], requires_grad=True)
+    (grad,) = torch.autograd.grad(attn(x, geometry, True, key_policy=policy).square().sum(), policy)
+    assert torch.isfinite(grad).all() and (grad[0, 1::2].abs() > 0).all()

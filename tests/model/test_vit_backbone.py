@@ -1,11 +1,14 @@
 """SparseViT end to end: the sparse path under real strategies against the plain dense path."""
 
+import dataclasses
+
 import pytest
 import torch
 
 from sparsekit.errors import UserError
 from sparsekit.model.vit import SparseViT, ViTConfig
 from sparsekit.sparsity import (
+    KEY_POLICY,
     ComposedStrategy,
     DetectorSpec,
     DropBuffer,
@@ -141,3 +144,32 @@ def test_spec_fields_describe_the_sites():
         "window": 4,
         "grid": (6, 10),
     }
+
+
+class MaskOneToken(Strategy):
+    """Masks token 0 of every image out as an attention key from block 0 on (`KEY_POLICY`)."""
+
+    def enter(self, stream, ctx, state):
+        policy = torch.ones(stream.x.shape[:2])
+        policy[:, 0] = 0.0
+        return dataclasses.replace(stream, fields={**stream.fields, KEY_POLICY: policy})
+
+    def finish(self, stream, ctx, state):
+        fields = {k: v for k, v in stream.fields.items() if k != KEY_POLICY}
+        return dataclasses.replace(stream, fields=fields)
+
+
+def test_a_key_policy_field_reaches_every_block_s_attention():
+    # A token masked out as a key in every block cannot influence any other token's output.
+    torch.manual_seed(0)
+    model = SparseViT(small_config(stem="patch")).eval()
+    images = torch.randn(VIEWS, 3, *SIZE)
+    strategy = MaskOneToken(StrategyConfig(name="test"), spec_for(model))
+    out, _ = run(model, images, strategy)
+    changed = images.clone()
+    changed[:, :, :16, :16] += 1.0  # the pixels of token 0 (patch 16) only
+    out2, _ = run(model, changed, strategy)
+    others = torch.ones(out.shape[-2:], dtype=torch.bool)
+    others[0, 0] = False
+    assert not torch.allclose(out[..., 0, 0], out2[..., 0, 0])
+    torch.testing.assert_close(out[..., others], out2[..., others], rtol=1e-5, atol=1e-5)

@@ -9,9 +9,9 @@ from torch import nn
 from sparsekit.bench.inputs import bench_batch
 from sparsekit.model.config import DetectorConfig
 from sparsekit.model.detector import Detector
-from sparsekit.sparsity import DetectorSpec, Scores, SiteContext, SparsityState, Stream
+from sparsekit.sparsity import KEY_POLICY, DetectorSpec, Scores, SiteContext, SparsityState, Stream
 from sparsekit.sparsity.plan import StreamPlan
-from sparsekit.testing.conformance import SPEC, run_pass, synthetic_streams
+from sparsekit.testing.conformance import CHECKS, SPEC, run_pass, synthetic_streams
 
 VIT_B = dataclasses.replace(SPEC, backbone_layers=12, global_layers=(1, 3, 5, 7, 9, 11))
 
@@ -58,6 +58,7 @@ def test_queries_pass_through_untouched():
         ({"rho": 0.7, "tokens": StreamPlan(ratios=[0.7, 0.5, 0.3])}, "rho"),
         ({"tau": 0.0}, "tau"),
         ({"ratio_weight": -1.0}, "ratio_weight"),
+        ({"train_mode": "drop"}, "train_mode"),
     ],
 )
 def test_config_rejects_bad_values_naming_the_key(keys, field):
@@ -121,7 +122,7 @@ def test_inference_keeps_the_highest_keep_probabilities():
 
 
 def test_training_mask_is_hard_forward_and_differentiable():
-    strategy = build(tkr=0.5).train()
+    strategy = build(tkr=0.5, train_mode="remove").train()
     tokens, _ = synthetic_streams(SPEC, 2, 0)
     state = SparsityState()
     ctx = SiteContext(kind="backbone", layer=1, spec=SPEC, training=True,
@@ -154,7 +155,8 @@ def test_dense_layout_holds_dropped_tokens_as_they_were_when_dropped():
     assert torch.allclose(out.x - tokens.x, dropped_at.unsqueeze(-1).expand_as(out.x), atol=1e-5)
 
 
-def test_detector_trains_with_dynamicvit():
+@pytest.mark.parametrize("mode", ["mask", "remove"])
+def test_detector_trains_with_dynamicvit(mode):
     cfg = DetectorConfig.preset("tiny")
     vit = dataclasses.replace(cfg.vit, depth=4, global_layers=(1, 3))
     decoder = dataclasses.replace(cfg.decoder, dim=64, ffn_dim=128, num_init_queries=40,
@@ -162,7 +164,7 @@ def test_detector_trains_with_dynamicvit():
     cfg = dataclasses.replace(cfg, image_size=(64, 96), fpn_dim=64, vit=vit, decoder=decoder)
     torch.manual_seed(0)
     detector = Detector(cfg)
-    detector.strategy = build(detector.spec, tkr=0.3)
+    detector.strategy = build(detector.spec, tkr=0.3, train_mode=mode)
     batch = bench_batch(cfg, 0)
     batch["boxes"] = [torch.tensor([[12.0, 1.0, 0.8, 4.5, 1.9, 1.6, 0.2, 2.0, 0.0]])]
     batch["labels"] = [torch.tensor([0])]
@@ -172,4 +174,80 @@ def test_detector_trains_with_dynamicvit():
     predictor = detector.strategy.policies["backbone"].scorer.scorer.predictors["1"]
     assert losses["strategy.ratio"] > 0
     assert predictor.head[-2].weight.grad.abs().sum() > 0
-    assert out.state.fractions["backbone.3"] == pytest.approx(0.3, abs=1 / 24)
+    if mode == "remove":
+        assert out.state.fractions["backbone.3"] == pytest.approx(0.3, abs=1 / 24)
+    else:  # every token stays; the fraction is the policy's (its sampled keeps), and shrinks
+        fractions = [out.state.fractions[f"backbone.{i}"] for i in (1, 2, 3)]
+        assert 0 < fractions[2] <= fractions[1] <= fractions[0] < 1
+
+
+def masked_training_pass(tkr: float, blocks_add: float = 0.0):
+    """Every backbone site of SPEC in mask-mode training; each block adds `blocks_add`."""
+    strategy = build(tkr=tkr, train_mode="mask").train()
+    tokens, _ = synthetic_streams(SPEC, 2, 0)
+    state, gen = SparsityState(), torch.Generator().manual_seed(0)
+    stream, policies = tokens, []
+    for layer in range(SPEC.backbone_layers):
+        ctx = SiteContext(kind="backbone", layer=layer, spec=SPEC, training=True, generator=gen)
+        stream = strategy.enter(stream, ctx, state)
+        policies.append(stream.fields.get(KEY_POLICY))
+        stream = strategy.exit(stream.with_x(stream.x + blocks_add), ctx, state)
+    return strategy, tokens, state, policies, strategy.finish(stream, ctx, state)
+
+
+def test_mask_mode_keeps_every_token_under_a_hard_cumulative_policy():
+    strategy, tokens, state, policies, out = masked_training_pass(tkr=0.3)
+    sites = sorted(strategy.planned_ratios("backbone"))
+    assert all(policies[i] is None for i in range(sites[0]))
+    kept = [policies[i].detach() for i in sites]
+    assert all(set(p.unique().tolist()) <= {0.0, 1.0} for p in kept)
+    assert all(torch.all(b <= a) for a, b in zip(kept, kept[1:], strict=False))  # dropped stays
+    assert kept[-1].sum() < kept[0].sum()
+    assert out.count == tokens.total and KEY_POLICY not in out.fields
+
+
+def test_mask_mode_ratio_loss_is_the_hard_policy_mean_against_rho():
+    strategy, _, state, policies, _ = masked_training_pass(tkr=0.3)
+    ratios = strategy.planned_ratios("backbone")
+    expected = sum(
+        torch.mean((policies[layer].detach().mean(1) - target) ** 2)
+        for layer, target in ratios.items()
+    )
+    assert math.isclose(
+        state.losses["ratio"].item(), 2.0 / len(ratios) * expected.item(), rel_tol=1e-6
+    )
+
+
+def test_mask_mode_dense_layout_takes_each_token_from_the_site_that_dropped_it():
+    strategy, tokens, _, policies, out = masked_training_pass(tkr=0.3, blocks_add=1.0)
+    sites = sorted(strategy.planned_ratios("backbone"))
+    blocks = float(SPEC.backbone_layers)
+    dropped_at = torch.full(tokens.index.shape, blocks)
+    alive = torch.ones(tokens.index.shape, dtype=torch.bool)
+    for layer in sites:
+        now = policies[layer].detach().bool()
+        dropped_at[alive & ~now] = layer
+        alive = now
+    assert torch.allclose(out.x.detach() - tokens.x, dropped_at.unsqueeze(-1).expand_as(out.x))
+
+
+def test_mask_mode_policy_gets_gradients_through_the_dense_layout():
+    strategy, tokens, state, policies, out = masked_training_pass(tkr=0.3, blocks_add=1.0)
+    out.x.square().sum().backward()
+    predictor = strategy.policies["backbone"].scorer.scorer.predictors["1"]
+    assert predictor.head[-2].weight.grad.abs().sum() > 0
+
+
+@dataclasses.dataclass
+class MaskedConfig(DynamicViTConfig):
+    train_mode: str = "mask"
+
+
+class MaskedDynamicViT(DynamicViTStrategy):
+    config_class = MaskedConfig
+
+
+@pytest.mark.parametrize("check", sorted(CHECKS))
+@pytest.mark.parametrize("tkr", [0.5, 0.2])
+def test_mask_mode_passes_the_conformance_kit(check, tkr):
+    CHECKS[check](MaskedDynamicViT, tkr)
