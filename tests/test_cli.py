@@ -73,3 +73,25 @@ def test_an_interrupted_train_or_grid_says_how_to_resume(cli, monkeypatch, tmp_p
     )
     code, _, err = cli("grid", "--merge", str(tmp_path / "a"), "--out", str(tmp_path / "m"))
     assert (code, err.strip()) == (130, "interrupted")
+
+
+def test_warnings_print_as_one_line_without_source():
+    # A command that warns (as evaluation does about skipped boxes) shows `warning: ...` only,
+    # not Python's file:line and source line.
+    script = (
+        "import sys, warnings\n"
+        "import sparsekit.commands.check as check\n"
+        "from sparsekit import cli\n"
+        "from sparsekit.eval.filters import SkippedBoxesWarning\n"
+        "def run(args):\n"
+        "    warnings.warn(SkippedBoxesWarning('gt.json: 3 of 9 boxes not evaluated'))\n"
+        "    return 0\n"
+        "check.run = run\n"
+        "sys.exit(cli.main(['check', 'recipes/tiny/dense.toml']))\n"
+    )
+    root = Path(__file__).resolve().parents[1]
+    proc = subprocess.run(
+        [sys.executable, "-c", script], cwd=root, capture_output=True, text=True, check=False
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stderr == "warning: gt.json: 3 of 9 boxes not evaluated\n"
