@@ -14,7 +14,9 @@ def read_toml(path: Path) -> dict[str, Any]:
     try:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
-        raise UserError("file not found; give the path of a TOML recipe", file=str(path)) from None
+        raise UserError(
+            "file not found; give the path of an existing TOML file", file=str(path)
+        ) from None
     except (IsADirectoryError, PermissionError, UnicodeDecodeError) as err:
         raise UserError(
             f"cannot read ({err.__class__.__name__}); give a UTF-8 TOML file", file=str(path)
