@@ -211,6 +211,12 @@ def execute_run(
             recipe, train=dataclasses.replace(recipe.train, init=str(init))
         )
     check_same_recipe(folder, recipe)
+    if recipe.train.threads:
+        # Training sets these threads too, but a run resumed after its training finished
+        # skips it: its evaluation and timing must still run under the run's own threads.
+        import torch
+
+        torch.set_num_threads(recipe.train.threads)
     start = time.monotonic()
     resumed = (folder / LAST).is_file()
     if not (folder / FINAL).is_file():  # written last: training of this run is complete

@@ -1,0 +1,54 @@
+"""Kills at chosen moments of a grid or a training, then `--resume`: what the kill-fuzz audit of
+the micro grid found. A SIGKILL runs no clean-up, so its leftovers are planted by hand."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import torch
+from grid_builders import HEADER, ROWS, write_grid
+
+from sparsekit.grid import runner
+from sparsekit.grid.expand import load_grid
+
+MICRO = Path(__file__).resolve().parent / "micro.toml"
+
+
+def micro_grid(folder: Path, cache: Path) -> Path:
+    override = f"'data.cache_dir=\"{cache}\"'"
+    text = HEADER.replace("seeds = [0]", f"seeds = [0]\nset = [{override}]")
+    return write_grid(folder, text + "\n[finetune]\nsteps = 2\ncheckpoint_every = 1\n" + ROWS)
+
+
+def test_a_run_resumed_after_its_training_is_evaluated_and_timed_under_train_threads(
+    tmp_path, monkeypatch, scene_cache
+):
+    # Killed during evaluation or timing: final.pt is there, so training (which set the
+    # threads in the uninterrupted grid) is skipped; the numbers must still come from
+    # train.threads, not the machine's default (measured: NDS off in the 9th digit and the
+    # latency taken on 2 threads instead of 1).
+    grid = load_grid(micro_grid(tmp_path, scene_cache), ["train.threads=1"], out=tmp_path / "o")
+    run = grid.runs[0]
+    folder = tmp_path / "o" / "runs" / run.id
+    folder.mkdir(parents=True)
+    (folder / "final.pt").write_bytes(b"")
+    seen: dict[str, int] = {}
+
+    def evaluate(*args: Any, **kwargs: Any) -> dict[str, float]:
+        seen["eval"] = torch.get_num_threads()
+        return dict.fromkeys(runner.METRICS, 0.5)
+
+    def bench(*args: Any) -> None:
+        seen["bench"] = torch.get_num_threads()
+
+    monkeypatch.setattr("sparsekit.train.evaluate.evaluate", evaluate)
+    monkeypatch.setattr(runner, "bench_run", bench)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        record = runner.execute_run(run, grid, tmp_path / "o", None, 1, progress=False)
+    finally:
+        torch.set_num_threads(threads)
+    assert seen == {"eval": 1, "bench": 1}
+    assert record["metrics"]["NDS"] == 0.5
