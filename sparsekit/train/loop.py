@@ -250,8 +250,19 @@ class Trainer:
         if not (self.world.main and path.exists()):
             return
         lines = path.read_text(encoding="utf-8").splitlines()
-        kept = [ln for ln in lines if ln.strip() and json.loads(ln)["step"] <= self.position.step]
+        kept = [ln for ln in lines if _logged_step(ln) <= self.position.step]
         atomic_write_text(path, "".join(ln + "\n" for ln in kept))
+
+
+def _logged_step(line: str) -> float:
+    """The step of a metrics.jsonl line; infinite (so trimmed) for a blank line or one torn by
+    a kill mid-write, which the resumed run writes again."""
+    try:
+        record = json.loads(line)
+    except json.JSONDecodeError:
+        return math.inf
+    step = record.get("step") if isinstance(record, dict) else None
+    return step if isinstance(step, int) else math.inf
 
 
 def train(recipe: Recipe, out: Path, resume: bool = False) -> Path:

@@ -3,14 +3,18 @@ the micro grid found. A SIGKILL runs no clean-up, so its leftovers are planted b
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any
 
+import pytest
 import torch
 from grid_builders import HEADER, ROWS, write_grid
 
+from sparsekit.cli import main
 from sparsekit.grid import runner
 from sparsekit.grid.expand import load_grid
+from sparsekit.train.loop import Trainer
 
 MICRO = Path(__file__).resolve().parent / "micro.toml"
 
@@ -52,3 +56,43 @@ def test_a_run_resumed_after_its_training_is_evaluated_and_timed_under_train_thr
         torch.set_num_threads(threads)
     assert seen == {"eval": 1, "bench": 1}
     assert record["metrics"]["NDS"] == 0.5
+
+
+def train_micro(out: Path, cache: Path, *extra: str) -> int:
+    sets = [f"data.cache_dir={json.dumps(str(cache))}", "train.steps=3", "train.log_every=1"]
+    args = [a for s in sets for a in ("--set", s)]
+    return main(["train", str(MICRO), "--out", str(out), *args, *extra])
+
+
+class Killed(BaseException):
+    """Stands for SIGKILL: nothing after it runs (but `finally` does; the leftovers of a real
+    kill are planted by hand)."""
+
+
+def test_train_resume_over_a_torn_metrics_line_continues_exactly(
+    tmp_path, scene_cache, monkeypatch
+):
+    # A kill (or a full disk) while appending a log line leaves it torn; --resume used to fail
+    # with a JSONDecodeError traceback in trim_log, leaving the run unresumable.
+    whole, cut = tmp_path / "whole", tmp_path / "cut"
+    assert train_micro(whole, scene_cache) == 0
+    step = Trainer.step
+
+    def dies_at_the_third_step(self: Trainer, batch: dict[str, Any]) -> dict[str, float]:
+        if self.position.step == 2:  # steps 1 and 2 done and checkpointed
+            raise Killed
+        return step(self, batch)
+
+    monkeypatch.setattr(Trainer, "step", dies_at_the_third_step)
+    with pytest.raises(Killed):
+        train_micro(cut, scene_cache)
+    monkeypatch.undo()
+    log = cut / "metrics.jsonl"
+    assert [json.loads(line)["step"] for line in log.read_text().splitlines()] == [1, 2]
+    log.write_text(log.read_text() + '{"step": 3, "lo')
+    assert train_micro(cut, scene_cache, "--resume") == 0
+    assert [json.loads(line)["step"] for line in log.read_text().splitlines()] == [1, 2, 3]
+    a = torch.load(whole / "final.pt", weights_only=True)["model"]
+    b = torch.load(cut / "final.pt", weights_only=True)["model"]
+    assert a.keys() == b.keys()
+    assert all(torch.equal(a[k], b[k]) for k in a)
