@@ -95,8 +95,10 @@ def merge(folders: list[Path], out: Path) -> int:
     """Combine results of shard outputs (deduplicated by run id) and write the tables."""
     from sparsekit.grid.results import RESULTS, merge_results, read_results, write_results
     from sparsekit.grid.runner import check_out
+    from sparsekit.train.checkpoint import remove_stale_temps
 
     check_out(out, resume=True)  # merging adds to what OUT holds; it must be a folder
+    remove_stale_temps(out)  # of an earlier merge killed while writing there
     sources = []
     for folder in folders:
         path = folder / RESULTS

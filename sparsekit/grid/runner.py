@@ -73,6 +73,7 @@ def run_grid(grid: Grid, options: GridOptions) -> list[dict[str, Any]]:
     runs = shard_runs(grid.runs, options.shard)
     check_finished_match(runs, done, results)
     out.mkdir(parents=True, exist_ok=True)
+    remove_stale_temps_of_grid(out)
     atomic_write_text(out / "grid.toml", grid.path.read_text(encoding="utf-8"))
     cut_torn_tail(results)
     pending = [r for r in runs if r.id not in done]
@@ -94,6 +95,17 @@ def run_grid(grid: Grid, options: GridOptions) -> list[dict[str, Any]]:
         tqdm.write(summary_line(record))
     bar.close()
     return read_results(results)
+
+
+def remove_stale_temps_of_grid(out: Path) -> None:
+    """Delete the temporary files a killed attempt left in OUT, the pre-training and every run
+    folder (with its evaluation): runs finished before the kill are not trained again, so
+    training's own sweep would never reach theirs."""
+    from sparsekit.train.checkpoint import remove_stale_temps
+
+    runs = sorted((out / RUNS_DIR).iterdir()) if (out / RUNS_DIR).is_dir() else []
+    for folder in [out, out / PRETRAIN_DIR, *runs, *(run / "eval" for run in runs)]:
+        remove_stale_temps(folder)
 
 
 def check_finished_match(runs: list[Run], done: dict[str, dict[str, Any]], path: Path) -> None:

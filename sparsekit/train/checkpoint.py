@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import random
+import re
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -23,6 +24,26 @@ def save_checkpoint(path: Path, payload: dict[str, Any]) -> None:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+# What an atomic write (`save_checkpoint`, `atomic_write_text`) killed before its rename leaves
+# beside its target: `.NAME.XXXXXXXX.tmp`, the random part as `tempfile.mkstemp` makes it.
+STALE_TEMP = re.compile(r"^\..+\.[a-z0-9_]{8}\.tmp$")
+
+
+def remove_stale_temps(folder: Path) -> list[Path]:
+    """Delete what atomic writes killed before their rename left in `folder` (not below it).
+
+    A kill (SIGKILL, OOM, power) skips the writer's own clean-up, so without this a resumed
+    folder keeps a checkpoint-sized temporary file per kill for good. Call it only where no
+    other process writes into `folder` at the time. Returns the files removed, sorted.
+    """
+    if not folder.is_dir():
+        return []
+    stale = sorted(p for p in folder.iterdir() if STALE_TEMP.match(p.name) and p.is_file())
+    for path in stale:
+        path.unlink(missing_ok=True)
+    return stale
 
 
 def rng_state() -> dict[str, Any]:

@@ -19,7 +19,12 @@ from sparsekit.errors import UserError
 from sparsekit.model.detector import Detector
 from sparsekit.recipe import Recipe, atomic_write_text
 from sparsekit.train.build import build_detector, load_weights, read_checkpoint
-from sparsekit.train.checkpoint import restore_rng_state, rng_state, save_checkpoint
+from sparsekit.train.checkpoint import (
+    remove_stale_temps,
+    restore_rng_state,
+    rng_state,
+    save_checkpoint,
+)
 from sparsekit.train.distributed import World, all_mean, close_world, init_world
 
 LAST = "last.pt"
@@ -277,6 +282,8 @@ def train(recipe: Recipe, out: Path, resume: bool = False) -> Path:
         if resume and not (out / LAST).is_file():
             raise UserError(f"nothing to resume: no {LAST}; run without --resume", file=str(out))
         out.mkdir(parents=True, exist_ok=True)
+        if world.main:  # what an earlier, killed attempt was writing when it died
+            remove_stale_temps(out)
         trainer = Trainer(recipe, out, train_batches(recipe, world.rank, world.size), world)
         if resume:
             trainer.resume(out / LAST)

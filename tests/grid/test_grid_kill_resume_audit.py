@@ -4,6 +4,7 @@ the micro grid found. A SIGKILL runs no clean-up, so its leftovers are planted b
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -14,6 +15,8 @@ from grid_builders import HEADER, ROWS, write_grid
 from sparsekit.cli import main
 from sparsekit.grid import runner
 from sparsekit.grid.expand import load_grid
+from sparsekit.grid.results import read_results
+from sparsekit.train.checkpoint import remove_stale_temps
 from sparsekit.train.loop import Trainer
 
 MICRO = Path(__file__).resolve().parent / "micro.toml"
@@ -23,6 +26,86 @@ def micro_grid(folder: Path, cache: Path) -> Path:
     override = f"'data.cache_dir=\"{cache}\"'"
     text = HEADER.replace("seeds = [0]", f"seeds = [0]\nset = [{override}]")
     return write_grid(folder, text + "\n[finetune]\nsteps = 2\ncheckpoint_every = 1\n" + ROWS)
+
+
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory, scene_cache) -> tuple[Path, Path]:
+    """The micro grid (dense and random at 0.5) run to the end: (grid file, out)."""
+    folder = tmp_path_factory.mktemp("grid")
+    grid = micro_grid(folder, scene_cache)
+    assert main(["grid", str(grid), "--out", str(folder / "out"), "--quiet"]) == 0
+    return grid, folder / "out"
+
+
+# What SIGKILL leaves mid atomic write: mkstemp's `.NAME.XXXXXXXX.tmp` beside the target.
+PLANTED = (
+    "runs/dense-s0/.last.pt.ab12cd34.tmp",  # a finished run: never trained again
+    "runs/dense-s0/.recipe.toml.r81bix1l.tmp",
+    "runs/dense-s0/eval/.eval.json.zz_9y8x7.tmp",
+    "runs/random-0.5-s0/.last.pt.y47rncfz.tmp",  # the run killed mid-training
+    "pretrain/.final.pt.0a1b2c3d.tmp",
+    ".results.md.k9k9k9k9.tmp",
+    ".frontier.png.qwertyui.tmp",
+)
+
+
+def plant(out: Path, names: tuple[str, ...] = PLANTED) -> None:
+    for name in names:
+        (out / name).parent.mkdir(parents=True, exist_ok=True)
+        (out / name).write_bytes(b"")
+
+
+def temps(out: Path) -> list[str]:
+    return sorted(str(p.relative_to(out)) for p in out.rglob(".*") if p.name.endswith(".tmp"))
+
+
+def test_resume_removes_what_killed_atomic_writes_left_in_every_folder(finished, tmp_path):
+    grid, done = finished
+    out = tmp_path / "out"
+    shutil.copytree(done, out)
+    lines = (out / "results.jsonl").read_text().splitlines()
+    (out / "results.jsonl").write_text(lines[0] + "\n")  # killed in the second run's training
+    (out / "runs" / "random-0.5-s0" / "final.pt").unlink()
+    plant(out)
+    (out / "runs" / "dense-s0" / ".keep").write_text("not ours")
+    (out / "runs" / "dense-s0" / ".notes.tmp").write_text("not ours either")
+    assert temps(out) == sorted([*PLANTED, "runs/dense-s0/.notes.tmp"])
+    assert main(["grid", str(grid), "--out", str(out), "--resume", "--quiet"]) == 0
+    assert [r["run"] for r in read_results(out / "results.jsonl")] == ["dense-s0", "random-0.5-s0"]
+    assert temps(out) == ["runs/dense-s0/.notes.tmp"]
+    assert (out / "runs" / "dense-s0" / ".keep").read_text() == "not ours"
+
+
+def test_resume_of_a_finished_grid_removes_leftovers_and_keeps_every_line(finished, tmp_path):
+    grid, done = finished
+    out = tmp_path / "out"
+    shutil.copytree(done, out)
+    plant(out)
+    before = (out / "results.jsonl").read_bytes()
+    assert main(["grid", str(grid), "--out", str(out), "--resume", "--quiet"]) == 0
+    assert (out / "results.jsonl").read_bytes() == before
+    assert temps(out) == []
+
+
+def test_merge_rerun_after_a_kill_removes_its_temporary_results(finished, tmp_path):
+    _, done = finished
+    out = tmp_path / "merged"
+    plant(out, (".results.jsonl.abcdefgh.tmp", ".results.csv.12345678.tmp"))
+    assert main(["grid", "--merge", str(done), "--out", str(out)]) == 0
+    assert [r["run"] for r in read_results(out / "results.jsonl")] == ["dense-s0", "random-0.5-s0"]
+    assert temps(out) == []
+    assert (out / "frontier.png").read_bytes().startswith(b"\x89PNG")
+
+
+def test_remove_stale_temps_takes_only_atomic_write_leftovers_of_that_folder(tmp_path):
+    names = [".last.pt.ab12cd34.tmp", ".x.tmp", "last.pt.ab12cd34.tmp", ".last.pt.ab12cd3.tmp"]
+    for name in names:
+        (tmp_path / name).write_bytes(b"")
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "sub" / ".final.pt.ab12cd34.tmp").write_bytes(b"")
+    assert remove_stale_temps(tmp_path) == [tmp_path / ".last.pt.ab12cd34.tmp"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([*names[1:], "sub"])
+    assert remove_stale_temps(tmp_path / "missing") == []
 
 
 def test_a_run_resumed_after_its_training_is_evaluated_and_timed_under_train_threads(
@@ -90,8 +173,10 @@ def test_train_resume_over_a_torn_metrics_line_continues_exactly(
     log = cut / "metrics.jsonl"
     assert [json.loads(line)["step"] for line in log.read_text().splitlines()] == [1, 2]
     log.write_text(log.read_text() + '{"step": 3, "lo')
+    plant(cut, (".last.pt.ab12cd34.tmp", ".metrics.jsonl.ab12cd34.tmp"))
     assert train_micro(cut, scene_cache, "--resume") == 0
     assert [json.loads(line)["step"] for line in log.read_text().splitlines()] == [1, 2, 3]
+    assert temps(cut) == []
     a = torch.load(whole / "final.pt", weights_only=True)["model"]
     b = torch.load(cut / "final.pt", weights_only=True)["model"]
     assert a.keys() == b.keys()
