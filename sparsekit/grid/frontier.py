@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import os
-import tempfile
+import secrets
 from pathlib import Path
 from typing import Any
 
@@ -76,9 +76,9 @@ def write_frontier(records: list[dict[str, Any]], path: Path) -> Path | None:
     fig.suptitle("Latency-accuracy frontier (labels: TKR)")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
-    # Named as every atomic write's temporary file, so a resume sweeps one a kill left.
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
+    # Named as every atomic write's temporary file, so a resume sweeps one a kill left; not
+    # made by mkstemp, which would leave the plot readable by its owner only.
+    tmp = path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp")
     try:
         fig.savefig(tmp, dpi=120, format="png")
         os.replace(tmp, path)
