@@ -178,6 +178,13 @@ def _inline_arrays(text: str) -> str:
     )
 
 
+def new_file_mode() -> int:
+    """The permissions `open` gives a new file under the current umask (`mkstemp` gives 0600)."""
+    umask = os.umask(0)
+    os.umask(umask)
+    return 0o666 & ~umask
+
+
 def atomic_write_text(path: Path, text: str) -> None:
     """Write a text file so that readers see the old or the new content, never a half."""
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -187,6 +194,7 @@ def atomic_write_text(path: Path, text: str) -> None:
             f.write(text)
             f.flush()
             os.fsync(f.fileno())
+        os.chmod(tmp, new_file_mode())
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -199,5 +207,6 @@ __all__ = [
     "atomic_write_text",
     "check_seed",
     "load_recipe",
+    "new_file_mode",
     "recipe_from_table",
 ]

@@ -12,6 +12,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from sparsekit.recipe.schema import new_file_mode
+
 
 def save_checkpoint(path: Path, payload: dict[str, Any]) -> None:
     """`torch.save` to a temporary file beside `path`, then rename it over `path`."""
@@ -20,6 +22,7 @@ def save_checkpoint(path: Path, payload: dict[str, Any]) -> None:
     os.close(fd)
     try:
         torch.save(payload, tmp)
+        os.chmod(tmp, new_file_mode())
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

@@ -181,3 +181,21 @@ def test_train_resume_over_a_torn_metrics_line_continues_exactly(
     b = torch.load(cut / "final.pt", weights_only=True)["model"]
     assert a.keys() == b.keys()
     assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_atomic_writes_give_files_the_umask_s_permissions_not_mkstemp_s(tmp_path):
+    import os
+    import stat
+
+    from sparsekit.recipe import atomic_write_text
+    from sparsekit.train.checkpoint import save_checkpoint
+
+    old = os.umask(0o022)
+    try:
+        atomic_write_text(tmp_path / "a.toml", "x = 1\n")
+        save_checkpoint(tmp_path / "b.pt", {"model": {}})
+        (tmp_path / "c.txt").write_text("plain open()")
+    finally:
+        os.umask(old)
+    modes = {p.name: stat.S_IMODE(p.stat().st_mode) for p in tmp_path.iterdir()}
+    assert modes == {"a.toml": 0o644, "b.pt": 0o644, "c.txt": 0o644}
