@@ -120,3 +120,17 @@ def random_files(
     if ego:
         gt["ego_poses"] = poses
     return gt, {"meta": {"use_camera": True}, "results": pred_results}
+
+
+POSE = {"translation": [0.0, 0.0, 0.0], "rotation": [1.0, 0.0, 0.0, 0.0]}
+
+
+def files(gt_boxes, pred_boxes, tokens=("s0",)):
+    """A ground-truth file (identity ego poses) and a submission of the boxes, per sample."""
+    gt = {"meta": {}, "results": {t: [] for t in tokens}, "ego_poses": {t: POSE for t in tokens}}
+    pred = {"meta": {}, "results": {t: [] for t in tokens}}
+    for b in gt_boxes:
+        gt["results"][b["sample_token"]].append(b)
+    for b in pred_boxes:
+        pred["results"][b["sample_token"]].append(b)
+    return gt, pred

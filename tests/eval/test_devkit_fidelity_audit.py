@@ -14,25 +14,13 @@ import warnings
 
 import numpy as np
 import pytest
-from eval_builders import box
+from eval_builders import box, files
 
 from sparsekit.eval.corridor import box_corners, corridor_distance
 from sparsekit.eval.detection import DETECTION_CVPR_2019, TP_SUMMARY_NAMES, evaluate
 from sparsekit.eval.filters import SkippedBoxesWarning
 from sparsekit.eval.nuscenes_r import RelevantArea, evaluate_all
 from sparsekit.eval.relevance import sample_corridor_distance
-
-POSE = {"translation": [0.0, 0.0, 0.0], "rotation": [1.0, 0.0, 0.0, 0.0]}
-
-
-def files(gt_boxes, pred_boxes, tokens=("s0",)):
-    gt = {"meta": {}, "results": {t: [] for t in tokens}, "ego_poses": {t: POSE for t in tokens}}
-    pred = {"meta": {}, "results": {t: [] for t in tokens}}
-    for b in gt_boxes:
-        gt["results"][b["sample_token"]].append(b)
-    for b in pred_boxes:
-        pred["results"][b["sample_token"]].append(b)
-    return gt, pred
 
 
 def quiet_evaluate(gt, pred):

@@ -7,24 +7,12 @@ import warnings
 
 import numpy as np
 import pytest
-from eval_builders import box
+from eval_builders import box, files
 
 from sparsekit.classes import DETECTION_CLASSES
 from sparsekit.errors import UserError
 from sparsekit.eval.detection import evaluate
 from sparsekit.eval.filters import SkippedBoxesWarning
-
-POSE = {"translation": [0.0, 0.0, 0.0], "rotation": [1.0, 0.0, 0.0, 0.0]}
-
-
-def files(gt_boxes, pred_boxes, tokens=("s0",)):
-    gt = {"meta": {}, "results": {t: [] for t in tokens}, "ego_poses": {t: POSE for t in tokens}}
-    pred = {"meta": {}, "results": {t: [] for t in tokens}}
-    for b in gt_boxes:
-        gt["results"][b["sample_token"]].append(b)
-    for b in pred_boxes:
-        pred["results"][b["sample_token"]].append(b)
-    return gt, pred
 
 
 def test_one_perfect_prediction_scores_ap_1_for_its_class_and_0_elsewhere():
