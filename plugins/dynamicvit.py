@@ -71,6 +71,7 @@ from sparsekit.sparsity import (
     Warmup,
 )
 from sparsekit.sparsity.plan import SparseConfig, StreamPlan
+from sparsekit.sparsity.routers import gumbel_noise
 from sparsekit.sparsity.scorers import KEEP, LocalGlobalScorer, predictor_sites
 
 
@@ -187,9 +188,8 @@ class MaskedPolicy(StreamPolicy):
         if prev is None:
             prev = stream.x.new_ones(stream.x.shape[:2])
         log_probs = predictors[str(ctx.layer)](stream.x, active=prev)  # [B, N, 2]
-        uniform = torch.rand(log_probs.shape, generator=ctx.generator, device=log_probs.device)
-        gumbel = -torch.log(-torch.log(uniform.clamp(1e-10, 1.0 - 1e-7)))
-        soft = ((log_probs + gumbel.to(log_probs.dtype)) / self.tau).softmax(-1)[..., KEEP]
+        noisy = log_probs + gumbel_noise(log_probs, ctx.generator)
+        soft = (noisy / self.tau).softmax(-1)[..., KEEP]
         hard = (soft > 0.5).to(soft.dtype)  # the argmax of two classes
         policy = prev * (hard + (soft - soft.detach()))  # straight-through
         dropped = (prev - policy).unsqueeze(-1)

@@ -44,6 +44,12 @@ class TopKRouter:
         return Routing(keep=kept, rest=rest)
 
 
+def gumbel_noise(like: Tensor, generator: torch.Generator | None) -> Tensor:
+    """Standard Gumbel samples shaped and typed like `like`, drawn from `generator`."""
+    uniform = torch.rand(like.shape, generator=generator, device=like.device)
+    return (-torch.log(-torch.log(uniform.clamp(1e-10, 1.0 - 1e-7)))).to(like.dtype)
+
+
 class GumbelTopKRouter(TopKRouter):
     """Top-k on Gumbel-perturbed scores in training, with a straight-through keep mask.
 
@@ -61,9 +67,7 @@ class GumbelTopKRouter(TopKRouter):
     def route(self, scores: Tensor, keep: int, stream: Stream, ctx: SiteContext) -> Routing:
         if not ctx.training:
             return TopKRouter().route(scores, keep, stream, ctx)
-        uniform = torch.rand(scores.shape, generator=ctx.generator, device=scores.device)
-        gumbel = -torch.log(-torch.log(uniform.clamp(1e-10, 1.0 - 1e-7)))
-        perturbed = scores + gumbel.to(scores.dtype)
+        perturbed = scores + gumbel_noise(scores, ctx.generator)
         top = torch.topk(perturbed.detach(), min(keep + 1, scores.shape[1]), dim=1).values
         kth = top[:, keep - 1 : keep]
         threshold = (kth + top[:, keep : keep + 1]) / 2 if keep < scores.shape[1] else kth - 1
