@@ -122,8 +122,9 @@ class DecoderLayer(nn.Module):
         if memory is not None and memory.x.shape[1] > 0:
             k = torch.cat([q, memory.x + memory.pos], 1)
             v = torch.cat([x, memory.x], 1)
-            own = torch.zeros(x.shape[:2], dtype=torch.bool, device=x.device)
-            pad = torch.cat([own, ~memory.valid], 1)
+            if not bool(memory.valid.all()):  # a full memory needs no mask (1 ms a layer)
+                own = torch.zeros(x.shape[:2], dtype=torch.bool, device=x.device)
+                pad = torch.cat([own, ~memory.valid], 1)
         attn = self.self_attn(
             q, k, v, key_padding_mask=pad, attn_mask=attn_mask, need_weights=False
         )[0]
