@@ -89,9 +89,11 @@ def _us(seconds: float) -> int:
 
 
 def _vocabulary() -> dict[str, list[dict]]:
+    # nuScenes numbers its categories as nuScenes-lidarseg's labels do: 0 is `noise` (no
+    # annotation category), then these 23 in alphabetical order from 1.
     categories = [
         {"token": _tok("category", name), "name": name, "description": name, "index": i}
-        for i, name in enumerate(CATEGORY_TO_CLASS)
+        for i, name in enumerate(CATEGORY_TO_CLASS, start=1)
     ]
     attributes = [
         {"token": _tok("attribute", a), "name": a, "description": a} for a in ATTRIBUTES if a

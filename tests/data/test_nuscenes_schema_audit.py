@@ -286,3 +286,16 @@ def test_a_devkit_style_reverse_index_builds_and_resolves_sample_data(tables):
     for scene in tables["scene"]:
         assert index["log"][scene["log_token"]]["location"]
         assert index["sample"][scene["last_sample_token"]]["next"] == ""
+
+
+def test_categories_are_the_official_ones_with_their_official_index(tables):
+    index = {c["name"]: c["index"] for c in tables["category"]}
+    assert len(index) == 23
+    # nuScenes(-lidarseg) numbering: 0 is `noise`, then the categories alphabetically.
+    assert index["animal"] == 1
+    assert index["human.pedestrian.adult"] == 2
+    assert index["movable_object.barrier"] == 9
+    assert index["vehicle.bicycle"] == 14
+    assert index["vehicle.car"] == 17
+    assert index["vehicle.truck"] == 23
+    assert sorted(index.values()) == list(range(1, 24))
