@@ -15,6 +15,7 @@ import json
 import shutil
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from sparsekit.classes import DETECTION_CLASSES
@@ -252,12 +253,17 @@ def export_nuscenes(scenes: list[SceneRecord], root: Path, version: str = "v1.0-
         sd["height"], sd["width"] = sizes[key]
     for sd in t["sample_data"]:
         sd.pop("channel")
+    # The devkit opens every map's mask when it renders; the synthetic world has no map, so its
+    # mask is blank (no drivable surface or sidewalk known).
+    map_token = _tok("map", "synthetic")
+    mask = f"maps/{map_token}.png"
+    atomic_write_bytes(root / mask, cv2.imencode(".png", np.zeros((8, 8), np.uint8))[1].tobytes())
     t["map"] = [
         {
-            "token": _tok("map", "synthetic"),
+            "token": map_token,
             "log_tokens": [r["token"] for r in t["log"]],
             "category": "semantic_prior",
-            "filename": "",
+            "filename": mask,
         }
     ]
     folder = root / version

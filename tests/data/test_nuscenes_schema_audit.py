@@ -299,3 +299,11 @@ def test_categories_are_the_official_ones_with_their_official_index(tables):
     assert index["vehicle.car"] == 17
     assert index["vehicle.truck"] == 23
     assert sorted(index.values()) == list(range(1, 24))
+
+
+def test_the_map_names_a_mask_image_that_exists(root, tables):
+    """NuScenes() opens each map record's `filename` under the dataroot as a mask image."""
+    (record,) = tables["map"]
+    mask = cv2.imread(str(root / record["filename"]), cv2.IMREAD_GRAYSCALE)
+    assert record["filename"].startswith("maps/") and mask is not None and mask.max() == 0
+
