@@ -13,6 +13,7 @@ from __future__ import annotations
 import hashlib
 import json
 import shutil
+from datetime import UTC, datetime
 from pathlib import Path
 
 import cv2
@@ -121,7 +122,9 @@ def _scene_tables(scene: SceneRecord, t: dict[str, list[dict]], root: Path) -> N
             "token": log_token,
             "logfile": scene.name,
             "vehicle": "sparsekit",
-            "date_captured": "2020-09-13",
+            "date_captured": datetime.fromtimestamp(float(scene.timestamps[0]), UTC)
+            .date()
+            .isoformat(),
             "location": "synthetic",
         }
     )

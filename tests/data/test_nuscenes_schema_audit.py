@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Callable
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -307,3 +308,12 @@ def test_the_map_names_a_mask_image_that_exists(root, tables):
     mask = cv2.imread(str(root / record["filename"]), cv2.IMREAD_GRAYSCALE)
     assert record["filename"].startswith("maps/") and mask is not None and mask.max() == 0
 
+
+def test_each_log_is_dated_the_day_its_scene_starts(tables):
+    logs = by_token(tables["log"])
+    samples = by_token(tables["sample"])
+    for scene in tables["scene"]:
+        start = samples[scene["first_sample_token"]]["timestamp"] / 1e6
+        day = datetime.fromtimestamp(start, UTC).date().isoformat()
+        assert logs[scene["log_token"]]["date_captured"] == day
+    assert len({log["date_captured"] for log in tables["log"]}) == 2  # train and val differ
