@@ -5,7 +5,8 @@ devkit and `nuscenes_reader` can read: JSON tables under `<root>/<version>/` and
 under `<root>/samples/CAM_*/`. Field meanings follow the devkit's schema
 (docs/schema_nuscenes.md). One field beyond the schema rides along in sample_annotation,
 `velocity` (global, m/s): nuScenes derives velocity from neighbouring annotations instead,
-and the devkit ignores fields it does not know.
+and the devkit ignores fields it does not know. The train/val split goes to
+`<version>/splits.json`, where the devkit looks for custom splits.
 """
 
 from __future__ import annotations
@@ -64,6 +65,12 @@ CLASS_TO_CATEGORY: dict[str, str] = {
     "traffic_cone": "movable_object.trafficcone",
     "barrier": "movable_object.barrier",
 }
+# Synthetic validation scenes are named so; the rest train.
+VAL_PREFIX = "synthetic-val-"
+# The export's scene split as the devkit's custom splits (<version>/splits.json, read for an
+# eval_set that is not one of its own: train, val, mini_val, ...).
+SPLITS_FILE = "splits.json"
+SPLIT_NAMES = {"train": "synthetic_train", "val": "synthetic_val"}
 VISIBILITY_LEVELS = {"1": "v0-40", "2": "v40-60", "3": "v60-80", "4": "v80-100"}
 TABLES = (
     "attribute",
@@ -272,4 +279,10 @@ def export_nuscenes(scenes: list[SceneRecord], root: Path, version: str = "v1.0-
     folder = root / version
     for name in TABLES:
         atomic_write_bytes(folder / f"{name}.json", json.dumps(t[name], indent=0).encode())
+    val = [s.name for s in scenes if s.name.startswith(VAL_PREFIX)]
+    splits = {
+        SPLIT_NAMES["train"]: [s.name for s in scenes if s.name not in set(val)],
+        SPLIT_NAMES["val"]: val,
+    }
+    atomic_write_bytes(folder / SPLITS_FILE, json.dumps(splits, indent=1).encode())
     return folder

@@ -20,7 +20,7 @@ import numpy as np
 from sparsekit.classes import DETECTION_CLASSES
 from sparsekit.data.cameras import CAMERA_NAMES
 from sparsekit.data.config import DataConfig
-from sparsekit.data.nuscenes_format import CATEGORY_TO_CLASS
+from sparsekit.data.nuscenes_format import CATEGORY_TO_CLASS, VAL_PREFIX
 from sparsekit.data.poses import invert, matrix_yaw, quaternion_matrix, transform, wrap_angle
 from sparsekit.data.scene import ATTRIBUTES, FUTURE_STEPS, SceneRecord
 from sparsekit.errors import UserError
@@ -453,7 +453,7 @@ def split_scene_names(names: list[str], cfg: DataConfig, split: str) -> list[str
     listed = [n for n in listed if n]
     if listed:
         return listed
-    val = [n for n in names if n.startswith("synthetic-val-")]
+    val = [n for n in names if n.startswith(VAL_PREFIX)]
     if not val and not cfg.val_split:
         ordered = sorted(names)
         val = ordered[len(ordered) - max(1, len(ordered) // 5) :]

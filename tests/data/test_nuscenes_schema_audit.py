@@ -14,6 +14,7 @@ import pytest
 
 from sparsekit.data.config import DataConfig
 from sparsekit.data.nuscenes_format import TABLES, export_nuscenes
+from sparsekit.data.nuscenes_reader import split_scene_names
 from sparsekit.data.scene import SceneRecord
 from sparsekit.data.synthetic import synthetic_split
 
@@ -317,3 +318,14 @@ def test_each_log_is_dated_the_day_its_scene_starts(tables):
         day = datetime.fromtimestamp(start, UTC).date().isoformat()
         assert logs[scene["log_token"]]["date_captured"] == day
     assert len({log["date_captured"] for log in tables["log"]}) == 2  # train and val differ
+
+
+def test_the_split_is_written_as_devkit_custom_splits_our_reader_agrees_with(
+    root, scenes, tiny_config
+):
+    splits = json.loads((root / "v1.0-mini" / "splits.json").read_text())
+    train = [s.name for s in scenes if s.name.startswith("synthetic-train-")]
+    assert splits == {"synthetic_train": train, "synthetic_val": ["synthetic-val-0000"]}
+    names = [s.name for s in scenes]
+    assert split_scene_names(names, tiny_config, "train") == splits["synthetic_train"]
+    assert split_scene_names(names, tiny_config, "val") == splits["synthetic_val"]
