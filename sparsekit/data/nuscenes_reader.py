@@ -39,6 +39,11 @@ REQUIRED = (
     "sensor",
 )
 MAX_VELOCITY_GAP = 1.5  # seconds, as in the devkit's box_velocity
+# v1.0-mini's scenes and the two the devkit's split (utils/splits.py) holds out as mini_val.
+MINI_SCENES = frozenset(
+    f"scene-{n:04d}" for n in (61, 103, 553, 655, 757, 796, 916, 1077, 1094, 1100)
+)
+MINI_VAL = ("scene-0103", "scene-0916")
 
 
 def _is_text(v: Any) -> bool:
@@ -445,8 +450,9 @@ def read_nuscenes(
 
 
 def split_scene_names(names: list[str], cfg: DataConfig, split: str) -> list[str]:
-    """Scene names of a split: the configured lists, the synthetic export's own split, or
-    else the last 20% (by name) for validation and the rest for training."""
+    """Scene names of a split: the configured lists, the synthetic export's own split, the
+    devkit's mini_train/mini_val for v1.0-mini's scenes, or else the last 20% (by name) for
+    validation and the rest for training."""
     listed = [
         n.strip() for n in (cfg.train_split if split == "train" else cfg.val_split).split(",")
     ]
@@ -454,7 +460,9 @@ def split_scene_names(names: list[str], cfg: DataConfig, split: str) -> list[str
     if listed:
         return listed
     val = [n for n in names if n.startswith(VAL_PREFIX)]
-    if not val and not cfg.val_split:
+    if not val and not cfg.val_split and set(names) == MINI_SCENES:
+        val = [n for n in names if n in MINI_VAL]
+    elif not val and not cfg.val_split:
         ordered = sorted(names)
         val = ordered[len(ordered) - max(1, len(ordered) // 5) :]
     other = [n for n in cfg.val_split.split(",") if n.strip()] or val

@@ -329,3 +329,17 @@ def test_the_split_is_written_as_devkit_custom_splits_our_reader_agrees_with(
     names = [s.name for s in scenes]
     assert split_scene_names(names, tiny_config, "train") == splits["synthetic_train"]
     assert split_scene_names(names, tiny_config, "val") == splits["synthetic_val"]
+
+
+def test_real_v1_0_mini_splits_into_the_devkits_mini_train_and_mini_val(tiny_config):
+    mini = ["scene-0061", "scene-0103", "scene-0655", "scene-0553", "scene-0757"]
+    mini += ["scene-0796", "scene-0916", "scene-1077", "scene-1094", "scene-1100"]
+    assert split_scene_names(mini, tiny_config, "val") == ["scene-0103", "scene-0916"]
+    assert split_scene_names(mini, tiny_config, "train") == [
+        n for n in mini if n not in ("scene-0103", "scene-0916")
+    ]
+
+
+def test_other_real_scene_sets_still_hold_out_their_last_fifth_by_name(tiny_config):
+    names = [f"scene-{n:04d}" for n in range(1, 11)]
+    assert split_scene_names(names, tiny_config, "val") == ["scene-0009", "scene-0010"]
