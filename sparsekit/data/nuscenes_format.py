@@ -6,7 +6,9 @@ under `<root>/samples/CAM_*/`. Field meanings follow the devkit's schema
 (docs/schema_nuscenes.md). One field beyond the schema rides along in sample_annotation,
 `velocity` (global, m/s): nuScenes derives velocity from neighbouring annotations instead,
 and the devkit ignores fields it does not know. The train/val split goes to
-`<version>/splits.json`, where the devkit looks for custom splits.
+`<version>/splits.json`, where the devkit looks for custom splits. The world has no lidar, yet
+each keyframe gets a LIDAR_TOP sample_data (an empty point cloud at the ego origin): the
+devkit's detection eval takes each sample's ego pose from it.
 """
 
 from __future__ import annotations
@@ -71,6 +73,7 @@ VAL_PREFIX = "synthetic-val-"
 # eval_set that is not one of its own: train, val, mini_val, ...).
 SPLITS_FILE = "splits.json"
 SPLIT_NAMES = {"train": "synthetic_train", "val": "synthetic_val"}
+LIDAR = "LIDAR_TOP"
 VISIBILITY_LEVELS = {"1": "v0-40", "2": "v40-60", "3": "v60-80", "4": "v80-100"}
 TABLES = (
     "attribute",
@@ -121,6 +124,26 @@ def _link(records: list[dict]) -> None:
         r["next"] = records[i + 1]["token"] if i + 1 < len(records) else ""
 
 
+def _sample_data(
+    sample_token: str, channel: str, calib: str, filename: str, fileformat: str, us: int
+) -> dict:
+    """A keyframe sample_data record; its ego pose shares its token, as in nuScenes."""
+    token = _tok("sample_data", sample_token, channel)
+    return {
+        "token": token,
+        "sample_token": sample_token,
+        "ego_pose_token": token,
+        "calibrated_sensor_token": calib,
+        "filename": filename,
+        "fileformat": fileformat,
+        "width": 0,
+        "height": 0,
+        "timestamp": us,
+        "is_key_frame": True,
+        "channel": channel,
+    }
+
+
 def _scene_tables(scene: SceneRecord, t: dict[str, list[dict]], root: Path) -> None:
     """Append one scene's records to the tables and copy its images under `root`."""
     log_token = _tok("log", scene.token)
@@ -167,40 +190,51 @@ def _scene_tables(scene: SceneRecord, t: dict[str, list[dict]], root: Path) -> N
                 "camera_intrinsic": scene.intrinsics[0, v].tolist(),
             }
         )
+    lidar_calib = _tok("calibrated_sensor", scene.token, LIDAR)
+    t["calibrated_sensor"].append(
+        {
+            "token": lidar_calib,
+            "sensor_token": _tok("sensor", LIDAR),
+            "translation": [0.0, 0.0, 0.0],
+            "rotation": [1.0, 0.0, 0.0, 0.0],
+            "camera_intrinsic": [],
+        }
+    )
     cat_token = {c: _tok("category", CLASS_TO_CATEGORY[c]) for c in DETECTION_CLASSES}
     chains: dict[int, list[dict]] = {}
     category_of: dict[int, str] = {}
-    per_camera: dict[str, list[dict]] = {cam: [] for cam in scene.camera_names}
+    per_channel: dict[str, list[dict]] = {ch: [] for ch in (*scene.camera_names, LIDAR)}
     for f, sample_token in enumerate(scene.sample_tokens):
         ego = scene.ego_pose[f]
+        name = f"samples/{LIDAR}/{scene.name}__{LIDAR}__{_us(scene.timestamps[f])}.pcd.bin"
+        (root / name).parent.mkdir(parents=True, exist_ok=True)
+        (root / name).write_bytes(b"")
+        per_channel[LIDAR].append(
+            _sample_data(sample_token, LIDAR, lidar_calib, name, "pcd", _us(scene.timestamps[f]))
+        )
         for v, cam in enumerate(scene.camera_names):
             src = Path(scene.image_paths[f][v])
             name = f"samples/{cam}/{scene.name}__{cam}__{_us(scene.timestamps[f])}{src.suffix}"
             dst = root / name
             dst.parent.mkdir(parents=True, exist_ok=True)
             shutil.copyfile(src, dst)
-            sd_token = _tok("sample_data", sample_token, cam)
+            per_channel[cam].append(
+                _sample_data(
+                    sample_token,
+                    cam,
+                    calib_tokens[v],
+                    name,
+                    src.suffix.lstrip("."),
+                    _us(scene.timestamps[f]),
+                )
+            )
+        for channel in per_channel:
             t["ego_pose"].append(
                 {
-                    "token": sd_token,
+                    "token": per_channel[channel][-1]["ego_pose_token"],
                     "timestamp": _us(scene.timestamps[f]),
                     "translation": ego[:3, 3].tolist(),
                     "rotation": matrix_quaternion(ego[:3, :3]).tolist(),
-                }
-            )
-            per_camera[cam].append(
-                {
-                    "token": sd_token,
-                    "sample_token": sample_token,
-                    "ego_pose_token": sd_token,
-                    "calibrated_sensor_token": calib_tokens[v],
-                    "filename": name,
-                    "fileformat": src.suffix.lstrip("."),
-                    "width": 0,
-                    "height": 0,
-                    "timestamp": _us(scene.timestamps[f]),
-                    "is_key_frame": True,
-                    "channel": cam,
                 }
             )
         ego_yaw = np.arctan2(ego[1, 0], ego[0, 0])
@@ -226,7 +260,7 @@ def _scene_tables(scene: SceneRecord, t: dict[str, list[dict]], root: Path) -> N
             }
             chains.setdefault(inst, []).append(ann)
             category_of[inst] = cat_token[DETECTION_CLASSES[int(scene.labels[f][k])]]
-    for records in per_camera.values():
+    for records in per_channel.values():
         _link(records)
         t["sample_data"] += records
     for inst, anns in chains.items():
@@ -251,12 +285,14 @@ def export_nuscenes(scenes: list[SceneRecord], root: Path, version: str = "v1.0-
     t["sensor"] = [
         {"token": _tok("sensor", cam), "channel": cam, "modality": "camera"}
         for cam in (scenes[0].camera_names if scenes else ())
-    ]
+    ] + [{"token": _tok("sensor", LIDAR), "channel": LIDAR, "modality": "lidar"}]
     for scene in scenes:
         _scene_tables(scene, t, root)
-    # Image sizes: every camera of a scene shares one size.
+    # Image sizes: every camera of a scene shares one size; a point cloud has none (0 x 0).
     sizes: dict[str, tuple[int, int]] = {}
     for sd in t["sample_data"]:
+        if sd["channel"] == LIDAR:
+            continue
         key = str(Path(sd["filename"]).parent) + sd["calibrated_sensor_token"]
         if key not in sizes:
             sizes[key] = read_image(str(root / sd["filename"]), key=sd["token"]).shape[:2]

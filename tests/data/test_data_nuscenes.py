@@ -226,6 +226,8 @@ def test_large_images_are_resized_to_the_width_and_cropped_from_the_top(exported
 
     def enlarge(rows):
         for r in rows:
+            if not r["camera_intrinsic"]:
+                continue  # LIDAR_TOP: not a camera
             k = np.array(r["camera_intrinsic"])
             # A 2x upscale maps pixel centres u -> 2u + 0.5.
             k[:2] *= 2

@@ -185,13 +185,33 @@ def test_every_schema_field_is_present_with_its_json_type(tables, table):
             assert valid(record[field]), f"{table}.{field} = {record[field]!r}"
 
 
-def test_cameras_carry_a_3x3_intrinsic_and_other_sensors_an_empty_one(tables):
+def test_cameras_carry_a_3x3_intrinsic_and_the_lidar_an_empty_one(tables):
     channels = channel_of(tables)
     modality = {s["channel"]: s["modality"] for s in tables["sensor"]}
     for cs in tables["calibrated_sensor"]:
         is_camera = modality[channels[cs["token"]]] == "camera"
         assert (len(cs["camera_intrinsic"]) == 3) == is_camera
         assert (cs["camera_intrinsic"] == []) == (not is_camera)
+
+
+def test_every_sample_has_a_lidar_top_keyframe_with_the_sample_ego_pose(tables):
+    """The detection eval's add_center_dist reads sample['data']['LIDAR_TOP']'s ego pose."""
+    channels = channel_of(tables)
+    poses = by_token(tables["ego_pose"])
+    lidar = {
+        sd["sample_token"]: sd
+        for sd in tables["sample_data"]
+        if channels[sd["calibrated_sensor_token"]] == "LIDAR_TOP"
+    }
+    assert set(lidar) == {s["token"] for s in tables["sample"]}
+    for sd in tables["sample_data"]:
+        pose = poses[sd["ego_pose_token"]]
+        assert pose["timestamp"] == sd["timestamp"]
+        assert (
+            pose["translation"] == poses[lidar[sd["sample_token"]]["ego_pose_token"]]["translation"]
+        )
+    assert {sd["fileformat"] for sd in lidar.values()} == {"pcd"}
+    assert {(sd["width"], sd["height"]) for sd in lidar.values()} == {(0, 0)}
 
 
 def test_files_exist_and_images_have_the_declared_size(root, tables):
