@@ -58,7 +58,8 @@ class DataConfig:
         nuscenes_version: table folder, e.g. "v1.0-mini" or "v1.0-trainval".
         train_split: scene names for training in a nuScenes dataset ("" = every scene not in
             val_split); a comma-separated list.
-        val_split: scene names for validation in a nuScenes dataset ("" = the last 20%).
+        val_split: scene names for validation in a nuScenes dataset ("" = a synthetic export's
+            val scenes, v1.0-mini's mini_val, or else the last 20% by name).
         order: training sample order: "stream" (each batch slot walks consecutive frames of a
             scene, for temporal training) or "shuffle" (independent frames).
         clip_frames: with order "stream", cut every scene into clips of this many consecutive
