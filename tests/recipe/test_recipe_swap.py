@@ -62,3 +62,17 @@ def test_bench_store3d_recipe_writes_out_the_supplement_table():
     recipe = load_recipe(RECIPES / "bench" / "store3d-1_10.toml")
     plan = recipe.strategy.plan("backbone")
     assert (plan.layers, plan.ratios) == ([5, 7, 9], [0.33, 0.16, 0.10])
+
+
+def test_the_readme_recipe_example_validates_beside_the_tiny_recipes():
+    readme = (RECIPES.parent / "README.md").read_text(encoding="utf-8")
+    example = next(b for b in re.findall(r"```toml\n(.*?)```", readme, re.S) if "[strategy]" in b)
+    path = RECIPES / "tiny" / ".readme-example.toml"
+    path.write_text(example, encoding="utf-8")
+    try:
+        recipe = load_recipe(path)
+        build_detector(recipe)
+    finally:
+        path.unlink()
+    assert (recipe.strategy.name, recipe.strategy.tkr) == ("random", 0.5)
+    assert recipe.strategy.plan("backbone").layers == [2, 3, 4]
