@@ -253,3 +253,21 @@ def test_a_split_that_fills_no_stream_slot_is_refused_before_training(tmp_path):
     check_enough_scenes(clips, nproc=2)
     with pytest.raises(UserError, match="as clips of 1 frames, fill none of the 3"):
         check_enough_scenes(clips, nproc=3)
+
+
+def test_the_grids_readme_example_is_a_valid_grid():
+    import re
+    from pathlib import Path
+
+    grids = Path(__file__).resolve().parents[2] / "recipes" / "grids"
+    text = (grids / "README.md").read_text(encoding="utf-8")
+    (example,) = re.findall(r"```toml\n(.*?)```", text, re.S)
+    path = grids / ".readme-example.toml"
+    path.write_text(example, encoding="utf-8")
+    try:
+        grid = load_grid(path)
+    finally:
+        path.unlink()
+    assert [r.id for r in grid.runs] == [
+        f"{row}-s{seed}" for row in ("dense", "store3d-0.5") for seed in (0, 1, 2)
+    ]
