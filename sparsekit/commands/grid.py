@@ -75,11 +75,11 @@ def listing(grid: Any, shard: tuple[int, int] | None, out: Path | None) -> str:
         source = f"pre-trained checkpoint {grid.pretrain_checkpoint}"
     else:
         source = f"pre-training {grid.pretrain_recipe.source} into DIR/pretrain/"
-    rows = len({r.row for r in runs})
-    lines = [
-        f"grid {grid.name}: {len(runs)} runs ({rows} rows x {len(grid.spec.seeds)} seeds); "
-        f"from {source}",
-    ]
+    rows, seeds = len({r.row for r in grid.runs}), len(grid.spec.seeds)
+    count = f"{len(runs)} runs"
+    if shard is not None:
+        count = f"shard {shard[0]}/{shard[1]}, {len(runs)} of {len(grid.runs)} runs"
+    lines = [f"grid {grid.name}: {count} ({rows} rows x {seeds} seeds); from {source}"]
     width = max(len(r.id) for r in runs)
     row_width = max(len(r.row) for r in runs)
     status = "status  " if done is not None else ""

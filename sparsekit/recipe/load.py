@@ -38,10 +38,21 @@ def deep_merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def anchor_paths(data: dict[str, Any], folder: Path) -> dict[str, Any]:
+    """`[train] init`, where this file sets it relative, made absolute against `folder` (the
+    file's own), so a base file's weights path means the same from every recipe built on it."""
+    train = data.get("train")
+    init = train.get("init") if isinstance(train, dict) else None
+    if isinstance(init, str) and init and not Path(init).expanduser().is_absolute():
+        data = {**data, "train": {**train, "init": str(folder / init)}}
+    return data
+
+
 def resolve_chain(path: Path, _seen: tuple[Path, ...] = ()) -> dict[str, Any]:
     """A recipe with its `base` chain merged in (the base first, this file on top).
 
-    `base` is a path relative to the file that names it. Cycles are rejected.
+    `base` (and `[train] init`) are paths relative to the file that names them. Cycles are
+    rejected.
     """
     path = path.resolve()
     if path in _seen:
@@ -51,7 +62,7 @@ def resolve_chain(path: Path, _seen: tuple[Path, ...] = ()) -> dict[str, Any]:
             file=str(_seen[-1]),
             key="base",
         )
-    data = read_toml(path)
+    data = anchor_paths(read_toml(path), path.parent)
     base = data.pop("base", None)
     if base is None:
         return data

@@ -17,6 +17,7 @@ from sparsekit.errors import UserError
 from sparsekit.model.config import PRESETS, DetectorConfig
 from sparsekit.recipe.load import apply_overrides, deep_merge, resolve_chain
 from sparsekit.recipe.validate import _unknown, build, to_table
+from sparsekit.sparsity.plan import SparseConfig
 from sparsekit.sparsity.strategy import StrategyConfig
 from sparsekit.train.config import TrainConfig
 
@@ -98,6 +99,7 @@ def recipe_from_table(data: dict[str, Any], *, file: str) -> Recipe:
                 cls, data_table if key == "data" else tables.get(key, {}), file=file, prefix=key
             )
     check_consistency(values["model"], values["data"], file=file)
+    check_sites(values["strategy"], values["model"], file=file)
     check_seed(values.get("seed", 0), file=file, key="seed")
     check_seed(values["data"].seed, file=file, key="data.seed")
     recipe = Recipe(**values, source=file)
@@ -132,6 +134,24 @@ def check_consistency(model: DetectorConfig, data: DataConfig, *, file: str) -> 
             file=file,
             key="data.image_height/image_width",
         )
+
+
+def check_sites(strategy: StrategyConfig, model: DetectorConfig, *, file: str) -> None:
+    """The shared site keys (`tokens.layers`, `queries.layers`) name layers the detector has,
+    so a recipe (or a grid row) with a site beyond them fails at validation, not when built."""
+    if not isinstance(strategy, SparseConfig):
+        return
+    for key, plan, depth, what in (
+        ("tokens", strategy.tokens, model.vit.depth, "backbone blocks"),
+        ("queries", strategy.queries, model.decoder.layers, "decoder layers"),
+    ):
+        if any(not 0 <= layer < depth for layer in plan.layers):
+            raise UserError(
+                f"{plan.layers} has a layer beyond the detector's {depth} {what}; use 0 .. "
+                f"{depth - 1}",
+                file=file,
+                key=f"strategy.{key}.layers",
+            )
 
 
 def check_seed(seed: int, *, file: str, key: str) -> None:

@@ -218,10 +218,22 @@ def test_list_of_a_shard_with_out_marks_finished_runs(tmp_path, cli):
         "grid", str(path), "--list", "--shard", "1/2", "--out", str(tmp_path / "out")
     )
     assert code == 0
+    assert out.splitlines()[0].startswith("grid t: shard 1/2, 2 of 4 runs (2 rows x 2 seeds); ")
     assert [line.split()[:4] for line in out.splitlines()[2:]] == [
         ["dense-s1", "dense", "1", "todo"],
         ["random-0.5-s1", "random-0.5", "1", "done"],
     ]
+
+
+def test_a_row_with_a_site_beyond_the_detector_fails_before_any_run(tmp_path, cli):
+    rows = (
+        ROWS
+        + '\n[[rows]]\nname = "bad"\nstrategy = { name = "random", tokens = { layers = [9] } }\n'
+    )
+    path = write_grid(tmp_path, HEADER + rows)
+    code, _, err = cli("grid", str(path), "--out", str(tmp_path / "out"))
+    assert code == 2 and "strategy.tokens.layers" in err and "use 0 .. " in err
+    assert not (tmp_path / "out").exists()
 
 
 def test_a_fresh_grid_into_a_non_empty_folder_is_refused_naming_resume(tmp_path, cli):

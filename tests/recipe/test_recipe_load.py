@@ -199,3 +199,32 @@ def test_the_detector_spec_carries_the_models_range():
 
     cfg = DetectorConfig.preset("tiny")
     assert Detector(cfg).spec.pc_range == tuple(cfg.pc_range)
+
+
+def test_init_is_relative_to_the_file_that_sets_it(tmp_path):
+    write(tmp_path, "base/common.toml", '[train]\ninit = "weights/w.pt"\n')
+    leaf = write(tmp_path, "leaf/r.toml", 'base = "../base/common.toml"\n')
+    assert load_recipe(leaf).train.init == str((tmp_path / "base" / "weights" / "w.pt").resolve())
+    own = write(tmp_path, "leaf/own.toml", 'base = "../base/common.toml"\n[train]\ninit = "x.pt"\n')
+    assert load_recipe(own).train.init == str((tmp_path / "leaf" / "x.pt").resolve())
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "message"),
+    [
+        (
+            "tokens",
+            "[5, 7]",
+            "[5, 7] has a layer beyond the detector's 6 backbone blocks; use 0 .. 5",
+        ),
+        (
+            "queries",
+            "[1, 3]",
+            "[1, 3] has a layer beyond the detector's 3 decoder layers; use 0 .. 2",
+        ),
+    ],
+)
+def test_sites_beyond_the_detector_fail_at_validation(tmp_path, key, value, message):
+    path = write(tmp_path, "r.toml", '[model]\npreset = "tiny"\n[strategy]\nname = "random"\n')
+    err = error_of(path, [f"strategy.{key}.layers={value}"])
+    assert err.key == f"strategy.{key}.layers" and message in str(err)
