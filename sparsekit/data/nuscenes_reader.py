@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import math
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -449,10 +450,24 @@ def read_nuscenes(
     return [read_scene(t, s, keyframes, cameras, instance_ids, anns_of) for s in scenes]
 
 
+def devkit_val_scenes(names: list[str]) -> list[str]:
+    """nuScenes' official validation scenes among `names`, from nuscenes-devkit's
+    `create_splits_scenes` where the devkit is installed (it is not a dependency); else []."""
+    try:
+        from nuscenes.utils.splits import create_splits_scenes  # type: ignore[import-not-found]
+    except ImportError:
+        return []
+    present, splits = set(names), create_splits_scenes()
+    return [n for n in splits.get("val", []) if n in present] or [
+        n for n in splits.get("mini_val", []) if n in present
+    ]
+
+
 def split_scene_names(names: list[str], cfg: DataConfig, split: str) -> list[str]:
-    """Scene names of a split: the configured lists, the synthetic export's own split, the
-    devkit's mini_train/mini_val for v1.0-mini's scenes, or else the last 20% (by name) for
-    validation and the rest for training."""
+    """Scene names of a split: the configured lists, the synthetic export's own split,
+    nuScenes' official val scenes (from nuscenes-devkit when installed, or v1.0-mini's
+    mini_val), or else the last 20% (by name, with a warning) for validation; training takes
+    the rest."""
     listed = [
         n.strip() for n in (cfg.train_split if split == "train" else cfg.val_split).split(",")
     ]
@@ -460,11 +475,21 @@ def split_scene_names(names: list[str], cfg: DataConfig, split: str) -> list[str
     if listed:
         return listed
     val = [n for n in names if n.startswith(VAL_PREFIX)]
+    if not val and not cfg.val_split:
+        val = devkit_val_scenes(names)
     if not val and not cfg.val_split and set(names) == MINI_SCENES:
         val = [n for n in names if n in MINI_VAL]
     elif not val and not cfg.val_split:
         ordered = sorted(names)
         val = ordered[len(ordered) - max(1, len(ordered) // 5) :]
+        warnings.warn(
+            f"{cfg.nuscenes_root}: data.val_split is empty: validating on the last {len(val)} "
+            f"of {len(ordered)} scenes by name, not nuScenes' official split (taken from "
+            "nuscenes-devkit when it is installed); to compare with published numbers set "
+            "data.val_split, e.g. to the devkit's create_splits_scenes()['val']",
+            UserWarning,
+            stacklevel=2,
+        )
     other = [n for n in cfg.val_split.split(",") if n.strip()] or val
     return val if split == "val" else [n for n in names if n not in set(other)]
 

@@ -360,6 +360,24 @@ def test_real_v1_0_mini_splits_into_the_devkits_mini_train_and_mini_val(tiny_con
     ]
 
 
-def test_other_real_scene_sets_still_hold_out_their_last_fifth_by_name(tiny_config):
+def test_other_real_scene_sets_hold_out_their_last_fifth_by_name_with_a_warning(tiny_config):
     names = [f"scene-{n:04d}" for n in range(1, 11)]
-    assert split_scene_names(names, tiny_config, "val") == ["scene-0009", "scene-0010"]
+    with pytest.warns(UserWarning, match="not nuScenes' official split"):
+        assert split_scene_names(names, tiny_config, "val") == ["scene-0009", "scene-0010"]
+
+
+def test_an_installed_devkit_gives_the_official_val_scenes(tiny_config, monkeypatch):
+    import sys
+    import types
+
+    splits = types.ModuleType("nuscenes.utils.splits")
+    splits.create_splits_scenes = lambda: {"train": ["scene-0001"], "val": ["scene-0003"]}
+    for name, module in (
+        ("nuscenes", types.ModuleType("nuscenes")),
+        ("nuscenes.utils", types.ModuleType("nuscenes.utils")),
+        ("nuscenes.utils.splits", splits),
+    ):
+        monkeypatch.setitem(sys.modules, name, module)
+    names = [f"scene-{n:04d}" for n in range(1, 11)]
+    assert split_scene_names(names, tiny_config, "val") == ["scene-0003"]
+    assert split_scene_names(names, tiny_config, "train") == [n for n in names if n != "scene-0003"]
