@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 
 class UserError(Exception):
     """A mistake in user input: the CLI prints `error: FILE: KEY: message` and exits with 2."""
@@ -19,3 +21,9 @@ class UserError(Exception):
 
 class PluginError(UserError):
     """A strategy plugin that cannot be found, loaded or validated."""
+
+
+def check_out_folder(out: Path) -> None:
+    """`--out` names a folder, or nothing yet: not a file."""
+    if out.exists() and not out.is_dir():
+        raise UserError("exists and is not a folder; give a folder for --out", file=str(out))

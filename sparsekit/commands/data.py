@@ -30,12 +30,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 def check_export_out(out: Path | None, version: str) -> None:
     """An export goes into a new dataset folder: never over another dataset's tables."""
-    from sparsekit.errors import UserError
+    from sparsekit.errors import UserError, check_out_folder
 
     if out is None:
         raise UserError("export needs --out DIR", key="--out")
-    if out.exists() and not out.is_dir():
-        raise UserError("exists and is not a folder; give a folder for --out", file=str(out))
+    check_out_folder(out)
     tables = out / version
     if tables.exists() and (not tables.is_dir() or any(tables.iterdir())):
         raise UserError(

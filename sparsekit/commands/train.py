@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 from sparsekit.commands.check import add_set_option
-from sparsekit.errors import UserError
+from sparsekit.errors import UserError, check_out_folder
 from sparsekit.recipe import load_recipe
 
 # What a finished or interrupted run leaves that a fresh start would overwrite.
@@ -32,8 +32,7 @@ def run(args: argparse.Namespace) -> int:
 
 def check_out(out: Path, resume: bool) -> None:
     """Refuse a run folder that is a file, or one holding trained weights without --resume."""
-    if out.exists() and not out.is_dir():
-        raise UserError("exists and is not a folder; give a folder for --out", file=str(out))
+    check_out_folder(out)
     found = [name for name in TRAINED if (out / name).is_file()]
     if found and not resume:
         raise UserError(

@@ -19,7 +19,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from sparsekit.errors import UserError
+from sparsekit.errors import UserError, check_out_folder
 from sparsekit.grid.expand import Grid, Run, shard_runs
 from sparsekit.grid.results import RESULTS, append_result, cut_torn_tail, read_results
 from sparsekit.grid.spec import PRETRAIN_DIR, BenchSpec
@@ -51,8 +51,7 @@ class GridOptions:
 
 def check_out(out: Path, resume: bool) -> None:
     """Refuse to write a fresh grid over an existing one, or into a file."""
-    if out.exists() and not out.is_dir():
-        raise UserError("exists and is not a folder; give a folder for --out", file=str(out))
+    check_out_folder(out)
     if not resume and out.exists() and any(out.iterdir()):
         raise UserError(
             "folder exists and is not empty; add --resume to continue the grid in it, or give "
