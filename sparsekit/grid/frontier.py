@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-import os
-import secrets
 from pathlib import Path
 from typing import Any
 
 from sparsekit.grid.report import RowSummary, ablation_switches, summarize
+from sparsekit.recipe.schema import atomic_target
 
 
 def curves(rows: list[RowSummary]) -> dict[str, list[RowSummary]]:
@@ -75,16 +74,9 @@ def write_frontier(records: list[dict[str, Any]], path: Path) -> Path | None:
     axes[0].legend(fontsize=8)
     fig.suptitle("Latency-accuracy frontier (labels: TKR)")
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    # Named as every atomic write's temporary file, so a resume sweeps one a kill left; not
-    # made by mkstemp, which would leave the plot readable by its owner only.
-    tmp = path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp")
     try:
-        fig.savefig(tmp, dpi=120, format="png")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+        with atomic_target(path) as tmp:
+            fig.savefig(tmp, dpi=120, format="png")
     finally:
         plt.close(fig)
     return path

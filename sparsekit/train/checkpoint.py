@@ -2,35 +2,25 @@
 
 from __future__ import annotations
 
-import os
 import random
 import re
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from sparsekit.recipe.schema import new_file_mode
+from sparsekit.recipe.schema import atomic_target
 
 
 def save_checkpoint(path: Path, payload: dict[str, Any]) -> None:
     """`torch.save` to a temporary file beside `path`, then rename it over `path`."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
+    with atomic_target(path) as tmp:
         torch.save(payload, tmp)
-        os.chmod(tmp, new_file_mode())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
-# What an atomic write (`save_checkpoint`, `atomic_write_text`) killed before its rename leaves
-# beside its target: `.NAME.XXXXXXXX.tmp`, the random part as `tempfile.mkstemp` makes it.
+# What an atomic write (`recipe.schema.atomic_target`) killed before its rename leaves beside
+# its target: `.NAME.XXXXXXXX.tmp`, the random part as `tempfile.mkstemp` makes it.
 STALE_TEMP = re.compile(r"^\..+\.[a-z0-9_]{8}\.tmp$")
 
 
