@@ -52,7 +52,7 @@ from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import torch
-from torch import nn
+from torch import Tensor, nn
 
 from sparsekit.sparsity import (
     KEY_POLICY,
@@ -154,8 +154,12 @@ class RatioLossScorer(nn.Module):
         target = self.schedule.keep_ratio_at(ctx.layer, ctx.step)
         if ctx.training and self.weight > 0 and target is not None:
             kept = scores.score.exp().sum(1) / stream.total  # [B] expected kept fraction
-            scores.losses["ratio"] = self.weight * torch.mean((kept - target) ** 2)
+            scores.losses["ratio"] = self.loss(kept, target)
         return scores
+
+    def loss(self, kept: Tensor, target: float) -> Tensor:
+        """The weighted ratio loss of one site: kept fractions `[B]` against the target."""
+        return self.weight * torch.mean((kept - target) ** 2)
 
 
 # The features each token had when the mask-mode policy dropped it (`MaskedPolicy`).
@@ -195,8 +199,7 @@ class MaskedPolicy(StreamPolicy):
         dropped = (prev - policy).unsqueeze(-1)
         state.stash[FROZEN] = state.stash.get(FROZEN, 0.0) + dropped * stream.x
         if scorer.weight > 0:
-            loss = scorer.weight * torch.mean((policy.mean(1) - target) ** 2)
-            state.add_loss("ratio", loss)
+            state.add_loss("ratio", scorer.loss(policy.mean(1), target))
         return replace(stream, fields={**stream.fields, KEY_POLICY: policy})
 
     def finish(self, stream: Stream, state: SparsityState, key: str) -> Stream:
