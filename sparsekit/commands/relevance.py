@@ -44,6 +44,7 @@ def run(args: argparse.Namespace) -> int:
         choose_margin,
         plot_distance_cdf,
         relevant_per_frame,
+        relevant_within,
         sample_corridor_distance,
     )
 
@@ -63,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
                 scene.boxes[f], scene.future[f], scene.ego_future[f]
             )
     distances = np.concatenate(list(per_sample.values())) if per_sample else np.zeros(0)
-    labels = {t: (np.nan_to_num(d, nan=np.inf) <= margin) for t, d in per_sample.items()}
+    labels = {t: relevant_within(d, margin) for t, d in per_sample.items()}
     args.out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(
         args.out / "labels.json", json.dumps({t: v.tolist() for t, v in labels.items()})

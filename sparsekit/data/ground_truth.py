@@ -47,8 +47,9 @@ class SampleTruth:
     ego_future: np.ndarray
 
     def corridor_inputs(self) -> tuple[np.ndarray, np.ndarray]:
-        """Ego `(11, 5)` and agents `(M, 11, 5)` `[x, y, length, width, yaw]` for
-        `sparsekit.eval.relevance_labels` (sizes from the boxes and `EGO_SIZE`)."""
+        """Ego `(11, 5)` and agents `(M, 11, 5)` footprints `[x, y, length, width, yaw]` for
+        `sparsekit.eval.relevance_labels` (sizes from the boxes and `EGO_SIZE`, the ego's box
+        centred at its pose; see `sparsekit.eval.relevance.sample_corridors`)."""
         from sparsekit.eval.relevance import sample_corridors
 
         return sample_corridors(self.boxes, self.future, self.ego_future)

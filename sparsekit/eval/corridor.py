@@ -13,13 +13,19 @@ from __future__ import annotations
 import numpy as np
 import shapely
 
+from sparsekit.errors import UserError
+
 # Signs of the half-length and half-width axes at the four corners, in order around the box.
 _ALONG = np.array([1.0, 1.0, -1.0, -1.0])
 _ACROSS = np.array([1.0, -1.0, -1.0, 1.0])
 
 
 def box_corners(poses: np.ndarray) -> np.ndarray:
-    """BEV corners `(..., 4, 2)` of boxes `(..., 5)` given as `[x, y, length, width, yaw]`."""
+    """BEV corners `(..., 4, 2)` of boxes `(..., 5)` given as `[x, y, length, width, yaw]`.
+
+    The length lies along the heading `yaw` (counter-clockwise from +x, as nuScenes' yaw);
+    the corners run front-left, front-right, rear-right, rear-left.
+    """
     x, y, length, width, yaw = np.moveaxis(poses, -1, 0)
     cos, sin = np.cos(yaw), np.sin(yaw)
     # Half-length axis (hl_x, hl_y) along the heading, half-width axis (-hw_y, hw_x) across.
@@ -49,20 +55,42 @@ def corridor_distance(ego: np.ndarray, agents: np.ndarray) -> np.ndarray:
     """Closest BEV distance between each agent's corridor and the ego's; 0 where they intersect.
 
     Args:
-        ego: `(T, 5)` ego boxes `[x, y, length, width, yaw]` (metres, radians) over time.
-        agents: `(N, T, 5)` agent boxes at the same timesteps.
+        ego: `(T, 5)` ego boxes `[x, y, length, width, yaw]` (metres, radians) over time, the
+            length along the heading `yaw` (counter-clockwise from +x).
+        agents: `(N, T, 5)` agent boxes at the same timesteps, in the same BEV frame.
     Returns:
-        `(N,)` distances in metres; NaN for an agent with no valid timestep (and for all of
-        them if the ego has none). Rows with NaN are absent timesteps.
+        `(N,)` distances in metres (0 also where one corridor lies inside the other); NaN for
+        an agent with no valid timestep (and for all of them if the ego has none). Rows with
+        NaN are absent timesteps.
     """
     ego = np.asarray(ego, dtype=float)
     agents = np.asarray(agents, dtype=float)
     if ego.ndim != 2 or ego.shape[1] != 5:
-        raise ValueError(f"ego must have shape (T, 5), got {ego.shape}")
+        raise UserError(
+            f"ego has shape {ego.shape}; give (T, 5) rows [x, y, length, width, yaw]", key="ego"
+        )
     if agents.ndim != 3 or agents.shape[1:] != ego.shape:
-        raise ValueError(f"agents must have shape (N, {ego.shape[0]}, 5), got {agents.shape}")
+        raise UserError(
+            f"agents have shape {agents.shape}; give (N, {ego.shape[0]}, 5), the ego's "
+            f"{ego.shape[0]} timesteps",
+            key="agents",
+        )
+    _check_boxes("ego", ego)
+    _check_boxes("agents", agents)
     ego_hull = swept_hulls(ego[None])[0]
     hulls = swept_hulls(agents)
     if ego_hull is None:
         return np.full(len(agents), np.nan)
     return shapely.distance(hulls, ego_hull)
+
+
+def _check_boxes(name: str, boxes: np.ndarray) -> None:
+    """Reject what NaN (an absent timestep) does not cover: infinities and negative sizes."""
+    bad = np.isinf(boxes).any(axis=-1) | (boxes[..., 2:4] < 0).any(axis=-1)
+    if bad.any():
+        at = tuple(int(i) for i in np.argwhere(bad)[0])
+        raise UserError(
+            f"box {boxes[at].tolist()} is infinite or has a negative length or width; give "
+            "finite [x, y, length, width, yaw] with sizes >= 0, or NaN for an absent timestep",
+            key=f"{name}{list(at)}",
+        )

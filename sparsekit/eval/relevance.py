@@ -4,6 +4,12 @@ An agent is relevant when the closest distance between its future corridor and t
 at most `d_min`, with corridors swept over `H = 5 s`: the keyframes at tau = 0, 0.5, ..., 5 s
 (11 poses at 2 Hz, both ends included). `d_min` is chosen as the paper does: the 10th
 percentile of the corridor distances over a dataset (1.2 m on nuScenes), read off their CDF.
+
+The boxes are footprints, not centres: each agent's box is its annotated one, and the ego's
+is `EGO_SIZE` centred at its pose (as planning metrics place the ego's box on its pose; on
+nuScenes the pose is the middle of the rear axle, so the body reaches about 1.4 m further
+forward than this box). Near the end of a scene the futures run out; the corridors are then
+swept over the keyframes that remain, for the ego and the agents alike.
 """
 
 from __future__ import annotations
@@ -13,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from sparsekit.errors import UserError
 from sparsekit.eval.corridor import corridor_distance
 
 HORIZON_S = 5.0
@@ -39,10 +46,17 @@ def relevance_labels(
             (`HORIZON_STEPS` rows for the paper's H = 5 s), in one BEV frame.
         agents_future: `(N, T, 5)` agents at the same times; NaN rows where an agent is not
             observed (it left the scene); an agent never observed is not relevant.
+        margin: `d_min` in metres, finite and >= 0.
     Returns:
         `(N,)` bool.
     """
-    distance = corridor_distance(ego_future, agents_future)
+    return relevant_within(corridor_distance(ego_future, agents_future), margin)
+
+
+def relevant_within(distance: np.ndarray, margin: float = D_MIN) -> np.ndarray:
+    """Corridor distances `(N,)` (NaN: never observed) to relevance: `distance <= margin`."""
+    if not 0 <= margin < np.inf:
+        raise UserError(f"margin {margin}; give a finite d_min >= 0 in metres", key="margin")
     return np.nan_to_num(distance, nan=np.inf) <= margin
 
 
@@ -52,7 +66,7 @@ def choose_margin(distances: np.ndarray, percentile: float = MARGIN_PERCENTILE) 
     distances = np.asarray(distances, dtype=float)
     finite = distances[np.isfinite(distances)]
     if finite.size == 0:
-        raise ValueError("no finite corridor distance to choose a margin from")
+        raise UserError("no finite corridor distance to choose a margin from", key="distances")
     return float(np.percentile(finite, percentile))
 
 
@@ -113,10 +127,11 @@ def sample_corridors(
     Args:
         boxes: `[M, 9]` ego-frame boxes (their l and w size the agents' footprints).
         future: `[M, T, 3]` agents' `[x, y, yaw]` now and at the next keyframes; NaN if absent.
-        ego_future: `[T, 3]` the ego's poses likewise (its size is `EGO_SIZE`).
+        ego_future: `[T, 3]` the ego's poses likewise, in the frame of row 0.
     Returns:
-        ego `(T, 5)` and agents `(M, T, 5)` rows `[x, y, length, width, yaw]`; an agent's
-        row is all NaN wherever its pose is.
+        ego `(T, 5)` and agents `(M, T, 5)` rows `[x, y, length, width, yaw]`, footprints:
+        the ego's is `EGO_SIZE` centred at its pose. A row is all NaN wherever its pose has a
+        NaN.
     """
     from sparsekit.data.agents import EGO_SIZE
 
@@ -129,6 +144,7 @@ def sample_corridors(
     agents[np.isnan(future).any(axis=-1)] = np.nan
     ego_size = np.broadcast_to(np.asarray(EGO_SIZE, dtype=np.float64), (len(ego_future), 2))
     ego = np.concatenate([ego_future[:, :2], ego_size, ego_future[:, 2:3]], axis=-1)
+    ego[np.isnan(ego_future).any(axis=-1)] = np.nan
     return ego, agents
 
 

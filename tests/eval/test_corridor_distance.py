@@ -10,6 +10,7 @@ import shapely
 from shapely.geometry import Polygon
 from shapely.ops import unary_union
 
+from sparsekit.errors import UserError
 from sparsekit.eval.corridor import corridor_distance
 
 
@@ -104,7 +105,7 @@ def test_distances_equal_shapely_box_by_box_on_random_agents():
 
 
 def test_shapes_are_checked():
-    with pytest.raises(ValueError, match=r"agents must have shape \(N, 11, 5\)"):
+    with pytest.raises(UserError, match=r"give \(N, 11, 5\)"):
         corridor_distance(straight(0, 0, 1, 0), np.zeros((3, 10, 5)))
 
 

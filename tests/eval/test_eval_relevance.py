@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from sparsekit.errors import UserError
 from sparsekit.eval.relevance import (
     D_MIN,
     HORIZON_STEPS,
@@ -42,7 +43,7 @@ def test_the_margin_is_the_10th_percentile_ignoring_nan():
     distances = np.r_[np.arange(1, 101, dtype=float), np.nan]
     assert choose_margin(distances) == pytest.approx(np.percentile(np.arange(1, 101), 10))
     assert choose_margin(distances, percentile=50) == pytest.approx(50.5)
-    with pytest.raises(ValueError, match="no finite corridor distance"):
+    with pytest.raises(UserError, match="no finite corridor distance"):
         choose_margin([np.nan])
 
 
