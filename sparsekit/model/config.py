@@ -35,6 +35,13 @@ class DecoderConfig:
             to that query's class logits in every layer, so that it starts from the heat
             map's confidence and the decoder learns a correction (two-stage DETRs score their
             proposals alike).
+        focal_depth: the centre head predicts depth relative to each view's focal length
+            (`depth = exp(output) * fx / (W * REFERENCE_FOCAL)`, `proposals.py`): an object's
+            apparent size and its ground contact fix depth only together with the focal
+            length, which differs between a rig's cameras and changes with every resize the
+            augmentation makes, so a head that cannot see it learns their average.
+        ray_channels: the centre head also reads, per cell, where its ray points and the
+            view's focal length (`proposals.camera_channels`), which crops and lenses change.
         num_propagated: memory queries of the previous frame that join the queries (top-K).
         memory_frames: frames the FIFO memory holds, each `num_propagated` queries; all but
             the newest frame are extra keys in self-attention.
@@ -54,6 +61,8 @@ class DecoderConfig:
     num_init_queries: int = 644
     image_queries: int = 0
     image_prior: bool = False
+    focal_depth: bool = False
+    ray_channels: bool = False
     num_propagated: int = 256
     memory_frames: int = 4
     denoise: bool = False
@@ -192,6 +201,10 @@ class DetectorConfig:
                     num_init_queries=200,
                     image_queries=100,
                     image_prior=True,
+                    # Depth relative to the focal length, and each cell's ray as input: mAP
+                    # 0.198 against 0.180 after 30 minutes' training (`checkpoints/README.md`).
+                    focal_depth=True,
+                    ray_channels=True,
                     num_propagated=100,
                     memory_frames=2,
                 ),

@@ -126,7 +126,9 @@ class Detector(nn.Module):
         self.pseudo_anchors = nn.Parameter(torch.rand(dec.num_propagated, 3))
         self.query_init = PointEmbedding(dec.dim)
         self.proposals = (
-            ProposalHead(cfg.vit.dim, cfg.fpn_dim, self.num_classes)
+            ProposalHead(
+                cfg.vit.dim, cfg.fpn_dim, self.num_classes, dec.focal_depth, dec.ray_channels
+            )
             if dec.image_queries > 0
             else None
         )
@@ -214,7 +216,7 @@ class Detector(nn.Module):
         if self.proposals is not None:
             # The backbone's sites saw these queries at their anchors; from here on the first
             # `image_queries` stand where the images show objects.
-            proposals = self.proposals(features, self.cfg.views, self.cfg.vit.patch)
+            proposals = self.proposals(features, self.cfg.views, self.cfg.vit.patch, cams)
             queries = self.image_queries(queries, proposals, cams, features)
         dn = self._denoising(batch, generator) if self.training else None
         extra, extra_mask = dn[0] if dn is not None else (None, None)

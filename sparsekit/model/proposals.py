@@ -33,6 +33,10 @@ from sparsekit.sparsity.stream import gather_rows
 PRIOR_DEPTH = 20.0
 # Class logit the untrained head predicts everywhere: 1% (RetinaNet's focal-loss start).
 FOCAL_PRIOR_LOGIT = -math.log((1 - 0.01) / 0.01)
+# Focal length over image width of a 70-degree horizontal field of view (nuScenes' front
+# cameras): with `focal_depth`, the head's raw depth is the depth a camera of this focal length
+# would see, and a view's own focal length scales it.
+REFERENCE_FOCAL = 1 / (2 * math.tan(math.radians(35.0)))
 
 
 @dataclass
@@ -54,13 +58,51 @@ class Proposals:
     stride: int
 
 
-class ProposalHead(nn.Module):
-    """3x3 convolution, ReLU, then 1x1 to class logits, log depth and offset per token."""
+def focal_log_scale(cams: Cameras) -> Tensor:
+    """`[B, V]` log of each view's horizontal focal length relative to `REFERENCE_FOCAL`."""
+    width = cams.image_size[1]
+    return (cams.intrinsics[..., 0, 0].float() / (width * REFERENCE_FOCAL)).log()
 
-    def __init__(self, dim: int, hidden: int, num_classes: int) -> None:
+
+def camera_channels(cams: Cameras, grid: tuple[int, int], stride: int) -> Tensor:
+    """`[B * V, 3, rows, cols]` per cell: its centre's ray `((u - cx) / fx, (v - cy) / fy)`
+    and the view's `focal_log_scale` (CAM-Convs' centred-coordinate and field-of-view maps)."""
+    rows, cols = grid
+    k = cams.intrinsics.float().flatten(0, 1)  # [B * V, 3, 3]
+    device = k.device
+    u = (torch.arange(cols, device=device) + 0.5) * stride - 0.5
+    v = (torch.arange(rows, device=device) + 0.5) * stride - 0.5
+    fx, fy = k[:, 0, 0].view(-1, 1, 1), k[:, 1, 1].view(-1, 1, 1)
+    cx, cy = k[:, 0, 2].view(-1, 1, 1), k[:, 1, 2].view(-1, 1, 1)
+    x = ((u.view(1, 1, cols) - cx) / fx).expand(-1, rows, cols)
+    y = ((v.view(1, rows, 1) - cy) / fy).expand(-1, rows, cols)
+    f = focal_log_scale(cams).flatten().view(-1, 1, 1).expand(-1, rows, cols)
+    return torch.stack([x, y, f], 1)
+
+
+class ProposalHead(nn.Module):
+    """3x3 convolution, ReLU, then 1x1 to class logits, log depth and offset per token.
+
+    With `focal_depth`, the predicted log depth adds `focal_log_scale` of the view: the same
+    image evidence means proportionally more depth behind a longer lens (monocular detectors'
+    "virtual depth"), so one head serves a rig's different cameras and every augmentation's
+    resize. With `ray_channels`, the convolution also reads `camera_channels`: where each cell
+    looks (a ground contact's depth follows from its ray) whatever crop or lens made the image.
+    """
+
+    def __init__(
+        self,
+        dim: int,
+        hidden: int,
+        num_classes: int,
+        focal_depth: bool = False,
+        ray_channels: bool = False,
+    ) -> None:
         super().__init__()
         self.num_classes = num_classes
-        self.conv = nn.Conv2d(dim, hidden, 3, padding=1)
+        self.focal_depth = focal_depth
+        self.ray_channels = ray_channels
+        self.conv = nn.Conv2d(dim + 3 * ray_channels, hidden, 3, padding=1)
         self.out = nn.Conv2d(hidden, num_classes + 3, 1)
         with torch.no_grad():
             self.out.weight.mul_(0.1)
@@ -68,15 +110,30 @@ class ProposalHead(nn.Module):
             self.out.bias[:num_classes] = FOCAL_PRIOR_LOGIT
             self.out.bias[num_classes] = math.log(PRIOR_DEPTH)
 
-    def forward(self, features: Tensor, views: int, stride: int) -> Proposals:
-        """Predictions for features `[B * V, C, h, w]` of `views` cameras per sample."""
+    def forward(
+        self, features: Tensor, views: int, stride: int, cams: Cameras | None = None
+    ) -> Proposals:
+        """Predictions for features `[B * V, C, h, w]` of `views` cameras per sample (whose
+        calibration `cams` the head needs with `focal_depth` or `ray_channels`)."""
         bv, _, h, w = features.shape
         k = self.num_classes
+        if (self.focal_depth or self.ray_channels) and cams is None:
+            raise ValueError(
+                "focal_depth, ray_channels: the centre head needs the views' calibration"
+            )
+        if self.ray_channels:
+            assert cams is not None
+            rays = camera_channels(cams, (h, w), stride).to(features.dtype)
+            features = torch.cat([features, rays], 1)
         out = self.out(F.relu(self.conv(features)))  # [B * V, K + 3, h, w]
         out = out.view(bv // views, views, k + 3, h * w)
+        log_depth = out[:, :, k]
+        if self.focal_depth:
+            assert cams is not None
+            log_depth = log_depth + focal_log_scale(cams).to(log_depth.dtype).unsqueeze(-1)
         return Proposals(
             logits=out[:, :, :k].transpose(-1, -2),
-            log_depth=out[:, :, k],
+            log_depth=log_depth,
             offset=out[:, :, k + 1 :].transpose(-1, -2).tanh() * 0.5,
             grid=(h, w),
             stride=stride,
@@ -230,8 +287,11 @@ __all__ = [
     "FOCAL_PRIOR_LOGIT",
     "PRIOR_DEPTH",
     "ProposalHead",
+    "REFERENCE_FOCAL",
     "ProposalTargets",
     "Proposals",
+    "camera_channels",
+    "focal_log_scale",
     "lift_proposals",
     "peak_scores",
     "proposal_losses",

@@ -12,6 +12,7 @@ from sparsekit.classes import DETECTION_CLASSES
 from sparsekit.data.cameras import nuscenes_rig
 from sparsekit.model.config import DetectorConfig
 from sparsekit.model.detector import Detector
+from sparsekit.model.proposals import REFERENCE_FOCAL
 from sparsekit.sparsity import (
     ComposedStrategy,
     ExplicitSchedule,
@@ -121,6 +122,24 @@ def test_forward_losses_backward_and_predict_give_submission_boxes(sparse: bool)
     assert_submission_boxes(preds, batch, 50)
 
 
+def test_focal_depth_reads_each_views_focal_length_from_the_batch() -> None:
+    # The nuScenes-like rig's back camera has a 110-degree lens, the others 70: with
+    # focal_depth the same weights predict the back view's depths shorter by their focal ratio.
+    torch.manual_seed(0)
+    plain = Detector(small_config(focal_depth=False, ray_channels=False)).eval()
+    scaled = Detector(small_config(focal_depth=True, ray_channels=False)).eval()
+    scaled.load_state_dict(plain.state_dict())
+    batch = make_batch()
+    with torch.no_grad():
+        raw = plain(batch).proposals.log_depth
+        out = scaled(batch).proposals.log_depth
+    fx = batch["intrinsics"][..., 0, 0]
+    expected = (fx / (W * REFERENCE_FOCAL)).log()  # [B, V]
+    assert torch.allclose(out - raw, expected.unsqueeze(-1).expand_as(raw), atol=1e-5)
+    back = nuscenes_rig(H, W).names.index("CAM_BACK")
+    assert float(expected[0, back]) < float(expected[0, 0]) - 0.5
+
+
 def test_every_site_sees_the_queries_and_the_memory() -> None:
     torch.manual_seed(0)
     detector = Detector(small_config())
@@ -190,6 +209,7 @@ def test_presets_follow_the_paper_and_the_tiny_budget() -> None:
     assert (tiny.decoder.layers, tiny.decoder.dim, tiny.decoder.num_queries) == (3, 128, 300)
     assert not tiny.decoder.denoise
     assert (tiny.decoder.image_queries, tiny.decoder.image_prior) == (100, True)
+    assert tiny.decoder.focal_depth and tiny.decoder.ray_channels
     with pytest.raises(ValueError, match="preset"):
         DetectorConfig.preset("vit-h")
 

@@ -15,8 +15,10 @@ from sparsekit.model.deformable import Cameras
 from sparsekit.model.detector import Detector
 from sparsekit.model.proposals import (
     FOCAL_PRIOR_LOGIT,
+    REFERENCE_FOCAL,
     ProposalHead,
     Proposals,
+    camera_channels,
     lift_proposals,
     peak_scores,
     proposal_losses,
@@ -120,6 +122,49 @@ def test_losses_are_zero_for_perfect_depth_and_offset_and_train_the_head() -> No
     losses = proposal_losses(props, t, weight=2.0)
     sum(losses.values()).backward()
     assert head.conv.weight.grad is not None and float(head.conv.weight.grad.abs().sum()) > 0
+
+
+def test_focal_depth_scales_the_predicted_depth_with_each_views_focal_length() -> None:
+    # Two views of one sample, same features: the reference lens (70 degrees across 128 px)
+    # and one twice as long. Without focal_depth both read the same depth.
+    torch.manual_seed(0)
+    f_ref = 128 * REFERENCE_FOCAL
+    k = torch.tensor([[[f_ref, 0.0, 63.5], [0.0, f_ref, 31.5], [0.0, 0.0, 1.0]]]).repeat(2, 1, 1)
+    k[1, 0, 0] = k[1, 1, 1] = 2 * f_ref
+    cams = Cameras(k[None], forward_camera(2).extrinsics, (64, 128))
+    features = torch.randn(1, 8, 4, 8).repeat(2, 1, 1, 1)
+    plain = ProposalHead(8, 16, K)
+    scaled = ProposalHead(8, 16, K, focal_depth=True)
+    scaled.load_state_dict(plain.state_dict())
+    raw = plain(features, views=2, stride=16).log_depth
+    assert torch.equal(raw[0, 0], raw[0, 1])
+    out = scaled(features, views=2, stride=16, cams=cams).log_depth
+    assert torch.allclose(out[0, 0], raw[0, 0], atol=1e-6)  # the reference lens: unchanged
+    assert torch.allclose(out[0, 1] - raw[0, 1], torch.full((32,), math.log(2.0)), atol=1e-6)
+    with pytest.raises(ValueError, match="the centre head needs the views' calibration"):
+        scaled(features, views=2, stride=16)
+
+
+def test_camera_channels_give_each_cells_ray_and_the_views_focal_scale() -> None:
+    cams = forward_camera()  # 64x128 px, focal 64, principal point (63.5, 31.5)
+    ch = camera_channels(cams, (4, 8), 16)
+    assert ch.shape == (1, 3, 4, 8)
+    # Cell (row 0, col 0) is centred on pixel (7.5, 7.5).
+    assert math.isclose(float(ch[0, 0, 0, 0]), (7.5 - 63.5) / 64, rel_tol=1e-6)
+    assert math.isclose(float(ch[0, 1, 0, 0]), (7.5 - 31.5) / 64, rel_tol=1e-6)
+    assert math.isclose(float(ch[0, 1, 3, 5]), (55.5 - 31.5) / 64, rel_tol=1e-6)
+    assert torch.allclose(ch[0, 2], torch.full((4, 8), math.log(64 / (128 * REFERENCE_FOCAL))))
+    # The head reads them: a crop that moves the principal point changes its prediction.
+    torch.manual_seed(0)
+    head = ProposalHead(8, 16, K, ray_channels=True)
+    assert head.conv.in_channels == 8 + 3
+    features = torch.randn(1, 8, 4, 8)
+    shifted_k = cams.intrinsics.clone()
+    shifted_k[..., 1, 2] += 8.0
+    shifted = Cameras(shifted_k, cams.extrinsics, cams.image_size)
+    a = head(features, views=1, stride=16, cams=cams).log_depth
+    b = head(features, views=1, stride=16, cams=shifted).log_depth
+    assert not torch.allclose(a, b)
 
 
 def test_peaks_are_local_maxima_of_the_best_class() -> None:
