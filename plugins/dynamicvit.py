@@ -17,18 +17,22 @@ What is reproduced (raoyongming/DynamicViT, `models/dyvit.py`, `losses.py`):
     for the pyramid is `policy * x + sum_i dropped_i * x_i` (each token's features from the
     site that dropped it, as the drop buffer gives at inference), so the policy's gradient
     also flows through what the pyramid sees.
-  - `remove` (the default): the core's `GumbelTopKRouter`: top-k on Gumbel-perturbed keep
+    This is the default.
+  - `remove`: the core's `GumbelTopKRouter`: top-k on Gumbel-perturbed keep
     log-probabilities, the exact scheduled count, a straight-through mask on the kept
     features; removed tokens leave the computation, which makes training cheaper (masking
     runs every block at full width, DynamicViT issue #38) but gives the predictor no gradient
-    through removed tokens.
+    through removed tokens: its only signal is whether scaling a kept token's features up
+    helps, which can teach it to drop exactly the tokens that matter.
 
   Measured on the tiny preset with the abl1 grid's protocol (300 fine-tune steps from the
-  shipped dense checkpoint, 150 of them warming up, seeds 0-2, NDS mean +- std): `mask`
-  0.2408 +- 0.0096 at TKR 0.5 and 0.2230 +- 0.0013 at 0.3, `remove` 0.2441 +- 0.0134 and
-  0.2312 +- 0.0126; a training step 290-356 ms against 233-244 ms (two threads, 40 steps,
-  alternating). Masking is no more accurate within 300 steps and is slower, so `remove` is
-  the default; `train_mode = "mask"` runs DynamicViT's own training.
+  shipped dense checkpoint, 150 of them warming up, seeds 0-2, NDS mean +- std): from the
+  current checkpoint `mask` 0.2486 +- 0.0212 at TKR 0.5 and 0.2217 +- 0.0239 at 0.3,
+  `remove` 0.1970 +- 0.0148 and 0.1832 +- 0.0095 (`sparsekit viz` shows its predictor keeping
+  sky and road and dropping the cars); from the previous checkpoint (before the centre
+  head's focal depth) `mask` 0.2408 +- 0.0096 and 0.2230 +- 0.0013, `remove`
+  0.2441 +- 0.0134 and 0.2312 +- 0.0126. A masked training step costs 290-356 ms against
+  233-244 ms (two threads, 40 steps, alternating).
 - The ratio loss `sum_i (mean(keep_i) - rho_i)^2`, each term averaged over images and the sum
   divided by the number of sites, times `ratio_weight = 2.0` (as `DiffPruningLoss`); `rho_i` is
   the scheduled ratio at that step of the warm-up. With `mask`, `keep_i` is the hard policy
@@ -83,8 +87,8 @@ class DynamicViTConfig(SparseConfig):
         rho: keep rate per site (site k keeps `rho ** k`); None derives it from `tkr`.
         tau: temperature of the Gumbel top-k relaxation in training.
         ratio_weight: weight of the ratio loss (DynamicViT: 2.0).
-        train_mode: `remove` (top-k removal in training too) or `mask` (DynamicViT's own:
-            dropped tokens masked out as attention keys); inference always removes.
+        train_mode: `mask` (DynamicViT's own: dropped tokens masked out as attention keys)
+            or `remove` (top-k removal in training too); inference always removes.
         queries: DynamicViT thins image tokens only; must stay disabled.
     """
 
@@ -92,7 +96,7 @@ class DynamicViTConfig(SparseConfig):
     rho: float | None = None
     tau: float = 1.0
     ratio_weight: float = 2.0
-    train_mode: Literal["mask", "remove"] = "remove"
+    train_mode: Literal["mask", "remove"] = "mask"
     queries: StreamPlan = field(default_factory=lambda: StreamPlan(enabled=False))
 
     def validate(self) -> None:
