@@ -40,6 +40,16 @@ def write_grid(folder: Path, text: str, name: str = "grid.toml") -> Path:
     return path
 
 
+def micro_grid(folder: Path, cache: Path, steps: int = 1) -> Path:
+    """The micro grid (dense and random at 0.5, one seed) fine-tuning `steps` steps, its scenes
+    cached in `cache`."""
+    # A TOML literal string holding a `--set` override whose value is a TOML string.
+    override = f"'data.cache_dir=\"{cache}\"'"
+    text = HEADER.replace("seeds = [0]", f"seeds = [0]\nset = [{override}]")
+    text += f"\n[finetune]\nsteps = {steps}\ncheckpoint_every = 1\n" + ROWS
+    return write_grid(folder, text)
+
+
 def record(
     row: str,
     seed: int,

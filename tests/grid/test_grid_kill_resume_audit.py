@@ -10,7 +10,7 @@ from typing import Any
 
 import pytest
 import torch
-from grid_builders import HEADER, ROWS, write_grid
+from grid_builders import micro_grid
 
 from sparsekit.cli import main
 from sparsekit.grid import runner
@@ -22,17 +22,16 @@ from sparsekit.train.loop import Trainer
 MICRO = Path(__file__).resolve().parent / "micro.toml"
 
 
-def micro_grid(folder: Path, cache: Path) -> Path:
-    override = f"'data.cache_dir=\"{cache}\"'"
-    text = HEADER.replace("seeds = [0]", f"seeds = [0]\nset = [{override}]")
-    return write_grid(folder, text + "\n[finetune]\nsteps = 2\ncheckpoint_every = 1\n" + ROWS)
+def two_step_grid(folder: Path, cache: Path) -> Path:
+    """The micro grid fine-tuning two steps, so a kill can fall between its checkpoints."""
+    return micro_grid(folder, cache, steps=2)
 
 
 @pytest.fixture(scope="module")
 def finished(tmp_path_factory, scene_cache) -> tuple[Path, Path]:
     """The micro grid (dense and random at 0.5) run to the end: (grid file, out)."""
     folder = tmp_path_factory.mktemp("grid")
-    grid = micro_grid(folder, scene_cache)
+    grid = two_step_grid(folder, scene_cache)
     assert main(["grid", str(grid), "--out", str(folder / "out"), "--quiet"]) == 0
     return grid, folder / "out"
 
@@ -115,7 +114,7 @@ def test_a_run_resumed_after_its_training_is_evaluated_and_timed_under_train_thr
     # threads in the uninterrupted grid) is skipped; the numbers must still come from
     # train.threads, not the machine's default (measured: NDS off in the 9th digit and the
     # latency taken on 2 threads instead of 1).
-    grid = load_grid(micro_grid(tmp_path, scene_cache), ["train.threads=1"], out=tmp_path / "o")
+    grid = load_grid(two_step_grid(tmp_path, scene_cache), ["train.threads=1"], out=tmp_path / "o")
     run = grid.runs[0]
     folder = tmp_path / "o" / "runs" / run.id
     folder.mkdir(parents=True)

@@ -11,20 +11,12 @@ import time
 from pathlib import Path
 
 import pytest
-from grid_builders import HEADER, ROWS, write_grid
+from grid_builders import micro_grid, write_grid
 
 from sparsekit.cli import main
 from sparsekit.grid.results import read_results
 
 ROOT = Path(__file__).resolve().parents[2]
-
-
-def micro_grid(folder: Path, cache: Path, steps: int = 1) -> Path:
-    # A TOML literal string holding a `--set` override whose value is a TOML string.
-    override = f"'data.cache_dir=\"{cache}\"'"
-    text = HEADER.replace("seeds = [0]", f"seeds = [0]\nset = [{override}]")
-    text += f"\n[finetune]\nsteps = {steps}\ncheckpoint_every = 1\n" + ROWS
-    return write_grid(folder, text)
 
 
 @pytest.fixture(scope="module")
