@@ -20,10 +20,12 @@ What is reproduced (raoyongming/DynamicViT, `models/dyvit.py`, `losses.py`):
     This is the default.
   - `remove`: the core's `GumbelTopKRouter`: top-k on Gumbel-perturbed keep
     log-probabilities, the exact scheduled count, a straight-through mask on the kept
-    features; removed tokens leave the computation, which makes training cheaper (masking
-    runs every block at full width, DynamicViT issue #38) but gives the predictor no gradient
-    through removed tokens: its only signal is whether scaling a kept token's features up
-    helps, which can teach it to drop exactly the tokens that matter.
+    features (`m`) and on the removed ones' features in the pyramid's dense layout (`1 - m`);
+    removed tokens leave the computation, which makes training cheaper (masking runs every
+    block at full width, DynamicViT issue #38), and the predictor's only gradient through a
+    removed token is what its early features do in the pyramid. With the mask on kept
+    features only (before 2026-12-15, the figures below) the predictor's only signal was
+    whether scaling a kept token up helps, which taught it to drop exactly the cars.
 
   Measured on the tiny preset with the abl1 grid's protocol (300 fine-tune steps from the
   shipped dense checkpoint, 150 of them warming up, seeds 0-2, NDS mean +- std): from the

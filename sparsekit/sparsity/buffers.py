@@ -19,6 +19,21 @@ def kept_stream(stream: Stream, routing: Routing) -> Stream:
     return kept
 
 
+def rest_stream(stream: Stream, routing: Routing) -> Stream:
+    """The items set aside; in training their features are scaled by `1 - mask`.
+
+    The forward value is 1 (the mask is exactly 0 there), so nothing changes but the gradient:
+    the straight-through estimate of a gate `m * f(x) + (1 - m) * x` has both paths, so a score
+    also learns from the items it set aside whether keeping them would have helped. Scaling
+    only the kept items gives the score no gradient from anything it dropped; DynamicViT's
+    removal training collapsed that way (it learnt to drop the cars).
+    """
+    rest = stream.gather(routing.rest)
+    if routing.mask is not None:
+        rest = rest.with_x(rest.x * (1 - gather_rows(routing.mask, routing.rest)).unsqueeze(-1))
+    return rest
+
+
 def stash_bytes(state: SparsityState) -> int:
     """Bytes of features currently held in the pass's buffers: stored streams, and for a
     merge the stream before the split and its representatives' inputs (kept for the unmerge)."""
@@ -38,7 +53,7 @@ class _StashBuffer:
     def split(
         self, stream: Stream, routing: Routing, scores: Tensor, state: SparsityState, key: str
     ) -> Stream:
-        state.stash.setdefault(key, []).append(stream.gather(routing.rest))
+        state.stash.setdefault(key, []).append(rest_stream(stream, routing))
         state.peak_buffer_bytes = max(state.peak_buffer_bytes, stash_bytes(state))
         return kept_stream(stream, routing)
 

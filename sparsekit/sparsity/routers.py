@@ -55,7 +55,9 @@ class GumbelTopKRouter(TopKRouter):
 
     The forward value of the mask is the hard 0/1 decision; its gradient is that of a soft
     relaxation `sigmoid((s + g - t) / tau)`, with `t` midway between the k-th and (k+1)-th
-    perturbed scores. At inference this is plain top-k.
+    perturbed scores. The buffers scale kept items by the mask and set-aside items by
+    `1 - mask` (`sparsekit.sparsity.buffers`), so every score gets a gradient. At inference
+    this is plain top-k.
 
     Args:
         tau: temperature of the relaxation.

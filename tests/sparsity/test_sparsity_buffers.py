@@ -45,6 +45,28 @@ def test_store_buffer_keeps_latest_features_of_active_items():
     assert torch.equal(back.x, expected)
 
 
+def test_straight_through_mask_reaches_the_stored_items_too():
+    # m * x for kept items and (1 - m) * x for stored ones: forward values unchanged, and
+    # d loss / d m = +w x on kept items, -w x on stored ones (both paths of the gate).
+    x = torch.tensor([[[1.0], [2.0], [3.0], [4.0], [5.0]]])
+    w = torch.tensor([[[0.5], [-1.0], [2.0], [0.25], [3.0]]])
+    routing = split(1, 5, [1, 3])
+    hard = torch.zeros(1, 5).scatter(1, routing.keep, 1.0)
+    soft = torch.full((1, 5), 0.3, requires_grad=True)
+    routing.mask = hard + (soft - soft.detach())
+    for buf in (StoreBuffer(), DropBuffer()):
+        state = SparsityState()
+        active = buf.split(Stream.dense(x), routing, torch.zeros(1, 5), state, "t")
+        back = buf.restore(active.with_x(active.x + 1), state, "t")
+        expected = x.clone()
+        expected[:, [1, 3]] += 1
+        assert torch.equal(back.x, expected)
+        soft.grad = None
+        (back.x * w).sum().backward()
+        sign = torch.tensor([[-1.0, 1.0, -1.0, 1.0, -1.0]])
+        assert torch.equal(soft.grad, sign * (w * x)[..., 0])
+
+
 def test_store_buffer_reports_its_bytes():
     state = SparsityState()
     StoreBuffer().split(
