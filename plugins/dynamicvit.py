@@ -24,16 +24,17 @@ What is reproduced (raoyongming/DynamicViT, `models/dyvit.py`, `losses.py`):
     removed tokens leave the computation, which makes training cheaper (masking runs every
     block at full width, DynamicViT issue #38), and the predictor's only gradient through a
     removed token is what its early features do in the pyramid. With the mask on kept
-    features only (before 2026-12-15, the figures below) the predictor's only signal was
-    whether scaling a kept token up helps, which taught it to drop exactly the cars.
+    features only (the `remove` figures below marked "kept only") the predictor's only signal
+    was whether scaling a kept token up helps, which taught it to drop exactly the cars.
 
   Measured on the tiny preset with the abl1 grid's protocol (300 fine-tune steps from the
   shipped dense checkpoint, 150 of them warming up, seeds 0-2, NDS mean +- std): from the
   current checkpoint `mask` 0.2486 +- 0.0212 at TKR 0.5 and 0.2217 +- 0.0239 at 0.3,
-  `remove` 0.1970 +- 0.0148 and 0.1832 +- 0.0095 (`sparsekit viz` shows its predictor keeping
-  sky and road and dropping the cars); from the previous checkpoint (before the centre
-  head's focal depth) `mask` 0.2408 +- 0.0096 and 0.2230 +- 0.0013, `remove`
-  0.2441 +- 0.0134 and 0.2312 +- 0.0126. A masked training step costs 290-356 ms against
+  `remove` 0.2131 +- 0.0151 and 0.1886 +- 0.0036 (kept only: 0.1970 +- 0.0148 and
+  0.1832 +- 0.0095, and `sparsekit viz` showed its predictor keeping sky and road and
+  dropping the cars); from the previous checkpoint (before the centre head's focal depth)
+  `mask` 0.2408 +- 0.0096 and 0.2230 +- 0.0013, `remove` (kept only) 0.2441 +- 0.0134 and
+  0.2312 +- 0.0126. A masked training step costs 290-356 ms against
   233-244 ms (two threads, 40 steps, alternating).
 - The ratio loss `sum_i (mean(keep_i) - rho_i)^2`, each term averaged over images and the sum
   divided by the number of sites, times `ratio_weight = 2.0` (as `DiffPruningLoss`); `rho_i` is
