@@ -164,6 +164,9 @@ class DetectorConfig:
         fpn_scales: pyramid levels, as resolutions relative to the ViT's stride-16 map (powers
             of two: 2.0 is stride 8); the decoder samples all of them.
         max_boxes: boxes per sample kept by post-processing.
+        nms_radius: metres of the class-wise circle NMS on box centres before the best
+            `max_boxes` are kept (`postprocess.circle_nms`); 0 for none (DETR3D's and
+            StreamPETR's NMS-free output).
         vit: the ViT backbone (`[model.vit]`).
         decoder: the decoder and its memory.
         loss: loss weights and matching costs.
@@ -175,6 +178,7 @@ class DetectorConfig:
     fpn_dim: int = 256
     fpn_scales: tuple[float, ...] = (2.0, 1.0, 0.5, 0.25)
     max_boxes: int = 300
+    nms_radius: float = 0.0
     vit: ViTConfig = field(default_factory=lambda: ViTConfig.preset("vit-b"))
     decoder: DecoderConfig = field(default_factory=DecoderConfig)
     loss: LossConfig = field(default_factory=LossConfig)
@@ -190,6 +194,10 @@ class DetectorConfig:
                 # of 0.35 s, and half as many steps again in 30 minutes beat the finer
                 # sampling (mAP 0.180 against 0.152, `checkpoints/README.md`).
                 fpn_scales=(1.0,),
+                # Its image-lifted, anchored and memory queries often find one object twice,
+                # about a metre apart: NMS within 1.5 m lifts the shipped checkpoint's mAP
+                # from 0.198 to 0.216 (`checkpoints/README.md`).
+                nms_radius=1.5,
                 vit=ViTConfig.preset("tiny"),
                 decoder=DecoderConfig(
                     dim=128,
@@ -238,6 +246,10 @@ class DetectorConfig:
             )
         if self.max_boxes < 1:
             raise ValueError(f"max_boxes: {self.max_boxes} is below 1; nuScenes allows up to 500")
+        if not (math.isfinite(self.nms_radius) and self.nms_radius >= 0):
+            raise ValueError(
+                f"nms_radius: {self.nms_radius} is not a distance; give metres >= 0 (0: no NMS)"
+            )
         self.vit.validate()
         self.decoder.validate()
         self.loss.validate()

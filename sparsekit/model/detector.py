@@ -364,7 +364,9 @@ class Detector(nn.Module):
         """The best `max_boxes` boxes of each sample as nuScenes submission dicts (global frame)."""
         results = []
         for i in range(out.logits.shape[0]):
-            scores, labels, boxes = top_boxes(out.logits[i], out.boxes[i], max_boxes)
+            scores, labels, boxes = top_boxes(
+                out.logits[i], out.boxes[i], max_boxes, self.cfg.nms_radius
+            )
             results.append(
                 submission_boxes(scores, labels, boxes, batch["ego_pose"][i],
                                  batch["sample_token"][i])

@@ -1,8 +1,10 @@
 """Post-processing: the best boxes of each sample, in the nuScenes submission format.
 
 As DETR3D's NMS-free coder: sigmoid scores of every (query, class) pair, the top `max_boxes`
-pairs, each a box of that class. Boxes move from the ego frame to the global frame with the ego
-pose; the attribute is the class's usual one, moving or not by speed (mmdet3d's rule).
+pairs, each a box of that class; optionally (`[model] nms_radius`) a class-wise circle NMS on
+the bird's-eye-view centres first, as CenterPoint's. Boxes move from the ego frame to the global
+frame with the ego pose; the attribute is the class's usual one, moving or not by speed
+(mmdet3d's rule).
 """
 
 from __future__ import annotations
@@ -51,17 +53,62 @@ def attribute_for(name: str, speed: float) -> str:
     return _DEFAULT_ATTRIBUTE[name]
 
 
-def top_boxes(logits: Tensor, boxes: Tensor, max_boxes: int) -> tuple[Tensor, Tensor, Tensor]:
-    """The best (query, class) pairs of one sample: scores `[n]`, labels `[n]`, boxes `[n, 9]`.
+# With NMS, the candidates are this many times `max_boxes` best pairs, so that boxes it
+# suppresses leave room for the next ones.
+NMS_CANDIDATES = 3
+
+
+def circle_nms(centres: Tensor, labels: Tensor, radius: float) -> Tensor:
+    """Greedy class-wise NMS on bird's-eye-view centres, for boxes sorted by falling score.
+
+    Walking down the scores, a box is dropped when a box of its class kept before it lies
+    within `radius` metres (centre distance in x-y, `<=`); a dropped box suppresses nothing.
+    This is CenterPoint's circle NMS, with the radius in metres (CenterPoint compares its
+    `min_radius` with the squared distance).
+
+    Args:
+        centres: `[n, 2]` x-y centres, in falling order of score.
+        labels: `[n]` class ids.
+
+    Returns:
+        `[n]` bool, True for the boxes kept.
+    """
+    n = centres.shape[0]
+    keep = torch.ones(n, dtype=torch.bool, device=centres.device)
+    if n < 2 or radius <= 0:
+        return keep
+    c = centres.double()
+    close = (torch.cdist(c, c) <= radius) & (labels[:, None] == labels[None, :])
+    close = close.triu(1)  # [i, j]: an earlier box i within reach of a later box j
+    # Only a box with an earlier neighbour can fall; when the walk reaches it, whether each
+    # earlier box was kept is already final.
+    for j in close.any(0).nonzero().flatten().tolist():
+        if bool((close[:j, j] & keep[:j]).any()):
+            keep[j] = False
+    return keep
+
+
+def top_boxes(
+    logits: Tensor, boxes: Tensor, max_boxes: int, nms_radius: float = 0.0
+) -> tuple[Tensor, Tensor, Tensor]:
+    """The best (query, class) pairs of one sample: scores `[n]`, labels `[n]`, boxes `[n, 9]`,
+    in falling order of score.
 
     Args:
         logits: `[Q, K]` class logits.
         boxes: `[Q, 10]` encoded boxes, ego frame.
+        nms_radius: metres of `circle_nms` among the `NMS_CANDIDATES * max_boxes` best pairs
+            before the `max_boxes` best survivors are kept; 0 for none.
     """
     q, k = logits.shape
     scores = logits.sigmoid().flatten()
-    top = scores.topk(min(max_boxes, scores.numel()))
-    return top.values, top.indices % k, decode_boxes(boxes[top.indices // k])
+    wanted = max_boxes * (NMS_CANDIDATES if nms_radius > 0 else 1)
+    top = scores.topk(min(wanted, scores.numel()))
+    values, labels, decoded = top.values, top.indices % k, decode_boxes(boxes[top.indices // k])
+    if nms_radius > 0:
+        keep = circle_nms(decoded[:, :2], labels, nms_radius).nonzero().flatten()[:max_boxes]
+        values, labels, decoded = values[keep], labels[keep], decoded[keep]
+    return values, labels, decoded
 
 
 def submission_boxes(
@@ -90,4 +137,11 @@ def submission_boxes(
     )
 
 
-__all__ = ["MOVING_SPEED", "attribute_for", "submission_boxes", "top_boxes"]
+__all__ = [
+    "MOVING_SPEED",
+    "NMS_CANDIDATES",
+    "attribute_for",
+    "circle_nms",
+    "submission_boxes",
+    "top_boxes",
+]

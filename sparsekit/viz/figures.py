@@ -146,7 +146,9 @@ def write_query_bev(
             )
         )
     max_boxes = sample.recipe.model.max_boxes
-    scores, _, boxes = top_boxes(output.logits[0], output.boxes[0], max_boxes)
+    scores, _, boxes = top_boxes(
+        output.logits[0], output.boxes[0], max_boxes, sample.recipe.model.nms_radius
+    )
     pred = boxes[scores >= score].numpy()
     pc = sample.recipe.model.pc_range
     scene = BevScene(
