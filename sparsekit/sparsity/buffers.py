@@ -11,12 +11,17 @@ from sparsekit.sparsity.site import SparsityState
 from sparsekit.sparsity.stream import Routing, Stream, gather_rows
 
 
+def _gated(stream: Stream, index: Tensor, gate: Tensor | None) -> Stream:
+    """The items at `index`, their features scaled by `gate` `[B, N]` (dense layout) if given."""
+    part = stream.gather(index)
+    if gate is None:
+        return part
+    return part.with_x(part.x * gather_rows(gate, index).unsqueeze(-1))
+
+
 def kept_stream(stream: Stream, routing: Routing) -> Stream:
     """The kept items; in training their features are scaled by the straight-through mask."""
-    kept = stream.gather(routing.keep)
-    if routing.mask is not None:
-        kept = kept.with_x(kept.x * gather_rows(routing.mask, routing.keep).unsqueeze(-1))
-    return kept
+    return _gated(stream, routing.keep, routing.mask)
 
 
 def rest_stream(stream: Stream, routing: Routing) -> Stream:
@@ -28,10 +33,7 @@ def rest_stream(stream: Stream, routing: Routing) -> Stream:
     only the kept items gives the score no gradient from anything it dropped; DynamicViT's
     removal training collapsed that way (it learnt to drop the cars).
     """
-    rest = stream.gather(routing.rest)
-    if routing.mask is not None:
-        rest = rest.with_x(rest.x * (1 - gather_rows(routing.mask, routing.rest)).unsqueeze(-1))
-    return rest
+    return _gated(stream, routing.rest, None if routing.mask is None else 1 - routing.mask)
 
 
 def stash_bytes(state: SparsityState) -> int:
