@@ -15,12 +15,12 @@ counts, as the devkit does for boxes whose `ego_translation` was never set.
 
 from __future__ import annotations
 
+import math
 import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass, replace
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from sparsekit.classes import DETECTION_CLASSES
 from sparsekit.errors import UserError
@@ -153,7 +153,14 @@ def _filter(
 
 
 def _in_bike_rack(boxes: BoxTable, bike_racks: Mapping[str, np.ndarray] | None) -> np.ndarray:
-    """Whether each bicycle/motorcycle centre lies inside (boundary included) a rack box."""
+    """Whether each bicycle/motorcycle centre lies inside (boundary included) a rack box.
+
+    Decided as the devkit's `points_in_box` decides, rounding included, because a cycle on a
+    rack face goes either way by one ulp: from the rack's corners (`_box_corners`), a point is
+    inside when its offset from the first corner, projected on each of the three edges leaving
+    that corner, lies in [0, edge . edge]. Each projection is a 3-term dot product taken by the
+    same BLAS dot routine as the devkit's `np.dot` (stacked (1, 3) @ (3, 1) products).
+    """
     inside = np.zeros(len(boxes), dtype=bool)
     if not bike_racks:
         return inside
@@ -161,11 +168,45 @@ def _in_bike_rack(boxes: BoxTable, bike_racks: Mapping[str, np.ndarray] | None) 
     token_index = {t: i for i, t in enumerate(boxes.tokens)}
     for token, racks in bike_racks.items():
         rows = cycles[boxes.sample[cycles] == token_index[token]]
-        if not rows.size or not len(racks):
+        if not rows.size:
             continue
         centres = boxes.translation[rows]  # (M, 3)
-        rot = Rotation.from_quat(racks[:, 6:10], scalar_first=True).as_matrix()  # (K, 3, 3)
-        local = np.einsum("kji,kmj->kmi", rot, centres[None] - racks[:, None, :3])  # (K, M, 3)
-        half = racks[:, [4, 3, 5]] / 2.0  # the box frame's x is its length: [l, w, h] / 2
-        inside[rows] = (np.abs(local) <= half[:, None, :]).all(axis=2).any(axis=0)
+        for rack in racks:
+            corners = _box_corners(rack[:3], rack[3:6], rack[6:10])  # (3, 8)
+            first = corners[:, 0]
+            edges = corners[:, [4, 1, 3]].T - first  # (3, 3): along l, w, h
+            offset = centres - first  # (M, 3)
+            proj = np.matmul(offset[:, None, None, :], edges[None, :, :, None])[..., 0, 0]
+            limit = np.array([np.dot(e, e) for e in edges])
+            inside[rows] |= ((proj >= 0) & (proj <= limit)).all(axis=1)
     return inside
+
+
+def _rotation_matrix(q: np.ndarray) -> np.ndarray:
+    """The 3x3 rotation of quaternion `q` [w, x, y, z], rounded as pyquaternion's
+    `rotation_matrix` (which the devkit's `Box` uses).
+
+    `q` is divided by its norm unless its squared norm is within 1e-14 of 1; the matrix is the
+    lower-right block of the product of the quaternion's left-multiplication matrix with the
+    transpose of its right-multiplication matrix, one 4x4 BLAS product as there.
+    """
+    q = np.asarray(q, dtype=np.float64)
+    square = np.dot(q, q)
+    if not abs(1.0 - square) < 1e-14:
+        q = q / math.sqrt(square)
+    w, x, y, z = q
+    left = np.array([[w, -x, -y, -z], [x, w, -z, y], [y, z, w, -x], [z, -y, x, w]])
+    right = np.array([[w, -x, -y, -z], [x, w, z, -y], [y, -z, w, x], [z, y, -x, w]])
+    return np.dot(left, right.T)[1:][:, 1:]
+
+
+def _box_corners(centre: np.ndarray, size: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """The eight corners `(3, 8)` of a box (`size` [w, l, h]) in the order and rounding of the
+    devkit's `Box.corners`: the first four at +l/2 (the first of them at +w/2, +h/2), rotated
+    with one 3x3 @ 3x8 product, then the centre added."""
+    w, length, h = size
+    sign_l = np.array([1, 1, 1, 1, -1, -1, -1, -1])
+    sign_w = np.array([1, -1, -1, 1, 1, -1, -1, 1])
+    sign_h = np.array([1, 1, -1, -1, 1, 1, -1, -1])
+    local = np.vstack((length / 2 * sign_l, w / 2 * sign_w, h / 2 * sign_h))
+    return np.dot(_rotation_matrix(q), local) + np.asarray(centre, dtype=np.float64)[:, None]
