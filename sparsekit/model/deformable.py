@@ -167,31 +167,36 @@ def sampling_maps(features: list[Tensor], views: int, heads: int) -> FeatureTabl
 def bilinear_taps(grid: Tensor, sample: Tensor, table: FeatureTable) -> tuple[Tensor, Tensor]:
     """Rows and weights of the four bilinear taps of every sample on every level.
 
+    Laid out `[L, 4, N]`, samples innermost: the elementwise work then runs on whole rows of N
+    (the CPU kernels are several times slower on a short innermost axis of levels or taps).
+    Tap `t` is corner `(x0 + t % 2, y0 + t // 2)`.
+
     Args:
-        grid: `[..., 2]` normalised coordinates in a view (`grid_sample`'s, align_corners
+        grid: `[N, 2]` normalised coordinates in a view (`grid_sample`'s, align_corners
             False); taps outside the map get weight zero (zeros padding).
-        sample: `[...]` the sample's row offset `b * V + v` (its batch item and view).
+        sample: `[N]` the sample's row offset `b * V + v` (its batch item and view).
 
     Returns:
-        rows `[..., L, 4]` (int32) within a head's block and weights `[..., L, 4]`.
+        rows `[L, 4, N]` (int32) within a head's block and weights `[L, 4, N]`.
     """
-    rows, weights = [], []
-    sample = sample.to(torch.int32).unsqueeze(-1)
-    for (h, w), start in zip(table.shapes, table.starts, strict=True):
-        x = ((grid[..., 0] + 1) * w - 1) / 2
-        y = ((grid[..., 1] + 1) * h - 1) / 2
-        x0, y0 = x.floor(), y.floor()
-        fx, fy = x - x0, y - y0
-        xs = torch.stack([x0, x0 + 1, x0, x0 + 1], -1)
-        ys = torch.stack([y0, y0, y0 + 1, y0 + 1], -1)
-        wx = torch.stack([1 - fx, fx, 1 - fx, fx], -1)
-        wy = torch.stack([1 - fy, 1 - fy, fy, fy], -1)
-        inside = (xs >= 0) & (xs < w) & (ys >= 0) & (ys < h)
-        col = xs.clamp(0, w - 1).to(torch.int32)
-        row = ys.clamp(0, h - 1).to(torch.int32)
-        rows.append((sample * h + row) * w + col + start)
-        weights.append(torch.where(inside, wx * wy, 0.0))
-    return torch.stack(rows, -2), torch.stack(weights, -2)
+    device, dtype = grid.device, grid.dtype
+    shape = torch.tensor(table.shapes, device=device)  # [L, 2]: (h_l, w_l)
+    h, w = shape[:, :1].to(dtype), shape[:, 1:].to(dtype)  # [L, 1]
+    x = ((grid[:, 0] + 1) * w - 1) / 2  # [L, N], in pixels of each level
+    y = ((grid[:, 1] + 1) * h - 1) / 2
+    x0, y0 = x.floor(), y.floor()
+    fx, fy = x - x0, y - y0
+    xs, ys = torch.stack([x0, x0 + 1], 1), torch.stack([y0, y0 + 1], 1)  # [L, 2, N]
+    wx = torch.stack([1 - fx, fx], 1) * ((xs >= 0) & (xs < w.unsqueeze(1)))
+    wy = torch.stack([1 - fy, fy], 1) * ((ys >= 0) & (ys < h.unsqueeze(1)))
+    weights = (wy.unsqueeze(2) * wx.unsqueeze(1)).flatten(1, 2)  # [L, 4, N]
+    hi, wi = shape[:, :1, None].to(torch.int32), shape[:, 1:, None].to(torch.int32)  # [L, 1, 1]
+    col = torch.minimum(xs.clamp(min=0).to(torch.int32), wi - 1)
+    row = torch.minimum(ys.clamp(min=0).to(torch.int32), hi - 1)
+    start = torch.tensor(table.starts, device=device, dtype=torch.int32).view(-1, 1, 1)
+    first = (sample.to(torch.int32) * hi + row) * wi + start  # [L, 2, N]: each tap row's start
+    rows = (first.unsqueeze(2) + col.unsqueeze(1)).flatten(1, 2)  # [L, 4, N]
+    return rows, weights
 
 
 def weighted_sample(table: FeatureTable, grid: Tensor, sample: Tensor, weights: Tensor) -> Tensor:
@@ -200,23 +205,26 @@ def weighted_sample(table: FeatureTable, grid: Tensor, sample: Tensor, weights: 
     Args:
         grid: `[..., K, 2]` normalised coordinates of K samples in their views.
         sample: `[..., K]` each sample's row offset `b * V + v`.
-        weights: `[..., heads, K, L]` the weight of each sample on each level, per head.
+        weights: `[..., heads, L, K]` the weight of each sample on each level, per head.
     """
-    lead, heads = grid.shape[:-2], table.heads
-    rows, taps = bilinear_taps(grid, sample, table)  # [..., K, L, 4]
-    # Bags of (item, head): the order of entries inside a bag does not matter, so the taps
-    # broadcast over heads without moving the large index tensor.
-    offset = torch.arange(heads, device=rows.device, dtype=rows.dtype) * table.per_head
-    rows = rows.unsqueeze(-4) + offset.view(heads, 1, 1, 1)  # [..., heads, K, L, 4]
-    taps = taps.unsqueeze(-4) * weights.unsqueeze(-1)
-    bags = math.prod(lead) * heads
-    out = F.embedding_bag(
-        rows.reshape(bags, -1),
-        table.rows,
-        per_sample_weights=taps.reshape(bags, -1).to(table.rows.dtype),
-        mode="sum",
-    )  # [bags, C / heads]
-    return out.view(*lead, -1)
+    lead, k, heads = grid.shape[:-2], grid.shape[-2], table.heads
+    m, levels = math.prod(lead), len(table.shapes)
+    rows, taps = bilinear_taps(grid.reshape(-1, 2), sample.reshape(-1), table)  # [L, 4, M * K]
+    # One bag per (item, head) of its L * 4 * K taps (their order inside a bag does not
+    # matter). The taps' rows are the same for every head: one `embedding_bag` per head over
+    # that head's block of the table reuses them, instead of offsetting a copy per head.
+    rows = rows.view(levels, 4, m, k).permute(2, 0, 1, 3).reshape(m, -1)
+    taps = taps.view(levels, 4, m, k).permute(2, 0, 1, 3).contiguous()  # [M, L, 4, K]
+    per_head = weights.reshape(m, heads, levels, 1, k).transpose(0, 1).contiguous()
+    bag_weights = (taps * per_head).to(table.rows.dtype).reshape(heads, m, -1)  # [heads, M, L*4*K]
+    n = table.per_head
+    out = [
+        F.embedding_bag(
+            rows, table.rows[i * n : (i + 1) * n], per_sample_weights=bag_weights[i], mode="sum"
+        )
+        for i in range(heads)
+    ]
+    return torch.cat(out, -1).view(*lead, -1)
 
 
 class MultiViewDeformableAttention(nn.Module):
@@ -261,6 +269,11 @@ class MultiViewDeformableAttention(nn.Module):
             self.offsets.bias.copy_(ring_offsets(points, offset_scale).flatten())
         nn.init.zeros_(self.weights.weight)
         nn.init.zeros_(self.weights.bias)
+        # `weights` is laid out (heads, views, levels, points) (the checkpoints' layout). The
+        # forward pass computes its rows in (points, views, heads, levels) order, so that
+        # choosing a point's views picks whole rows of heads x levels logits.
+        order = torch.arange(heads * views * levels * points).view(heads, views, levels, points)
+        self.register_buffer("logit_order", order.permute(3, 1, 0, 2).flatten(), persistent=False)
 
     def forward(
         self, query: Tensor, ref: Tensor, maps: FeatureTable | list[Tensor], cams: Cameras
@@ -273,6 +286,7 @@ class MultiViewDeformableAttention(nn.Module):
         """
         b, q, _ = query.shape
         v, lv, p, nh, sv = self.views, self.levels, self.points, self.heads, self.view_slots
+        k = p * sv  # samples per query: a point in each of its view slots
         points = ref.unsqueeze(2) + self.offsets(query).view(b, q, p, 3)  # [B, Q, P, 3]
         grid, valid = project_points(points.reshape(b, q * p, 3), cams)
         grid = grid.view(b, v, q, p, 2).permute(0, 2, 3, 1, 4)  # [B, Q, P, V, 2]
@@ -281,20 +295,20 @@ class MultiViewDeformableAttention(nn.Module):
         slot = torch.argsort((~valid).to(torch.int8), dim=-1, stable=True)[..., :sv]
         ok = torch.gather(valid, -1, slot)  # [B, Q, P, S]
         slot_grid = torch.gather(grid, 3, slot.unsqueeze(-1).expand(-1, -1, -1, -1, 2))
-        logits = self.weights(query).view(b, q, nh, v, lv, p).permute(0, 1, 5, 2, 4, 3)
-        idx = slot[:, :, :, None, None, :].expand(-1, -1, -1, nh, lv, -1)
-        logits = torch.gather(logits, -1, idx)  # [B, Q, P, heads, L, S]
-        mask = ok[:, :, :, None, None, :]
-        logits = logits.masked_fill(~mask, torch.finfo(logits.dtype).min)
-        weights = logits.permute(0, 1, 3, 2, 4, 5).flatten(3).softmax(-1)
-        weights = weights.view(b, q, nh, p, lv, sv) * mask.permute(0, 1, 3, 2, 4, 5)
+        order = self.logit_order
+        logits = F.linear(query, self.weights.weight[order], self.weights.bias[order])
+        # Rows (b, q, p, v) of heads x levels logits; keep those of each point's view slots.
+        first = torch.arange(b * q * p, device=slot.device).view(b, q, p, 1) * v
+        logits = logits.view(-1, nh * lv)[(first + slot).flatten()]  # [B*Q*P*S, heads*L]
+        # Samples in no view get no weight; if a query has none, its weights spread over
+        # samples that read zeros (their grid lies off the map), so its context is zero.
+        logits = logits.masked_fill(~ok.view(-1, 1), torch.finfo(logits.dtype).min)
+        logits = logits.view(b, q, k, nh, lv).permute(0, 1, 3, 4, 2)  # [B, Q, heads, L, K]
+        weights = logits.reshape(b, q, nh, lv * k).softmax(-1).view(b, q, nh, lv, k)
         if isinstance(maps, FeatureTable):
             item = torch.arange(b, device=slot.device).view(b, 1, 1, 1) * v
             out = weighted_sample(
-                maps,
-                slot_grid.reshape(b, q, p * sv, 2),
-                (item + slot).reshape(b, q, p * sv),
-                weights.permute(0, 1, 2, 3, 5, 4).reshape(b, q, nh, p * sv, lv),
+                maps, slot_grid.reshape(b, q, k, 2), (item + slot).reshape(b, q, k), weights
             )
         else:
             out = self._sample_mosaics(maps, slot_grid, slot, ok, weights)
@@ -303,12 +317,16 @@ class MultiViewDeformableAttention(nn.Module):
     def _sample_mosaics(
         self, mosaics: list[Tensor], slot_grid: Tensor, slot: Tensor, ok: Tensor, weights: Tensor
     ) -> Tensor:
-        """The weighted samples `[B, Q, C]` by `grid_sample` on each level's mosaic."""
+        """The weighted samples `[B, Q, C]` by `grid_sample` on each level's mosaic.
+
+        Args:
+            weights: `[B, Q, heads, L, P * S]`.
+        """
         b, q, p, sv = slot.shape
-        nh, lv, v = self.heads, self.levels, self.views
+        nh, v = self.heads, self.views
         c = mosaics[0].shape[1]
         # -> [B, heads, 1, L, P * S, Q], aligned with the samples below.
-        weights = weights.permute(0, 2, 4, 3, 5, 1).reshape(b, nh, 1, lv, p * sv, q)
+        weights = weights.permute(0, 2, 3, 4, 1).unsqueeze(2)
         out = weights.new_zeros(b, nh, c // nh, q)
         for i, level in enumerate(mosaics):
             width = level.shape[-1] // v - 1

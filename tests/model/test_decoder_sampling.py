@@ -57,7 +57,8 @@ def table_sample(features, views, heads, grid, view, weights):
     `[B, Q, K]`, weights `[B, Q, heads, K, L]`."""
     b = grid.shape[0]
     item = torch.arange(b).view(b, 1, 1) * views
-    return weighted_sample(feature_table(features, heads), grid, item + view, weights)
+    table = feature_table(features, heads)
+    return weighted_sample(table, grid, item + view, weights.transpose(-1, -2))
 
 
 def per_view_sample(features, views, heads, grid, view, weights):
@@ -151,6 +152,41 @@ def test_the_table_and_the_mosaics_give_the_layer_the_same_context_and_gradients
     gb = torch.autograd.grad((b * upstream).sum(), [attn.weights.weight, attn.offsets.weight])
     for x, y in zip(ga, gb, strict=True):
         assert torch.allclose(x, y, atol=1e-4)
+
+
+def test_attention_weights_are_laid_out_heads_views_levels_points() -> None:
+    """A logit of `weights` at (head, view, level, point) weighs that point's sample of that
+    level in that view for that head: with every other logit far below, each head's context
+    is exactly that one bilinear sample (the layout checkpoints are stored in)."""
+    torch.manual_seed(3)
+    heads, views, levels, points, c = 2, 3, 2, 2, 8
+    attn = MultiViewDeformableAttention(c, c, heads, views, levels, points, view_slots=2)
+    cams = forward_camera(views=views, h=32, w=64)  # identical views: slots are views 0 and 1
+    with torch.no_grad():
+        attn.offsets.bias.copy_(torch.tensor([0.0, 0.0, 0.0, 0.0, 1.3, -0.4]))
+        chosen = {0: (1, 1, 1), 1: (0, 0, 0)}  # head -> (view, level, point)
+        bias = torch.full((heads, views, levels, points), -1e4)
+        for head, (view, level, point) in chosen.items():
+            bias[head, view, level, point] = 0.0
+        attn.weights.bias.copy_(bias.flatten())
+        attn.output_proj.weight.copy_(torch.eye(c))
+        attn.output_proj.bias.zero_()
+    features = [torch.randn(views, c, 8, 16), torch.randn(views, c, 4, 8)]
+    ref = torch.tensor([[[12.0, 0.5, 0.3]]])
+    query = torch.zeros(1, 1, c)
+    expected = torch.zeros(c)
+    for head, (view, level, point) in chosen.items():
+        grid, _ = project_points(ref + attn.offsets.bias.view(points, 3)[point], cams)
+        sample = F.grid_sample(
+            features[level][view : view + 1], grid[:, view].view(1, 1, 1, 2), align_corners=False
+        ).flatten()
+        part = slice(head * c // heads, (head + 1) * c // heads)
+        expected[part] = sample[part]
+    with torch.no_grad():
+        by_table = attn(query, ref, sampling_maps(features, views, heads), cams)
+    by_mosaic = attn(query, ref, sampling_maps(features, views, heads), cams)
+    assert torch.allclose(by_table[0, 0], expected, atol=1e-5)
+    assert torch.allclose(by_mosaic[0, 0], expected, atol=1e-5)
 
 
 def test_queries_seen_by_no_camera_get_no_image_context() -> None:
