@@ -4,8 +4,9 @@ Both files are `{"meta": {...}, "results": {sample_token: [box, ...]}}`. A box h
 `sample_token`, `translation` (global x, y, z in m), `size` ([w, l, h] in m), `rotation`
 (quaternion [w, x, y, z]), `velocity` ([vx, vy] in m/s, NaN allowed as in the nuScenes
 database), `detection_name` and `attribute_name` ("" for none). Predictions add
-`detection_score`. Ground truth may add `num_pts` (lidar + radar points; boxes with 0 are not
-evaluated, a missing value means "unknown" and keeps the box, as in the devkit),
+`detection_score`. Either may add `num_pts` (lidar + radar points; boxes with 0 are not
+evaluated; -1, the devkit's `DetectionBox` default that it writes into the files it dumps, or a
+missing value means "unknown" and keeps the box, as the devkit's `filter_eval_boxes` does),
 `ego_translation` (box centre minus ego position, global axes) and `relevant` (the nuScenes-R
 planning-relevance flag, a bool).
 
@@ -256,11 +257,18 @@ def _read_boxes(name: str, results: Mapping[str, Any], predictions: bool) -> Box
     else:
         score = np.full(len(flat), -1.0)
     num_pts = column("num_pts", None, default=-1)
-    given = np.array(["num_pts" in b for b in flat], dtype=bool)
     integral = np.isfinite(num_pts) & (num_pts == np.round(num_pts)) & (num_pts < 2**62)
-    # -1 is "unknown" only as the default of a missing value; a file gives a count.
-    counts = integral & ((num_pts >= 0) | ~given)
-    _require(num_pts, counts, fail, "num_pts", "must be a count of points (an integer >= 0)")
+    # -1 is "unknown", given or missing alike: the devkit's DetectionBox.deserialize reads a
+    # missing value as -1 and serialize writes its default -1 back; filter_eval_boxes drops
+    # only num_pts == 0. Other negative values are no count.
+    counts = integral & (num_pts >= -1)
+    _require(
+        num_pts,
+        counts,
+        fail,
+        "num_pts",
+        "must be a count of points (an integer >= 0) or -1 for unknown",
+    )
     ego = _optional_column(flat, "ego_translation", 3, fail)
     flags = [b.get("relevant") for b in flat]
     relevant = np.full(len(flat), -1, dtype=np.int8)
