@@ -12,11 +12,13 @@ wastes most of the work: each point samples only its first `view_slots` valid vi
 Sampling is `grid_sample`'s bilinear interpolation (zeros padding, `align_corners=False`),
 in one of two forms that give the same values and gradients (`sampling_maps` picks):
 
-- without autograd (evaluation, benchmarks), one weighted gather per layer: the four taps of
-  every sample, times its attention weight, summed by `F.embedding_bag` over the rows of a
-  per-head table of all levels' features (`FeatureTable`). One kernel instead of a
-  `grid_sample`, a product and a reduction per level (a layer of the benchmark preset:
-  13.4 ms instead of 20.6).
+- without autograd (evaluation, benchmarks), one weighted gather per head and layer: the
+  four taps of every sample, times its attention weight, summed by `F.embedding_bag` over the
+  rows of a per-head table of all levels' features (`FeatureTable`), instead of a
+  `grid_sample`, a product and a reduction per level. Most of a layer's time is outside the
+  FLOPs that the counter sees, so the index work is laid out for the CPU's kernels (see
+  `bilinear_taps`): a layer of the benchmark preset takes 7.5 ms on two threads (12.5 ms with
+  per-level stacks and a per-head copy of every tap's row).
 - with autograd (training), one `grid_sample` per level on a *mosaic* of the views laid side
   by side with one zero column between them (which makes bilinear sampling at a view's edge
   identical to zeros padding): on the CPU `embedding_bag`'s backward sorts its indices and
