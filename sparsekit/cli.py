@@ -11,6 +11,7 @@ import argparse
 import importlib
 import sys
 import warnings
+from typing import NoReturn
 
 from sparsekit.errors import UserError
 
@@ -35,9 +36,18 @@ COMMANDS: dict[str, tuple[str, str]] = {
 RESUMABLE = ("train", "grid")
 
 
+class OneLineParser(argparse.ArgumentParser):
+    """An `ArgumentParser` whose usage errors are one line, `error: OPTION: what is wrong; see
+    --help`, with status 2, like every other user error (argparse prints the usage first)."""
+
+    def error(self, message: str) -> NoReturn:
+        message = message.removeprefix("argument ").replace("\n", " ")
+        self.exit(2, f"error: {message}; see `{self.prog} --help`\n")
+
+
 def build_parser(argv: list[str]) -> argparse.ArgumentParser:
     """The parser, with the sub-parser of the command named in `argv` configured."""
-    parser = argparse.ArgumentParser(prog="sparsekit", description=__doc__.splitlines()[0])
+    parser = OneLineParser(prog="sparsekit", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (module, help_text) in COMMANDS.items():
         p = sub.add_parser(name, help=help_text, description=help_text)
