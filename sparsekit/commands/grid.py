@@ -33,7 +33,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from sparsekit.grid.expand import load_grid, parse_shard
+    from sparsekit.grid.expand import check_shard, load_grid, parse_shard
 
     if args.merge:
         if args.grid:
@@ -45,6 +45,7 @@ def run(args: argparse.Namespace) -> int:
     if args.nproc is not None and args.nproc < 1:
         raise UserError(f"{args.nproc} is below 1; use 1 or more", file="--nproc")
     grid = load_grid(args.grid, args.overrides, out=args.out)
+    check_shard(grid.runs, shard)
     if args.list:
         print(listing(grid, shard, args.out))
         return 0

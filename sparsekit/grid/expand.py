@@ -7,6 +7,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import re
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -19,6 +20,9 @@ from sparsekit.recipe import Recipe
 from sparsekit.recipe.load import apply_overrides, deep_merge, read_toml, resolve_chain
 from sparsekit.recipe.schema import recipe_from_table
 from sparsekit.recipe.validate import build, to_table
+
+# `--shard I/N`: ASCII digits only (`int` also takes "1_0", " 1" and other scripts' digits).
+SHARD = re.compile(r"([0-9]+)/([0-9]+)")
 
 
 @dataclass(frozen=True)
@@ -286,15 +290,23 @@ def config_sha(recipe: Recipe, bench: Recipe, dense: Recipe, timing: BenchSpec) 
 
 
 def parse_shard(text: str) -> tuple[int, int]:
-    """`I/N` as (I, N) with 0 <= I < N."""
-    index, sep, count = text.partition("/")
-    try:
-        i, n = int(index), int(count)
-    except ValueError:
-        i, n = -1, 0
-    if not sep or not 0 <= i < n:
+    """`I/N` as (I, N) with 0 <= I < N, both written in plain decimal digits."""
+    match = SHARD.fullmatch(text)
+    i, n = (int(match[1]), int(match[2])) if match else (-1, 0)
+    if not 0 <= i < n:
         raise UserError(f"{text!r} is not I/N with 0 <= I < N; write e.g. 0/4", file="--shard")
     return i, n
+
+
+def check_shard(runs: list[Run], shard: tuple[int, int] | None) -> None:
+    """A shard holds at least one of the grid's runs (I below the number of runs)."""
+    if shard is not None and shard[0] >= len(runs):
+        i, n = shard
+        raise UserError(
+            f"{i}/{n} selects none of the grid's {len(runs)} runs; use I below {len(runs)} "
+            f"(at most {len(runs)} shards)",
+            file="--shard",
+        )
 
 
 def shard_runs(runs: list[Run], shard: tuple[int, int] | None) -> list[Run]:
