@@ -87,3 +87,56 @@ def test_a_shard_that_selects_no_run_is_refused_before_any_work(cli, tmp_path, l
     assert code == 2 and "--shard: 3/5 selects none of the grid's 1 runs" in line
     assert "use I below 1" in line
     assert not out.exists()
+
+
+RECORD = {"run": "dense-s0", "row": "dense", "row_index": 0, "seed": 0}
+BENCH = {
+    "latency_ms": {"total": 2.0, "backbone": 1.5, "decoder": 0.5},
+    "dense_latency_ms": {"total": 2.0},
+    "speedup": 1.0,
+    "gflops": {"total": 3.0},
+}
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        ({"strategy": {"name": 3}}, "line 1: strategy.name is 3; a run record has a string"),
+        ({"strategy": {"tkr": "x"}}, "line 1: strategy.tkr is 'x'; a run record has a number"),
+        ({"note": ["a"]}, "line 1: note is ['a']; a run record has a string"),
+        ({"reference": "yes"}, "line 1: reference is 'yes'; a run record has true or false"),
+        ({"seconds": 5}, "line 1: seconds is 5; a run record has an object"),
+        ({"bench": {"speedup": 1.0}}, "line 1: bench.latency_ms.total is missing"),
+        ({"bench": BENCH | {"latency_ms": "x"}}, "line 1: bench.latency_ms is 'x'"),
+        ({"bench": BENCH | {"speedup": "fast"}}, "line 1: bench.speedup is 'fast'"),
+        ({"bench": BENCH | {"gflops": {"total": None}}}, "line 1: bench.gflops.total is None"),
+    ],
+)
+def test_merging_a_record_the_tables_cannot_read_keeps_the_merged_output(
+    cli, tmp_path, change, message
+):
+    import json
+
+    shard, out = tmp_path / "shard", tmp_path / "out"
+    shard.mkdir()
+    out.mkdir()
+    (shard / "results.jsonl").write_text(json.dumps(RECORD | change) + "\n")
+    before = json.dumps(RECORD | {"run": "old-s0", "row": "old"}) + "\n"
+    (out / "results.jsonl").write_text(before)
+    code, _, err = cli("grid", "--merge", str(shard), "--out", str(out))
+    line = one_error_line(err)
+    assert code == 2 and "shard/results.jsonl: " in line and message in line
+    assert (out / "results.jsonl").read_text() == before
+    assert sorted(p.name for p in out.iterdir()) == ["results.jsonl"]
+
+
+def test_a_timed_record_without_accuracy_still_plots(cli, tmp_path):
+    import json
+
+    shard = tmp_path / "shard"
+    shard.mkdir()
+    records = [RECORD | {"bench": BENCH}, RECORD | {"run": "r-s0", "row": "r", "bench": BENCH}]
+    records[1]["strategy"] = {"name": "random", "tkr": 0.5}
+    (shard / "results.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
+    code, _, _ = cli("grid", "--merge", str(shard), "--out", str(tmp_path / "out"))
+    assert code == 0 and (tmp_path / "out" / "frontier.png").is_file()

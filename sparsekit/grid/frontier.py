@@ -38,7 +38,10 @@ def write_frontier(records: list[dict[str, Any]], path: Path) -> Path | None:
         return None
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
     for ax, metric in zip(axes, ("NDS", "mAP"), strict=True):
-        for label, line in curves(rows).items():
+        for label, whole in curves(rows).items():
+            line = [r for r in whole if r.mean(metric) is not None]  # hand-edited records
+            if not line:
+                continue
             ax.errorbar(
                 [r.mean("latency_ms") for r in line],
                 [r.mean(metric) for r in line],
@@ -57,7 +60,7 @@ def write_frontier(records: list[dict[str, Any]], path: Path) -> Path | None:
                     fontsize=7,
                 )
         for r in rows:
-            if r.strategy == "dense" and r.mean("latency_ms") is not None:
+            if r.strategy == "dense" and None not in (r.mean("latency_ms"), r.mean(metric)):
                 ax.errorbar(
                     [r.mean("latency_ms")],
                     [r.mean(metric)],

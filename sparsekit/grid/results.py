@@ -88,35 +88,89 @@ def read_results(path: Path) -> list[dict[str, Any]]:
     return records
 
 
-# The fields the tables read, and the types they must have where present.
+# The fields the tables read (dotted: inside an object), and the types they must have where
+# present.
 RECORD_FIELDS: dict[str, tuple[type, ...]] = {
     "run": (str,),
     "row": (str,),
     "row_index": (int,),
     "seed": (int,),
     "strategy": (dict,),
+    "strategy.name": (str,),
+    "strategy.tkr": (int, float),
     "metrics": (dict,),
     "bench": (dict, type(None)),
+    "note": (str,),
+    "reference": (bool,),
+    "seconds": (dict,),
     "config_sha": (str,),
     "finished_at": (str,),
 }
 REQUIRED_FIELDS = ("run", "row")
+# What the tables read of a timed run's `bench` (one that is not null or empty): numbers.
+BENCH_NUMBERS = (
+    "latency_ms.total",
+    "latency_ms.backbone",
+    "latency_ms.decoder",
+    "dense_latency_ms.total",
+    "speedup",
+    "gflops.total",
+)
+
+
+def _field(record: dict[str, Any], path: str) -> tuple[str, bool, Any]:
+    """How far the dotted `path` reaches into `record`: the path to the last value found on
+    the way (shorter than `path` where a value on it is not an object), whether anything was
+    found, and that value."""
+    value: Any = record
+    keys = path.split(".")
+    for i, key in enumerate(keys):
+        if not isinstance(value, dict):
+            return ".".join(keys[:i]), True, value
+        if key not in value:
+            return path, False, None
+        value = value[key]
+    return path, True, value
+
+
+def _type_names(types: tuple[type, ...]) -> str:
+    names = {type(None): "null", int: "an integer", float: "a number", str: "a string"}
+    names |= {bool: "true or false", dict: "an object"}
+    if set(types) == {int, float}:
+        return "a number"
+    return " or ".join(names.get(t, t.__name__) for t in types)
 
 
 def check_record(record: Any, where: str, file: str) -> None:
     """A run record as `sparsekit grid` writes it: an object with `run` and `row`, and the
-    fields the tables read of the right type."""
+    fields the tables read of the right type (a timed run's speed numbers all there)."""
     if not isinstance(record, dict):
         raise UserError(f"{where} is not a run record (a JSON object)", file=file)
     missing = [k for k in REQUIRED_FIELDS if k not in record]
     if missing:
         raise UserError(f"{where} is not a run record (no {missing[0]!r})", file=file)
     for key, types in RECORD_FIELDS.items():
-        value = record.get(key)
-        if key in record and (not isinstance(value, types) or isinstance(value, bool)):
-            valid = " or ".join("null" if t is type(None) else t.__name__ for t in types)
+        reached, found, value = _field(record, key)
+        if (
+            found
+            and reached == key
+            and (not isinstance(value, types) or (isinstance(value, bool) and bool not in types))
+        ):
             raise UserError(
-                f"{where}: {key} is {value!r}; a run record has {valid} there", file=file
+                f"{where}: {key} is {value!r}; a run record has {_type_names(types)} there",
+                file=file,
+            )
+    if not record.get("bench"):
+        return
+    for key in BENCH_NUMBERS:
+        reached, found, value = _field(record["bench"], key)
+        if not found or not isinstance(value, (int, float)) or isinstance(value, bool):
+            got = f"is {value!r}" if found else "is missing"
+            valid = "a number" if reached == key else "an object"
+            raise UserError(
+                f"{where}: bench.{reached} {got}; a timed run record has {valid} there "
+                "(or bench null for an untimed run)",
+                file=file,
             )
 
 
