@@ -74,7 +74,8 @@ def write_frontier(records: list[dict[str, Any]], path: Path) -> Path | None:
         ax.set_xlabel("batch-1 latency on the benchmark preset (ms)")
         ax.set_ylabel(metric)
         ax.grid(True, alpha=0.3)
-    axes[0].legend(fontsize=8)
+    if axes[0].get_legend_handles_labels()[0]:
+        axes[0].legend(fontsize=8)
     fig.suptitle("Latency-accuracy frontier (labels: TKR)")
     fig.tight_layout()
     try:
