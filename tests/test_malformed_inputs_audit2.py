@@ -136,7 +136,34 @@ def test_a_timed_record_without_accuracy_still_plots(cli, tmp_path):
     shard = tmp_path / "shard"
     shard.mkdir()
     records = [RECORD | {"bench": BENCH}, RECORD | {"run": "r-s0", "row": "r", "bench": BENCH}]
-    records[1]["strategy"] = {"name": "random", "tkr": 0.5}
+    records[1] |= {"strategy": {"name": "random", "tkr": 0.5}, "metrics": {"NDS": 0.25}}
     (shard / "results.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
     code, _, _ = cli("grid", "--merge", str(shard), "--out", str(tmp_path / "out"))
     assert code == 0 and (tmp_path / "out" / "frontier.png").is_file()
+
+
+# --- bench ----------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("args", "expected"),
+    [
+        (["--repeats", "0"], "error: --repeats: 0 is below 1; use 1 or more"),
+        (["--warmup", "-1"], "error: --warmup: -1 is negative; use 0 or more"),
+        (["--threads", "100000000000"], "error: --threads: 100000000000 is outside [0, 1024]"),
+        (["--plot", "s.png"], "error: --plot: is drawn only with --sweep"),
+        (["--sweep", "tokens", "--plot", "s.pt"], "error: --plot: 's.pt' is not a picture file"),
+    ],
+)
+def test_a_bad_bench_option_is_named_before_any_timing(cli, tmp_path, args, expected):
+    code, _, err = cli("bench", recipe(tmp_path), *args)
+    line = one_error_line(err)
+    assert code == 2 and line.startswith(expected), line
+
+
+def test_a_sweep_plot_that_is_a_folder_is_refused_before_timing(cli, tmp_path):
+    (tmp_path / "s.png").mkdir()
+    code, _, err = cli(
+        "bench", recipe(tmp_path), "--sweep", "tokens", "--plot", str(tmp_path / "s.png")
+    )
+    assert code == 2 and "s.png: is a folder; give a file" in one_error_line(err)

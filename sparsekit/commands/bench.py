@@ -11,6 +11,7 @@ import torch
 from sparsekit.commands.check import add_set_option
 from sparsekit.errors import UserError
 from sparsekit.recipe import load_recipe
+from sparsekit.train.config import PROCESS_MAX
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -36,15 +37,7 @@ def run(args: argparse.Namespace) -> int:
     from sparsekit.bench.measure import measure
     from sparsekit.bench.sweep import sensitivity_rows, sweep_recipes, write_sweep_plot
 
-    if args.repeats < 1 or args.warmup < 0:
-        raise UserError(
-            f"--repeats {args.repeats} / --warmup {args.warmup}; use repeats >= 1 and warmup >= 0",
-            file="--repeats",
-        )
-    if args.threads < 0:
-        raise UserError(
-            f"{args.threads} is negative; use 0 (torch's choice) or more", key="--threads"
-        )
+    check_options(args)
     check_device(args.device)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -68,9 +61,47 @@ def run(args: argparse.Namespace) -> int:
         for line in sensitivity_rows(rows, args.sweep):
             print(line)
         plot = args.plot or Path(f"sweep-{args.sweep}.png")
-        write_sweep_plot(rows, args.sweep, plot)
+        try:
+            write_sweep_plot(rows, args.sweep, plot)
+        except OSError as err:
+            raise UserError(f"cannot write the plot ({err})", file=str(plot)) from None
         print(f"plot: {plot}")
     return 0
+
+
+def check_options(args: argparse.Namespace) -> None:
+    """The counts and the plot path, before any recipe is loaded or timed."""
+    if args.repeats < 1:
+        raise UserError(f"{args.repeats} is below 1; use 1 or more timed rounds", key="--repeats")
+    if args.warmup < 0:
+        raise UserError(f"{args.warmup} is negative; use 0 or more untimed rounds", key="--warmup")
+    if not 0 <= args.threads <= PROCESS_MAX:
+        raise UserError(
+            f"{args.threads} is outside [0, {PROCESS_MAX}]; use 0 (torch's choice) or a thread "
+            "count",
+            key="--threads",
+        )
+    if args.plot is not None:
+        check_plot(args.plot, args.sweep)
+
+
+def check_plot(plot: Path, sweep: str | None) -> None:
+    """`--plot` comes with `--sweep` and names a file of a format matplotlib writes."""
+    from matplotlib.backend_bases import FigureCanvasBase
+
+    if sweep is None:
+        raise UserError(
+            "is drawn only with --sweep tokens|queries; add --sweep or drop --plot", key="--plot"
+        )
+    formats = sorted(FigureCanvasBase.get_supported_filetypes())
+    if plot.suffix.lstrip(".").lower() not in formats:
+        raise UserError(
+            f"{str(plot)!r} is not a picture file; end it in one of .{', .'.join(formats)}, "
+            "e.g. sweep.png",
+            key="--plot",
+        )
+    if plot.is_dir():
+        raise UserError("is a folder; give a file such as sweep.png", file=str(plot))
 
 
 def check_device(name: str) -> None:
