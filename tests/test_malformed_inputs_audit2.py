@@ -167,3 +167,36 @@ def test_a_sweep_plot_that_is_a_folder_is_refused_before_timing(cli, tmp_path):
         "bench", recipe(tmp_path), "--sweep", "tokens", "--plot", str(tmp_path / "s.png")
     )
     assert code == 2 and "s.png: is a folder; give a file" in one_error_line(err)
+
+
+# --- output folders and option values of eval, relevance, viz -------------------------------
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["eval", "{recipe}", "--checkpoint", "c.pt", "--out", "{out}"],
+        ["relevance", "{recipe}", "--out", "{out}"],
+        ["viz", "run", "--sample", "0", "--out", "{out}"],
+    ],
+)
+def test_an_out_that_is_a_file_is_refused_before_any_work(cli, tmp_path, args):
+    out = tmp_path / "out"
+    out.write_text("not a folder")
+    path = recipe(tmp_path)
+    code, _, err = cli(*[a.replace("{recipe}", path).replace("{out}", str(out)) for a in args])
+    assert code == 2 and "out: exists and is not a folder" in one_error_line(err)
+    assert out.read_text() == "not a folder"
+
+
+@pytest.mark.parametrize(
+    ("args", "expected"),
+    [
+        (["--percentile", "200"], "error: --percentile: 200.0 is not a percentile; use one in"),
+        (["--margin", "-1"], "error: --margin: -1.0 is not a margin; use a finite number"),
+    ],
+)
+def test_relevance_names_the_option_that_is_wrong(cli, tmp_path, args, expected):
+    code, _, err = cli("relevance", recipe(tmp_path), "--out", str(tmp_path / "o"), *args)
+    assert code == 2 and one_error_line(err).startswith(expected)
+    assert not (tmp_path / "o").exists()

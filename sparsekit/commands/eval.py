@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from sparsekit.commands.check import add_set_option
+from sparsekit.errors import check_out_folder
 from sparsekit.recipe import load_recipe
 
 
@@ -20,6 +21,7 @@ def run(args: argparse.Namespace) -> int:
     from sparsekit.train.evaluate import evaluate
 
     recipe = load_recipe(args.recipe, args.overrides)
+    check_out_folder(args.out)
     summary = evaluate(recipe, args.checkpoint, args.out)
     print(" ".join(f"{k} {summary[k]:.4f}" for k in ("mAP", "NDS", "mAP_RA", "NDS_RA", "NDS_RM")))
     print(f"wrote {args.out / 'eval.json'}")

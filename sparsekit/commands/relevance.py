@@ -38,7 +38,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from sparsekit.data.loader import load_split
-    from sparsekit.errors import UserError
+    from sparsekit.errors import UserError, check_out_folder
     from sparsekit.eval.relevance import (
         D_MIN,
         choose_margin,
@@ -49,13 +49,18 @@ def run(args: argparse.Namespace) -> int:
     )
 
     margin = D_MIN if args.margin is None else args.margin
-    if not 0 <= margin < math.inf or not 0 < args.percentile < 100:
+    if not 0 <= margin < math.inf:
         raise UserError(
-            f"--margin {margin} / --percentile {args.percentile}; use a finite margin "
-            ">= 0 and a percentile in (0, 100)",
-            file="--margin",
+            f"{margin} is not a margin; use a finite number of metres >= 0, e.g. {D_MIN}",
+            key="--margin",
+        )
+    if not 0 < args.percentile < 100:
+        raise UserError(
+            f"{args.percentile} is not a percentile; use one in (0, 100), e.g. 10",
+            key="--percentile",
         )
     recipe = load_recipe(args.recipe, args.overrides)
+    check_out_folder(args.out)
     scenes = load_split(recipe.data, args.split)
     per_sample: dict[str, np.ndarray] = {}
     for scene in tqdm(scenes, desc=f"relevance {args.split}", unit="scene"):

@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from sparsekit.errors import UserError
+from sparsekit.errors import UserError, check_out_folder
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -33,6 +33,7 @@ def run(args: argparse.Namespace) -> int:
         )
     if not 0 <= args.score <= 1:
         raise UserError(f"{args.score} is not a score; use one in [0, 1], e.g. 0.3", key="--score")
+    check_out_folder(args.out)
     recipe, checkpoint = open_run(args.run_dir)
     sample = record_sample(recipe, checkpoint, args.sample)
     try:
