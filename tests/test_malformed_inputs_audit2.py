@@ -200,3 +200,21 @@ def test_relevance_names_the_option_that_is_wrong(cli, tmp_path, args, expected)
     code, _, err = cli("relevance", recipe(tmp_path), "--out", str(tmp_path / "o"), *args)
     assert code == 2 and one_error_line(err).startswith(expected)
     assert not (tmp_path / "o").exists()
+
+
+# --- data -----------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("version", ["../escaped", "", ".", "a/b", "v1.0 mini"])
+def test_export_refuses_a_version_that_is_not_one_folder_name(cli, tmp_path, version):
+    out = tmp_path / "work" / "ds"
+    code, _, err = cli("data", "export", recipe(tmp_path), "--out", str(out), "--version", version)
+    line = one_error_line(err)
+    assert code == 2 and f"--version: {version!r} is not a table folder name" in line
+    assert not (tmp_path / "work").exists()
+
+
+@pytest.mark.parametrize(("option", "value"), [("--out", "ds"), ("--version", "v1.0-trainval")])
+def test_prepare_refuses_the_options_of_export(cli, tmp_path, option, value):
+    code, _, err = cli("data", "prepare", recipe(tmp_path), option, value)
+    assert code == 2 and one_error_line(err).startswith(f"error: {option}: belongs to export")

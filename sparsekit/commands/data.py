@@ -8,11 +8,16 @@ v1.0 dataset that `source = "nuscenes"` (or the nuScenes devkit) can read.
 from __future__ import annotations
 
 import argparse
+import re
 import time
 from pathlib import Path
 
 from sparsekit.commands.check import add_set_option
 from sparsekit.recipe import load_recipe
+
+DEFAULT_VERSION = "v1.0-mini"
+# A table folder's name: one path component, never "", "." or "..".
+VERSION = re.compile(r"[A-Za-z0-9._-]+")
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -20,7 +25,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("action", choices=["prepare", "export"])
     parser.add_argument("recipe", metavar="RECIPE")
     parser.add_argument("--out", type=Path, help="export: the dataset folder to write")
-    parser.add_argument("--version", default="v1.0-mini", help="export: table folder name")
+    parser.add_argument("--version", default=DEFAULT_VERSION, help="export: table folder name")
     parser.add_argument("--split", choices=["train", "val", "all"], default="all")
     parser.add_argument(
         "--workers", type=int, default=0, help="processes generating scenes (0: all CPUs)"
@@ -34,6 +39,12 @@ def check_export_out(out: Path | None, version: str) -> None:
 
     if out is None:
         raise UserError("export needs --out DIR", key="--out")
+    if not VERSION.fullmatch(version) or version in (".", ".."):
+        raise UserError(
+            f"{version!r} is not a table folder name; use a plain name such as v1.0-mini "
+            "(letters, digits, '.', '_', '-')",
+            key="--version",
+        )
     check_out_folder(out)
     tables = out / version
     if tables.exists() and (not tables.is_dir() or any(tables.iterdir())):
@@ -55,6 +66,13 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"{args.workers} is negative; use 0 (all CPUs) or more", key="--workers")
     if args.action == "export":
         check_export_out(args.out, args.version)
+    elif args.out is not None or args.version != DEFAULT_VERSION:
+        option = "--out" if args.out is not None else "--version"
+        raise UserError(
+            "belongs to export; prepare writes only the scene cache (drop it, or run "
+            "`sparsekit data export`)",
+            key=option,
+        )
     splits = ["train", "val"] if args.split == "all" else [args.split]
     scenes = []
     for split in splits:
