@@ -218,3 +218,14 @@ def test_export_refuses_a_version_that_is_not_one_folder_name(cli, tmp_path, ver
 def test_prepare_refuses_the_options_of_export(cli, tmp_path, option, value):
     code, _, err = cli("data", "prepare", recipe(tmp_path), option, value)
     assert code == 2 and one_error_line(err).startswith(f"error: {option}: belongs to export")
+
+
+# --- check-plugin ---------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(("name", "hint"), [("radnom", "(did you mean 'random'?)"), ("", "")])
+def test_check_plugin_names_the_argument_and_the_registered_strategies(cli, name, hint):
+    code, _, err = cli("check-plugin", name)
+    line = one_error_line(err)
+    assert code == 2 and line.startswith(f"error: NAME: unknown strategy {name!r}")
+    assert hint in line and "; registered: " in line and "random" in line

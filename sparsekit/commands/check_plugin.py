@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 
+from sparsekit.errors import PluginError
 from sparsekit.testing import run_checks
 
 
@@ -12,7 +13,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    results = run_checks(args.name)
+    try:
+        results = run_checks(args.name)
+    except PluginError as err:  # named as the recipe key; here it is the argument
+        raise PluginError(err.message, file=err.file, key="NAME") from None
     for r in results:
         mark = "ok  " if r.ok else "FAIL"
         print(f"{mark} {r.check} (tkr {r.tkr})" + (f": {r.message}" if r.message else ""))
