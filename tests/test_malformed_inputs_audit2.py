@@ -229,3 +229,44 @@ def test_check_plugin_names_the_argument_and_the_registered_strategies(cli, name
     line = one_error_line(err)
     assert code == 2 and line.startswith(f"error: NAME: unknown strategy {name!r}")
     assert hint in line and "; registered: " in line and "random" in line
+
+
+# --- --set ----------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("text", ["train.steps=", "name= "])
+def test_a_set_without_a_value_is_refused(cli, tmp_path, text):
+    code, _, err = cli("check", recipe(tmp_path), "--set", text)
+    key = text.partition("=")[0]
+    line = one_error_line(err)
+    assert code == 2 and line == (
+        f"error: --set: {text!r} has no value; write {key}=VALUE ({key}='' for an empty string)"
+    )
+
+
+def test_an_empty_string_is_still_settable_in_quotes(cli, tmp_path):
+    code, out, _ = cli("check", recipe(tmp_path), "--set", "train.init=''")
+    assert code == 0 and 'init = ""' in out
+
+
+@pytest.mark.parametrize(
+    ("text", "expected"),
+    [
+        ("train.steps", "--set: 'train.steps' is not KEY=VALUE"),
+        ("train..steps=2", "--set: 'train..steps=2' is not KEY=VALUE"),
+        ("train.stpes=2", "r.toml: train.stpes: unknown key; did you mean 'steps'?"),
+        ("train.steps=abc", "r.toml: train.steps: got a string 'abc'; expected an integer"),
+        ("train.steps.x=1", "--set: train.steps.x: train.steps is not a table"),
+    ],
+)
+def test_a_malformed_set_is_named(cli, tmp_path, text, expected):
+    code, _, err = cli("check", recipe(tmp_path), "--set", text)
+    assert code == 2 and expected in one_error_line(err)
+
+
+def test_a_grid_row_set_without_a_value_is_named_with_its_row(cli, tmp_path):
+    path = grid_file(tmp_path, '[[rows]]\nname = "dense"\nset = ["train.steps="]\n')
+    code, _, err = cli("grid", path, "--list")
+    line = one_error_line(err)
+    assert code == 2 and "grid.toml: rows[0]: (row 'dense', recipe micro.toml)" in line
+    assert "'train.steps=' has no value" in line

@@ -87,6 +87,13 @@ def parse_override(text: str) -> tuple[list[str], Any]:
     keys = [k.strip() for k in key.split(".")]
     if not sep or not all(keys):
         raise UserError(f"{text!r} is not KEY=VALUE; write e.g. strategy.tkr=0.3", file="--set")
+    if not raw.strip():
+        # Most often an unset shell variable; an empty string is written as a TOML string.
+        raise UserError(
+            f"{text!r} has no value; write {key.strip()}=VALUE ({key.strip()}='' for an empty "
+            "string)",
+            file="--set",
+        )
     try:
         value = tomllib.loads(f"v = {raw.strip()}")["v"]
     except tomllib.TOMLDecodeError:
