@@ -270,3 +270,84 @@ def test_a_grid_row_set_without_a_value_is_named_with_its_row(cli, tmp_path):
     line = one_error_line(err)
     assert code == 2 and "grid.toml: rows[0]: (row 'dense', recipe micro.toml)" in line
     assert "'train.steps=' has no value" in line
+
+
+# --- recipe files ---------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("text", ["", "# only a comment\n\n"])
+@pytest.mark.parametrize("as_base", [False, True])
+def test_an_empty_recipe_file_is_refused(cli, tmp_path, text, as_base):
+    empty = tmp_path / "empty.toml"
+    empty.write_text(text)
+    path = empty
+    if as_base:
+        path = tmp_path / "child.toml"
+        path.write_text('base = "empty.toml"\nseed = 1\n')
+    code, _, err = cli("check", str(path))
+    line = one_error_line(err)
+    assert code == 2 and line.startswith(f"error: {empty}: holds no keys; a recipe names")
+
+
+@pytest.mark.parametrize(
+    ("content", "expected"),
+    [
+        (b"\x00\x01\xff\xfe", "cannot read (UnicodeDecodeError); give a UTF-8 TOML file"),
+        (b"a = \x00\n", "TOML syntax error: Invalid value (at line 1, column 5)"),
+        (b"[model\n", "TOML syntax error: Expected ']'"),
+    ],
+)
+def test_a_recipe_that_is_not_toml_is_named(cli, tmp_path, content, expected):
+    path = tmp_path / "r.toml"
+    path.write_bytes(content)
+    code, _, err = cli("check", str(path))
+    assert code == 2 and one_error_line(err).startswith(f"error: {path}: {expected}")
+
+
+def test_a_recipe_that_is_a_folder_is_named(cli, tmp_path):
+    (tmp_path / "r.toml").mkdir()
+    code, _, err = cli("check", str(tmp_path / "r.toml"))
+    assert code == 2 and "r.toml: cannot read (IsADirectoryError)" in one_error_line(err)
+
+
+def test_an_unreadable_recipe_is_named(cli, tmp_path, monkeypatch):
+    path = Path(recipe(tmp_path))
+
+    def refuse(self: Path, *args, **kwargs) -> str:
+        raise PermissionError(13, "Permission denied", str(self))
+
+    monkeypatch.setattr(Path, "read_text", refuse)  # root reads a chmod 000 file anyway
+    code, _, err = cli("check", str(path))
+    assert code == 2 and f"{path}: cannot read (PermissionError)" in one_error_line(err)
+
+
+@pytest.mark.parametrize("name", ['""', '"  "'])
+def test_an_empty_run_name_is_refused(cli, tmp_path, name):
+    code, _, err = cli("check", recipe(tmp_path, f"name = {name}\n"))
+    assert code == 2 and "r.toml: name: " in one_error_line(err) and "is empty; give the run" in err
+
+
+@pytest.mark.parametrize(
+    ("text", "expected"),
+    [
+        ("strategy = 3\n", "strategy: got 3; expected a table"),
+        ('model = "tiny"\n', "model: expected a table, got a string 'tiny'"),
+        ("[model]\nvit = 5\n", "model.vit: expected a table, got int 5"),
+        (
+            '[model.vit]\ndepth = "six"\n',
+            "model.vit.depth: got a string 'six'; expected an integer",
+        ),
+        ("[train]\nsteps = 2.5\n", "train.steps: got float 2.5; expected an integer"),
+        ("[data]\naugment = true\n", "data.augment: expected a table, got a boolean True"),
+        ('[data.augment]\nscale = ["a", "b"]\n', "data.augment.scale[0]: got a string 'a'"),
+        (
+            '[strategy]\nname = "random"\n[strategy.tokens]\nlayers = [2.5]\n',
+            "strategy.tokens.layers[0]: got float 2.5; expected an integer",
+        ),
+        ("seed = true\n", "seed: got True; expected an integer"),
+        ("[model]\npreset = 1\n", "model.preset: unknown preset 1; valid presets: tiny"),
+    ],
+)
+def test_a_wrong_typed_value_at_any_level_is_named(cli, tmp_path, text, expected):
+    code, _, err = cli("check", recipe(tmp_path, text))
+    assert code == 2 and f"r.toml: {expected}" in one_error_line(err)

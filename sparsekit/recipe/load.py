@@ -63,6 +63,14 @@ def resolve_chain(path: Path, _seen: tuple[Path, ...] = ()) -> dict[str, Any]:
             key="base",
         )
     data = anchor_paths(read_toml(path), path.parent)
+    if not data:
+        # Every key at its default is the paper's ViT-B at 320x800: never what an empty (or
+        # truncated) file meant.
+        raise UserError(
+            "holds no keys; a recipe names at least its base (e.g. base = "
+            '"recipes/base/tiny.toml") or its [model] and [data]',
+            file=str(path),
+        )
     base = data.pop("base", None)
     if base is None:
         return data

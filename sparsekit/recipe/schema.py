@@ -84,6 +84,13 @@ def recipe_from_table(data: dict[str, Any], *, file: str) -> Recipe:
             if not isinstance(data[key], expected) or isinstance(data[key], bool):
                 kind = "a string" if expected is str else "an integer"
                 raise UserError(f"got {data[key]!r}; expected {kind}", file=file, key=key)
+            if key == "name" and not data[key].strip():
+                raise UserError(
+                    f"{data[key]!r} is empty; give the run a label, or leave name out for the "
+                    "file's stem",
+                    file=file,
+                    key=key,
+                )
             values[key] = data[key]
     values.setdefault("name", Path(file).stem)
     values["strategy"] = strategy_config(data.get("strategy", {}), file=file)
