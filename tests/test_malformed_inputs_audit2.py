@@ -4,6 +4,7 @@ work starts, and nothing already written is lost."""
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import pytest
@@ -351,3 +352,66 @@ def test_an_empty_run_name_is_refused(cli, tmp_path, name):
 def test_a_wrong_typed_value_at_any_level_is_named(cli, tmp_path, text, expected):
     code, _, err = cli("check", recipe(tmp_path, text))
     assert code == 2 and f"r.toml: {expected}" in one_error_line(err)
+
+
+# --- checkpoints ----------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory) -> Path:
+    """A one-step micro run folder (final.pt, last.pt, recipe.toml, metrics.jsonl)."""
+    from sparsekit.cli import main
+
+    root = tmp_path_factory.mktemp("trained")
+    cache = f"data.cache_dir={root / 'cache'}"
+    assert main(["train", str(MICRO), "--out", str(root / "run"), "--set", cache]) == 0
+    return root / "run"
+
+
+def resumable(trained: Path, tmp_path: Path, change=None) -> Path:
+    """A copy of the trained run whose last.pt went through `change(state)`."""
+    import torch
+
+    run = tmp_path / "run"
+    shutil.copytree(trained, run)
+    if change is not None:
+        state = torch.load(run / "last.pt", weights_only=True)
+        change(state)
+        torch.save(state, run / "last.pt")
+    return run
+
+
+def cache_of(trained: Path) -> list[str]:
+    return ["--set", f"data.cache_dir={trained.parent / 'cache'}"]
+
+
+def test_resuming_with_another_architecture_names_the_checkpoint(cli, tmp_path, trained):
+    run = resumable(trained, tmp_path)
+    before = {p.name: p.read_bytes() for p in run.iterdir()}
+    args = ["--set", "model.decoder.num_init_queries=30", *cache_of(trained)]
+    code, _, err = cli("train", str(MICRO), "--out", str(run), "--resume", *args)
+    line = one_error_line(err)
+    assert code == 2 and line.startswith(f"error: {run / 'last.pt'}: checkpoint does not fit")
+    assert "anchors: checkpoint [20, 3], model [30, 3]" in line
+    assert {p.name: p.read_bytes() for p in run.iterdir()} == before
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "detail"),
+    [
+        ("position", "step 1", "TypeError"),
+        ("rng", "x", "TypeError"),
+        ("memory", {}, "KeyError"),
+        ("optimizer", {"state": {}, "param_groups": []}, "ValueError"),
+    ],
+)
+def test_resuming_a_spoilt_training_state_is_named(cli, tmp_path, trained, key, value, detail):
+    run = resumable(trained, tmp_path, lambda state: state.__setitem__(key, value))
+    before = {p.name: p.read_bytes() for p in run.iterdir()}
+    code, _, err = cli("train", str(MICRO), "--out", str(run), "--resume", *cache_of(trained))
+    line = one_error_line(err)
+    assert code == 2 and line.startswith(
+        f"error: {run / 'last.pt'}: holds a training state this run cannot continue ({detail}: "
+    )
+    assert "give a new --out" in line
+    assert {p.name: p.read_bytes() for p in run.iterdir()} == before

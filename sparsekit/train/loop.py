@@ -142,13 +142,24 @@ class Trainer:
                 "on a run folder written by `sparsekit train`",
                 file=str(path),
             )
-        self.model.load_state_dict(data["model"])
-        self.optimizer.load_state_dict(data["optimizer"])
-        self.scheduler.load_state_dict(data["scheduler"])
-        self.position = Position(**data["position"])
-        restore_rng_state(data["rng"])
-        self.generator.set_state(data["generator"])
-        self.model.memory.load_state_dict(data["memory"])
+        try:
+            self.model.load_state_dict(data["model"])
+        except UserError as err:  # another architecture; the detector does not know the file
+            raise UserError(err.message, file=str(path)) from None
+        try:
+            self.optimizer.load_state_dict(data["optimizer"])
+            self.scheduler.load_state_dict(data["scheduler"])
+            self.position = Position(**data["position"])
+            restore_rng_state(data["rng"])
+            self.generator.set_state(data["generator"])
+            self.model.memory.load_state_dict(data["memory"])
+        except (KeyError, TypeError, ValueError, RuntimeError, IndexError) as err:
+            raise UserError(
+                f"holds a training state this run cannot continue ({type(err).__name__}: "
+                f"{str(err).splitlines()[0] if str(err) else 'no detail'}); resume only a run "
+                "folder written by `sparsekit train` with this recipe, or give a new --out",
+                file=str(path),
+            ) from None
 
     def save(self, name: str = LAST) -> None:
         if self.world.main:
