@@ -415,3 +415,14 @@ def test_resuming_a_spoilt_training_state_is_named(cli, tmp_path, trained, key, 
     )
     assert "give a new --out" in line
     assert {p.name: p.read_bytes() for p in run.iterdir()} == before
+
+
+# --- values that only failed when the detector was built or run -----------------------------
+
+
+@pytest.mark.parametrize("value", ["0", "-1", "31"])
+def test_a_pyramid_width_the_decoder_heads_cannot_split_is_refused(cli, tmp_path, value):
+    code, _, err = cli("check", recipe(tmp_path), "--set", f"model.fpn_dim={value}")
+    line = one_error_line(err)
+    assert code == 2 and f"r.toml: model.fpn_dim: {value} is not a positive multiple of " in line
+    assert "decoder.heads 4" in line

@@ -253,6 +253,12 @@ class DetectorConfig:
         self.vit.validate()
         self.decoder.validate()
         self.loss.validate()
+        if self.fpn_dim < 1 or self.fpn_dim % self.decoder.heads:
+            raise ValueError(
+                f"fpn_dim: {self.fpn_dim} is not a positive multiple of decoder.heads "
+                f"{self.decoder.heads} (each head samples its share of the channels); use e.g. "
+                f"{self.decoder.heads * max(1, 256 // self.decoder.heads)}"
+            )
 
 
 __all__ = ["PRESETS", "DecoderConfig", "DetectorConfig", "LossConfig", "PresetName"]
