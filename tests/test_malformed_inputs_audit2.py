@@ -426,3 +426,14 @@ def test_a_pyramid_width_the_decoder_heads_cannot_split_is_refused(cli, tmp_path
     line = one_error_line(err)
     assert code == 2 and f"r.toml: model.fpn_dim: {value} is not a positive multiple of " in line
     assert "decoder.heads 4" in line
+
+
+@pytest.mark.parametrize("views", ["1", "12"])
+def test_a_camera_count_other_than_the_rigs_is_refused_before_training(cli, tmp_path, views):
+    out = tmp_path / "run"
+    code, _, err = cli(
+        "train", recipe(tmp_path), "--out", str(out), "--set", f"model.views={views}"
+    )
+    line = one_error_line(err)
+    assert code == 2 and f"r.toml: model.views: {views} differs from the 6 cameras" in line
+    assert line.endswith("use 6") and not out.exists()

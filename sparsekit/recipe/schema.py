@@ -14,6 +14,7 @@ from typing import Any
 import tomli_w
 
 from sparsekit import registry
+from sparsekit.data.cameras import CAMERA_NAMES
 from sparsekit.data.config import DataConfig
 from sparsekit.errors import UserError
 from sparsekit.model.config import PRESETS, DetectorConfig
@@ -135,6 +136,13 @@ def model_table(table: Any, *, file: str) -> Any:
 
 def check_consistency(model: DetectorConfig, data: DataConfig, *, file: str) -> None:
     """Keys of different tables that must agree."""
+    if model.views != len(CAMERA_NAMES):
+        raise UserError(
+            f"{model.views} differs from the {len(CAMERA_NAMES)} cameras of every sample (the "
+            f"synthetic and the nuScenes rig alike); use {len(CAMERA_NAMES)}",
+            file=file,
+            key="model.views",
+        )
     size = (data.image_height, data.image_width)
     if tuple(model.image_size) != size:
         raise UserError(
