@@ -437,3 +437,16 @@ def test_a_camera_count_other_than_the_rigs_is_refused_before_training(cli, tmp_
     line = one_error_line(err)
     assert code == 2 and f"r.toml: model.views: {views} differs from the 6 cameras" in line
     assert line.endswith("use 6") and not out.exists()
+
+
+@pytest.mark.parametrize(
+    ("override", "expected"),
+    [
+        ("data.augment.scale=[2.0, 1.0]", "data.augment.scale: [2.0, 1.0]; use [lo, hi] with"),
+        ("data.augment.shift=0.9", "data.augment.shift: 0.9; use a fraction in [0, 0.5]"),
+        ("data.augment.flip=2", "data.augment.flip: 2.0; use a probability in [0, 1]"),
+    ],
+)
+def test_an_augmentation_value_is_named_once(cli, tmp_path, override, expected):
+    code, _, err = cli("check", recipe(tmp_path), "--set", override)
+    assert code == 2 and f"r.toml: {expected}" in one_error_line(err)

@@ -27,13 +27,11 @@ class AugmentConfig:
     def validate(self) -> None:
         lo, hi = self.scale
         if not 0.2 <= lo <= hi <= 5.0:
-            raise ValueError(
-                f"augment.scale: {self.scale!r}; use [lo, hi] with 0.2 <= lo <= hi <= 5"
-            )
+            raise ValueError(f"scale: {list(self.scale)}; use [lo, hi] with 0.2 <= lo <= hi <= 5")
         if not 0.0 <= self.shift <= 0.5:
-            raise ValueError(f"augment.shift: {self.shift}; use a fraction in [0, 0.5]")
+            raise ValueError(f"shift: {self.shift}; use a fraction in [0, 0.5]")
         if not 0.0 <= self.flip <= 1.0:
-            raise ValueError(f"augment.flip: {self.flip}; use a probability in [0, 1]")
+            raise ValueError(f"flip: {self.flip}; use a probability in [0, 1]")
 
 
 @dataclass
@@ -110,7 +108,10 @@ class DataConfig:
             raise ValueError(f"agent_density: {self.agent_density}; use a value in [0, 10]")
         if self.source == "nuscenes" and not self.nuscenes_root:
             raise ValueError("nuscenes_root: empty; name the folder that holds samples/ and v1.0-*")
-        self.augment.validate()
+        try:
+            self.augment.validate()
+        except ValueError as err:  # built from a recipe, [data.augment] was checked already
+            raise ValueError(f"augment.{err}") from None
         if self.augment.flip > 0 and self.order == "stream":
             # A per-frame flip would mirror some frames of a scene and not others.
             raise ValueError("augment.flip: must be 0 with order = 'stream'; use order 'shuffle'")
