@@ -450,3 +450,15 @@ def test_a_camera_count_other_than_the_rigs_is_refused_before_training(cli, tmp_
 def test_an_augmentation_value_is_named_once(cli, tmp_path, override, expected):
     code, _, err = cli("check", recipe(tmp_path), "--set", override)
     assert code == 2 and f"r.toml: {expected}" in one_error_line(err)
+
+
+def test_dynamicvit_ratios_that_miss_its_default_sites_are_named(cli, tmp_path):
+    text = '[strategy]\nname = "dynamicvit"\ntkr = 0.5\n[strategy.tokens]\nratios = [0.5, 0.4]\n'
+    out = tmp_path / "run"
+    code, _, err = cli("train", recipe(tmp_path, text), "--out", str(out))
+    line = one_error_line(err)
+    assert (
+        code == 2 and "r.toml: strategy.tokens.ratios: 2 values for the 3 sites [1, 3, 4]" in line
+    )
+    assert "(the default sites of a 6-block backbone); give one per site" in line
+    assert not (out / "last.pt").exists()
