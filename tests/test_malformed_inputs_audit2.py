@@ -462,3 +462,17 @@ def test_dynamicvit_ratios_that_miss_its_default_sites_are_named(cli, tmp_path):
     )
     assert "(the default sites of a 6-block backbone); give one per site" in line
     assert not (out / "last.pt").exists()
+
+
+@pytest.mark.parametrize(
+    ("strategy", "stream", "expected"),
+    [
+        ("random", "tokens", "tokens.ratios: 2 values for the 1 sites [2] (the default sites of 6"),
+        ("store3d", "queries", "queries.ratios: 2 values for the 1 sites [1] (the default sites"),
+    ],
+)
+def test_ratios_that_miss_the_default_sites_are_named(cli, tmp_path, strategy, stream, expected):
+    text = f'[strategy]\nname = "{strategy}"\ntkr = 0.5\n[strategy.{stream}]\nratios = [0.5, 0.4]\n'
+    code, _, err = cli("bench", recipe(tmp_path, text), "--repeats", "1", "--warmup", "0")
+    line = one_error_line(err)
+    assert code == 2 and f"r.toml: strategy.{expected}" in line and "give one per site" in line

@@ -99,10 +99,18 @@ def plan_schedule(
     plan = config.plan(kind)
     num_layers = spec.layers(kind)
     layers = plan.layers or default_sites(spec, kind)
+    key = "tokens" if kind == "backbone" else "queries"
     if any(layer >= num_layers for layer in layers):
         raise ValueError(
-            f"{'tokens' if kind == 'backbone' else 'queries'}.layers: {layers} has a layer beyond "
-            f"the detector's {num_layers}; use 0 .. {num_layers - 1}"
+            f"{key}.layers: {layers} has a layer beyond the detector's {num_layers}; use 0 .. "
+            f"{num_layers - 1}"
+        )
+    if plan.ratios and len(plan.ratios) != len(layers):
+        where = f"{key}.layers" if plan.layers else "the default sites"
+        raise ValueError(
+            f"{key}.ratios: {len(plan.ratios)} values for the {len(layers)} sites {layers} "
+            f"({where} of {num_layers} {'blocks' if kind == 'backbone' else 'decoder layers'}); "
+            "give one per site"
         )
     if plan.ratios:
         schedule: ExplicitSchedule | QuadraticSchedule = ExplicitSchedule(
