@@ -476,3 +476,19 @@ def test_ratios_that_miss_the_default_sites_are_named(cli, tmp_path, strategy, s
     code, _, err = cli("bench", recipe(tmp_path, text), "--repeats", "1", "--warmup", "0")
     line = one_error_line(err)
     assert code == 2 and f"r.toml: strategy.{expected}" in line and "give one per site" in line
+
+
+def test_a_viz_scale_beyond_any_page_is_refused_before_the_run_is_loaded(cli, tmp_path):
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "recipe.toml").write_text(f'base = "{TINY}"\n')
+    (run / "final.pt").write_bytes(b"never read")
+    code, _, err = cli(
+        "viz", str(run), "--sample", "0", "--out", str(tmp_path / "v"), "--scale", "1000"
+    )
+    line = one_error_line(err)
+    assert code == 2 and line == (
+        "error: --scale: 1000 makes the 352-pixel views 352000 pixels wide; use 0 (automatic) "
+        "or at most 11"
+    )
+    assert not (tmp_path / "v").exists()

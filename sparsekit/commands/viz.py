@@ -8,6 +8,9 @@ from pathlib import Path
 
 from sparsekit.errors import UserError, check_out_folder
 
+# An upscaled view wider than this is a mistake (a page holds six of them, in memory at once).
+MAX_VIEW_WIDTH = 4096
+
 
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("run_dir", metavar="RUN_DIR", type=Path, help="a `sparsekit train` folder")
@@ -35,6 +38,13 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"{args.score} is not a score; use one in [0, 1], e.g. 0.3", key="--score")
     check_out_folder(args.out)
     recipe, checkpoint = open_run(args.run_dir)
+    width = recipe.model.image_size[1]
+    if args.scale * width > MAX_VIEW_WIDTH:
+        raise UserError(
+            f"{args.scale} makes the {width}-pixel views {args.scale * width} pixels wide; use 0 "
+            f"(automatic) or at most {max(1, MAX_VIEW_WIDTH // width)}",
+            key="--scale",
+        )
     sample = record_sample(recipe, checkpoint, args.sample)
     try:
         paths = write_figures(sample, args.out, score=args.score, scale=args.scale)
