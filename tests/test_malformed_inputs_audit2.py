@@ -492,3 +492,21 @@ def test_a_viz_scale_beyond_any_page_is_refused_before_the_run_is_loaded(cli, tm
         "or at most 11"
     )
     assert not (tmp_path / "v").exists()
+
+
+@pytest.mark.parametrize("content", [b"", b"PK\x03\x04 truncated", b"not a checkpoint"])
+def test_a_pretrained_checkpoint_that_is_no_checkpoint_fails_before_out_is_touched(
+    cli, tmp_path, content
+):
+    (tmp_path / "dense.pt").write_bytes(content)
+    path = Path(grid_file(tmp_path))
+    path.write_text(
+        path.read_text().replace(
+            f'[pretrain]\nrecipe = "{MICRO}"', '[pretrain]\ncheckpoint = "dense.pt"'
+        )
+    )
+    out = tmp_path / "out"
+    code, _, err = cli("grid", str(path), "--out", str(out), "--quiet")
+    line = one_error_line(err)
+    assert code == 2 and line.startswith(f"error: {tmp_path / 'dense.pt'}: cannot read checkpoint")
+    assert not out.exists()

@@ -71,11 +71,15 @@ def run_grid(grid: Grid, options: GridOptions) -> list[dict[str, Any]]:
     done = {r["run"]: r for r in read_results(results)}
     runs = shard_runs(grid.runs, options.shard)
     check_finished_match(runs, done, results)
+    pending = [r for r in runs if r.id not in done]
+    if pending and grid.pretrain_checkpoint is not None:
+        from sparsekit.train.build import read_checkpoint
+
+        read_checkpoint(grid.pretrain_checkpoint)  # a file that is no checkpoint fails here
     out.mkdir(parents=True, exist_ok=True)
     remove_stale_temps_of_grid(out)
     atomic_write_text(out / "grid.toml", grid.path.read_text(encoding="utf-8"))
     cut_torn_tail(results)
-    pending = [r for r in runs if r.id not in done]
     nproc = options.nproc or grid.spec.launch.nproc_per_node
     init = pretrained_checkpoint(grid, out, nproc) if pending else None
     bar = tqdm(
