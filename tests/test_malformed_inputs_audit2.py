@@ -510,3 +510,41 @@ def test_a_pretrained_checkpoint_that_is_no_checkpoint_fails_before_out_is_touch
     line = one_error_line(err)
     assert code == 2 and line.startswith(f"error: {tmp_path / 'dense.pt'}: cannot read checkpoint")
     assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    ("make", "message"),
+    [
+        (lambda p: p.mkdir(), "is a folder, not a checkpoint; give a .pt file"),
+        (lambda p: None, "checkpoint not found; give the path of a .pt file"),
+        (lambda p: p.write_bytes(b""), "cannot read checkpoint (EOFError)"),
+        (lambda p: p.write_text("hello"), "cannot read checkpoint ("),
+    ],
+)
+@pytest.mark.parametrize("command", ["eval", "bench", "train"])
+def test_a_checkpoint_that_is_not_one_is_named_by_every_command(
+    cli, tmp_path, make, message, command
+):
+    ckpt = tmp_path / "c.pt"
+    make(ckpt)
+    path = recipe(tmp_path)
+    out = tmp_path / "out"
+    args = {
+        "eval": ["eval", path, "--checkpoint", str(ckpt), "--out", str(out)],
+        "bench": ["bench", path, "--checkpoint", str(ckpt)],
+        "train": ["train", path, "--out", str(out), "--set", f"train.init={ckpt}"],
+    }[command]
+    code, _, err = cli(*args)
+    assert code == 2 and one_error_line(err).startswith(f"error: {ckpt}: {message}")
+    assert not (out / "eval.json").exists() and not (out / "last.pt").exists()
+
+
+def test_a_checkpoint_of_another_architecture_is_named_with_the_first_difference(cli, tmp_path):
+    code, _, err = cli(
+        "eval", str(MICRO), "--checkpoint", str(ROOT / "checkpoints" / "tiny-dense.pt"),
+        "--out", str(tmp_path / "out"),
+    )  # fmt: skip
+    line = one_error_line(err)
+    assert code == 2 and "tiny-dense.pt: anchors: checkpoint shape [200, 3] differs" in line
+    assert "use a checkpoint of the same [model] table" in line
+    assert not (tmp_path / "out").exists()

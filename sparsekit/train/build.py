@@ -43,6 +43,11 @@ _VALID_CHECKPOINT = (
 
 def read_checkpoint(path: Path) -> dict[str, Any]:
     """A checkpoint written by `sparsekit train` (or a bare state dict), loaded safely."""
+    if path.is_dir():
+        raise UserError(
+            "is a folder, not a checkpoint; give a .pt file (of a run folder: its final.pt)",
+            file=str(path),
+        )
     if not path.is_file():
         raise UserError("checkpoint not found; give the path of a .pt file", file=str(path))
     try:
