@@ -548,3 +548,20 @@ def test_a_checkpoint_of_another_architecture_is_named_with_the_first_difference
     assert code == 2 and "tiny-dense.pt: anchors: checkpoint shape [200, 3] differs" in line
     assert "use a checkpoint of the same [model] table" in line
     assert not (tmp_path / "out").exists()
+
+
+def test_a_base_that_is_a_folder_is_named_as_one(cli, tmp_path):
+    (tmp_path / "base.toml").mkdir()
+    path = tmp_path / "r.toml"
+    path.write_text('base = "base.toml"\n')
+    code, _, err = cli("check", str(path))
+    line = one_error_line(err)
+    assert code == 2 and f"{path}: base: base file 'base.toml' is a folder (looked at " in line
+
+
+def test_a_grid_recipe_that_is_a_folder_is_named_as_one(cli, tmp_path):
+    (tmp_path / "row.toml").mkdir()
+    code, _, err = cli(
+        "grid", grid_file(tmp_path, '[[rows]]\nname = "a"\nrecipe = "row.toml"\n'), "--list"
+    )
+    assert code == 2 and "rows[0].recipe: file 'row.toml' is a folder" in one_error_line(err)

@@ -325,8 +325,10 @@ def _path(here: Path, value: str) -> Path:
 def _existing(here: Path, value: str, file: str, key: str) -> Path:
     p = _path(here, value)
     if not p.is_file():
+        what = "is a folder" if p.is_dir() else "not found"
         raise UserError(
-            f"file {value!r} not found (looked at {p}); give a path relative to the grid file",
+            f"file {value!r} {what} (looked at {p}); give the path of a file relative to the "
+            "grid file",
             file=file,
             key=key,
         )

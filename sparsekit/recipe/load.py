@@ -80,8 +80,9 @@ def resolve_chain(path: Path, _seen: tuple[Path, ...] = ()) -> dict[str, Any]:
         )
     base_path = path.parent / base
     if not base_path.is_file():
+        what = "is a folder" if base_path.is_dir() else "not found"
         raise UserError(
-            f"base file {base!r} not found (looked at {base_path}); give a path "
+            f"base file {base!r} {what} (looked at {base_path}); give the path of a TOML file "
             "relative to this recipe",
             file=str(path),
             key="base",
