@@ -565,3 +565,14 @@ def test_a_grid_recipe_that_is_a_folder_is_named_as_one(cli, tmp_path):
         "grid", grid_file(tmp_path, '[[rows]]\nname = "a"\nrecipe = "row.toml"\n'), "--list"
     )
     assert code == 2 and "rows[0].recipe: file 'row.toml' is a folder" in one_error_line(err)
+
+
+@pytest.mark.parametrize("command", [["data", "prepare"], ["relevance"]])
+def test_a_nuscenes_root_without_its_tables_names_the_recipe_keys(cli, tmp_path, command):
+    nuscenes = ["--set", "data.source=nuscenes", "--set", f"data.nuscenes_root={tmp_path}"]
+    extra = ["--out", str(tmp_path / "out")] if command == ["relevance"] else []
+    code, _, err = cli(*command, recipe(tmp_path), *nuscenes, *extra)
+    line = one_error_line(err)
+    assert code == 2 and line.startswith(f"error: {tmp_path / 'v1.0-mini'}: no such nuScenes")
+    assert "set data.nuscenes_root to the folder that holds samples/ and v1.0-mini/" in line
+    assert "data.nuscenes_version" in line and not (tmp_path / "out").exists()

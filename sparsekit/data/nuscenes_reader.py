@@ -146,7 +146,8 @@ class Tables:
         self.root, self.folder = Path(root), Path(root) / version
         if not self.folder.is_dir():
             raise UserError(
-                "no such nuScenes table folder; expected <root>/<version>/*.json",
+                "no such nuScenes table folder; set data.nuscenes_root to the folder that holds "
+                f"samples/ and {version}/*.json ({version!r}: data.nuscenes_version)",
                 file=str(self.folder),
             )
         self.rows: dict[str, list[dict[str, Any]]] = {n: self._load(n) for n in REQUIRED}
