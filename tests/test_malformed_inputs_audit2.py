@@ -576,3 +576,24 @@ def test_a_nuscenes_root_without_its_tables_names_the_recipe_keys(cli, tmp_path,
     assert code == 2 and line.startswith(f"error: {tmp_path / 'v1.0-mini'}: no such nuScenes")
     assert "set data.nuscenes_root to the folder that holds samples/ and v1.0-mini/" in line
     assert "data.nuscenes_version" in line and not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("below", [False, True])
+@pytest.mark.parametrize("by_env", [False, True])
+def test_a_scene_cache_that_is_a_file_is_named_before_any_scene(
+    cli, tmp_path, monkeypatch, below, by_env
+):
+    blocker = tmp_path / "cache"
+    blocker.write_text("a file")
+    root = blocker / "sub" if below else blocker
+    if by_env:
+        monkeypatch.setenv("SPARSEKIT_CACHE", str(root))
+        args = []
+    else:
+        args = ["--set", f"data.cache_dir={root}"]
+    code, _, err = cli("data", "prepare", str(MICRO), *args)
+    key = "$SPARSEKIT_CACHE" if by_env else "data.cache_dir"
+    line = one_error_line(err)
+    assert code == 2 and line.startswith(f"error: {root}: {key}: cannot hold the scene cache (")
+    assert line.endswith("set data.cache_dir (or $SPARSEKIT_CACHE) to a folder you can write")
+    assert blocker.read_text() == "a file"

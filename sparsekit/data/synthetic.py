@@ -25,6 +25,7 @@ from sparsekit.data.poses import planar_pose, wrap_angle
 from sparsekit.data.render import FrameRender, SceneRenderer
 from sparsekit.data.scene import FUTURE_STEPS, SceneRecord, load_scene, save_scene
 from sparsekit.data.world import World, simulate_world
+from sparsekit.errors import UserError
 
 GENERATOR_VERSION = 3  # bump when the world or renderer changes what a seed produces
 ANNOTATION_RANGE = 60.0  # metres (BEV) from the ego within which agents are annotated
@@ -169,6 +170,23 @@ def cached_scene(cfg: DataConfig, split: str, index: int) -> SceneRecord:
     return load_scene(path)
 
 
+def make_cache_folder(cfg: DataConfig, folder: Path) -> None:
+    """Create a split's cache folder before any scene is generated, so that a cache root that
+    is a file (or below one) fails at once, naming the setting that chose it."""
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        key = "data.cache_dir" if cfg.cache_dir else "$SPARSEKIT_CACHE"
+        if not cfg.cache_dir and not os.environ.get("SPARSEKIT_CACHE"):
+            key = "the default cache ~/.cache/sparsekit"
+        raise UserError(
+            f"cannot hold the scene cache ({type(err).__name__}: {err.strerror or err}); set "
+            "data.cache_dir (or $SPARSEKIT_CACHE) to a folder you can write",
+            file=str(cfg.cache_root()),
+            key=key,
+        ) from None
+
+
 def _cached_scene_args(args: tuple[DataConfig, str, int]) -> SceneRecord:
     return cached_scene(*args)
 
@@ -188,6 +206,8 @@ def synthetic_split(cfg: DataConfig, split: str, workers: int = 0) -> list[Scene
     missing = [
         i for i in range(count) if not (folder / f"scene-{i:04d}" / "annotations.npz").exists()
     ]
+    if missing:
+        make_cache_folder(cfg, folder)
     workers = workers or (os.cpu_count() or 1)
     # Starting a spawned worker costs seconds (it imports torch); only worth it for many scenes.
     if len(missing) >= 8 and workers > 1:
