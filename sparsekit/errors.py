@@ -24,6 +24,17 @@ class PluginError(UserError):
 
 
 def check_out_folder(out: Path) -> None:
-    """`--out` names a folder, or nothing yet: not a file."""
+    """`--out` names a folder, or nothing yet: not a file, nor a path below one."""
     if out.exists() and not out.is_dir():
         raise UserError("exists and is not a folder; give a folder for --out", file=str(out))
+    check_below_folder(out, "a folder for --out")
+
+
+def check_below_folder(path: Path, what: str) -> None:
+    """`path` can be created: its nearest existing ancestor is a folder, not a file."""
+    above = next((p for p in path.absolute().parents if p.exists()), None)
+    if above is not None and not above.is_dir():
+        raise UserError(
+            f"lies below {above}, which is a file; give {what} that is not inside a file",
+            file=str(path),
+        )

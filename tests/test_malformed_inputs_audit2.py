@@ -597,3 +597,34 @@ def test_a_scene_cache_that_is_a_file_is_named_before_any_scene(
     assert code == 2 and line.startswith(f"error: {root}: {key}: cannot hold the scene cache (")
     assert line.endswith("set data.cache_dir (or $SPARSEKIT_CACHE) to a folder you can write")
     assert blocker.read_text() == "a file"
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["train", "{recipe}", "--out", "{out}"],
+        ["eval", "{recipe}", "--checkpoint", "c.pt", "--out", "{out}"],
+        ["relevance", "{recipe}", "--out", "{out}"],
+        ["viz", "run", "--sample", "0", "--out", "{out}"],
+        ["data", "export", "{recipe}", "--out", "{out}"],
+        ["grid", "{grid}", "--out", "{out}", "--quiet"],
+        ["grid", "--merge", "{shard}", "--out", "{out}"],
+        ["bench", "{recipe}", "--sweep", "tokens", "--plot", "{out}/s.png"],
+    ],
+)
+def test_an_out_below_a_file_is_refused_before_any_work(cli, tmp_path, args):
+    import json
+
+    blocker = tmp_path / "file"
+    blocker.write_text("a file")
+    shard = tmp_path / "shard"
+    shard.mkdir()
+    (shard / "results.jsonl").write_text(json.dumps(RECORD) + "\n")
+    values = {"{recipe}": recipe(tmp_path), "{grid}": grid_file(tmp_path), "{shard}": str(shard)}
+    values["{out}"] = str(blocker / "out")
+    for key, value in values.items():
+        args = [a.replace(key, value) for a in args]
+    code, _, err = cli(*args)
+    line = one_error_line(err)
+    assert code == 2 and f"lies below {blocker}, which is a file; give " in line
+    assert blocker.read_text() == "a file"

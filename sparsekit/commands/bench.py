@@ -9,7 +9,7 @@ from pathlib import Path
 import torch
 
 from sparsekit.commands.check import add_set_option
-from sparsekit.errors import UserError
+from sparsekit.errors import UserError, check_below_folder
 from sparsekit.recipe import load_recipe
 from sparsekit.train.config import PROCESS_MAX
 
@@ -102,6 +102,7 @@ def check_plot(plot: Path, sweep: str | None) -> None:
         )
     if plot.is_dir():
         raise UserError("is a folder; give a file such as sweep.png", file=str(plot))
+    check_below_folder(plot, "a --plot file")
 
 
 def check_device(name: str) -> None:
