@@ -628,3 +628,17 @@ def test_an_out_below_a_file_is_refused_before_any_work(cli, tmp_path, args):
     line = one_error_line(err)
     assert code == 2 and f"lies below {blocker}, which is a file; give " in line
     assert blocker.read_text() == "a file"
+
+
+@pytest.mark.parametrize("order", ["stream", "shuffle"])
+def test_a_batch_larger_than_the_train_split_is_named_before_the_first_step(cli, tmp_path, order):
+    out = tmp_path / "run"
+    cache = f"data.cache_dir={tmp_path / 'cache'}"
+    sets = ["--set", "train.batch_size=4", "--set", f"data.order={order}", "--set", cache]
+    code, _, err = cli("train", str(MICRO), "--out", str(out), *sets)
+    line = one_error_line(err)
+    assert code == 2 and line == (
+        f"error: {MICRO}: data.train_scenes: an epoch of the train split holds no full batch; "
+        "give data.train_scenes at least train.batch_size x processes (4 x 1)"
+    )
+    assert not (out / "recipe.toml").exists() and not (out / "last.pt").exists()

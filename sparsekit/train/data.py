@@ -9,6 +9,7 @@ import torch
 from torch.utils.data import DataLoader
 
 from sparsekit.data.loader import train_loader
+from sparsekit.errors import UserError
 from sparsekit.recipe import Recipe
 
 
@@ -26,6 +27,9 @@ def train_batches(
         recipe.data, cfg.batch_size, cfg.workers, seed=recipe.seed, rank=rank, world_size=world_size
     )
     sampler = loader.batch_sampler
+    sampler.set_epoch(0)
+    if next(iter(sampler), None) is None:  # before a step, a progress bar or a file
+        raise no_full_batch(recipe, world_size)
 
     def batches(epoch: int, skip: int) -> Iterator[dict[str, Any]]:
         sampler.set_epoch(epoch)
@@ -43,3 +47,13 @@ def train_batches(
         yield from rest
 
     return batches
+
+
+def no_full_batch(recipe: Recipe, world_size: int) -> UserError:
+    """The error of a training split too small for one batch per process."""
+    return UserError(
+        "an epoch of the train split holds no full batch; give data.train_scenes at least "
+        f"train.batch_size x processes ({recipe.train.batch_size} x {world_size})",
+        file=recipe.source,
+        key="data.train_scenes",
+    )

@@ -198,19 +198,15 @@ class Trainer:
 
     def stream(self) -> Iterator[dict[str, Any]]:
         """Batches from the current position on, epoch after epoch."""
+        from sparsekit.train.data import no_full_batch
+
         while True:
             empty = True
             for batch in self.batches(self.position.epoch, self.position.batch):
                 empty = False
                 yield batch
             if empty and self.position.batch == 0:
-                raise UserError(
-                    "an epoch of the train split holds no full batch; give data.train_scenes at "
-                    f"least train.batch_size x processes ({self.recipe.train.batch_size} x "
-                    f"{self.world.size})",
-                    file=self.recipe.source,
-                    key="data.train_scenes",
-                )
+                raise no_full_batch(self.recipe, self.world.size)
             self.position.epoch += 1
             self.position.batch = 0
 
