@@ -642,3 +642,52 @@ def test_a_batch_larger_than_the_train_split_is_named_before_the_first_step(cli,
         "give data.train_scenes at least train.batch_size x processes (4 x 1)"
     )
     assert not (out / "recipe.toml").exists() and not (out / "last.pt").exists()
+
+
+def micro_weights(tmp_path: Path, name: str, *sets: str) -> Path:
+    """The state dict of a freshly built micro detector with `sets` applied, saved."""
+    import torch
+
+    from sparsekit.recipe import load_recipe
+    from sparsekit.train.build import build_detector
+
+    path = tmp_path / f"{name}.pt"
+    torch.save(build_detector(load_recipe(MICRO, list(sets))).state_dict(), path)
+    return path
+
+
+STORE3D = ["strategy.name=store3d", "strategy.tkr=0.5"]
+
+
+@pytest.mark.parametrize("command", ["eval", "viz"])
+def test_a_checkpoint_of_another_configuration_of_the_strategy_is_refused(cli, tmp_path, command):
+    ckpt = micro_weights(tmp_path, "det", *STORE3D)  # variant det: no ego-motion embedding
+    sets = [a for s in [*STORE3D, "strategy.variant=plan"] for a in ("--set", s)]
+    out = tmp_path / "out"
+    if command == "eval":
+        args = ["eval", str(MICRO), "--checkpoint", str(ckpt), "--out", str(out), *sets]
+    else:
+        from sparsekit.recipe import load_recipe
+
+        run = tmp_path / "run"
+        run.mkdir()
+        load_recipe(MICRO, [*STORE3D, "strategy.variant=plan"]).write(run / "recipe.toml")
+        shutil.copy(ckpt, run / "final.pt")
+        ckpt = run / "final.pt"
+        args = ["viz", str(run), "--sample", "0", "--out", str(out)]
+    code, _, err = cli(*args)
+    line = one_error_line(err)
+    assert code == 2 and line.startswith(f"error: {ckpt}: strategy.")
+    assert "lacks 12 of the 24 weights of the recipe's 'store3d' strategy" in line
+    assert "use the recipe it was trained with" in line and not out.exists()
+
+
+def test_a_dense_checkpoint_under_a_learned_strategy_is_a_warning(tmp_path):
+    from sparsekit.recipe import load_recipe
+    from sparsekit.train.build import build_detector, load_weights
+
+    dense = micro_weights(tmp_path, "dense")
+    detector = build_detector(load_recipe(MICRO, STORE3D))
+    with pytest.warns(UserWarning, match="no weights for the 'store3d' strategy's 12 tensors"):
+        load_weights(detector, dense, trained=True)
+    load_weights(detector, dense)  # fine-tuning from it is what a dense checkpoint is for

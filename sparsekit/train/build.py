@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -80,12 +81,21 @@ def read_checkpoint(path: Path) -> dict[str, Any]:
     return data
 
 
-def load_weights(detector: Detector, path: Path) -> set[str]:
+def load_weights(detector: Detector, path: Path, *, trained: bool = False) -> set[str]:
     """Initialise from a checkpoint; returns the names of the entries it provided. A dense
     checkpoint has no strategy weights: those stay freshly initialised; any other missing or
-    unexpected key is an error."""
+    unexpected key is an error.
+
+    Args:
+        detector: the recipe's detector.
+        path: the checkpoint.
+        trained: the weights are used as trained (evaluation, pictures), not fine-tuned: some
+            but not all of the strategy's weights are then an error, none of them a warning.
+    """
     state = read_checkpoint(path)["model"]
     own = detector.state_dict()
+    if trained:
+        check_strategy_weights(detector, set(state), set(own), path)
     for key, value in state.items():
         if key in own and tuple(own[key].shape) != tuple(value.shape):
             raise UserError(
@@ -110,3 +120,26 @@ def load_weights(detector: Detector, path: Path) -> set[str]:
     if fresh:
         log.info("%s: %d strategy parameters start fresh", path, len(fresh))
     return set(state) & set(own)
+
+
+def check_strategy_weights(detector: Detector, saved: set[str], own: set[str], path: Path) -> None:
+    """A checkpoint used as trained holds every strategy weight of the recipe's strategy, or
+    none of them (a warning: a dense run's checkpoint, or another strategy's, under a learned
+    strategy); some but not all is another configuration of the strategy, an error."""
+    name = getattr(detector.strategy.config, "name", type(detector.strategy).__name__)
+    mine = sorted(k for k in own if k.startswith("strategy."))
+    lacking = [k for k in mine if k not in saved]
+    if lacking and len(lacking) < len(mine):
+        raise UserError(
+            f"lacks {len(lacking)} of the {len(mine)} weights of the recipe's {name!r} strategy: "
+            "it was trained with another configuration of it; use the recipe it was trained "
+            "with (its run folder's recipe.toml)",
+            file=str(path),
+            key=lacking[0],
+        )
+    if lacking:
+        warnings.warn(
+            f"{path}: no weights for the {name!r} strategy's {len(mine)} tensors (a checkpoint "
+            "of a dense run, or of another strategy); its scorers run untrained",
+            stacklevel=2,
+        )

@@ -23,7 +23,7 @@ def evaluate(recipe: Recipe, checkpoint: Path, out: Path, progress: bool = True)
     """Predict every validation frame in scene order, write the submission and ground-truth
     files and `eval.json` into `out`, and return the metrics."""
     model = build_detector(recipe)
-    load_weights(model, checkpoint)
+    load_weights(model, checkpoint, trained=True)
     model.eval()
     model.reset_memory()
     results: dict[str, list[dict]] = {}

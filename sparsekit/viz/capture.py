@@ -92,7 +92,7 @@ def record_sample(
     """
     model = build_detector(recipe)
     try:
-        load_weights(model, checkpoint)
+        load_weights(model, checkpoint, trained=True)
     except UserError as err:
         raise one_line(err) from None
     loader = val_loader(recipe.data)
