@@ -325,7 +325,9 @@ class SparseViT(nn.Module):
                 key="images",
             )
         grid = self.grid((images.shape[-2], images.shape[-1]))
-        x = self.embed(images).flatten(2).transpose(1, 2)  # [B * V, N, C]
+        # Token-major memory: the residual stream keeps the layout of its first tensor, and a
+        # channel-major one would make every norm and projection of every block copy it first.
+        x = self.embed(images).flatten(2).transpose(1, 2).contiguous()  # [B * V, N, C]
         return x + self.position_table(grid), grid
 
     def forward(

@@ -66,6 +66,26 @@ def test_dense_strategy_gives_the_dense_path_result(rope, stem):
     assert state.mean_fraction("backbone") == 1.0
 
 
+@pytest.mark.parametrize("stem", ["patch", "conv"])
+def test_the_residual_stream_is_token_major_through_every_block(stem):
+    """Tokens `[B * V, N, C]` leave the stem token-major and every block keeps them so (a
+    residual add keeps its first input's layout: a channel-major stream would make each
+    block's norms and projections copy it first); the map handed to the pyramid is then
+    channels-last, which its pooling runs fastest on."""
+    torch.manual_seed(0)
+    model = SparseViT(small_config(stem=stem)).eval()
+    images = torch.randn(VIEWS, 3, *SIZE)
+    x, _ = model.tokens(images)
+    assert x.is_contiguous()
+    outputs = []
+    for block in model.blocks:
+        block.register_forward_hook(lambda m, a, out: outputs.append(out))
+    out, _ = run(model, images, Strategy(StrategyConfig(), spec_for(model)))
+    assert len(outputs) == len(model.blocks)
+    assert all(o.is_contiguous() for o in outputs)
+    assert out.is_contiguous(memory_format=torch.channels_last)
+
+
 def dense_after(model, images, blocks):
     """Token features `[B, N, C]` after the first `blocks` blocks, by the dense path."""
     x, grid = model.tokens(images)
