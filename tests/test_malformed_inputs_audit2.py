@@ -387,6 +387,9 @@ def cache_of(trained: Path) -> list[str]:
 
 def test_resuming_with_another_architecture_names_the_checkpoint(cli, tmp_path, trained):
     run = resumable(trained, tmp_path)
+    # Without the run's recipe.toml, which names the changed key first
+    # (tests/train/test_resume_recipe_guard.py); the checkpoint must still say why it does not fit.
+    (run / "recipe.toml").unlink()
     before = {p.name: p.read_bytes() for p in run.iterdir()}
     args = ["--set", "model.decoder.num_init_queries=30", *cache_of(trained)]
     code, _, err = cli("train", str(MICRO), "--out", str(run), "--resume", *args)

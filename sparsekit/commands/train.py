@@ -16,7 +16,11 @@ TRAINED = ("last.pt", "final.pt")
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("recipe", metavar="RECIPE")
     parser.add_argument("--out", required=True, type=Path, help="the run folder")
-    parser.add_argument("--resume", action="store_true", help="continue exactly from OUT/last.pt")
+    parser.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue exactly from OUT/last.pt (with the recipe OUT/recipe.toml holds)",
+    )
     add_set_option(parser)
 
 

@@ -17,7 +17,14 @@ from typing import Any
 from sparsekit.errors import UserError
 from sparsekit.grid.spec import PRETRAIN_DIR, BenchSpec, GridSpec, RowSpec, check_spec
 from sparsekit.recipe import Recipe
-from sparsekit.recipe.load import apply_overrides, deep_merge, read_toml, resolve_chain
+from sparsekit.recipe.load import (
+    apply_overrides,
+    deep_merge,
+    flatten,
+    read_toml,
+    resolve_chain,
+    toml_value,
+)
 from sparsekit.recipe.schema import recipe_from_table
 from sparsekit.recipe.validate import build, to_table
 
@@ -243,31 +250,6 @@ def row_overrides(row: RowSpec) -> list[str]:
     items += [f"strategy.{k}={toml_value(v)}" for k, v in flatten(row.strategy).items()]
     items += [f"train.{k}={toml_value(v)}" for k, v in flatten(row.finetune).items()]
     return [*items, *row.set]
-
-
-def flatten(table: dict[str, Any], prefix: str = "") -> dict[str, Any]:
-    """Nested tables as dotted keys: `{"tokens": {"layers": [1]}}` -> `{"tokens.layers": [1]}`."""
-    out: dict[str, Any] = {}
-    for key, value in table.items():
-        name = f"{prefix}{key}"
-        if isinstance(value, dict):
-            out.update(flatten(value, f"{name}."))
-        else:
-            out[name] = value
-    return out
-
-
-def toml_value(value: Any) -> str:
-    """A value as TOML writes it inline (what `--set` reads back)."""
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, str):
-        return json.dumps(value)
-    if isinstance(value, (list, tuple)):
-        return "[" + ", ".join(toml_value(v) for v in value) + "]"
-    if isinstance(value, dict):
-        return "{ " + ", ".join(f"{k} = {toml_value(v)}" for k, v in value.items()) + " }"
-    return repr(value)
 
 
 def config_sha(recipe: Recipe, bench: Recipe, dense: Recipe, timing: BenchSpec) -> str:

@@ -13,8 +13,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from sparsekit.grid.expand import flatten
 from sparsekit.recipe import atomic_write_text
+from sparsekit.recipe.load import flatten
 
 # Accuracy columns of Table 4 after NDS and mAP, as evaluate() names them.
 RELEVANCE_METRICS = ("NDS_RM", "mAP_RA", "NDS_RA")

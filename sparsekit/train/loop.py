@@ -26,6 +26,7 @@ from sparsekit.train.checkpoint import (
     save_checkpoint,
 )
 from sparsekit.train.distributed import World, all_mean, close_world, init_world
+from sparsekit.train.same_run import check_same_run
 
 LAST = "last.pt"
 
@@ -278,16 +279,19 @@ def _logged_step(line: str) -> float:
 
 
 def train(recipe: Recipe, out: Path, resume: bool = False) -> Path:
-    """Train a recipe into `out` (resuming from `out/last.pt` with `resume`); returns the
-    final checkpoint's path."""
+    """Train a recipe into `out` (resuming from `out/last.pt` with `resume`, which refuses a
+    recipe that is not the run's: `same_run.check_same_run`); returns the final checkpoint's
+    path."""
     from sparsekit.train.data import train_batches
 
     world = init_world()
     try:
-        if recipe.train.threads:
-            torch.set_num_threads(recipe.train.threads)
         if resume and not (out / LAST).is_file():
             raise UserError(f"nothing to resume: no {LAST}; run without --resume", file=str(out))
+        if resume:  # before any work: a changed data table would generate scenes first
+            check_same_run(out, recipe)
+        if recipe.train.threads:
+            torch.set_num_threads(recipe.train.threads)
         out.mkdir(parents=True, exist_ok=True)
         if world.main:  # what an earlier, killed attempt was writing when it died
             remove_stale_temps(out)
@@ -298,6 +302,7 @@ def train(recipe: Recipe, out: Path, resume: bool = False) -> Path:
         elif (out / "metrics.jsonl").exists() and world.main:
             (out / "metrics.jsonl").unlink()
         # Only once the checkpoint has loaded: a failed --resume leaves the folder as it was.
+        # A resume rewrites it only where check_same_run let a key differ (e.g. the threads).
         if world.main:
             atomic_write_text(out / "recipe.toml", recipe.to_toml())
         return trainer.run()

@@ -17,15 +17,6 @@ from sparsekit.train.loop import LAST, TrainingDiverged, lr_factor, train
 MICRO = Path(__file__).with_name("micro.toml")
 
 
-@pytest.fixture(scope="module")
-def cache(tmp_path_factory):
-    """One synthetic-world cache for the module, so scenes are rendered once."""
-    path = tmp_path_factory.mktemp("cache")
-    os.environ["SPARSEKIT_CACHE"] = str(path)
-    yield path
-    os.environ.pop("SPARSEKIT_CACHE", None)
-
-
 def weights(path: Path) -> dict[str, torch.Tensor]:
     return torch.load(path, weights_only=True)["model"]
 
@@ -101,11 +92,13 @@ def test_resume_without_a_checkpoint_is_a_user_error(cache, tmp_path, cli):
 
 
 def test_a_failed_resume_leaves_the_run_folder_as_it_was(cache, tmp_path, cli):
-    (tmp_path / "recipe.toml").write_text("# the run's own recipe\n")
+    # The run's own recipe (a resume with another one is refused before the checkpoint is read).
+    own = "# the run's own recipe\n" + load_recipe(MICRO).to_toml()
+    (tmp_path / "recipe.toml").write_text(own)
     (tmp_path / LAST).write_bytes(b"not a checkpoint")
     code, _, err = cli("train", str(MICRO), "--out", str(tmp_path), "--resume")
     assert code == 2 and LAST in err
-    assert (tmp_path / "recipe.toml").read_text() == "# the run's own recipe\n"
+    assert (tmp_path / "recipe.toml").read_text() == own
     assert (tmp_path / LAST).read_bytes() == b"not a checkpoint"
 
 
