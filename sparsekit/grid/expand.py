@@ -159,6 +159,7 @@ def expand(spec: GridSpec, here: Path, file: str, overrides: list[str], init: Pa
                     config_sha=config_sha(recipe, bench, dense_bench, spec.bench),
                 )
             )
+    check_distinct_rows(runs, file)
     # The reference: the row named, else the first that trains dense (whether its strategy
     # comes from the row's keys or from its recipe).
     reference = spec.reference or next(
@@ -166,6 +167,31 @@ def expand(spec: GridSpec, here: Path, file: str, overrides: list[str], init: Pa
     )
     runs = [dataclasses.replace(r, reference=r.row == reference) for r in runs]
     return runs
+
+
+def check_distinct_rows(runs: list[Run], file: str) -> None:
+    """Refuse two rows that resolve to the same training recipe (their names aside): the grid
+    would train the same run twice under two labels (a bench recipe of its own does not make a
+    row another run). Repeating a row is what `seeds` is for, and every row runs at the same
+    seeds, so one seed decides."""
+    seen: dict[str, Run] = {}
+    for run in runs:
+        if run.seed != runs[0].seed:
+            continue
+        first = seen.setdefault(anonymous(run.recipe), run)
+        if first is not run:
+            raise UserError(
+                f"rows {first.row!r} and {run.row!r} resolve to the same settings (the same "
+                "training recipe, --set included), so the grid would train the same run twice; "
+                "change or drop one, and repeat a row through seeds (e.g. seeds = [0, 1, 2])",
+                file=file,
+                key=f"rows[{run.row_index}]",
+            )
+
+
+def anonymous(recipe: Recipe) -> str:
+    """The resolved recipe without its name: what it computes, not what it is called."""
+    return dataclasses.replace(recipe, name="").to_toml()
 
 
 def row_recipe(

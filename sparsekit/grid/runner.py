@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from sparsekit.errors import UserError, check_out_folder
-from sparsekit.grid.expand import Grid, Run, shard_runs
+from sparsekit.grid.expand import Grid, Run, anonymous, shard_runs
 from sparsekit.grid.results import RESULTS, append_result, cut_torn_tail, read_results
 from sparsekit.grid.spec import PRETRAIN_DIR, BenchSpec
 from sparsekit.recipe import Recipe, atomic_write_text
@@ -280,7 +280,7 @@ def bench_run(run: Run, spec: BenchSpec, progress: bool) -> dict[str, Any]:
         torch.set_num_threads(spec.threads)
     try:
         recipes = [run.dense_bench]
-        if _anonymous(run.bench) != _anonymous(run.dense_bench):
+        if anonymous(run.bench) != anonymous(run.dense_bench):
             recipes.append(run.bench)
         rows = measure(recipes, repeats=spec.repeats, warmup=spec.warmup, progress=progress)
     finally:
@@ -295,10 +295,6 @@ def bench_run(run: Run, spec: BenchSpec, progress: bool) -> dict[str, Any]:
         **{k: mine[k] for k in ("mkr", "query_keep", "buffer_bytes", "peak_mem_bytes")},
         **{k: mine[k] for k in ("repeats", "threads", "device")},
     }
-
-
-def _anonymous(recipe: Recipe) -> str:
-    return dataclasses.replace(recipe, name="").to_toml()
 
 
 def summary_line(record: dict[str, Any]) -> str:
