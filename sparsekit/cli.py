@@ -66,7 +66,10 @@ def main(argv: list[str] | None = None) -> int:
     warnings.formatwarning = one_line_warning
     argv = sys.argv[1:] if argv is None else argv
     parser = build_parser(argv)
-    args = parser.parse_args(argv)
+    args, extra = parser.parse_known_args(argv)
+    if extra:  # named against the command's own help, which lists what it takes
+        prog = f"sparsekit {args.command}" if args.command else "sparsekit"
+        parser.exit(2, f"error: unrecognized arguments: {' '.join(extra)}; see `{prog} --help`\n")
     if args.command is None:
         parser.print_help()
         return 2

@@ -58,6 +58,11 @@ def test_a_usage_error_is_one_line(capsys, tmp_path, args, expected):
     assert expected in line and "--help" in line
 
 
+def test_an_unknown_option_points_to_the_command_s_own_help(capsys, tmp_path):
+    line = usage_error(capsys, "check", recipe(tmp_path), "--bogus", "1")
+    assert line == "error: unrecognized arguments: --bogus 1; see `sparsekit check --help`"
+
+
 # --- grids ----------------------------------------------------------------------------------
 
 MICRO = ROOT / "tests" / "grid" / "micro.toml"
