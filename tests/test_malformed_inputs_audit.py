@@ -8,25 +8,7 @@ import shutil
 from pathlib import Path
 
 import pytest
-
-ROOT = Path(__file__).resolve().parents[1]
-TINY = ROOT / "recipes" / "base" / "tiny.toml"
-
-
-def recipe(tmp_path: Path, text: str = "") -> str:
-    """A recipe over the tiny base with `text` on top."""
-    path = tmp_path / "r.toml"
-    path.write_text(f'base = "{TINY}"\n{text}', encoding="utf-8")
-    return str(path)
-
-
-def one_error_line(err: str) -> str:
-    """The single `error:` line a user error prints (and nothing else)."""
-    lines = err.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: "), err
-    assert "Traceback" not in err
-    return lines[0]
-
+from malformed import MICRO, TINY, one_error_line, recipe
 
 # --- recipe values --------------------------------------------------------------------------
 
@@ -80,7 +62,6 @@ def test_absurd_thread_and_worker_counts_are_refused(cli, tmp_path, key):
 
 # --- grids and their outputs ----------------------------------------------------------------
 
-MICRO = ROOT / "tests" / "grid" / "micro.toml"
 RECORD = '{"run": "dense-s0", "row": "dense", "row_index": 0, "seed": 0}'
 
 

@@ -8,24 +8,7 @@ import shutil
 from pathlib import Path
 
 import pytest
-
-ROOT = Path(__file__).resolve().parents[1]
-TINY = ROOT / "recipes" / "base" / "tiny.toml"
-
-
-def recipe(tmp_path: Path, text: str = "") -> str:
-    """A recipe over the tiny base with `text` on top."""
-    path = tmp_path / "r.toml"
-    path.write_text(f'base = "{TINY}"\n{text}', encoding="utf-8")
-    return str(path)
-
-
-def one_error_line(err: str) -> str:
-    """The single `error:` line a user error prints (and nothing else)."""
-    lines = err.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: "), err
-    assert "Traceback" not in err
-    return lines[0]
+from malformed import MICRO, ROOT, TINY, one_error_line, recipe
 
 
 def usage_error(capsys, *args: str) -> str:
@@ -64,8 +47,6 @@ def test_an_unknown_option_points_to_the_command_s_own_help(capsys, tmp_path):
 
 
 # --- grids ----------------------------------------------------------------------------------
-
-MICRO = ROOT / "tests" / "grid" / "micro.toml"
 
 
 def grid_file(tmp_path: Path, rows: str = '[[rows]]\nname = "dense"\n') -> str:
