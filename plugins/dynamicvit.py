@@ -77,7 +77,7 @@ from sparsekit.sparsity import (
     StreamPolicy,
     Warmup,
 )
-from sparsekit.sparsity.plan import SparseConfig, StreamPlan
+from sparsekit.sparsity.plan import SparseConfig, StreamPlan, check_ratio_count
 from sparsekit.sparsity.routers import gumbel_noise
 from sparsekit.sparsity.scorers import KEEP, LocalGlobalScorer, predictor_sites
 
@@ -131,12 +131,7 @@ class DynamicViTConfig(SparseConfig):
                 f"tokens.layers: {layers} has a layer beyond the backbone's {depth} blocks; "
                 f"use 0 .. {depth - 1}"
             )
-        if self.tokens.ratios and len(self.tokens.ratios) != len(layers):
-            where = "tokens.layers" if self.tokens.layers else "the default sites"
-            raise ValueError(
-                f"tokens.ratios: {len(self.tokens.ratios)} values for the {len(layers)} sites "
-                f"{layers} ({where} of a {depth}-block backbone); give one per site"
-            )
+        check_ratio_count("tokens", self.tokens, layers, f"a {depth}-block backbone")
         if self.tokens.ratios:
             schedule: ExplicitSchedule | GeometricSchedule = ExplicitSchedule(
                 dict(zip(layers, self.tokens.ratios, strict=True))

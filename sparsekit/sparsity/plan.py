@@ -85,6 +85,17 @@ def default_sites(spec: DetectorSpec, kind: SiteKind) -> list[int]:
     return list(range(1, spec.decoder_layers - 1)) or [0]
 
 
+def check_ratio_count(key: str, plan: StreamPlan, layers: list[int], of: str) -> None:
+    """Where `plan` gives keep ratios, one per site of `layers` (the plan's own, or the
+    strategy's default sites); `of` says what the sites are sites of, e.g. "6 blocks"."""
+    if plan.ratios and len(plan.ratios) != len(layers):
+        where = f"{key}.layers" if plan.layers else "the default sites"
+        raise ValueError(
+            f"{key}.ratios: {len(plan.ratios)} values for the {len(layers)} sites {layers} "
+            f"({where} of {of}); give one per site"
+        )
+
+
 def plan_schedule(
     config: SparseConfig, spec: DetectorSpec, kind: SiteKind, reactivate: bool
 ) -> KeepSchedule:
@@ -105,13 +116,8 @@ def plan_schedule(
             f"{key}.layers: {layers} has a layer beyond the detector's {num_layers}; use 0 .. "
             f"{num_layers - 1}"
         )
-    if plan.ratios and len(plan.ratios) != len(layers):
-        where = f"{key}.layers" if plan.layers else "the default sites"
-        raise ValueError(
-            f"{key}.ratios: {len(plan.ratios)} values for the {len(layers)} sites {layers} "
-            f"({where} of {num_layers} {'blocks' if kind == 'backbone' else 'decoder layers'}); "
-            "give one per site"
-        )
+    unit = "blocks" if kind == "backbone" else "decoder layers"
+    check_ratio_count(key, plan, layers, f"{num_layers} {unit}")
     if plan.ratios:
         schedule: ExplicitSchedule | QuadraticSchedule = ExplicitSchedule(
             dict(zip(layers, plan.ratios, strict=True))
