@@ -138,20 +138,21 @@ def pretrained_checkpoint(grid: Grid, out: Path, nproc: int) -> Path:
     return folder / FINAL
 
 
+# Recipe keys that name places on this machine (the checkpoint a row starts from, the scene
+# cache), not what the run computes: a copied or moved grid folder resumes with other ones.
+MACHINE_LOCAL = frozenset({"train.init", "data.cache_dir"})
+
+
 def check_same_recipe(folder: Path, recipe: Recipe) -> None:
     """A run folder started by an earlier attempt must hold the same recipe (checkpoint and
     scene-cache paths aside), else resuming it would mix two configurations."""
+    from sparsekit.train.same_run import first_difference
+
     path = folder / "recipe.toml"
     if not path.is_file():
         return
-
-    def portable(text: str) -> dict[str, Any]:
-        table = tomllib.loads(text)
-        table.get("train", {}).pop("init", None)
-        table.get("data", {}).pop("cache_dir", None)
-        return table
-
-    if portable(path.read_text(encoding="utf-8")) != portable(recipe.to_toml()):
+    stored = tomllib.loads(path.read_text(encoding="utf-8"))
+    if first_difference(stored, tomllib.loads(recipe.to_toml()), MACHINE_LOCAL) is not None:
         raise UserError(
             "this run folder holds another recipe (the grid or --set changed since it was "
             "started); delete the folder to redo the run, or restore the grid",

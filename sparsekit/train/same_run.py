@@ -81,12 +81,14 @@ def check_same_run(out: Path, recipe: Recipe) -> None:
     )
 
 
-def first_difference(stored: dict[str, Any], new: dict[str, Any]) -> str | None:
+def first_difference(
+    stored: dict[str, Any], new: dict[str, Any], allowed: frozenset[str] = RESUMABLE_KEYS
+) -> str | None:
     """The first dotted key (in the stored recipe's order, then the new one's) outside
-    `RESUMABLE_KEYS` whose value differs or is set in only one of the two recipes."""
+    `allowed` whose value differs or is set in only one of the two recipes."""
     was, now = flatten(stored), flatten(new)
     for key in [*was, *(k for k in now if k not in was)]:
-        if key not in RESUMABLE_KEYS and was.get(key, ABSENT) != now.get(key, ABSENT):
+        if key not in allowed and was.get(key, ABSENT) != now.get(key, ABSENT):
             return key
     return None
 
