@@ -196,7 +196,7 @@ class DetectorConfig:
                 fpn_scales=(1.0,),
                 # Its image-lifted, anchored and memory queries often find one object twice,
                 # about a metre apart: NMS within 1.5 m lifts the shipped checkpoint's mAP
-                # from 0.198 to 0.216 (`checkpoints/README.md`).
+                # from 0.228 to 0.248 (`checkpoints/README.md`).
                 nms_radius=1.5,
                 vit=ViTConfig.preset("tiny"),
                 decoder=DecoderConfig(
