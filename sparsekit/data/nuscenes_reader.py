@@ -62,7 +62,12 @@ def _is_vector(v: Any, n: int, finite: bool = True) -> bool:
 
 
 def _is_quaternion(v: Any) -> bool:
-    return _is_vector(v, 4) and any(v)
+    # A squared norm that underflows (or overflows) is what scipy refuses as a zero quaternion.
+    return _is_vector(v, 4) and 0 < math.fsum(float(x) * float(x) for x in v) < math.inf
+
+
+def _is_velocity(v: Any) -> bool:
+    return _is_vector(v, 3, finite=False) and not any(map(math.isinf, v))
 
 
 # What a field the reader uses must hold: a check and the words for a valid value.
@@ -71,7 +76,8 @@ KINDS = {
     "number": (_is_number, "a finite number"),
     "count": (lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= 0, "a count >= 0"),
     "vec3": (lambda v: _is_vector(v, 3), "3 finite numbers"),
-    "velocity": (lambda v: _is_vector(v, 3, finite=False), "3 numbers [vx, vy, vz] (NaN allowed)"),
+    "velocity": (_is_velocity, "3 numbers [vx, vy, vz], finite or NaN (unknown)"),
+    "flag": (lambda v: isinstance(v, bool), "true or false"),
     "quaternion": (_is_quaternion, "a non-zero quaternion [w, x, y, z] of finite numbers"),
     "texts": (lambda v: isinstance(v, list) and all(map(_is_text, v)), "a list of strings"),
 }
@@ -96,6 +102,7 @@ FIELDS: dict[str, dict[str, str]] = {
         "calibrated_sensor_token": "text",
         "ego_pose_token": "text",
         "filename": "text",
+        "is_key_frame": "flag",
     },
     "scene": {"name": "text", "first_sample_token": "text"},
     "sensor": {"channel": "text"},
@@ -108,6 +115,7 @@ OPTIONAL: dict[str, dict[str, str]] = {
         "prev": "text",
         "next": "text",
         "attribute_tokens": "texts",
+        "visibility_token": "text",
     },
 }
 

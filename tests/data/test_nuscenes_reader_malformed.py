@@ -1,0 +1,53 @@
+"""Malformed nuScenes datasets: each is a UserError naming the table file, the record and the
+field, with the bad value and what is valid (never a traceback, never read silently wrong)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import pytest
+from test_data_nuscenes import copy_of, edit_table
+
+from sparsekit.data.nuscenes_format import export_nuscenes
+from sparsekit.data.nuscenes_reader import read_nuscenes
+from sparsekit.errors import UserError
+
+
+@pytest.fixture(scope="module")
+def exported(tiny_train, tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("nusc-malformed")
+    export_nuscenes(tiny_train, root, "v1.0-mini")
+    return root
+
+
+def refused(root: Path) -> UserError:
+    """The UserError reading `root` raises."""
+    with pytest.raises(UserError) as err:
+        read_nuscenes(root, "v1.0-mini")
+    return err.value
+
+
+def set_first(field: str, value: Any):
+    def change(rows: list[dict[str, Any]]) -> None:
+        rows[0][field] = value
+
+    return change
+
+
+@pytest.mark.parametrize(
+    ("table", "field", "value", "valid"),
+    [
+        ("sample_annotation", "rotation", [1e-320, 0.0, 0.0, 0.0], "non-zero quaternion"),
+        ("ego_pose", "rotation", [1e200, 1e200, 0.0, 0.0], "non-zero quaternion"),
+        ("sample_annotation", "velocity", [float("inf"), 0.0, 0.0], "finite or NaN"),
+        ("sample_data", "is_key_frame", "false", "true or false"),
+        ("sample_annotation", "visibility_token", [4], "a string"),
+    ],
+)
+def test_a_field_of_the_wrong_kind_is_named(exported, tmp_path, table, field, value, valid):
+    root = copy_of(exported, tmp_path)
+    edit_table(root, table, set_first(field, value))
+    err = refused(root)
+    assert err.file.endswith(f"{table}.json") and err.key.endswith(f".{field}")
+    assert f"got {value!r}" in err.message and valid in err.message
