@@ -159,7 +159,24 @@ class Tables:
                 file=str(self.folder),
             )
         self.rows: dict[str, list[dict[str, Any]]] = {n: self._load(n) for n in REQUIRED}
-        self.by_token = {n: {r["token"]: r for r in rows} for n, rows in self.rows.items()}
+        self.by_token = {n: self._index(n, "token") for n in REQUIRED}
+        self._index("scene", "name")  # split lists name scenes: a name must be one scene
+
+    def _index(self, table: str, field: str) -> dict[str, dict[str, Any]]:
+        """The records of `table` by `field`, which no two of them may share."""
+        out: dict[str, dict[str, Any]] = {}
+        for i, row in enumerate(self.rows[table]):
+            value = row[field]
+            if value in out:
+                first = self.rows[table].index(out[value])
+                raise UserError(
+                    f"{field} {value!r} is also that of {table}[{first}]; each {table} record "
+                    f"needs its own {field}",
+                    file=self.path(table),
+                    key=f"{table}[{i}].{field}",
+                )
+            out[value] = row
+        return out
 
     def _load(self, name: str) -> list[dict[str, Any]]:
         path = self.folder / f"{name}.json"

@@ -51,3 +51,33 @@ def test_a_field_of_the_wrong_kind_is_named(exported, tmp_path, table, field, va
     err = refused(root)
     assert err.file.endswith(f"{table}.json") and err.key.endswith(f".{field}")
     assert f"got {value!r}" in err.message and valid in err.message
+
+
+def twin(change=None):
+    """Append a copy of the first record (changed by `change`) to a table."""
+
+    def edit(rows: list[dict[str, Any]]) -> None:
+        copy = dict(rows[0])
+        if change is not None:
+            change(copy)
+        rows.append(copy)
+
+    return edit
+
+
+@pytest.mark.parametrize(
+    ("table", "change", "field"),
+    [
+        ("sample", None, "token"),
+        ("ego_pose", lambda r: r.update(translation=[99.0, 0.0, 0.0]), "token"),
+        ("sample_annotation", None, "token"),
+        ("calibrated_sensor", None, "token"),
+        ("scene", lambda r: r.update(token="another"), "name"),
+    ],
+)
+def test_a_token_or_scene_name_used_twice_is_named(exported, tmp_path, table, change, field):
+    root = copy_of(exported, tmp_path)
+    edit_table(root, table, twin(change))
+    err = refused(root)
+    assert err.file.endswith(f"{table}.json") and err.key.endswith(f"].{field}")
+    assert f"is also that of {table}[0]" in err.message
