@@ -222,12 +222,37 @@ def _keyframe_data(t: Tables, cameras: tuple[str, ...]) -> dict[str, dict[str, d
     wanted = set(cameras) | {"LIDAR_TOP"}
     out: dict[str, dict[str, dict]] = {}
     for sd in t.rows["sample_data"]:
-        if not sd.get("is_key_frame"):
+        if not sd["is_key_frame"]:
             continue
-        channel = channel_of.get(sd["calibrated_sensor_token"])
-        if channel in wanted:
-            out.setdefault(sd["sample_token"], {})[channel] = sd
+        where = f"sample_data {sd['token']}"
+        token = sd["calibrated_sensor_token"]
+        cs = t.get("calibrated_sensor", token, referrer=f"{where}.calibrated_sensor_token")
+        t.get("sample", sd["sample_token"], referrer=f"{where}.sample_token")
+        channel = channel_of[cs["token"]]
+        if channel not in wanted:
+            continue
+        frames = out.setdefault(sd["sample_token"], {})
+        if channel in frames:
+            raise UserError(
+                f"is a second {channel} keyframe of sample {sd['sample_token']!r} (the first: "
+                f"sample_data {frames[channel]['token']!r}); a sample has one keyframe per channel",
+                file=t.path("sample_data"),
+                key=where,
+            )
+        frames[channel] = sd
     return out
+
+
+def _check_annotation_links(t: Tables) -> None:
+    """Every annotation's sample, neighbours and attributes exist."""
+    for ann in t.rows["sample_annotation"]:
+        where = f"sample_annotation {ann['token']}"
+        t.get("sample", ann["sample_token"], referrer=f"{where}.sample_token")
+        for link in ("prev", "next"):
+            if ann.get(link):
+                t.get("sample_annotation", ann[link], referrer=f"{where}.{link}")
+        for token in ann.get("attribute_tokens", []):
+            t.get("attribute", token, referrer=f"{where}.attribute_tokens")
 
 
 def _box(
@@ -458,6 +483,7 @@ def read_nuscenes(
     """
     t = tables if tables is not None else Tables(Path(root), version)
     keyframes = _keyframe_data(t, cameras)
+    _check_annotation_links(t)
     instance_ids = {r["token"]: i for i, r in enumerate(t.rows["instance"])}
     anns_of: dict[str, list[dict]] = {}
     for ann in t.rows["sample_annotation"]:

@@ -81,3 +81,31 @@ def test_a_token_or_scene_name_used_twice_is_named(exported, tmp_path, table, ch
     err = refused(root)
     assert err.file.endswith(f"{table}.json") and err.key.endswith(f"].{field}")
     assert f"is also that of {table}[0]" in err.message
+
+
+@pytest.mark.parametrize(
+    ("table", "field", "value", "target"),
+    [
+        ("sample_data", "calibrated_sensor_token", "nope", "calibrated_sensor"),
+        ("sample_data", "sample_token", "nope", "sample"),
+        ("sample_annotation", "sample_token", "nope", "sample"),
+        ("sample_annotation", "next", "nope", "sample_annotation"),
+        ("sample_annotation", "attribute_tokens", ["nope"], "attribute"),
+    ],
+)
+def test_a_dangling_token_is_named_with_its_record(exported, tmp_path, table, field, value, target):
+    """Before, such a sample_data was skipped (the sample then lacked a camera, or was read
+    without it) and such an annotation was dropped or read without the link."""
+    root = copy_of(exported, tmp_path)
+    edit_table(root, table, set_first(field, value))
+    err = refused(root)
+    assert err.file.endswith(f"{target}.json") and err.key.endswith(f".{field}")
+    assert err.key.startswith(f"{table} ") and f"refers to {target} 'nope'" in err.message
+
+
+def test_two_keyframes_of_one_camera_in_one_sample_are_named(exported, tmp_path):
+    root = copy_of(exported, tmp_path)
+    edit_table(root, "sample_data", twin(lambda r: r.update(token="again")))
+    err = refused(root)
+    assert err.file.endswith("sample_data.json") and err.key == "sample_data again"
+    assert "is a second CAM_FRONT keyframe of sample" in err.message
