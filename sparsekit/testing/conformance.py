@@ -32,6 +32,7 @@ SPEC = DetectorSpec(
     num_queries=40,
 )
 BATCH = 2
+NUM_CLASSES = 10  # nuScenes' detection classes: K of the query stream's "logits"
 KINDS: tuple[SiteKind, ...] = ("backbone", "decoder")
 
 
@@ -61,7 +62,13 @@ def synthetic_batch(spec: DetectorSpec, batch: int, seed: int) -> dict[str, Tens
 
 
 def synthetic_streams(spec: DetectorSpec, batch: int, seed: int) -> tuple[Stream, Stream]:
-    """A token stream `[B*V, H*W, C]` with grid positions and a query stream `[B, Q, D]`."""
+    """A token stream `[B*V, H*W, C]` with grid positions and a query stream `[B, Q, D]`.
+
+    The query stream carries every field the detector's decoder gives its queries (see
+    `sparsekit.model.decoder`): `"ref"` `[B, Q, 3]`, `"logits"` `[B, Q, K]`, `"boxes"`
+    `[B, Q, 10]` (centre first) and `"context"` `[B, Q, D]`, so that a scorer reading any of
+    them runs here as it does in the detector.
+    """
     g = torch.Generator().manual_seed(seed)
     rows, cols = spec.grid
     n = rows * cols
@@ -70,7 +77,12 @@ def synthetic_streams(spec: DetectorSpec, batch: int, seed: int) -> tuple[Stream
     pos = pos.reshape(1, n, 2).expand(batch * spec.views, n, 2)
     queries = torch.randn(batch, spec.num_queries, spec.decoder_dim, generator=g)
     ref = torch.rand(batch, spec.num_queries, 3, generator=g)
-    return Stream.dense(tokens, {"pos": pos}), Stream.dense(queries, {"ref": ref})
+    logits = torch.randn(batch, spec.num_queries, NUM_CLASSES, generator=g)
+    boxes = torch.randn(batch, spec.num_queries, 10, generator=g)
+    boxes[..., :3] = ref
+    context = torch.randn(batch, spec.num_queries, spec.decoder_dim, generator=g)
+    fields = {"ref": ref, "logits": logits, "boxes": boxes, "context": context}
+    return Stream.dense(tokens, {"pos": pos}), Stream.dense(queries, fields)
 
 
 class SyntheticBlock(nn.Module):
