@@ -316,16 +316,18 @@ def _category_class(t: Tables, instance_token: str, referrer: str) -> int | None
     return None if name is None else DETECTION_CLASSES.index(name)
 
 
-def read_scene(
-    t: Tables,
-    scene: dict[str, Any],
-    keyframes: dict,
-    cameras: tuple[str, ...],
-    instance_ids: dict[str, int],
-    anns_of: dict[str, list[dict]],
-) -> SceneRecord:
-    """One scene's keyframes as a SceneRecord."""
-    samples, token, seen = [], scene["first_sample_token"], set()
+def scene_samples(t: Tables, scene: dict[str, Any]) -> list[dict[str, Any]]:
+    """A scene's samples along their `next` links from its first, checked to be a chain of
+    this scene (at least one sample, `prev` and `scene_token` agreeing where the records have
+    them) in increasing time."""
+    if not scene["first_sample_token"]:
+        raise UserError(
+            "got ''; a scene needs at least one sample (its first sample's token)",
+            file=t.path("scene"),
+            key=f"scene {scene['token']}.first_sample_token",
+        )
+    samples: list[dict[str, Any]] = []
+    token, seen = scene["first_sample_token"], set()
     while token:
         if token in seen:
             raise UserError(
@@ -335,8 +337,73 @@ def read_scene(
                 key=f"sample {samples[-1]['token']}.next",
             )
         seen.add(token)
-        samples.append(t.get("sample", token, referrer=f"scene {scene['token']}"))
-        token = samples[-1]["next"]
+        before = samples[-1] if samples else None
+        referrer = f"sample {before['token']}.next" if before else f"scene {scene['token']}"
+        sample = t.get("sample", token, referrer=referrer)
+        key = f"sample {token}"
+        prev = before["token"] if before else ""
+        if sample.get("prev", prev) != prev:
+            via = f"sample {prev!r}'s next" if before else f"scene {scene['name']!r}'s first"
+            raise UserError(
+                f"prev is {sample['prev']!r}, yet this sample is {via}; prev must name the "
+                f"sample before it ({prev!r})",
+                file=t.path("sample"),
+                key=f"{key}.prev",
+            )
+        if sample.get("scene_token", scene["token"]) != scene["token"]:
+            raise UserError(
+                f"scene_token is {sample['scene_token']!r}, yet the sample is in the chain of "
+                f"scene {scene['token']!r} ({scene['name']!r})",
+                file=t.path("sample"),
+                key=f"{key}.scene_token",
+            )
+        if before is not None and not sample["timestamp"] > before["timestamp"]:
+            raise UserError(
+                f"got {sample['timestamp']!r}, not after the previous sample's "
+                f"{before['timestamp']!r}; a scene's samples must be in increasing time",
+                file=t.path("sample"),
+                key=f"{key}.timestamp",
+            )
+        samples.append(sample)
+        token = sample["next"]
+    return samples
+
+
+def check_scene_chains(t: Tables) -> None:
+    """No sample in the chains of two scenes, nor one that names a scene of the table left out
+    of that scene's chain (a chain that skips it)."""
+    chained: dict[str, str] = {}
+    for scene in t.rows["scene"]:
+        for sample in scene_samples(t, scene):
+            other = chained.setdefault(sample["token"], scene["name"])
+            if other != scene["name"]:
+                raise UserError(
+                    f"is in the chains of next links of scenes {other!r} and {scene['name']!r}; "
+                    "a sample belongs to one scene",
+                    file=t.path("sample"),
+                    key=f"sample {sample['token']}",
+                )
+    for sample in t.rows["sample"]:
+        scene = t.by_token["scene"].get(sample.get("scene_token", ""))
+        if scene is not None and sample["token"] not in chained:
+            raise UserError(
+                f"names scene {scene['name']!r}, whose chain of next links (from its "
+                "first_sample_token) never reaches this sample",
+                file=t.path("sample"),
+                key=f"sample {sample['token']}.scene_token",
+            )
+
+
+def read_scene(
+    t: Tables,
+    scene: dict[str, Any],
+    keyframes: dict,
+    cameras: tuple[str, ...],
+    instance_ids: dict[str, int],
+    anns_of: dict[str, list[dict]],
+) -> SceneRecord:
+    """One scene's keyframes as a SceneRecord."""
+    samples = scene_samples(t, scene)
     time_of = {s["token"]: s["timestamp"] / 1e6 for s in samples}
     attr_name = {a["token"]: a["name"] for a in t.rows["attribute"]}
     poses, intrinsics, extrinsics, paths = [], [], [], []
@@ -484,6 +551,7 @@ def read_nuscenes(
     t = tables if tables is not None else Tables(Path(root), version)
     keyframes = _keyframe_data(t, cameras)
     _check_annotation_links(t)
+    check_scene_chains(t)
     instance_ids = {r["token"]: i for i, r in enumerate(t.rows["instance"])}
     anns_of: dict[str, list[dict]] = {}
     for ann in t.rows["sample_annotation"]:

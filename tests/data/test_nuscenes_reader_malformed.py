@@ -109,3 +109,46 @@ def test_two_keyframes_of_one_camera_in_one_sample_are_named(exported, tmp_path)
     err = refused(root)
     assert err.file.endswith("sample_data.json") and err.key == "sample_data again"
     assert "is a second CAM_FRONT keyframe of sample" in err.message
+
+
+def strip(*fields: str):
+    def edit(rows: list[dict[str, Any]]) -> None:
+        for r in rows:
+            for f in fields:
+                r.pop(f)
+
+    return edit
+
+
+@pytest.mark.parametrize(
+    ("change", "stripped", "field", "message"),
+    [
+        # 0 -> 2, skipping 1: 2's prev says 1; without prev, 1 names scene 0 yet is unreached.
+        (lambda r: r[0].update(next=r[2]["token"]), (), ".prev", "prev is "),
+        (lambda r: r[0].update(next=r[2]["token"]), ("prev",), ".scene_token", "never reaches"),
+        # 0 and 1 both claim 2 as their next.
+        (lambda r: r[0].update(next=r[1]["next"]), (), ".prev", "prev is "),
+        # Scene 0's last runs on into scene 1.
+        (lambda r: r[3].update(next=r[4]["token"]), ("prev",), ".scene_token", "is in the chain"),
+        (lambda r: r[3].update(next=r[4]["token"]), ("prev", "scene_token"), "", "of scenes"),
+        # Time runs backwards, or stands still, along the chain.
+        (lambda r: r[1].update(timestamp=r[0]["timestamp"] - 1), (), ".timestamp", "not after"),
+        (lambda r: r[2].update(timestamp=r[1]["timestamp"]), (), ".timestamp", "not after"),
+    ],
+)
+def test_a_broken_sample_chain_is_named(exported, tmp_path, change, stripped, field, message):
+    root = copy_of(exported, tmp_path)
+    edit_table(root, "sample", change)  # scene 0: samples 0-3, scene 1: samples 4-7
+    if stripped:
+        edit_table(root, "sample", strip(*stripped))
+    err = refused(root)
+    assert err.file.endswith("sample.json") and err.key.startswith("sample ")
+    assert err.key.endswith(field) and message in err.message
+
+
+def test_a_scene_without_samples_is_named(exported, tmp_path):
+    root = copy_of(exported, tmp_path)
+    edit_table(root, "scene", set_first("first_sample_token", ""))
+    err = refused(root)
+    assert err.file.endswith("scene.json") and err.key.endswith(".first_sample_token")
+    assert "needs at least one sample" in err.message
