@@ -108,3 +108,30 @@ def test_a_query_scorer_reading_the_class_logits_conforms(tmp_path, cli_process)
     checked = cli_process("check-plugin", "mine", pythonpath=[site])
     assert checked.returncode == 0, checked.stdout + checked.stderr
     assert "mine: 12 passed, 0 failed" in checked.stdout
+
+
+def test_a_plugin_that_does_not_load_fails_check_plugin_in_one_line(tmp_path, cli_process):
+    eps = {
+        "nomodule": "mine_missing:MineStrategy",
+        "noattr": "mine_plugin:Nope",
+        "notstrategy": "mine_plugin:NotAStrategy",
+    }
+    site = install(tmp_path / "site", HEADER + LOGIT_STRATEGY, eps)
+    wanted = {
+        "nomodule": "No module named 'mine_missing'",
+        "noattr": "has no attribute 'Nope'",
+        "notstrategy": "mine_plugin:NotAStrategy is not a sparsekit.sparsity.Strategy subclass",
+    }
+    for name, message in wanted.items():
+        checked = cli_process("check-plugin", name, pythonpath=[site])
+        assert checked.returncode == 1, (name, checked.stderr)
+        (line,) = error_lines(checked.stderr)
+        assert line.startswith("error: ") and "Traceback" not in checked.stderr
+        assert f"strategy {name!r} from sparsekit-mine failed to load" in line and message in line
+
+
+def test_an_unknown_name_stays_a_usage_error(cli):
+    code, _, err = cli("check-plugin", "randon")
+    assert code == 2
+    (line,) = error_lines(err)
+    assert "unknown strategy 'randon' (did you mean 'random'?)" in line
