@@ -291,7 +291,7 @@ def _velocity(t: Tables, ann: dict[str, Any], time_of: dict[str, float]) -> np.n
 
 
 def _intrinsic(t: Tables, cs: dict[str, Any]) -> np.ndarray:
-    """A camera's 3x3 intrinsic matrix."""
+    """A camera's 3x3 intrinsic matrix: finite, focal lengths > 0, invertible."""
     k = cs.get("camera_intrinsic")
     if not (isinstance(k, list) and len(k) == 3 and all(_is_vector(r, 3) for r in k)):
         raise UserError(
@@ -299,7 +299,15 @@ def _intrinsic(t: Tables, cs: dict[str, Any]) -> np.ndarray:
             file=t.path("calibrated_sensor"),
             key=f"calibrated_sensor {cs['token']}",
         )
-    return np.asarray(k, dtype=np.float64)
+    m = np.asarray(k, dtype=np.float64)
+    if not (m[0, 0] > 0 and m[1, 1] > 0 and np.linalg.cond(m) < 1e12):
+        raise UserError(
+            f"camera_intrinsic {k!r} is not a camera matrix; expected [[fx, s, cx], "
+            "[0, fy, cy], [0, 0, 1]] with focal lengths fx, fy > 0 (invertible)",
+            file=t.path("calibrated_sensor"),
+            key=f"calibrated_sensor {cs['token']}",
+        )
+    return m
 
 
 def _category_class(t: Tables, instance_token: str, referrer: str) -> int | None:

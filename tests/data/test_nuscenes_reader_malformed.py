@@ -152,3 +152,20 @@ def test_a_scene_without_samples_is_named(exported, tmp_path):
     err = refused(root)
     assert err.file.endswith("scene.json") and err.key.endswith(".first_sample_token")
     assert "needs at least one sample" in err.message
+
+
+@pytest.mark.parametrize(
+    "matrix",
+    [
+        [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]],
+        [[250.0, 0.0, 88.0], [0.0, 250.0, 32.0], [0.0, 0.0, 0.0]],
+        [[-250.0, 0.0, 88.0], [0.0, 250.0, 32.0], [0.0, 0.0, 1.0]],
+    ],
+)
+def test_a_singular_or_mirrored_intrinsic_is_named(exported, tmp_path, matrix):
+    """Before, it was read, and `train` and `eval` ran on it without a word."""
+    root = copy_of(exported, tmp_path)
+    edit_table(root, "calibrated_sensor", set_first("camera_intrinsic", matrix))
+    err = refused(root)
+    assert err.file.endswith("calibrated_sensor.json") and err.key.startswith("calibrated_sensor ")
+    assert f"camera_intrinsic {matrix!r} is not a camera matrix" in err.message
