@@ -135,3 +135,22 @@ def test_an_unknown_name_stays_a_usage_error(cli):
     assert code == 2
     (line,) = error_lines(err)
     assert "unknown strategy 'randon' (did you mean 'random'?)" in line
+
+
+def test_a_strategy_whose_constructor_raises_fails_one_check_per_ratio(tmp_path, cli_process):
+    site = install(
+        tmp_path / "site", HEADER + RAISING_STRATEGY, {"mine": "mine_plugin:MineStrategy"}
+    )
+    checked = cli_process("check-plugin", "mine", pythonpath=[site])
+    assert checked.returncode == 1 and "Traceback" not in checked.stderr
+    failures = [line for line in checked.stdout.splitlines() if line.startswith("FAIL")]
+    source = site / "mine_plugin" / "__init__.py"
+    raised_at = next(
+        i for i, line in enumerate(source.read_text().splitlines(), 1) if "raise Runtime" in line
+    )
+    assert failures == [
+        f"FAIL builds (tkr {tkr}): RuntimeError: my strategy is broken "
+        f"(raised at {source}:{raised_at})"
+        for tkr in (0.5, 0.2)
+    ]
+    assert "mine: 0 passed, 2 failed" in checked.stdout

@@ -9,8 +9,10 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import traceback
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import torch
 from torch import Tensor, nn
@@ -280,15 +282,37 @@ class CheckResult:
     message: str = ""
 
 
+def describe_error(err: BaseException) -> str:
+    """`Type: message`, and where it was raised unless that was one of the kit's own checks.
+
+    Without a traceback, a strategy that raises (in `__init__`, a scorer, a buffer) would be
+    reported by its message alone; the innermost frame names the file and line to look at.
+    """
+    text = f"{type(err).__name__}: {err}"
+    frames = traceback.extract_tb(err.__traceback__)
+    if frames and Path(frames[-1].filename).resolve() != Path(__file__).resolve():
+        text += f" (raised at {frames[-1].filename}:{frames[-1].lineno})"
+    return text
+
+
 def run_checks(name: str) -> list[CheckResult]:
-    """Every conformance check on the registered strategy `name`, at each keep ratio."""
+    """Every conformance check on the registered strategy `name`, at each keep ratio.
+
+    A strategy that cannot be built at a keep ratio fails one `builds` check there instead of
+    every check with the same error.
+    """
     cls = registry.get(name)
     results = []
     for tkr in RATIOS:
+        try:
+            build_strategy(cls, tkr)
+        except Exception as err:  # a failing check is reported, not raised
+            results.append(CheckResult("builds", tkr, False, describe_error(err)))
+            continue
         for check, fn in CHECKS.items():
             try:
                 fn(cls, tkr)
                 results.append(CheckResult(check, tkr, True))
             except Exception as err:  # a failing check is reported, not raised
-                results.append(CheckResult(check, tkr, False, f"{type(err).__name__}: {err}"))
+                results.append(CheckResult(check, tkr, False, describe_error(err)))
     return results
