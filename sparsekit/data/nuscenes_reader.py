@@ -625,5 +625,28 @@ def split_scene_names(names: list[str], cfg: DataConfig, split: str) -> list[str
 def nuscenes_split(cfg: DataConfig, split: str) -> list[SceneRecord]:
     """The `split` ("train" or "val") of the nuScenes dataset that `cfg` names."""
     t = Tables(Path(cfg.nuscenes_root), cfg.nuscenes_version)
-    names = split_scene_names([s["name"] for s in t.rows["scene"]], cfg, split)
+    every = [s["name"] for s in t.rows["scene"]]
+    if not every:
+        raise UserError(
+            "holds no scene; a nuScenes dataset needs at least one", file=t.path("scene")
+        )
+    names = split_scene_names(every, cfg, split)
+    other = "val" if split == "train" else "train"
+    setting = f"data.{split}_split"
+    if not names:
+        raise UserError(
+            f"the {split} split holds none of the {len(every)} scenes (the {other} split takes "
+            f"them all); name its scenes in {setting}, e.g. {every[-1]!r}",
+            file=t.path("scene"),
+            key=setting,
+        )
+    both = sorted(set(names) & set(split_scene_names(every, cfg, other)))
+    if both:
+        raise UserError(
+            f"scene {both[0]!r} is in the train and the val split ({len(both)} shared); "
+            "a scene trains or validates, not both: set data.train_split and data.val_split "
+            "apart",
+            file=t.path("scene"),
+            key=setting,
+        )
     return read_nuscenes(cfg.nuscenes_root, cfg.nuscenes_version, names, tables=t)

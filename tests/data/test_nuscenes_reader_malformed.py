@@ -9,8 +9,9 @@ from typing import Any
 import pytest
 from test_data_nuscenes import copy_of, edit_table
 
+from sparsekit.data.config import DataConfig
 from sparsekit.data.nuscenes_format import export_nuscenes
-from sparsekit.data.nuscenes_reader import read_nuscenes
+from sparsekit.data.nuscenes_reader import nuscenes_split, read_nuscenes
 from sparsekit.errors import UserError
 
 
@@ -169,3 +170,34 @@ def test_a_singular_or_mirrored_intrinsic_is_named(exported, tmp_path, matrix):
     err = refused(root)
     assert err.file.endswith("calibrated_sensor.json") and err.key.startswith("calibrated_sensor ")
     assert f"camera_intrinsic {matrix!r} is not a camera matrix" in err.message
+
+
+def config(root: Path, **splits: str) -> DataConfig:
+    return DataConfig(source="nuscenes", nuscenes_root=str(root), **splits)
+
+
+@pytest.mark.parametrize("split", ["train", "val"])
+def test_splits_that_share_a_scene_are_refused(exported, split):
+    """Before, the scene was trained and validated on alike."""
+    train = "synthetic-train-0000,synthetic-train-0001"
+    cfg = config(exported, train_split=train, val_split="synthetic-train-0001")
+    with pytest.raises(UserError, match="'synthetic-train-0001' is in the train and the val"):
+        nuscenes_split(cfg, split)
+
+
+def test_a_split_left_without_scenes_is_named(exported):
+    """Before, `train` named the synthetic world's data.train_scenes, and `eval` on a dataset
+    without scenes printed NaN metrics and exited 0."""
+    cfg = config(exported, val_split="synthetic-train-0000,synthetic-train-0001")
+    with pytest.raises(UserError, match="the train split holds none of the 2 scenes") as err:
+        nuscenes_split(cfg, "train")
+    assert err.value.key == "data.train_split" and err.value.file.endswith("scene.json")
+
+
+def test_a_dataset_without_scenes_is_named(exported, tmp_path):
+    root = copy_of(exported, tmp_path)
+    for table in (root / "v1.0-mini").glob("*.json"):
+        table.write_text("[]")
+    with pytest.raises(UserError, match="holds no scene") as err:
+        nuscenes_split(config(root), "val")
+    assert err.value.file.endswith("scene.json")
