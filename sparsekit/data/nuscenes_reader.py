@@ -351,7 +351,7 @@ def scene_samples(t: Tables, scene: dict[str, Any]) -> list[dict[str, Any]]:
         key = f"sample {token}"
         prev = before["token"] if before else ""
         if sample.get("prev", prev) != prev:
-            via = f"sample {prev!r}'s next" if before else f"scene {scene['name']!r}'s first"
+            via = f"the next of sample {prev!r}" if before else "its scene's first"
             raise UserError(
                 f"prev is {sample['prev']!r}, yet this sample is {via}; prev must name the "
                 f"sample before it ({prev!r})",
