@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import traceback
 from pathlib import Path
 
 
@@ -21,6 +22,20 @@ class UserError(Exception):
 
 class PluginError(UserError):
     """A strategy plugin that cannot be found, loaded or validated."""
+
+
+def describe_error(err: BaseException, *, inside: str | None = None) -> str:
+    """`Type: message (raised at FILE:LINE)`: an exception from code that is not ours to trust
+    (a plugin) as one line, with the innermost frame of its traceback to look at.
+
+    Args:
+        inside: a source file whose own frames are not worth naming (the caller's).
+    """
+    text = f"{type(err).__name__}: {err}"
+    frames = traceback.extract_tb(err.__traceback__)
+    if frames and (inside is None or Path(frames[-1].filename).resolve() != Path(inside).resolve()):
+        text += f" (raised at {frames[-1].filename}:{frames[-1].lineno})"
+    return text
 
 
 def check_out_folder(out: Path) -> None:

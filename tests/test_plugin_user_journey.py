@@ -154,3 +154,30 @@ def test_a_strategy_whose_constructor_raises_fails_one_check_per_ratio(tmp_path,
         for tkr in (0.5, 0.2)
     ]
     assert "mine: 0 passed, 2 failed" in checked.stdout
+
+
+def test_a_strategy_whose_constructor_raises_is_one_line_where_a_recipe_names_it(
+    tmp_path, cli_process
+):
+    """`train`, `eval` and `bench` build the strategy on the recipe's detector: a plugin that
+    raises there is named with the file and line that raised, before any run folder exists."""
+    site = install(
+        tmp_path / "site", HEADER + RAISING_STRATEGY, {"mine": "mine_plugin:MineStrategy"}
+    )
+    micro = Path(__file__).resolve().parent / "grid" / "micro.toml"
+    recipe = tmp_path / "mine.toml"
+    recipe.write_text(f'base = "{micro}"\nname = "mine"\n\n[strategy]\nname = "mine"\n')
+    source = site / "mine_plugin" / "__init__.py"
+    raised_at = next(
+        i for i, line in enumerate(source.read_text().splitlines(), 1) if "raise Runtime" in line
+    )
+    out = tmp_path / "run"
+    trained = cli_process("train", str(recipe), "--out", str(out), pythonpath=[site])
+    assert trained.returncode == 2 and "Traceback" not in trained.stderr
+    (line,) = error_lines(trained.stderr)
+    assert line == (
+        f"error: {recipe}: strategy.name: strategy 'mine' failed to build on this detector: "
+        f"RuntimeError: my strategy is broken (raised at {source}:{raised_at}); "
+        "`sparsekit check-plugin mine` runs its conformance checks"
+    )
+    assert not out.exists()

@@ -9,15 +9,14 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import traceback
 from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
 
 import torch
 from torch import Tensor, nn
 
 from sparsekit import registry
+from sparsekit.errors import describe_error
 from sparsekit.sparsity import DetectorSpec, SiteContext, SparsityState, Strategy, Stream
 from sparsekit.sparsity.site import SiteKind
 from sparsekit.sparsity.strategy import StrategyConfig
@@ -282,19 +281,6 @@ class CheckResult:
     message: str = ""
 
 
-def describe_error(err: BaseException) -> str:
-    """`Type: message`, and where it was raised unless that was one of the kit's own checks.
-
-    Without a traceback, a strategy that raises (in `__init__`, a scorer, a buffer) would be
-    reported by its message alone; the innermost frame names the file and line to look at.
-    """
-    text = f"{type(err).__name__}: {err}"
-    frames = traceback.extract_tb(err.__traceback__)
-    if frames and Path(frames[-1].filename).resolve() != Path(__file__).resolve():
-        text += f" (raised at {frames[-1].filename}:{frames[-1].lineno})"
-    return text
-
-
 def run_checks(name: str) -> list[CheckResult]:
     """Every conformance check on the registered strategy `name`, at each keep ratio.
 
@@ -307,12 +293,12 @@ def run_checks(name: str) -> list[CheckResult]:
         try:
             build_strategy(cls, tkr)
         except Exception as err:  # a failing check is reported, not raised
-            results.append(CheckResult("builds", tkr, False, describe_error(err)))
+            results.append(CheckResult("builds", tkr, False, describe_error(err, inside=__file__)))
             continue
         for check, fn in CHECKS.items():
             try:
                 fn(cls, tkr)
                 results.append(CheckResult(check, tkr, True))
             except Exception as err:  # a failing check is reported, not raised
-                results.append(CheckResult(check, tkr, False, describe_error(err)))
+                results.append(CheckResult(check, tkr, False, describe_error(err, inside=__file__)))
     return results

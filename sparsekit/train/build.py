@@ -10,7 +10,7 @@ from typing import Any
 import torch
 
 from sparsekit import registry
-from sparsekit.errors import UserError
+from sparsekit.errors import PluginError, UserError, describe_error
 from sparsekit.model.detector import Detector
 from sparsekit.recipe import Recipe
 from sparsekit.sparsity import DetectorSpec
@@ -28,6 +28,14 @@ def build_detector(recipe: Recipe) -> Detector:
     except ValueError as err:  # e.g. a site beyond the detector's layers
         key, _, message = str(err).partition(": ")
         raise UserError(message or key, file=recipe.source, key=f"strategy.{key}") from None
+    except Exception as err:  # a plugin that breaks on this detector: where, not a traceback
+        name = recipe.strategy.name
+        raise PluginError(
+            f"strategy {name!r} failed to build on this detector: {describe_error(err)}; "
+            f"`sparsekit check-plugin {name}` runs its conformance checks",
+            file=recipe.source,
+            key="strategy.name",
+        ) from None
     dense.strategy = strategy
     return dense
 
