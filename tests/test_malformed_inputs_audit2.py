@@ -628,9 +628,28 @@ def test_a_batch_larger_than_the_train_split_is_named_before_the_first_step(cli,
     line = one_error_line(err)
     assert code == 2 and line == (
         f"error: {MICRO}: data.train_scenes: an epoch of the train split holds no full batch; "
-        "give data.train_scenes at least train.batch_size x processes (4 x 1)"
+        "give data.train_scenes at least train.batch_size x processes (4 x 1) scenes"
     )
-    assert not (out / "recipe.toml").exists() and not (out / "last.pt").exists()
+    assert not out.exists()  # the data refused the recipe before the run folder was made
+
+
+def test_a_dataset_too_small_for_a_batch_names_its_split_key():
+    """On nuScenes the train split is sized by the scenes `data.train_split` names, not by
+    the synthetic world's `data.train_scenes`."""
+    import dataclasses
+
+    from sparsekit.recipe import load_recipe
+    from sparsekit.train.data import no_full_batch
+
+    synthetic = load_recipe(MICRO)
+    on_disk = dataclasses.replace(
+        synthetic, data=dataclasses.replace(synthetic.data, source="nuscenes")
+    )
+    assert no_full_batch(synthetic, 2).key == "data.train_scenes"
+    err = no_full_batch(on_disk, 2)
+    assert err.key == "data.train_split" and err.message.startswith(
+        "an epoch of the train split holds no full batch; give data.train_split at least "
+    )
 
 
 def micro_weights(tmp_path: Path, name: str, *sets: str) -> Path:

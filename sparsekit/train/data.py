@@ -51,9 +51,11 @@ def train_batches(
 
 def no_full_batch(recipe: Recipe, world_size: int) -> UserError:
     """The error of a training split too small for one batch per process."""
+    # The key that sizes the split: a count of synthetic scenes, or a dataset's scene names.
+    key = "data.train_scenes" if recipe.data.source == "synthetic" else "data.train_split"
     return UserError(
-        "an epoch of the train split holds no full batch; give data.train_scenes at least "
-        f"train.batch_size x processes ({recipe.train.batch_size} x {world_size})",
+        f"an epoch of the train split holds no full batch; give {key} at least "
+        f"train.batch_size x processes ({recipe.train.batch_size} x {world_size}) scenes",
         file=recipe.source,
-        key="data.train_scenes",
+        key=key,
     )

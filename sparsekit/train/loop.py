@@ -292,10 +292,11 @@ def train(recipe: Recipe, out: Path, resume: bool = False) -> Path:
             check_same_run(out, recipe)
         if recipe.train.threads:
             torch.set_num_threads(recipe.train.threads)
+        # The data and the model first: a recipe they refuse leaves no run folder behind.
+        trainer = Trainer(recipe, out, train_batches(recipe, world.rank, world.size), world)
         out.mkdir(parents=True, exist_ok=True)
         if world.main:  # what an earlier, killed attempt was writing when it died
             remove_stale_temps(out)
-        trainer = Trainer(recipe, out, train_batches(recipe, world.rank, world.size), world)
         if resume:
             trainer.resume(out / LAST)
             trainer.trim_log()
