@@ -72,6 +72,15 @@ class MultiViewDataset(Dataset):
         arrays = [read_image(p, key=f"sample {key}") for p in scene.image_paths[f]]
         intrinsics = scene.intrinsics[f]
         src_hw = arrays[0].shape[:2]
+        for path, array in zip(scene.image_paths[f], arrays, strict=True):
+            if array.shape[:2] != src_hw:  # one resize and crop serves all views of a sample
+                raise UserError(
+                    f"is {array.shape[1]}x{array.shape[0]} pixels where the sample's first "
+                    f"camera image is {src_hw[1]}x{src_hw[0]}; every camera image of a sample "
+                    "must have one size",
+                    file=path,
+                    key=f"sample {key}",
+                )
         base = fit_affine(src_hw, out_hw)
         if base[0, 0] < 0.75:
             # Shrink large images with area averaging first: a bilinear warp would alias.

@@ -246,3 +246,18 @@ def test_large_images_are_resized_to_the_width_and_cropped_from_the_top(exported
     k0, k1 = small["intrinsics"], large["intrinsics"]
     np.testing.assert_allclose(k1, k0, rtol=1e-5, atol=1e-3)
     assert (large["images"] - small["images"]).abs().mean() < 0.05
+
+
+def test_a_camera_image_of_another_size_names_the_file_and_sample_when_loaded(exported, tmp_path):
+    root = copy_of(exported, tmp_path)
+    scenes = read_nuscenes(root, "v1.0-mini")
+    victim = Path(scenes[0].image_paths[0][3])
+    h, w = cv2.imread(str(victim)).shape[:2]
+    cv2.imwrite(str(victim), np.zeros((2 * h, 2 * w, 3), np.uint8))
+    with pytest.raises(UserError) as err:
+        MultiViewDataset(scenes, (64, 176))[0]
+    assert err.value.file == str(victim) and scenes[0].sample_tokens[0] in err.value.key
+    assert err.value.message == (
+        f"is {2 * w}x{2 * h} pixels where the sample's first camera image is {w}x{h}; every "
+        "camera image of a sample must have one size"
+    )
