@@ -74,6 +74,9 @@ def _describe(value: Any) -> str:
     return f"{kind or type(value).__name__} {value!r}" if not isinstance(value, dict) else "a table"
 
 
+_PLURALS = {int: "integers", float: "numbers", str: "strings", bool: "booleans"}
+
+
 def _type_name(tp: Any) -> str:
     origin = get_origin(tp)
     if origin is Literal:
@@ -82,7 +85,10 @@ def _type_name(tp: Any) -> str:
         args = [a for a in get_args(tp) if a is not Ellipsis]
         if origin is tuple and args and Ellipsis not in get_args(tp):
             return f"an array of {len(args)} values, each {_type_name(args[0])}"
-        return f"an array of {_type_name(args[0])}" if args else "an array"
+        if not args:
+            return "an array"
+        plural = _PLURALS.get(args[0])
+        return f"an array of {plural}" if plural else f"an array, each item {_type_name(args[0])}"
     if origin is dict:
         return "a table"
     if origin in (typing.Union, types.UnionType):

@@ -157,7 +157,7 @@ def test_a_bad_row_is_named_with_what_would_be_valid(tmp_path, rows, expected):
 
 BAD_TOP = [
     ("seeds = [0]", "seeds = [0, 0]", "seeds: [0, 0] repeats a seed"),
-    ("seeds = [0]", 'seeds = "0"', "seeds: got a string '0'; expected an array of an integer"),
+    ("seeds = [0]", 'seeds = "0"', "seeds: got a string '0'; expected an array of integers"),
     ('name = "t"', 'name = "t"\nreferense = "dense"', "referense: unknown key; did you mean"),
     ('name = "t"', 'name = "t"\nreference = "nope"', "reference: 'nope' is not a row"),
     ("repeats = 1", "repeats = 0", "bench.repeats: 0 is below 1"),

@@ -103,6 +103,16 @@ def test_unknown_top_level_table_is_rejected(tmp_path):
             "strategy.tokens.ratios[1]",
             "expected a number",
         ),
+        (
+            '[strategy]\nname = "random"\n[strategy.tokens]\nlayers = "2,3"\n',
+            "strategy.tokens.layers",
+            "got a string '2,3'; expected an array of integers",
+        ),
+        (
+            '[strategy]\nname = "random"\n[strategy.tokens]\nratios = 0.5\n',
+            "strategy.tokens.ratios",
+            "got float 0.5; expected an array of numbers",
+        ),
         ("seed = true\n", "seed", "expected an integer"),
         ("train = 3\n", "train", "expected a table"),
     ],
