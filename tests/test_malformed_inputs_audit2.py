@@ -241,14 +241,34 @@ def test_an_empty_string_is_still_settable_in_quotes(cli, tmp_path):
     [
         ("train.steps", "--set: 'train.steps' is not KEY=VALUE"),
         ("train..steps=2", "--set: 'train..steps=2' is not KEY=VALUE"),
-        ("train.stpes=2", "r.toml: train.stpes: unknown key; did you mean 'steps'?"),
-        ("train.steps=abc", "r.toml: train.steps: got a string 'abc'; expected an integer"),
+        (
+            "train.stpes=2",
+            "r.toml (--set train.stpes=2): train.stpes: unknown key; did you mean 'steps'?",
+        ),
+        (
+            "train.steps=abc",
+            "r.toml (--set train.steps=abc): train.steps: got a string 'abc'; expected an integer",
+        ),
         ("train.steps.x=1", "--set: train.steps.x: train.steps is not a table"),
     ],
 )
 def test_a_malformed_set_is_named(cli, tmp_path, text, expected):
     code, _, err = cli("check", recipe(tmp_path), "--set", text)
     assert code == 2 and expected in one_error_line(err)
+
+
+def test_only_a_value_the_command_line_set_is_blamed_on_its_set(cli, tmp_path):
+    """The file's own mistake names the file alone; a `--set` that wrote the bad key (or the
+    array holding it) is named beside the file, the last of several that wrote it."""
+    path = recipe(tmp_path, '[train]\nsteps = "x"\n')
+    code, _, err = cli("check", path, "--set", "train.lr=1e-3")
+    assert code == 2 and one_error_line(err).startswith(f"error: {path}: train.steps: got a ")
+    path = recipe(tmp_path, '[strategy]\nname = "random"\n')
+    sets = ["--set", "strategy.tokens.ratios=[0.5]", "--set", 'strategy.tokens.ratios=[0.5, "x"]']
+    code, _, err = cli("check", path, *sets)
+    assert code == 2 and one_error_line(err).startswith(
+        f'error: {path} (--set strategy.tokens.ratios=[0.5, "x"]): strategy.tokens.ratios[1]: '
+    )
 
 
 def test_a_grid_row_set_without_a_value_is_named_with_its_row(cli, tmp_path):
@@ -413,7 +433,8 @@ def test_resuming_a_spoilt_training_state_is_named(cli, tmp_path, trained, key, 
 def test_a_pyramid_width_the_decoder_heads_cannot_split_is_refused(cli, tmp_path, value):
     code, _, err = cli("check", recipe(tmp_path), "--set", f"model.fpn_dim={value}")
     line = one_error_line(err)
-    assert code == 2 and f"r.toml: model.fpn_dim: {value} is not a positive multiple of " in line
+    setter = f"r.toml (--set model.fpn_dim={value}): "
+    assert code == 2 and f"{setter}model.fpn_dim: {value} is not a positive multiple of " in line
     assert "decoder.heads 4" in line
 
 
@@ -424,7 +445,8 @@ def test_a_camera_count_other_than_the_rigs_is_refused_before_training(cli, tmp_
         "train", recipe(tmp_path), "--out", str(out), "--set", f"model.views={views}"
     )
     line = one_error_line(err)
-    assert code == 2 and f"r.toml: model.views: {views} differs from the 6 cameras" in line
+    setter = f"r.toml (--set model.views={views}): "
+    assert code == 2 and f"{setter}model.views: {views} differs from the 6 cameras" in line
     assert line.endswith("use 6") and not out.exists()
 
 
@@ -438,7 +460,7 @@ def test_a_camera_count_other_than_the_rigs_is_refused_before_training(cli, tmp_
 )
 def test_an_augmentation_value_is_named_once(cli, tmp_path, override, expected):
     code, _, err = cli("check", recipe(tmp_path), "--set", override)
-    assert code == 2 and f"r.toml: {expected}" in one_error_line(err)
+    assert code == 2 and f"r.toml (--set {override}): {expected}" in one_error_line(err)
 
 
 def test_dynamicvit_ratios_that_miss_its_default_sites_are_named(cli, tmp_path):

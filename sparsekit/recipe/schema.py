@@ -199,7 +199,25 @@ def load_recipe(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -
     """Read, merge, override and validate a recipe before any work starts."""
     file = str(path)
     data = apply_overrides(resolve_chain(Path(path)), list(overrides))
-    return recipe_from_table(data, file=file)
+    try:
+        return recipe_from_table(data, file=file)
+    except UserError as err:
+        setter = _setter_of(err.key, overrides)
+        if setter is None:
+            raise
+        # The bad value came from the command line, not the file: say which argument.
+        raise UserError(err.message, file=f"{file} (--set {setter})", key=err.key) from None
+
+
+def _setter_of(key: str | None, overrides: list[str] | tuple[str, ...]) -> str | None:
+    """The last `--set` that wrote `key` (or the table or array holding it), if any did."""
+    if not key:
+        return None
+    for text in reversed(overrides):
+        target = text.partition("=")[0].strip()
+        if key == target or key.startswith((f"{target}.", f"{target}[")):
+            return text
+    return None
 
 
 _ARRAY = re.compile(r"\[\n((?:    [^\[\]\n]*,\n)+)\]")
