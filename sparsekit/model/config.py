@@ -103,6 +103,10 @@ class DecoderConfig:
             raise ValueError(f"dropout: {self.dropout} is outside [0, 1)")
 
 
+# DETR3D's L1 weights of the encoded box: velocity at a fifth.
+DETR3D_CODE_WEIGHTS = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2)
+
+
 @dataclass
 class LossConfig:
     """Loss weights and Hungarian matching costs (`[model.loss]`), StreamPETR's by default.
@@ -114,7 +118,8 @@ class LossConfig:
         match_cls: weight of the focal cost in matching.
         match_l1: weight of the L1 cost (encoded boxes without velocity) in matching.
         code_weights: per-coordinate L1 weights of the encoded box
-            `[x, y, z, log l, log w, log h, sin, cos, vx, vy]`.
+            `[x, y, z, log l, log w, log h, sin, cos, vx, vy]`: StreamPETR's doubles x and y
+            and weighs velocity fully (DETR3D's, `DETR3D_CODE_WEIGHTS`, has 0.2 on velocity).
         dn_weight: weight of the denoising losses relative to the matched ones.
         proposal_weight: weight of the image-lifted queries' centre-head losses (heat map,
             depth, offset; only with `decoder.image_queries`).
@@ -129,7 +134,7 @@ class LossConfig:
     focal_gamma: float = 2.0
     match_cls: float = 2.0
     match_l1: float = 0.25
-    code_weights: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2)
+    code_weights: tuple[float, ...] = (2.0, 2.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0)
     dn_weight: float = 1.0
     proposal_weight: float = 1.0
     skip_unseen: bool = True
@@ -216,6 +221,8 @@ class DetectorConfig:
                     num_propagated=100,
                     memory_frames=2,
                 ),
+                # The shipped checkpoint's weights (`checkpoints/README.md`).
+                loss=LossConfig(code_weights=DETR3D_CODE_WEIGHTS),
             )
         if name in ("vit-b", "vit-l"):
             # StreamPETR's training: 10 denoising groups at noise scale 1.0.
@@ -261,4 +268,11 @@ class DetectorConfig:
             )
 
 
-__all__ = ["PRESETS", "DecoderConfig", "DetectorConfig", "LossConfig", "PresetName"]
+__all__ = [
+    "DETR3D_CODE_WEIGHTS",
+    "PRESETS",
+    "DecoderConfig",
+    "DetectorConfig",
+    "LossConfig",
+    "PresetName",
+]

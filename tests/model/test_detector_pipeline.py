@@ -205,7 +205,10 @@ def test_presets_follow_the_paper_and_the_tiny_budget() -> None:
         assert cfg.decoder.num_queries == 900 and cfg.image_size == (320, 800)
         assert cfg.decoder.denoise and cfg.decoder.dn_groups == 10
         assert cfg.decoder.image_queries == 0  # StreamPETR's queries, as the paper
+        # StreamPETR's L1 weights: x and y doubled, velocity weighed fully.
+        assert cfg.loss.code_weights == (2.0, 2.0) + (1.0,) * 8
     tiny = DetectorConfig.preset("tiny")
+    assert tiny.loss.code_weights == (1.0,) * 8 + (0.2, 0.2)  # its checkpoint's (DETR3D's)
     assert (tiny.decoder.layers, tiny.decoder.dim, tiny.decoder.num_queries) == (3, 128, 300)
     assert not tiny.decoder.denoise
     assert (tiny.decoder.image_queries, tiny.decoder.image_prior) == (100, True)
