@@ -221,7 +221,8 @@ class DetectorConfig:
                     num_propagated=100,
                     memory_frames=2,
                 ),
-                # The shipped checkpoint's weights (`checkpoints/README.md`).
+                # The shipped checkpoint's weights: StreamPETR's scored mAP 0.231 against
+                # 0.248 in 30 minutes' training (`checkpoints/README.md`).
                 loss=LossConfig(code_weights=DETR3D_CODE_WEIGHTS),
             )
         if name in ("vit-b", "vit-l"):
