@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import math
 
+import pytest
 import torch
 
 from sparsekit.model.boxes import decode_boxes, encode_boxes
-from sparsekit.model.config import LossConfig
+from sparsekit.model.config import DETR3D_CODE_WEIGHTS, LossConfig
 from sparsekit.model.losses import (
     Targets,
     denoise_loss,
@@ -79,14 +80,16 @@ def test_set_loss_of_a_perfect_box_is_zero_l1_and_normalised_by_the_targets() ->
     assert torch.allclose(losses["cls"], expected)
 
 
-def test_l1_loss_weighs_velocity_by_its_code_weight() -> None:
-    cfg = LossConfig()
+@pytest.mark.parametrize(("weights", "vx"), [(None, 1.0), (DETR3D_CODE_WEIGHTS, 0.2)])
+def test_l1_loss_weighs_velocity_by_its_code_weight(weights, vx) -> None:
+    """StreamPETR's weights (the default) count velocity fully, DETR3D's at a fifth."""
+    cfg = LossConfig() if weights is None else LossConfig(code_weights=weights)
     gt_box = torch.tensor([box(10, 0)])
     pred_box = gt_box.clone()
     pred_box[0, 7] = 1.0  # 1 m/s off in vx
     gt = Targets(labels=torch.tensor([0]), boxes=encode_boxes(gt_box))
     losses, _ = set_loss(torch.zeros(1, 1, 10), encode_boxes(pred_box)[None], [gt], cfg, 1.0)
-    assert math.isclose(float(losses["l1"]), cfg.l1_weight * 0.2, rel_tol=1e-6)
+    assert math.isclose(float(losses["l1"]), cfg.l1_weight * vx, rel_tol=1e-6)
 
 
 def test_samples_without_targets_give_a_background_only_loss() -> None:
