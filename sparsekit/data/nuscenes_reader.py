@@ -377,12 +377,14 @@ def scene_samples(t: Tables, scene: dict[str, Any]) -> list[dict[str, Any]]:
     return samples
 
 
-def check_scene_chains(t: Tables) -> None:
-    """No sample in the chains of two scenes, nor one that names a scene of the table left out
-    of that scene's chain (a chain that skips it)."""
+def scene_chains(t: Tables) -> dict[str, list[dict[str, Any]]]:
+    """Every scene's samples (`scene_samples`) by scene token, checked together: no sample in
+    the chains of two scenes, nor one that names a scene of the table left out of that scene's
+    chain (a chain that skips it)."""
+    chains = {scene["token"]: scene_samples(t, scene) for scene in t.rows["scene"]}
     chained: dict[str, str] = {}
     for scene in t.rows["scene"]:
-        for sample in scene_samples(t, scene):
+        for sample in chains[scene["token"]]:
             other = chained.setdefault(sample["token"], scene["name"])
             if other != scene["name"]:
                 raise UserError(
@@ -400,18 +402,19 @@ def check_scene_chains(t: Tables) -> None:
                 file=t.path("sample"),
                 key=f"sample {sample['token']}.scene_token",
             )
+    return chains
 
 
 def read_scene(
     t: Tables,
     scene: dict[str, Any],
+    samples: list[dict[str, Any]],
     keyframes: dict,
     cameras: tuple[str, ...],
     instance_ids: dict[str, int],
     anns_of: dict[str, list[dict]],
 ) -> SceneRecord:
-    """One scene's keyframes as a SceneRecord."""
-    samples = scene_samples(t, scene)
+    """One scene's keyframes (its `samples`, in order) as a SceneRecord."""
     time_of = {s["token"]: s["timestamp"] / 1e6 for s in samples}
     attr_name = {a["token"]: a["name"] for a in t.rows["attribute"]}
     poses, intrinsics, extrinsics, paths = [], [], [], []
@@ -559,7 +562,7 @@ def read_nuscenes(
     t = tables if tables is not None else Tables(Path(root), version)
     keyframes = _keyframe_data(t, cameras)
     _check_annotation_links(t)
-    check_scene_chains(t)
+    chains = scene_chains(t)
     instance_ids = {r["token"]: i for i, r in enumerate(t.rows["instance"])}
     anns_of: dict[str, list[dict]] = {}
     for ann in t.rows["sample_annotation"]:
@@ -575,7 +578,10 @@ def read_nuscenes(
                 key="scene",
             )
         scenes = [s for s in scenes if s["name"] in set(scene_names)]
-    return [read_scene(t, s, keyframes, cameras, instance_ids, anns_of) for s in scenes]
+    return [
+        read_scene(t, s, chains[s["token"]], keyframes, cameras, instance_ids, anns_of)
+        for s in scenes
+    ]
 
 
 def devkit_val_scenes(names: list[str]) -> list[str]:
