@@ -18,7 +18,7 @@ from sparsekit.data.cameras import CAMERA_NAMES
 from sparsekit.data.config import DataConfig
 from sparsekit.errors import UserError
 from sparsekit.model.config import PRESETS, DetectorConfig
-from sparsekit.recipe.load import apply_overrides, deep_merge, resolve_chain
+from sparsekit.recipe.load import apply_overrides, deep_merge, parse_override, resolve_chain
 from sparsekit.recipe.validate import _unknown, build, to_table
 from sparsekit.sparsity.plan import SparseConfig
 from sparsekit.sparsity.strategy import StrategyConfig
@@ -214,7 +214,7 @@ def _setter_of(key: str | None, overrides: list[str] | tuple[str, ...]) -> str |
     if not key:
         return None
     for text in reversed(overrides):
-        target = text.partition("=")[0].strip()
+        target = ".".join(parse_override(text)[0])
         if key == target or key.startswith((f"{target}.", f"{target}[")):
             return text
     return None
