@@ -40,6 +40,7 @@ REQUIRED = (
     "sensor",
 )
 MAX_VELOCITY_GAP = 1.5  # seconds, as in the devkit's box_velocity
+MAX_TIMESTAMP = 2**53  # microseconds (about the year 2255)
 # v1.0-mini's scenes and the two the devkit's split (utils/splits.py) holds out as mini_val.
 MINI_SCENES = frozenset(
     f"scene-{n:04d}" for n in (61, 103, 553, 655, 757, 796, 916, 1077, 1094, 1100)
@@ -53,6 +54,12 @@ def _is_text(v: Any) -> bool:
 
 def _is_number(v: Any) -> bool:
     return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _is_timestamp(v: Any) -> bool:
+    # Microseconds since 1970, as nuScenes writes them: up to 2^53, where float64 (the seconds
+    # the memory's time steps come from) still tells one microsecond from the next.
+    return _is_number(v) and 0 <= v <= MAX_TIMESTAMP
 
 
 def _is_vector(v: Any, n: int, finite: bool = True) -> bool:
@@ -73,7 +80,7 @@ def _is_velocity(v: Any) -> bool:
 # What a field the reader uses must hold: a check and the words for a valid value.
 KINDS = {
     "text": (_is_text, "a string"),
-    "number": (_is_number, "a finite number"),
+    "timestamp": (_is_timestamp, "microseconds since 1970, a number from 0 to 2^53"),
     "count": (lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= 0, "a count >= 0"),
     "vec3": (lambda v: _is_vector(v, 3), "3 finite numbers"),
     "velocity": (_is_velocity, "3 numbers [vx, vy, vz], finite or NaN (unknown)"),
@@ -89,7 +96,7 @@ FIELDS: dict[str, dict[str, str]] = {
     "ego_pose": {"translation": "vec3", "rotation": "quaternion"},
     "instance": {"category_token": "text"},
     "log": {},
-    "sample": {"timestamp": "number", "next": "text"},
+    "sample": {"timestamp": "timestamp", "next": "text"},
     "sample_annotation": {
         "sample_token": "text",
         "instance_token": "text",

@@ -44,6 +44,9 @@ def set_first(field: str, value: Any):
         ("sample_annotation", "velocity", [float("inf"), 0.0, 0.0], "finite or NaN"),
         ("sample_data", "is_key_frame", "false", "true or false"),
         ("sample_annotation", "visibility_token", [4], "a string"),
+        # Beyond 2^53 microseconds, float64 seconds no longer tell the frames apart.
+        ("sample", "timestamp", 1e308, "microseconds since 1970"),
+        ("sample", "timestamp", -1, "from 0 to 2^53"),
     ],
 )
 def test_a_field_of_the_wrong_kind_is_named(exported, tmp_path, table, field, value, valid):
