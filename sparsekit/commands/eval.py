@@ -24,5 +24,9 @@ def run(args: argparse.Namespace) -> int:
     check_out_folder(args.out)
     summary = evaluate(recipe, args.checkpoint, args.out)
     print(" ".join(f"{k} {summary[k]:.4f}" for k in ("mAP", "NDS", "mAP_RA", "NDS_RA", "NDS_RM")))
+    kept = [f"mkr {summary['mkr']:.3f}", f"query_keep {summary['query_keep']:.3f}"]
+    if summary["token_recall"] is not None:
+        kept.insert(1, f"token_recall {summary['token_recall']:.3f}")
+    print(" ".join(kept))
     print(f"wrote {args.out / 'eval.json'}")
     return 0

@@ -103,13 +103,18 @@ def markdown_table(head: list[str], body: list[list[str]]) -> str:
 
 
 def table4(rows: list[RowSummary]) -> str:
-    """The matched-keep-ratio comparison: accuracy with relative change, speed with speed-up."""
+    """The matched-keep-ratio comparison: accuracy with relative change, speed with speed-up.
+
+    MKR is the mean fraction of tokens the backbone's blocks processed; token recall the same
+    mean over the tokens under the target boxes' centres (above MKR: the strategy keeps objects).
+    """
     ref = reference_row(rows)
-    head = ["row", "strategy", "TKR", "MKR", "NDS", "mAP", *RELEVANCE_METRICS,
+    head = ["row", "strategy", "TKR", "MKR", "token recall", "NDS", "mAP", *RELEVANCE_METRICS,
             "latency ms", "FPS", "speed-up"]  # fmt: skip
     body = []
     for r in rows:
-        cells = [r.row, r.strategy, f"{r.tkr:g}", mean_std(r.values.get("mkr", []), 2)]
+        cells = [r.row, r.strategy, f"{r.tkr:g}"]
+        cells += [mean_std(r.values.get(k, []), 2) for k in ("mkr", "token_recall")]
         for key in ("NDS", "mAP"):
             cell = mean_std(r.values.get(key, []))
             if ref is not None and r is not ref:

@@ -25,7 +25,8 @@ from sparsekit.grid.results import RESULTS, append_result, cut_torn_tail, read_r
 from sparsekit.grid.spec import PRETRAIN_DIR, BenchSpec
 from sparsekit.recipe import Recipe, atomic_write_text
 
-METRICS = ("mAP", "NDS", "mAP_RA", "NDS_RA", "mAP_RM", "NDS_RM", "mkr", "query_keep")
+METRICS = ("mAP", "NDS", "mAP_RA", "NDS_RA", "mAP_RM", "NDS_RM", "mkr", "token_recall",
+           "query_keep")  # fmt: skip
 RUNS_DIR = "runs"
 LAST, FINAL = "last.pt", "final.pt"
 
@@ -253,7 +254,8 @@ def execute_run(
         "note": run.note,
         "strategy": run.strategy,
         "overrides": list(run.overrides),
-        "metrics": {k: float(summary[k]) for k in METRICS},
+        # token_recall is None where no val frame showed an object.
+        "metrics": {k: None if summary[k] is None else float(summary[k]) for k in METRICS},
         "bench": bench,
         "seconds": {
             "train": round(trained - start, 2),
@@ -302,8 +304,10 @@ def summary_line(record: dict[str, Any]) -> str:
     """One line per finished run: accuracy, speed, wall time."""
     m, b = record["metrics"], record["bench"]
     speed = f"{b['latency_ms']['total']:.1f} ms, {b['speedup']:.2f}x dense" if b else "not timed"
+    recall = m.get("token_recall")
+    kept = f"mkr {m['mkr']:.2f}" + (f" token recall {recall:.2f}" if recall is not None else "")
     return (
         f"{record['run']}: NDS {m['NDS']:.4f} mAP {m['mAP']:.4f} NDS_RA {m['NDS_RA']:.4f} "
-        f"mAP_RA {m['mAP_RA']:.4f} NDS_RM {m['NDS_RM']:.4f} | mkr {m['mkr']:.2f} | "
+        f"mAP_RA {m['mAP_RA']:.4f} NDS_RM {m['NDS_RM']:.4f} | {kept} | "
         f"{speed} | {record['seconds']['total']:.0f} s"
     )

@@ -108,6 +108,7 @@ class SparsityState:
     stash: dict[str, Any] = field(default_factory=dict)
     losses: dict[str, Tensor] = field(default_factory=dict)
     fractions: dict[str, float] = field(default_factory=dict)
+    indices: dict[str, Tensor] = field(default_factory=dict)
     masks: dict[str, list[Tensor]] = field(default_factory=dict)
     peak_buffer_bytes: int = 0
 
@@ -116,8 +117,32 @@ class SparsityState:
         self.losses[name] = self.losses[name] + value if name in self.losses else value
 
     def record(self, ctx: SiteContext, stream: Stream) -> None:
-        """Remember what fraction of the dense layout the block at `ctx` processes."""
+        """Remember what fraction of the dense layout the block at `ctx` processes, and which
+        original items (`stream.index`)."""
         self.fractions[ctx.name] = stream.keep_fraction
+        self.indices[ctx.name] = stream.index
+
+    def kept_of(self, kind: SiteKind, marked: Tensor) -> dict[str, tuple[int, int]]:
+        """Per recorded site of a kind: how many of the items `marked` (`[R, total]` boolean,
+        in the dense layout) its block processed, and how many are marked.
+
+        Merged representatives (positions past the layout, ToC3D's) stand for no marked item.
+        """
+        rows, total = marked.shape
+        count = int(marked.sum())
+        out = {}
+        for name, index in self.indices.items():
+            if not name.startswith(kind + "."):
+                continue
+            if index.shape[0] != rows:
+                raise ValueError(
+                    f"marked: {rows} rows, but site {name} streams {index.shape[0]}; mark the "
+                    "dense layout of that stream"
+                )
+            active = marked.new_zeros(rows, total + 1)
+            active.scatter_(1, index.clamp(max=total).to(marked.device), True)
+            out[name] = (int((active[:, :total] & marked).sum()), count)
+        return out
 
     def mean_fraction(self, kind: SiteKind) -> float:
         """Mean fraction of items processed per layer of one kind (1.0 if nothing was recorded)."""

@@ -15,13 +15,55 @@ from sparsekit.data.loader import val_loader
 from sparsekit.eval.export import gt_boxes, write_gt, write_submission
 from sparsekit.eval.nuscenes_r import evaluate_all
 from sparsekit.eval.relevance import sample_relevance
+from sparsekit.model.detector import Detector
+from sparsekit.model.proposals import proposal_targets
 from sparsekit.recipe import Recipe, atomic_write_text
+from sparsekit.sparsity import SparsityState
 from sparsekit.train.build import build_detector, load_weights
+
+
+def object_tokens(model: Detector, batch: dict[str, Any]) -> torch.Tensor:
+    """`[B * V, N]` True at the token under each target box's projected centre, in every view
+    that sees it: the cells the centre head learns to fire at (`proposal_targets`)."""
+    masks = model.target_masks(batch)
+    boxes = [b[m].float() for b, m in zip(batch["boxes"], masks, strict=True)]
+    labels = [c[m] for c, m in zip(batch["labels"], masks, strict=True)]
+    cams, patch = model.cameras(batch), model.cfg.vit.patch
+    goal = proposal_targets(boxes, labels, cams, model.spec.grid, patch, model.num_classes)
+    return goal.centre.flatten(0, 1)
+
+
+class TokenRecall:
+    """How many object tokens (`object_tokens`) each backbone site's block processed, summed
+    over frames: a strategy that favours objects keeps more of them than of all tokens."""
+
+    def __init__(self) -> None:
+        self.counts: dict[str, list[int]] = {}
+
+    def add(self, state: SparsityState, marked: torch.Tensor) -> None:
+        for site, (kept, count) in state.kept_of("backbone", marked).items():
+            total = self.counts.setdefault(site, [0, 0])
+            total[0] += kept
+            total[1] += count
+
+    def per_site(self) -> dict[str, float]:
+        """Fraction of the object tokens processed, per site (sites that saw none left out)."""
+        return {site: kept / count for site, (kept, count) in self.counts.items() if count}
+
+    def mean(self) -> float | None:
+        """Mean over sites, as MKR is of all tokens; None when no frame had an object token."""
+        values = list(self.per_site().values())
+        return float(np.mean(values)) if values else None
 
 
 def evaluate(recipe: Recipe, checkpoint: Path, out: Path, progress: bool = True) -> dict[str, Any]:
     """Predict every validation frame in scene order, write the submission and ground-truth
-    files and `eval.json` into `out`, and return the metrics."""
+    files and `eval.json` into `out`, and return the metrics.
+
+    Besides the nuScenes and nuScenes-R metrics: `mkr` and `query_keep`, the mean fraction of
+    tokens (queries) the blocks processed, and `token_recall`, the same mean over the tokens
+    under the target boxes' centres (`token_recall_sites` per site; None without any).
+    """
     model = build_detector(recipe)
     load_weights(model, checkpoint, trained=True)
     model.eval()
@@ -30,6 +72,7 @@ def evaluate(recipe: Recipe, checkpoint: Path, out: Path, progress: bool = True)
     truth: dict[str, list[dict]] = {}
     poses: dict[str, np.ndarray] = {}
     fractions = {"backbone": [], "decoder": []}
+    recall = TokenRecall()
     generator = torch.Generator().manual_seed(recipe.seed)
     start = time.monotonic()
     loader = val_loader(recipe.data)
@@ -38,6 +81,7 @@ def evaluate(recipe: Recipe, checkpoint: Path, out: Path, progress: bool = True)
             output = model(batch, generator=generator)
             for kind, values in fractions.items():
                 values.append(output.state.mean_fraction(kind))
+            recall.add(output.state, object_tokens(model, batch))
             for i, boxes in enumerate(model.predict(output, batch, recipe.model.max_boxes)):
                 token = batch["sample_token"][i]
                 pose = batch["ego_pose"][i].numpy()
@@ -65,6 +109,8 @@ def evaluate(recipe: Recipe, checkpoint: Path, out: Path, progress: bool = True)
     summary.update(
         mkr=float(np.mean(fractions["backbone"])),
         query_keep=float(np.mean(fractions["decoder"])),
+        token_recall=recall.mean(),
+        token_recall_sites=recall.per_site(),
         frames=len(results),
         seconds=round(seconds, 2),
         checkpoint=str(checkpoint),

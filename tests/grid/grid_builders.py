@@ -61,6 +61,7 @@ def record(
     map_: float = 0.3,
     latency: float = 500.0,
     speedup: float = 1.0,
+    token_recall: float | None = 1.0,
     sha: str = "abc",
     finished_at: str = "2026-01-01T00:00:00+00:00",
     note: str = "",
@@ -85,6 +86,7 @@ def record(
             "NDS_RM": nds / 4,
             "mAP_RM": map_ / 4,
             "mkr": strategy.get("tkr", 1.0),
+            "token_recall": token_recall,
             "query_keep": 1.0,
         },
         "bench": {

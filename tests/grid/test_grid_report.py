@@ -50,6 +50,7 @@ def grid_records():
             map_=0.25,
             latency=500.0,
             speedup=1.5,
+            token_recall=0.6,
         ),  # fmt: skip
         record(
             "random",
@@ -60,6 +61,7 @@ def grid_records():
             map_=0.27,
             latency=520.0,
             speedup=1.7,
+            token_recall=0.7,
         ),  # fmt: skip
     ]
 
@@ -67,17 +69,29 @@ def grid_records():
 def test_table4_gives_mean_std_relative_change_and_speed_up_per_row():
     lines = table4(summarize(grid_records())).splitlines()
     assert lines[0] == (
-        "| row | strategy | TKR | MKR | NDS | mAP | NDS_RM | mAP_RA | NDS_RA | latency ms | FPS "
-        "| speed-up |"
+        "| row | strategy | TKR | MKR | token recall | NDS | mAP | NDS_RM | mAP_RA | NDS_RA "
+        "| latency ms | FPS | speed-up |"
     )
     # NDS: (0.37 - 0.41) / 0.41 = -9.76 %; mAP: (0.26 - 0.31) / 0.31 = -16.13 %.
     # FPS: 1000/500 = 2.000 and 1000/520 = 1.923: mean 1.96, std 0.05.
     assert lines[3] == (
-        "| random | random | 0.5 | 0.50 ± 0.00 | 0.3700 ± 0.0141 (-9.8%) | 0.2600 ± 0.0141 "
-        "(-16.1%) | 0.0925 ± 0.0035 | 0.1300 ± 0.0071 | 0.1850 ± 0.0071 | 510.0 ± 14.1 "
-        "| 1.96 ± 0.05 | 1.60x ± 0.14 |"
+        "| random | random | 0.5 | 0.50 ± 0.00 | 0.65 ± 0.07 | 0.3700 ± 0.0141 (-9.8%) "
+        "| 0.2600 ± 0.0141 (-16.1%) | 0.0925 ± 0.0035 | 0.1300 ± 0.0071 | 0.1850 ± 0.0071 "
+        "| 510.0 ± 14.1 | 1.96 ± 0.05 | 1.60x ± 0.14 |"
     )
-    assert lines[2].startswith("| dense | dense | 1 | 1.00 ± 0.00 | 0.4100 ± 0.0141 | 0.3100 ± ")
+    assert lines[2].startswith(
+        "| dense | dense | 1 | 1.00 ± 0.00 | 1.00 ± 0.00 | 0.4100 ± 0.0141 |"
+    )
+
+
+def test_table4_leaves_token_recall_blank_for_runs_that_have_none():
+    """Records written before token recall was measured, or of a split without objects."""
+    records = [record("dense", 0, token_recall=None), record("dense", 1, token_recall=None)]
+    assert (
+        table4(summarize(records))
+        .splitlines()[2]
+        .startswith("| dense | dense | 1 | 1.00 ± 0.00 | — |")
+    )
 
 
 def test_table5_has_a_column_per_switch_that_differs_between_a_strategys_rows():
