@@ -49,8 +49,15 @@ What is reproduced (raoyongming/DynamicViT, `models/dyvit.py`, `losses.py`):
 - Drop buffer: the dense layout for the feature pyramid takes each dropped token's features
   from the block before which it was dropped (`DropBuffer`).
 
-Left out: DynamicViT's distillation losses (token and logit KL to a dense teacher), which
-need a teacher model the detector does not have. Queries are never touched.
+Measured on the shipped checkpoint (README, "Measured accuracy"): in the grid's 300 steps
+the ratio loss at 2.0 leaves training at about 0.80 of the tokens where inference keeps the
+scheduled 0.70, and that mismatch, not the predictor (it keeps 90% of the object tokens),
+is what costs DynamicViT its accuracy; `ratio_weight = 20` meets the schedule in training.
+
+Left out: DynamicViT's distillation losses (token and logit KL to the dense teacher). The
+fine-tune's `train.init` checkpoint is that teacher, but no strategy can reach a second model
+yet: it would take a teacher forward pass per training step in the core's trainer. Queries are
+never touched.
 """
 
 from __future__ import annotations
