@@ -49,10 +49,12 @@ What is reproduced (raoyongming/DynamicViT, `models/dyvit.py`, `losses.py`):
 - Drop buffer: the dense layout for the feature pyramid takes each dropped token's features
   from the block before which it was dropped (`DropBuffer`).
 
-Measured on the shipped checkpoint (README, "Measured accuracy"): in the grid's 300 steps
-the ratio loss at 2.0 leaves training at about 0.80 of the tokens where inference keeps the
-scheduled 0.70, and that mismatch, not the predictor (it keeps 90% of the object tokens),
-is what costs DynamicViT its accuracy; `ratio_weight = 20` meets the schedule in training.
+Measured on the shipped checkpoint (README, "Measured accuracy"): after the grid's 300 steps
+the keep probabilities are still soft, so training samples keep sets almost at random while
+inference takes their top-k, which the detector never trained on; that, not what the
+predictor keeps (90% of the object tokens), is what costs DynamicViT its accuracy. The ratio
+loss at 2.0 also leaves training at about 0.80 of the tokens against the scheduled 0.70
+(`ratio_weight = 20` meets it, and helps a little).
 
 Left out: DynamicViT's distillation losses (token and logit KL to the dense teacher). The
 fine-tune's `train.init` checkpoint is that teacher, but no strategy can reach a second model
