@@ -57,8 +57,8 @@ def _is_number(v: Any) -> bool:
 
 
 def _is_timestamp(v: Any) -> bool:
-    # Microseconds since 1970, as nuScenes writes them: up to 2^53, where float64 (the seconds
-    # the memory's time steps come from) still tells one microsecond from the next.
+    # Microseconds since 1970, as nuScenes writes them: up to 2^53, where the float64 seconds
+    # the memory's time steps come from are still exact to a few microseconds.
     return _is_number(v) and 0 <= v <= MAX_TIMESTAMP
 
 
