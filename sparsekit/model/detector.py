@@ -29,6 +29,7 @@ from sparsekit.model.proposals import (
     FOCAL_PRIOR_LOGIT,
     ProposalHead,
     Proposals,
+    ProposalTargets,
     lift_proposals,
     proposal_losses,
     proposal_targets,
@@ -306,6 +307,18 @@ class Detector(nn.Module):
             masks.append(keep)
         return masks
 
+    def centre_targets(
+        self, batch: Mapping[str, Any], masks: list[Tensor] | None = None
+    ) -> ProposalTargets:
+        """What the centre head should predict on the backbone's token grid, from the boxes
+        that `masks` (default `target_masks`) keep."""
+        if masks is None:
+            masks = self.target_masks(batch)
+        boxes = [b[m] for b, m in zip(batch["boxes"], masks, strict=True)]
+        labels = [c[m] for c, m in zip(batch["labels"], masks, strict=True)]
+        cams, stride = self.cameras(batch), self.cfg.vit.patch
+        return proposal_targets(boxes, labels, cams, self.spec.grid, stride, self.num_classes)
+
     def inside_range(self, boxes: Tensor) -> Tensor:
         """Which boxes `[M, 9]` have their centre inside the detection range (in x and y)."""
         pc = self.cfg.pc_range
@@ -339,16 +352,7 @@ class Detector(nn.Module):
                 losses = denoise_loss(layer.logits, layer.boxes, dn.labels, dn.boxes, cfg)
                 terms.update({f"layer{i}.{k}": v for k, v in losses.items()})
         if out.proposals is not None:
-            boxes = [b[m] for b, m in zip(batch["boxes"], masks, strict=True)]
-            labels = [c[m] for c, m in zip(batch["labels"], masks, strict=True)]
-            goal = proposal_targets(
-                boxes,
-                labels,
-                self.cameras(batch),
-                out.proposals.grid,
-                out.proposals.stride,
-                self.num_classes,
-            )
+            goal = self.centre_targets(batch, masks)
             terms.update(proposal_losses(out.proposals, goal, cfg.proposal_weight))
         targets = {"batch": batch, "output": out, "gt": gt, "matches": matches,
                    "gt_inside": masks}  # fmt: skip

@@ -16,7 +16,6 @@ from sparsekit.eval.export import gt_boxes, write_gt, write_submission
 from sparsekit.eval.nuscenes_r import evaluate_all
 from sparsekit.eval.relevance import sample_relevance
 from sparsekit.model.detector import Detector
-from sparsekit.model.proposals import proposal_targets
 from sparsekit.recipe import Recipe, atomic_write_text
 from sparsekit.sparsity import SparsityState
 from sparsekit.train.build import build_detector, load_weights
@@ -24,13 +23,8 @@ from sparsekit.train.build import build_detector, load_weights
 
 def object_tokens(model: Detector, batch: dict[str, Any]) -> torch.Tensor:
     """`[B * V, N]` True at the token under each target box's projected centre, in every view
-    that sees it: the cells the centre head learns to fire at (`proposal_targets`)."""
-    masks = model.target_masks(batch)
-    boxes = [b[m].float() for b, m in zip(batch["boxes"], masks, strict=True)]
-    labels = [c[m] for c, m in zip(batch["labels"], masks, strict=True)]
-    cams, patch = model.cameras(batch), model.cfg.vit.patch
-    goal = proposal_targets(boxes, labels, cams, model.spec.grid, patch, model.num_classes)
-    return goal.centre.flatten(0, 1)
+    that sees it: the cells the centre head learns to fire at (`Detector.centre_targets`)."""
+    return model.centre_targets(batch).centre.flatten(0, 1)
 
 
 class TokenRecall:
