@@ -13,7 +13,7 @@ import sys
 import warnings
 from typing import NoReturn
 
-from sparsekit.errors import UserError
+from sparsekit.errors import RecipeKeyError, UserError
 
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -61,6 +61,14 @@ def one_line_warning(message: Warning | str, category: type[Warning], *_: object
     return f"warning: {message}\n"
 
 
+def recipe_named(args: argparse.Namespace) -> str | None:
+    """The recipe file a command was given: RECIPE, the grid, or a run folder's recipe."""
+    if getattr(args, "recipe", None) or getattr(args, "grid", None):
+        return str(getattr(args, "recipe", None) or args.grid)
+    run_dir = getattr(args, "run_dir", None)
+    return str(run_dir / "recipe.toml") if run_dir is not None else None
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run one command; user errors print one line and exit with status 2."""
     warnings.formatwarning = one_line_warning
@@ -76,6 +84,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         code = importlib.import_module(COMMANDS[args.command][0]).run(args)
     except UserError as err:
+        if isinstance(err, RecipeKeyError) and err.file is None:
+            err.file = recipe_named(args)
         print(f"error: {err.line()}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

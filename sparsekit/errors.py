@@ -20,6 +20,12 @@ class UserError(Exception):
         return ": ".join([*parts, self.message])
 
 
+class RecipeKeyError(UserError):
+    """A recipe value that only the data it names shows to be wrong (a split's scene names):
+    raised without a file by code that sees a config, not the recipe's file; the CLI names
+    the recipe (or grid) it was given."""
+
+
 class PluginError(UserError):
     """A strategy plugin that cannot be found, loaded or validated."""
 

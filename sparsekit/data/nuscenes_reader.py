@@ -24,7 +24,7 @@ from sparsekit.data.config import DataConfig
 from sparsekit.data.nuscenes_format import CATEGORY_TO_CLASS, VAL_PREFIX
 from sparsekit.data.poses import invert, matrix_yaw, quaternion_matrix, transform, wrap_angle
 from sparsekit.data.scene import ATTRIBUTES, FUTURE_STEPS, SceneRecord
-from sparsekit.errors import UserError
+from sparsekit.errors import RecipeKeyError, UserError
 
 REQUIRED = (
     "attribute",
@@ -643,23 +643,33 @@ def nuscenes_split(cfg: DataConfig, split: str) -> list[SceneRecord]:
         raise UserError(
             "holds no scene; a nuScenes dataset needs at least one", file=t.path("scene")
         )
-    names = split_scene_names(every, cfg, split)
+    table, known = t.path("scene"), set(every)
     other = "val" if split == "train" else "train"
+    for side in (split, other):
+        # Both lists: a misspelt name in the other one would silently move its scene here.
+        setting = f"data.{side}_split"
+        listed = [n.strip() for n in getattr(cfg, f"{side}_split").split(",") if n.strip()]
+        unknown = [n for n in listed if n not in known]
+        if unknown:
+            raise RecipeKeyError(
+                f"{unknown[0]!r} is not a scene of {table} ({len(every)} scenes, e.g. "
+                f"{sorted(every)[:3]}); list names from its 'name' column, comma-separated",
+                key=setting,
+            )
     setting = f"data.{split}_split"
+    names = split_scene_names(every, cfg, split)
     if not names:
-        raise UserError(
-            f"the {split} split holds none of the {len(every)} scenes (the {other} split takes "
-            f"them all); name its scenes in {setting}, e.g. {every[-1]!r}",
-            file=t.path("scene"),
+        raise RecipeKeyError(
+            f"the {split} split holds none of the {len(every)} scenes of {table} (the {other} "
+            f"split takes them all); name its scenes here, e.g. {every[-1]!r}",
             key=setting,
         )
     both = sorted(set(names) & set(split_scene_names(every, cfg, other)))
     if both:
-        raise UserError(
+        raise RecipeKeyError(
             f"scene {both[0]!r} is in the train and the val split ({len(both)} shared); "
             "a scene trains or validates, not both: set data.train_split and data.val_split "
             "apart",
-            file=t.path("scene"),
             key=setting,
         )
     return read_nuscenes(cfg.nuscenes_root, cfg.nuscenes_version, names, tables=t)

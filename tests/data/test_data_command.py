@@ -49,3 +49,21 @@ def test_missing_dataset_is_one_line_and_exit_2(cli, tmp_path):
     )
     assert code == 2 and err.startswith("error: ") and "v1.0-mini" in err
     assert len(err.strip().splitlines()) == 1
+
+
+def test_a_split_naming_no_scene_names_the_recipe(cli, tmp_path):
+    code, _, _ = cli("data", "export", RECIPE, "--out", str(tmp_path / "ds"), *tiny(tmp_path))
+    assert code == 0
+    code, _, err = cli(
+        "data",
+        "prepare",
+        RECIPE,
+        "--set",
+        "data.source=nuscenes",
+        "--set",
+        f"data.nuscenes_root={tmp_path / 'ds'}",
+        "--set",
+        "data.val_split=scene-0103",
+    )
+    assert code == 2 and len(err.strip().splitlines()) == 1
+    assert err.startswith(f"error: {RECIPE}: data.val_split: 'scene-0103' is not a scene of ")

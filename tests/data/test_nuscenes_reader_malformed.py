@@ -194,7 +194,21 @@ def test_a_split_left_without_scenes_is_named(exported):
     cfg = config(exported, val_split="synthetic-train-0000,synthetic-train-0001")
     with pytest.raises(UserError, match="the train split holds none of the 2 scenes") as err:
         nuscenes_split(cfg, "train")
-    assert err.value.key == "data.train_split" and err.value.file.endswith("scene.json")
+    # The recipe's value is wrong, not the table: the CLI names the recipe file.
+    assert err.value.key == "data.train_split" and err.value.file is None
+    assert str(exported / "v1.0-mini" / "scene.json") in err.value.message
+
+
+@pytest.mark.parametrize("split", ["train", "val"])
+@pytest.mark.parametrize("side", ["train_split", "val_split"])
+def test_a_misspelt_scene_in_either_list_is_named(exported, split, side):
+    """Before, it was named as a `scene` of scene.json; a misspelt val name silently moved the
+    scene into the train split."""
+    cfg = config(exported, **{side: "synthetic-train-0000, synthetic-train-00O1"})
+    with pytest.raises(UserError, match="'synthetic-train-00O1' is not a scene of ") as err:
+        nuscenes_split(cfg, split)
+    assert err.value.key == f"data.{side}" and err.value.file is None
+    assert "'synthetic-train-0000'" in err.value.message  # the names that are valid
 
 
 def test_a_dataset_without_scenes_is_named(exported, tmp_path):
