@@ -49,25 +49,41 @@ What is reproduced (raoyongming/DynamicViT, `models/dyvit.py`, `losses.py`):
 - Drop buffer: the dense layout for the feature pyramid takes each dropped token's features
   from the block before which it was dropped (`DropBuffer`).
 
-Measured on the shipped checkpoint (README, "Measured accuracy"): after the grid's 300 steps
-the keep probabilities are still soft, so training samples keep sets almost at random while
+Measured on the shipped checkpoint without distillation (README, "Measured accuracy"): after
+the grid's 300 steps the keep probabilities are still soft, so training samples keep sets
+almost at random while
 inference takes their top-k, which the detector never trained on; that, not what the
 predictor keeps (90% of the object tokens), is what costs DynamicViT its accuracy. The ratio
 loss at 2.0 also leaves training at about 0.80 of the tokens against the scheduled 0.70
 (`ratio_weight = 20` meets it, and helps a little).
 
-Left out: DynamicViT's distillation losses (token and logit KL to the dense teacher). The
-fine-tune's `train.init` checkpoint is that teacher, but no strategy can reach a second model
-yet: it would take a teacher forward pass per training step in the core's trainer. Queries are
-never touched.
+- Distillation from the dense teacher (`DistillDiffPruningLoss_dynamic` with `mse_token`, as
+  DynamicViT's training scripts set it), each term times `distill_weight = 0.5`: the teacher is
+  the dense detector with the weights of `train.init`, frozen, run by the trainer on every
+  training batch (`wants_teacher`). Token distillation: the mean squared difference between
+  the student's and the teacher's backbone output (the dense layout the pyramid reads) over the
+  tokens kept to the last site. Logit distillation: DynamicViT's KL between the classifier's
+  class distributions becomes, for this detector, the KL between the teacher's and the
+  student's per-token class heat maps (the centre head's sigmoid per class, summed over
+  classes, averaged over tokens): the one prediction teacher and student make at the same
+  places (their decoders' query sets differ, as their image-lifted queries follow their own
+  heat-map peaks). A detector without the centre head distils the tokens only.
+  With the abl1 grid's protocol (seeds 0-2) it lifts NDS from 0.2192 +- 0.0060 to
+  0.2379 +- 0.0248 at TKR 0.5 and from 0.2058 +- 0.0029 to 0.2146 +- 0.0135 at 0.3 (mAP
+  0.0857 to 0.1294, 0.0683 to 0.0858); a training step runs the teacher's backbone and centre
+  head besides (2.3 steps/s on one thread beside a second such run, tiny preset).
+
+Queries are never touched.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, replace
-from typing import Literal
+from typing import Any, Literal
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from sparsekit.sparsity import (
@@ -99,6 +115,8 @@ class DynamicViTConfig(SparseConfig):
         rho: keep rate per site (site k keeps `rho ** k`); None derives it from `tkr`.
         tau: temperature of the Gumbel top-k relaxation in training.
         ratio_weight: weight of the ratio loss (DynamicViT: 2.0).
+        distill_weight: weight of each distillation loss, token and heat map, against the
+            dense teacher that `train.init` holds (DynamicViT: 0.5; 0 trains without one).
         train_mode: `mask` (DynamicViT's own: dropped tokens masked out as attention keys)
             or `remove` (top-k removal in training too); inference always removes.
         queries: DynamicViT thins image tokens only; must stay disabled.
@@ -108,6 +126,7 @@ class DynamicViTConfig(SparseConfig):
     rho: float | None = None
     tau: float = 1.0
     ratio_weight: float = 2.0
+    distill_weight: float = 0.5
     train_mode: Literal["mask", "remove"] = "mask"
     queries: StreamPlan = field(default_factory=lambda: StreamPlan(enabled=False))
 
@@ -128,6 +147,11 @@ class DynamicViTConfig(SparseConfig):
             raise ValueError(f"tau: {self.tau!r} is not positive; use e.g. 1.0")
         if self.ratio_weight < 0:
             raise ValueError(f"ratio_weight: {self.ratio_weight!r} is negative; use e.g. 2.0")
+        if not 0 <= self.distill_weight < math.inf:
+            raise ValueError(
+                f"distill_weight: {self.distill_weight!r} is not a finite weight >= 0; use e.g. "
+                "0.5 (DynamicViT), or 0 to train without the dense teacher"
+            )
         if self.train_mode not in ("mask", "remove"):
             raise ValueError(f"train_mode: {self.train_mode!r} is unknown; use 'mask' or 'remove'")
 
@@ -181,6 +205,8 @@ class RatioLossScorer(nn.Module):
 
 # The features each token had when the mask-mode policy dropped it (`MaskedPolicy`).
 FROZEN = "dynamicvit.frozen"
+# `[B * V, N]` bool: the tokens kept to the backbone's last site, in training (distillation).
+KEPT = "dynamicvit.kept"
 
 
 class MaskedPolicy(StreamPolicy):
@@ -247,6 +273,8 @@ class DynamicViTStrategy(ComposedStrategy):
                 buffer=DropBuffer(),
                 schedule=schedule,
             )
+        self.wants_teacher = config.distill_weight > 0
+        self.distill_weight = config.distill_weight
 
     def enter(self, stream: Stream, ctx: SiteContext, state: SparsityState) -> Stream:
         stream = super().enter(stream, ctx, state)
@@ -254,3 +282,48 @@ class DynamicViTStrategy(ComposedStrategy):
         if policy is not None:  # masked training: the share of tokens still kept
             state.fractions[ctx.name] = float(policy.detach().mean())
         return stream
+
+    def finish(self, stream: Stream, ctx: SiteContext, state: SparsityState) -> Stream:
+        if ctx.training and ctx.kind == "backbone" and self.wants_teacher:
+            policy = stream.fields.get(KEY_POLICY)
+            if policy is not None:  # masked: the hard policy's forward values are 0 or 1
+                kept = policy.detach() > 0.5
+            else:  # removed: the tokens still in the stream
+                kept = torch.zeros(stream.x.shape[0], stream.total, dtype=torch.bool)
+                kept = kept.to(stream.x.device).scatter_(1, stream.index, True)
+            state.stash[KEPT] = kept
+        return super().finish(stream, ctx, state)
+
+    def losses(self, state: SparsityState, targets: dict[str, Any]) -> dict[str, Tensor]:
+        """The ratio loss, and with a teacher in `targets` the two distillation losses."""
+        losses = super().losses(state, targets)
+        teacher, out = targets.get("teacher"), targets.get("output")
+        kept = state.stash.pop(KEPT, None)
+        if teacher is None or out is None or kept is None:
+            return losses
+        losses.update(distillation(out, teacher, kept, self.distill_weight))
+        return losses
+
+
+def distillation(student: Any, teacher: Any, kept: Tensor, weight: float) -> dict[str, Tensor]:
+    """DynamicViT's distillation terms between two `DetectorOutput`s, each times `weight`.
+
+    `token_distill`: mean squared difference of the backbone outputs (`features`,
+    `[B * V, C, h, w]`) over the tokens `kept` `[B * V, h * w]`, 0 where none is kept;
+    `heat_distill`: `KL(teacher || student)` of the centre head's per-class sigmoid heat maps,
+    summed over classes and averaged over tokens (only where both have the centre head).
+    """
+    s = student.features.flatten(2).transpose(1, 2)[kept]  # [kept tokens, C]
+    t = teacher.features.flatten(2).transpose(1, 2)[kept]
+    token = ((s - t) ** 2).mean() if len(s) else student.features.sum() * 0.0
+    terms = {"token_distill": weight * token}
+    if student.proposals is not None and teacher.proposals is not None:
+        target = teacher.proposals.logits.sigmoid()
+        cross = F.binary_cross_entropy_with_logits(
+            student.proposals.logits, target, reduction="none"
+        )
+        entropy = F.binary_cross_entropy_with_logits(
+            teacher.proposals.logits, target, reduction="none"
+        )
+        terms["heat_distill"] = weight * (cross - entropy).sum(-1).mean()
+    return terms

@@ -75,6 +75,8 @@ class DetectorOutput:
         memory: the temporal memory as this frame read it.
         denoising: denoising queries and their predictions (training with `denoise` only).
         proposals: the 2D centre head's predictions (with `decoder.image_queries` only).
+        features: `[B * V, C, h, w]` the backbone's output in the dense layout (what the
+            pyramid and the centre head read).
     """
 
     layers: list[LayerOutput]
@@ -85,6 +87,20 @@ class DetectorOutput:
     memory: MemoryState
     denoising: Denoising | None = None
     proposals: Proposals | None = None
+    features: Tensor | None = None
+
+
+@dataclass
+class ImageOutputs:
+    """What the detector computes per image before its decoder (`Detector.image_outputs`).
+
+    Attributes:
+        features: `[B * V, C, h, w]` the backbone's output in the dense layout.
+        proposals: the centre head's predictions (with `decoder.image_queries` only).
+    """
+
+    features: Tensor
+    proposals: Proposals | None
 
 
 class Detector(nn.Module):
@@ -191,8 +207,7 @@ class Detector(nn.Module):
             generator: seeded randomness for routers and denoising noise.
         """
         self.validate_batch(batch)
-        images = batch["images"].flatten(0, 1).float()  # [B * V, 3, H, W]
-        images = (images - self.pixel_mean) / self.pixel_std
+        images = self.normalised_images(batch)
         memory = self.memory.read(batch)
         queries, keys = self.initial_queries(memory)
         state = SparsityState()
@@ -230,7 +245,26 @@ class Detector(nn.Module):
         if dn is not None:
             denoising = dn[1]
             denoising.layers = extra_out
-        return DetectorOutput(layers, logits, boxes, final, state, memory, denoising, proposals)
+        return DetectorOutput(
+            layers, logits, boxes, final, state, memory, denoising, proposals, features
+        )
+
+    def normalised_images(self, batch: Mapping[str, Any]) -> Tensor:
+        """The batch's camera images as the backbone takes them, `[B * V, 3, H, W]`."""
+        images = batch["images"].flatten(0, 1).float()
+        return (images - self.pixel_mean) / self.pixel_std
+
+    def image_outputs(self, batch: Mapping[str, Any]) -> ImageOutputs:
+        """The backbone's features and the centre head's predictions by the plain dense path
+        (no strategy, no decoder, the temporal memory untouched): a distilling strategy's
+        teacher."""
+        self.validate_batch(batch)
+        features = self.backbone.forward_dense(self.normalised_images(batch))
+        proposals = None
+        if self.proposals is not None:
+            cams = self.cameras(batch)
+            proposals = self.proposals(features, self.cfg.views, self.cfg.vit.patch, cams)
+        return ImageOutputs(features, proposals)
 
     def image_queries(
         self, queries: Stream, proposals: Proposals, cams: Cameras, features: Tensor
@@ -325,7 +359,12 @@ class Detector(nn.Module):
         x, y = boxes[:, 0], boxes[:, 1]
         return (x >= pc[0]) & (x <= pc[3]) & (y >= pc[1]) & (y <= pc[4])
 
-    def losses(self, out: DetectorOutput, batch: Mapping[str, Any]) -> dict[str, Tensor]:
+    def losses(
+        self,
+        out: DetectorOutput,
+        batch: Mapping[str, Any],
+        teacher: ImageOutputs | None = None,
+    ) -> dict[str, Tensor]:
         """Weighted loss terms; `"loss"` is their sum.
 
         Every decoder layer but the last is supervised on the queries it processed
@@ -334,7 +373,9 @@ class Detector(nn.Module):
         what they finally predict. Strategy losses come from `strategy.losses(state, targets)`
         with targets `{"batch", "output", "gt": list[Targets], "matches": per sample
         (query positions, gt positions) of the final matching, "gt_inside": per sample the
-        boolean mask of the batch's boxes that made "gt" (`target_masks`)}`.
+        boolean mask of the batch's boxes that made "gt" (`target_masks`)}`, and `"teacher"`:
+        `teacher`, the frozen dense detector's `image_outputs` on the same batch, for
+        strategies that set `wants_teacher` (None otherwise).
         """
         masks = self.target_masks(batch)
         gt = self.targets(batch, masks)
@@ -355,7 +396,7 @@ class Detector(nn.Module):
             goal = self.centre_targets(batch, masks)
             terms.update(proposal_losses(out.proposals, goal, cfg.proposal_weight))
         targets = {"batch": batch, "output": out, "gt": gt, "matches": matches,
-                   "gt_inside": masks}  # fmt: skip
+                   "gt_inside": masks, "teacher": teacher}  # fmt: skip
         for name, value in self.strategy.losses(out.state, targets).items():
             terms[f"strategy.{name}"] = value
         terms["loss"] = torch.stack([v for v in terms.values()]).sum()

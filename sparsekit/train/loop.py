@@ -104,6 +104,7 @@ class Trainer:
         loaded: set[str] = set()
         if cfg.init:
             loaded = load_weights(self.model, recipe.resolve_path(cfg.init))
+        self.teacher = self.build_teacher() if self.model.strategy.wants_teacher else None
         self.net: nn.Module = self.model
         if world.size > 1:
             # Strategies skip scorers at some sites, so not every parameter gets a gradient.
@@ -120,6 +121,24 @@ class Trainer:
         )
         self.position = Position()
         self.generator = torch.Generator().manual_seed(recipe.seed * 1000 + world.rank)
+
+    def build_teacher(self) -> Detector:
+        """The frozen dense detector a distilling strategy learns from: the recipe's `[model]`
+        without a strategy, with the weights of `train.init`, in inference mode (the stem's
+        BatchNorm on its running statistics, as DynamicViT's teacher)."""
+        init = self.recipe.train.init
+        if not init:
+            raise UserError(
+                f"strategy {self.recipe.strategy.name!r} distils from a dense teacher, whose "
+                "weights train.init gives, but it is empty; set train.init to the dense "
+                "checkpoint (e.g. checkpoints/tiny-dense.pt), or set strategy.distill_weight = 0",
+                file=self.recipe.source or None,
+                key="train.init",
+            )
+        teacher = Detector(self.recipe.model)
+        load_weights(teacher, self.recipe.resolve_path(init))
+        teacher.eval().requires_grad_(False)
+        return teacher
 
     def state(self) -> dict[str, Any]:
         """Everything a resume needs to continue exactly where this run is."""
@@ -177,7 +196,11 @@ class Trainer:
         self.net.train()
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
             out = self.net(batch, step=self.position.step, generator=self.generator)
-        losses = self.model.losses(out, batch)
+        teacher = None
+        if self.teacher is not None:
+            with torch.no_grad():
+                teacher = self.teacher.image_outputs(batch)
+        losses = self.model.losses(out, batch, teacher)
         loss = losses["loss"]
         if not torch.isfinite(all_mean(loss, self.world)):
             raise TrainingDiverged(

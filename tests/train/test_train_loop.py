@@ -71,8 +71,8 @@ def test_nan_loss_stops_with_a_clear_error_and_keeps_the_last_good_checkpoint(
     real = Detector.losses
     calls = {"n": 0}
 
-    def poisoned(self, out, batch):
-        losses = real(self, out, batch)
+    def poisoned(self, out, batch, teacher=None):
+        losses = real(self, out, batch, teacher)
         calls["n"] += 1
         if calls["n"] == 3:
             losses["loss"] = losses["loss"] * float("nan")
