@@ -51,11 +51,10 @@ What is reproduced (raoyongming/DynamicViT, `models/dyvit.py`, `losses.py`):
 
 Measured on the shipped checkpoint without distillation (README, "Measured accuracy"): after
 the grid's 300 steps the keep probabilities are still soft, so training samples keep sets
-almost at random while
-inference takes their top-k, which the detector never trained on; that, not what the
-predictor keeps (90% of the object tokens), is what costs DynamicViT its accuracy. The ratio
-loss at 2.0 also leaves training at about 0.80 of the tokens against the scheduled 0.70
-(`ratio_weight = 20` meets it, and helps a little).
+almost at random while inference takes their top-k, which the detector never trained on;
+that, not what the predictor keeps (90% of the object tokens), is what costs DynamicViT its
+accuracy. The ratio loss at 2.0 also leaves training at about 0.80 of the tokens against the
+scheduled 0.70 (`ratio_weight = 20` meets it, and helps a little).
 
 - Distillation from the dense teacher (`DistillDiffPruningLoss_dynamic` with `mse_token`, as
   DynamicViT's training scripts set it), each term times `distill_weight = 0.5`: the teacher is
@@ -306,7 +305,9 @@ class DynamicViTStrategy(ComposedStrategy):
 
 
 def distillation(student: Any, teacher: Any, kept: Tensor, weight: float) -> dict[str, Tensor]:
-    """DynamicViT's distillation terms between two `DetectorOutput`s, each times `weight`.
+    """DynamicViT's distillation terms, each times `weight`, between the student's
+    `DetectorOutput` and the teacher's `ImageOutputs` (anything with `features` and
+    `proposals`).
 
     `token_distill`: mean squared difference of the backbone outputs (`features`,
     `[B * V, C, h, w]`) over the tokens `kept` `[B * V, h * w]`, 0 where none is kept;
