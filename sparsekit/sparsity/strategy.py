@@ -45,16 +45,16 @@ class Strategy(nn.Module):
     """
 
     config_class: ClassVar[type[StrategyConfig]] = StrategyConfig
+    # True where `losses` distils from a dense teacher (set on the class or the instance): the
+    # trainer then runs the dense detector with the weights of `train.init`, frozen, on every
+    # training batch and hands its `image_outputs` (backbone features, centre-head
+    # predictions) to `losses` as `targets["teacher"]`.
+    wants_teacher: bool = False
 
     def __init__(self, config: StrategyConfig, spec: DetectorSpec) -> None:
         super().__init__()
         self.config = config
         self.spec = spec
-        # True where `losses` distils from a dense teacher: the trainer then runs the dense
-        # detector with the weights of `train.init`, frozen, on every training batch and hands
-        # its `image_outputs` (backbone features, centre-head predictions) to `losses` as
-        # `targets["teacher"]`.
-        self.wants_teacher = False
 
     def enter(self, stream: Stream, ctx: SiteContext, state: SparsityState) -> Stream:
         """The stream the block at `ctx` processes."""
