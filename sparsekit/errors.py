@@ -5,6 +5,10 @@ from __future__ import annotations
 import traceback
 from pathlib import Path
 
+# Characters that would end the one line (str.splitlines breaks at all of them), written as
+# Python escapes: a file name, key or value carrying one (a JSON key "a\nb") stays one line.
+_LINE_BREAKS = {c: repr(chr(c))[1:-1] for c in (*range(32), 127, 0x85, 0x2028, 0x2029)}
+
 
 class UserError(Exception):
     """A mistake in user input: the CLI prints `error: FILE: KEY: message` and exits with 2."""
@@ -17,7 +21,7 @@ class UserError(Exception):
 
     def line(self) -> str:
         parts = [p for p in (self.file, self.key) if p]
-        return ": ".join([*parts, self.message])
+        return ": ".join([*parts, self.message]).translate(_LINE_BREAKS)
 
 
 class RecipeKeyError(UserError):

@@ -29,8 +29,11 @@ from __future__ import annotations
 
 import json
 import math
+import re
+import sys
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, fields, replace
+from itertools import chain
 from pathlib import Path
 from typing import Any
 
@@ -107,32 +110,98 @@ class BoxFile:
 
 def yaw_from_quaternion(q: np.ndarray) -> np.ndarray:
     """Heading about +z of quaternions `(N, 4)` as [w, x, y, z]: the angle of the rotated x axis."""
+    # First by a power of two, which is exact: the norm of [1e200, 0, 0, 1e200] is finite.
+    _, exponent = np.frexp(np.abs(q).max(axis=1, keepdims=True))
+    q = np.ldexp(q, -exponent)
     q = q / np.linalg.norm(q, axis=1, keepdims=True)
     w, x, y, z = q.T
     return np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
 
 def read_json(source: Source, what: str) -> tuple[str, Mapping[str, Any]]:
-    """The parsed object and its name; a missing file or invalid JSON is a `UserError`."""
+    """The parsed object and its name; a missing file or invalid JSON is a `UserError`, and so
+    is a key that one object repeats (a JSON reader would silently keep only the last)."""
     if isinstance(source, Mapping):
         return f"<{what}>", source
     path = str(source)
     try:
         with open(path, encoding="utf-8") as f:
-            data = json.load(f)
+            text = f.read()
     except FileNotFoundError:
         raise UserError(f"no such {what} file", file=path) from None
     except IsADirectoryError:
         raise UserError(f"is a directory, expected a {what} JSON file", file=path) from None
+    except UnicodeDecodeError:
+        raise UserError("not a UTF-8 text file", file=path) from None
+    except OSError as err:
+        raise UserError(f"cannot read the {what} file ({err.strerror})", file=path) from None
+    try:
+        data = json.loads(text, object_pairs_hook=_unique_keys)
     except json.JSONDecodeError as err:
         raise UserError(
             f"invalid JSON at line {err.lineno} column {err.colno}: {err.msg}", file=path
         ) from None
-    except UnicodeDecodeError:
-        raise UserError("not a UTF-8 text file", file=path) from None
+    except _DuplicateKeyError:
+        raise UserError(
+            "repeated in its object; give each key once (JSON readers keep only the last)",
+            file=path,
+            key=_first_repeated_key(json.loads(text, object_pairs_hook=_Pairs)),
+        ) from None
+    except RecursionError:
+        raise UserError("invalid JSON: nested too deeply to read", file=path) from None
+    except ValueError:  # an integer of more digits than Python converts
+        raise UserError(_long_integer(text), file=path) from None
     if not isinstance(data, dict):
         raise UserError(f"expected a JSON object, got {type(data).__name__}", file=path)
     return path, data
+
+
+class _DuplicateKeyError(Exception):
+    """An object of the JSON text repeats a key."""
+
+
+class _Pairs(list):
+    """A JSON object as its (key, value) pairs, repeated keys kept."""
+
+
+def _unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    obj = dict(pairs)
+    if len(obj) != len(pairs):
+        raise _DuplicateKeyError
+    return obj
+
+
+def _first_repeated_key(node: Any, path: str = "") -> str | None:
+    """The path (`results.TOKEN[0].size`) of the first repeated key in a tree of `_Pairs`."""
+    if isinstance(node, _Pairs):
+        seen: set[str] = set()
+        for key, _ in node:
+            if key in seen:
+                return f"{path}.{key}" if path else key
+            seen.add(key)
+        children = [(f"{path}.{key}" if path else key, value) for key, value in node]
+    elif isinstance(node, list):
+        children = [(f"{path}[{i}]", value) for i, value in enumerate(node)]
+    else:
+        return None
+    return next(
+        (found for at, value in children if (found := _first_repeated_key(value, at))), None
+    )
+
+
+def _long_integer(text: str) -> str:
+    """Where `text` holds an integer longer than Python converts, as an error message."""
+    limit = sys.get_int_max_str_digits()
+    found = re.search(rf"(?<![\w.\"])-?\d{{{limit + 1},}}", text)
+    if found is None:  # pragma: no cover - the limit is the only ValueError json.loads raises
+        return f"invalid JSON: an integer of more than {limit} digits"
+    line = text.count("\n", 0, found.start()) + 1
+    column = found.start() - (text.rfind("\n", 0, found.start()) + 1) + 1
+    digits = len(found.group().lstrip("-"))
+    return (
+        f"invalid JSON at line {line} column {column}: an integer of {digits} digits; "
+        f"at most {limit}"
+    )
 
 
 def load_box_file(source: Source, *, predictions: bool) -> BoxFile:
@@ -143,6 +212,13 @@ def load_box_file(source: Source, *, predictions: bool) -> BoxFile:
     if not isinstance(results, Mapping):
         raise UserError(
             "missing or not an object; expected {sample_token: [box, ...]}",
+            file=name,
+            key="results",
+        )
+    if not predictions and not results:
+        raise UserError(
+            "no samples; the ground truth lists every sample of its split, with an empty list "
+            "where a sample has no boxes",
             file=name,
             key="results",
         )
@@ -184,8 +260,9 @@ def _read_boxes(name: str, results: Mapping[str, Any], predictions: bool) -> Box
 
     def column(field: str, width: int | None, default: Any = None) -> np.ndarray:
         """`field` of every box as a float array of shape (N,) or (N, width)."""
+        shape = (len(flat),) if width is None else (len(flat), width)
         if not flat:
-            return np.zeros((0,) if width is None else (0, width))
+            return np.zeros(shape)
         try:
             if default is None:
                 values = [b[field] for b in flat]
@@ -193,8 +270,9 @@ def _read_boxes(name: str, results: Mapping[str, Any], predictions: bool) -> Box
                 values = [b.get(field, default) for b in flat]
             # No dtype: strings, None or ragged lists then show as a non-numeric array.
             arr = np.array(values)
-            shape = (len(flat),) if width is None else (len(flat), width)
-            if arr.dtype.kind in "iuf" and arr.shape == shape:
+            # numpy turns true and false among numbers into 1.0 and 0.0: look at the types.
+            items = values if width is None else chain.from_iterable(values)
+            if arr.dtype.kind in "iuf" and arr.shape == shape and bool not in set(map(type, items)):
                 return arr.astype(float)
         except KeyError:
             i = next(i for i, b in enumerate(flat) if field not in b)
@@ -203,7 +281,8 @@ def _read_boxes(name: str, results: Mapping[str, Any], predictions: bool) -> Box
             pass
         for i, b in enumerate(flat):
             _check_number_list(b.get(field, default), width, lambda m, i=i: fail(i, field, m))
-        raise AssertionError("unreachable: a bad value was not found")  # pragma: no cover
+        # Numbers all, some integers beyond 64 bits (an array of objects): as floats.
+        return np.array(values, dtype=float).reshape(shape)
 
     def strings(field: str, table: Mapping[str, int], valid: str) -> np.ndarray:
         try:
@@ -227,7 +306,7 @@ def _read_boxes(name: str, results: Mapping[str, Any], predictions: bool) -> Box
     if i >= 0:
         message = (
             "missing"
-            if found is None
+            if "sample_token" not in flat[i]
             else (f"{found!r} does not match the sample it is listed under")
         )
         raise fail(i, "sample_token", message)
@@ -236,13 +315,12 @@ def _read_boxes(name: str, results: Mapping[str, Any], predictions: bool) -> Box
     size = column("size", 3)
     rotation = column("rotation", 4)
     velocity = column("velocity", 2)
-    norm = np.linalg.norm(rotation, axis=1) if len(flat) else np.zeros(0)
     checks = [
         (translation, np.isfinite(translation).all(axis=1), "translation",
          "must be 3 finite numbers"),
         (size, (np.isfinite(size) & (size > 0)).all(axis=1), "size",
          "must be 3 positive finite numbers [w, l, h]"),
-        (rotation, np.isfinite(rotation).all(axis=1) & (norm > 0), "rotation",
+        (rotation, np.isfinite(rotation).all(axis=1) & rotation.any(axis=1), "rotation",
          "must be a non-zero quaternion [w, x, y, z] of finite numbers"),
         (velocity, ~np.isinf(velocity).any(axis=1), "velocity",
          "must be 2 numbers [vx, vy] (NaN allowed, not infinity)"),
@@ -310,9 +388,19 @@ def _check_number_list(value: Any, width: int | None, fail) -> None:
         ok = isinstance(value, list) and len(value) == width
         items = value if ok else []
     ok = ok and all(isinstance(v, int | float) and not isinstance(v, bool) for v in items)
+    ok = ok and all(_fits_a_float(v) for v in items)
     if not ok:
         expected = "a number" if width is None else f"a list of {width} numbers"
         raise fail(f"expected {expected}, got {value!r}")
+
+
+def _fits_a_float(value: float) -> bool:
+    """Whether a number converts to a float (an integer beyond 1e308 does not)."""
+    try:
+        float(value)
+    except OverflowError:
+        return False
+    return True
 
 
 def _optional_column(flat: list[dict], field: str, width: int, fail) -> np.ndarray:
@@ -349,6 +437,10 @@ def _read_ego_poses(name: str, data: Mapping[str, Any], tokens: tuple[str, ...])
             raise UserError("missing; every sample needs an ego pose", file=name, key=key)
         t = _fixed_vector(pose.get("translation"), 3, name, f"{key}.translation")
         q = _fixed_vector(pose.get("rotation"), 4, name, f"{key}.rotation")
+        if not q.any():
+            raise UserError(
+                "must be a non-zero quaternion [w, x, y, z]", file=name, key=f"{key}.rotation"
+            )
         out[token] = (t, q)
     return out
 
@@ -389,7 +481,7 @@ def _fixed_vector(value: Any, width: int, name: str, key: str) -> np.ndarray:
         isinstance(value, list)
         and len(value) == width
         and all(isinstance(v, int | float) and not isinstance(v, bool) for v in value)
-        and all(math.isfinite(v) for v in value)
+        and all(_fits_a_float(v) and math.isfinite(v) for v in value)
     )
     if not ok:
         raise UserError(f"expected {width} finite numbers, got {value!r}", file=name, key=key)

@@ -29,7 +29,7 @@ def cut_torn_tail(path: Path) -> None:
         return
     try:
         whole = isinstance(json.loads(data[end:]), dict)
-    except ValueError:  # JSONDecodeError, or bytes that are not UTF-8
+    except (ValueError, RecursionError):  # JSONDecodeError, bytes that are not UTF-8, ...
         whole = False
     with open(path, "r+b") as f:
         if whole:
@@ -75,8 +75,9 @@ def read_results(path: Path) -> list[dict[str, Any]]:
             continue
         try:
             record = json.loads(line)
-        except json.JSONDecodeError:
-            if number == len(lines):  # the last line, without its newline: torn by a kill
+        except (ValueError, RecursionError) as err:  # also an integer too long, nesting too deep
+            torn = isinstance(err, json.JSONDecodeError) and number == len(lines)
+            if torn:  # the last line, without its newline: torn by a kill
                 continue
             raise UserError(
                 f"line {number} is not JSON; remove it (results.jsonl holds one JSON object "
@@ -93,6 +94,7 @@ def read_results(path: Path) -> list[dict[str, Any]]:
 RECORD_FIELDS: dict[str, tuple[type, ...]] = {
     "run": (str,),
     "row": (str,),
+    "grid": (str,),
     "row_index": (int,),
     "seed": (int,),
     "strategy": (dict,),
@@ -160,6 +162,14 @@ def check_record(record: Any, where: str, file: str) -> None:
                 f"{where}: {key} is {value!r}; a run record has {_type_names(types)} there",
                 file=file,
             )
+    metrics = record.get("metrics")
+    for key, value in metrics.items() if isinstance(metrics, dict) else ():
+        if value is not None and (not isinstance(value, int | float) or isinstance(value, bool)):
+            raise UserError(
+                f"{where}: metrics.{key} is {value!r}; a run record has a number there (or "
+                "null where a run has none)",
+                file=file,
+            )
     if not record.get("bench"):
         return
     for key in BENCH_NUMBERS:
@@ -183,15 +193,27 @@ def merge_results(sources: list[tuple[str, list[dict[str, Any]]]]) -> list[dict[
     """Records of several outputs, one per run id, in grid order.
 
     The same run found twice with the same `config_sha` (a retried shard) keeps the earlier
-    finished copy; with different `config_sha`s the outputs are of different grids, an error.
+    finished copy; with different `config_sha`s the outputs are of different grids, an error,
+    as are records of different `grid` names.
 
     Args:
         sources: (name for errors, records) per output folder.
     """
     chosen: dict[str, tuple[str, dict[str, Any]]] = {}
+    first_grid: tuple[str, dict[str, Any]] | None = None
     for name, records in sources:
         for record in records:
             run = record["run"]
+            if record.get("grid") is not None:
+                first_grid = first_grid or (name, record)
+                other_name, other = first_grid
+                if record["grid"] != other["grid"]:
+                    raise UserError(
+                        f"run {run!r} is of grid {record['grid']!r}, run {other['run']!r} of "
+                        f"{other_name} of grid {other['grid']!r}; merge the shards of one grid",
+                        file=name,
+                        key=run,
+                    )
             if run not in chosen:
                 chosen[run] = (name, record)
                 continue

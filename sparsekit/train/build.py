@@ -59,13 +59,19 @@ def read_checkpoint(path: Path) -> dict[str, Any]:
         )
     if not path.is_file():
         raise UserError("checkpoint not found; give the path of a .pt file", file=str(path))
-    try:
-        data = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:  # torch raises many kinds for a corrupt file
-        raise UserError(
-            f"cannot read checkpoint ({type(err).__name__}); {_VALID_CHECKPOINT}",
-            file=str(path),
-        ) from None
+    # torch warns about a file it then refuses (a pickle of another protocol): its warnings
+    # are shown only when the file loads, so that a refusal stays one line.
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            data = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as err:  # torch raises many kinds for a corrupt file
+            raise UserError(
+                f"cannot read checkpoint ({type(err).__name__}); {_VALID_CHECKPOINT}",
+                file=str(path),
+            ) from None
+    for w in caught:
+        warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
     if not isinstance(data, dict):
         raise UserError(
             f"holds a {type(data).__name__}, not a checkpoint; {_VALID_CHECKPOINT}",
@@ -79,6 +85,14 @@ def read_checkpoint(path: Path) -> dict[str, Any]:
             file=str(path),
             key="model",
         )
+    bad = next((k for k in state if not isinstance(k, str)), None)
+    if bad is not None:
+        raise UserError(
+            f"holds a key {bad!r} of type {type(bad).__name__}, not a parameter name; "
+            f"{_VALID_CHECKPOINT}",
+            file=str(path),
+            key="model",
+        )
     bad = next((k for k, v in state.items() if not isinstance(v, torch.Tensor)), None)
     if bad is not None:
         raise UserError(
@@ -86,7 +100,31 @@ def read_checkpoint(path: Path) -> dict[str, Any]:
             file=str(path),
             key=str(bad),
         )
+    bad = next((k for k, v in state.items() if v.layout != torch.strided), None)
+    if bad is not None:
+        raise UserError(
+            f"holds a {state[bad].layout} tensor, not a dense one; {_VALID_CHECKPOINT}",
+            file=str(path),
+            key=bad,
+        )
+    bad = next((k for k, v in state.items() if not torch.isfinite(v).all()), None)
+    if bad is not None:
+        raise UserError(
+            "holds NaN or infinite values (weights of a diverged run?); give a checkpoint of "
+            "finite weights, e.g. an earlier one of the run",
+            file=str(path),
+            key=bad,
+        )
     return data
+
+
+def _kind(dtype: torch.dtype) -> str:
+    """What a tensor's values are: bool, integer, floating or complex numbers."""
+    if dtype == torch.bool:
+        return "bool"
+    if dtype.is_complex:
+        return "complex"
+    return "floating" if dtype.is_floating_point else "integer"
 
 
 def load_weights(detector: Detector, path: Path, *, trained: bool = False) -> set[str]:
@@ -109,6 +147,13 @@ def load_weights(detector: Detector, path: Path, *, trained: bool = False) -> se
             raise UserError(
                 f"checkpoint shape {list(value.shape)} differs from the model's "
                 f"{list(own[key].shape)}; use a checkpoint of the same [model] table",
+                file=str(path),
+                key=key,
+            )
+        if key in own and _kind(own[key].dtype) != _kind(value.dtype):
+            raise UserError(
+                f"checkpoint dtype {value.dtype} ({_kind(value.dtype)}) differs from the "
+                f"model's {own[key].dtype} ({_kind(own[key].dtype)}); {_VALID_CHECKPOINT}",
                 file=str(path),
                 key=key,
             )
