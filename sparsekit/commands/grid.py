@@ -10,6 +10,7 @@ from typing import Any
 
 from sparsekit.commands.check import add_set_option
 from sparsekit.errors import UserError
+from sparsekit.train.config import PROCESS_MAX
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -42,8 +43,10 @@ def run(args: argparse.Namespace) -> int:
     if not args.grid:
         raise UserError("name a grid file, or --merge shard outputs", file="GRID")
     shard = parse_shard(args.shard) if args.shard else None
-    if args.nproc is not None and args.nproc < 1:
-        raise UserError(f"{args.nproc} is below 1; use 1 or more", file="--nproc")
+    if args.nproc is not None and not 1 <= args.nproc <= PROCESS_MAX:
+        raise UserError(
+            f"{args.nproc} is outside [1, {PROCESS_MAX}]; use 1 or more", file="--nproc"
+        )
     grid = load_grid(args.grid, args.overrides, out=args.out)
     check_shard(grid.runs, shard)
     if args.list:

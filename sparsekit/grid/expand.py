@@ -9,7 +9,7 @@ import hashlib
 import json
 import re
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -20,6 +20,7 @@ from sparsekit.recipe import Recipe
 from sparsekit.recipe.load import (
     apply_overrides,
     deep_merge,
+    file_state,
     flatten,
     read_toml,
     resolve_chain,
@@ -108,9 +109,11 @@ def load_grid(
     here = path.resolve().parent
     checkpoint = _path(here, spec.pretrain.checkpoint) if spec.pretrain.checkpoint else None
     pretrain_recipe = None
-    if checkpoint is None or not checkpoint.is_file():
+    if checkpoint is None or file_state(checkpoint) != "file":
         if not spec.pretrain.recipe:
-            why = f"checkpoint {spec.pretrain.checkpoint!r} not found; " if checkpoint else ""
+            why = ""
+            if checkpoint is not None:
+                why = f"checkpoint {spec.pretrain.checkpoint!r} {file_state(checkpoint)}; "
             raise UserError(
                 f"{why}give pretrain.checkpoint (an existing file) or pretrain.recipe (a dense "
                 "recipe trained once into DIR/pretrain/)",
@@ -326,14 +329,22 @@ def shard_runs(runs: list[Run], shard: tuple[int, int] | None) -> list[Run]:
 
 
 def _path(here: Path, value: str) -> Path:
-    p = Path(value).expanduser()
-    return (p if p.is_absolute() else here / p).resolve()
+    """`value` against the grid's folder, `~` expanded and symlinks resolved where they can be
+    (a `~user` this machine lacks, or a symlink loop, stays as written for the error to name)."""
+    p = Path(value)
+    with suppress(RuntimeError):
+        p = p.expanduser()
+    p = p if p.is_absolute() else here / p
+    try:
+        return p.resolve()
+    except (OSError, RuntimeError):  # Python 3.11 raises RuntimeError at a symlink loop
+        return p
 
 
 def _existing(here: Path, value: str, file: str, key: str) -> Path:
     p = _path(here, value)
-    if not p.is_file():
-        what = "is a folder" if p.is_dir() else "not found"
+    what = file_state(p)
+    if what != "file":
         raise UserError(
             f"file {value!r} {what} (looked at {p}); give the path of a file relative to the "
             "grid file",

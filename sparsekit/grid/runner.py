@@ -71,6 +71,7 @@ def run_grid(grid: Grid, options: GridOptions) -> list[dict[str, Any]]:
     # Everything already in `out` is checked before anything there is written.
     done = {r["run"]: r for r in read_results(results)}
     runs = shard_runs(grid.runs, options.shard)
+    check_same_grid(grid.name, done, results)
     check_finished_match(runs, done, results)
     pending = [r for r in runs if r.id not in done]
     if pending and grid.pretrain_checkpoint is not None:
@@ -110,6 +111,19 @@ def remove_stale_temps_of_grid(out: Path) -> None:
     runs = sorted((out / RUNS_DIR).iterdir()) if (out / RUNS_DIR).is_dir() else []
     for folder in [out, out / PRETRAIN_DIR, *runs, *(run / "eval" for run in runs)]:
         remove_stale_temps(folder)
+
+
+def check_same_grid(name: str, done: dict[str, dict[str, Any]], path: Path) -> None:
+    """OUT holds this grid's runs, not another grid's: resuming there would overwrite its
+    grid.toml and tables and mix the runs of two grids in one results.jsonl."""
+    for run_id, record in done.items():
+        if record.get("grid") is not None and record["grid"] != name:
+            raise UserError(
+                f"run {run_id!r} is of grid {record['grid']!r}, not of {name!r}; resume a grid "
+                "in its own --out, or give a new --out",
+                file=str(path),
+                key=run_id,
+            )
 
 
 def check_finished_match(runs: list[Run], done: dict[str, dict[str, Any]], path: Path) -> None:

@@ -10,7 +10,7 @@ from typing import Any
 from sparsekit.errors import UserError
 from sparsekit.recipe.schema import check_seed
 from sparsekit.recipe.validate import build
-from sparsekit.train.config import TrainConfig
+from sparsekit.train.config import PROCESS_MAX, TrainConfig
 
 ROW_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 PRETRAIN_DIR = "pretrain"
@@ -57,8 +57,13 @@ class BenchSpec:
     def validate(self) -> None:
         if self.repeats < 1:
             raise ValueError(f"repeats: {self.repeats} is below 1; use e.g. 5")
-        if self.warmup < 0 or self.threads < 0:
-            raise ValueError("warmup/threads: negative; use 0 or more")
+        for key in ("warmup", "threads"):
+            if getattr(self, key) < 0:
+                raise ValueError(f"{key}: {getattr(self, key)} is negative; use 0 or more")
+        if self.threads > PROCESS_MAX:
+            raise ValueError(
+                f"threads: {self.threads} is too many; use 0 (torch's choice) to {PROCESS_MAX}"
+            )
 
 
 @dataclass
@@ -73,8 +78,11 @@ class LaunchSpec:
     nproc_per_node: int = 1
 
     def validate(self) -> None:
-        if self.nproc_per_node < 1:
-            raise ValueError(f"nproc_per_node: {self.nproc_per_node} is below 1; use 1 or more")
+        if not 1 <= self.nproc_per_node <= PROCESS_MAX:
+            raise ValueError(
+                f"nproc_per_node: {self.nproc_per_node} is outside [1, {PROCESS_MAX}]; use 1 or "
+                "the processes each row trains with"
+            )
 
 
 @dataclass

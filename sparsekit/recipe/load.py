@@ -22,6 +22,11 @@ def read_toml(path: Path) -> dict[str, Any]:
         raise UserError(
             f"cannot read ({err.__class__.__name__}); give a UTF-8 TOML file", file=str(path)
         ) from None
+    except OSError as err:  # a name too long, a symlink loop
+        raise UserError(
+            f"cannot read ({err.strerror or err}); give the path of a UTF-8 TOML file",
+            file=str(path),
+        ) from None
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
@@ -44,7 +49,7 @@ def anchor_paths(data: dict[str, Any], folder: Path) -> dict[str, Any]:
     file's own), so a base file's weights path means the same from every recipe built on it."""
     train = data.get("train")
     init = train.get("init") if isinstance(train, dict) else None
-    if isinstance(init, str) and init and not Path(init).expanduser().is_absolute():
+    if isinstance(init, str) and init and not init.startswith("~") and not Path(init).is_absolute():
         data = {**data, "train": {**train, "init": str(folder / init)}}
     return data
 
@@ -55,7 +60,12 @@ def resolve_chain(path: Path, _seen: tuple[Path, ...] = ()) -> dict[str, Any]:
     `base` (and `[train] init`) are paths relative to the file that names them. Cycles are
     rejected.
     """
-    path = path.resolve()
+    try:
+        path = path.resolve()
+    except (OSError, RuntimeError) as err:  # Python 3.11 raises RuntimeError at a symlink loop
+        raise UserError(
+            f"cannot be resolved ({err}); give the path of a TOML file", file=str(path)
+        ) from None
     if path in _seen:
         chain = " -> ".join(p.name for p in (*_seen, path))
         raise UserError(
@@ -80,8 +90,8 @@ def resolve_chain(path: Path, _seen: tuple[Path, ...] = ()) -> dict[str, Any]:
             f"got {base!r}; expected a relative path string", file=str(path), key="base"
         )
     base_path = path.parent / base
-    if not base_path.is_file():
-        what = "is a folder" if base_path.is_dir() else "not found"
+    what = file_state(base_path)
+    if what != "file":
         raise UserError(
             f"base file {base!r} {what} (looked at {base_path}); give the path of a TOML file "
             "relative to this recipe",
@@ -89,6 +99,17 @@ def resolve_chain(path: Path, _seen: tuple[Path, ...] = ()) -> dict[str, Any]:
             key="base",
         )
     return deep_merge(resolve_chain(base_path, (*_seen, path)), data)
+
+
+def file_state(path: Path) -> str:
+    """`file`, `is a folder`, `not found`, or why `path` cannot be looked at (a name too long
+    for the file system), as the error that names `path` says it."""
+    try:
+        if path.is_file():
+            return "file"
+        return "is a folder" if path.is_dir() else "not found"
+    except OSError as err:
+        return f"cannot be looked at ({err.strerror or err})"
 
 
 def parse_override(text: str) -> tuple[list[str], Any]:

@@ -115,7 +115,12 @@ def recipe_from_table(data: dict[str, Any], *, file: str) -> Recipe:
     recipe = Recipe(**values, source=file)
     if recipe.train.init:
         # Written out absolute, so the resolved recipe in a run folder still finds it.
-        recipe.train.init = str(recipe.resolve_path(recipe.train.init).resolve())
+        init = recipe.resolve_path(recipe.train.init)
+        try:
+            init = init.resolve()
+        except (OSError, RuntimeError):  # a symlink loop: left for loading it to name
+            init = init.absolute()
+        recipe.train.init = str(init)
     return recipe
 
 
@@ -210,12 +215,15 @@ def load_recipe(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -
 
 
 def _setter_of(key: str | None, overrides: list[str] | tuple[str, ...]) -> str | None:
-    """The last `--set` that wrote `key` (or the table or array holding it), if any did."""
+    """The last `--set` that wrote `key` (or the table or array holding it, or a key inside it:
+    `model.vit.dim.x=1` makes `model.vit.dim` a table), if any did."""
     if not key:
         return None
     for text in reversed(overrides):
         target = ".".join(parse_override(text)[0])
         if key == target or key.startswith((f"{target}.", f"{target}[")):
+            return text
+        if target.startswith(f"{key}."):
             return text
     return None
 

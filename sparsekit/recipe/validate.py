@@ -160,6 +160,11 @@ def _convert(tp: Any, value: Any, *, file: str, path: str) -> Any:
     if tp is str:
         if not isinstance(value, str):
             raise wrong()
+        if "\0" in value:
+            # No path can hold one (the OS refuses it), and no other string needs one.
+            raise UserError(
+                f"got {value!r}, which holds a NUL character; remove it", file=file, key=path
+            )
         return value
     raise UserError(f"unsupported config type {tp!r}", file=file, key=path)
 

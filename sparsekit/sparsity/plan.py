@@ -37,6 +37,13 @@ class StreamPlan:
             )
         if any(layer < 0 for layer in self.layers):
             raise ValueError(f"layers: {self.layers} has a negative layer; use 0-based indices")
+        if any(b <= a for a, b in zip(self.layers, self.layers[1:], strict=False)):
+            # ratios pair with layers in order: a repeated site would drop one of its ratios,
+            # and an unsorted one would pair them with depth otherwise than written.
+            raise ValueError(
+                f"layers: {self.layers} is not strictly increasing; give each site once, in "
+                f"order of depth, e.g. {sorted(set(self.layers))}"
+            )
         if self.ratios and self.layers and len(self.ratios) != len(self.layers):
             raise ValueError(
                 f"ratios: {len(self.ratios)} values for {len(self.layers)} layers; "

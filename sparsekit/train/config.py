@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 # Threads and DataLoader workers beyond this overflow torch or fork without end.
 PROCESS_MAX = 1024
@@ -71,6 +72,14 @@ class TrainConfig:
         ):
             if getattr(self, key) < 0:
                 raise ValueError(f"{key}: {getattr(self, key)} is negative; use 0 or more")
+        if self.init.startswith("~"):
+            try:
+                Path(self.init).expanduser()
+            except RuntimeError:
+                raise ValueError(
+                    f"init: {self.init!r} names a home folder this machine does not know; give "
+                    "the checkpoint's path relative to the recipe, or an absolute one"
+                ) from None
         for key in ("threads", "workers"):
             if getattr(self, key) > PROCESS_MAX:
                 raise ValueError(
