@@ -51,9 +51,8 @@ class RecordedSample:
 def open_run(run_dir: Path) -> tuple[Recipe, Path]:
     """The resolved recipe of a run folder and its checkpoint (`final.pt`, else `last.pt`)."""
     if not run_dir.is_dir():
-        raise UserError(
-            "run folder not found; give a folder written by `sparsekit train`", file=str(run_dir)
-        )
+        what = "is a file, not a run folder" if run_dir.exists() else "run folder not found"
+        raise UserError(f"{what}; give a folder written by `sparsekit train`", file=str(run_dir))
     recipe_path = run_dir / "recipe.toml"
     if not recipe_path.is_file():
         raise UserError(

@@ -116,6 +116,14 @@ def test_a_missing_run_folder_is_a_user_error(cli, tmp_path):
     assert code == 2 and "run folder not found" in err and err.count("\n") == 1
 
 
+def test_a_file_given_as_run_folder_is_named_as_a_file(cli, tmp_path):
+    given = tmp_path / "final.pt"
+    given.write_bytes(b"")
+    code, _, err = cli("viz", str(given), "--sample", "0", "--out", str(tmp_path / "o"))
+    assert code == 2 and "is a file, not a run folder" in err and str(given) in err
+    assert err.count("\n") == 1
+
+
 def test_a_run_folder_without_checkpoint_is_a_user_error(cli, run_dir, tmp_path):
     (tmp_path / "recipe.toml").write_text((run_dir / "recipe.toml").read_text())
     code, _, err = cli("viz", str(tmp_path), "--sample", "0", "--out", str(tmp_path / "o"))
