@@ -23,6 +23,20 @@ def test_bad_recipe_exits_2_with_one_line_and_no_traceback(tmp_path):
     )
 
 
+def test_check_builds_the_strategy_on_the_detector(cli, tmp_path):
+    # Seven ratios for the default sites of the default detector: training would refuse it, so
+    # check does too, with the sites the ratios pair with.
+    path = tmp_path / "r.toml"
+    path.write_text(
+        '[strategy]\nname = "random"\n'
+        "[strategy.tokens]\nratios = [0.9, 0.8, 0.7, 0.6, 0.5, 0.4, 0.3]\n"
+    )
+    code, out, err = cli("check", str(path))
+    assert code == 2 and out == "" and err.count("\n") == 1
+    assert f"{path}: strategy.tokens.ratios: 7 values for the " in err
+    assert "(the default sites of " in err and "give one per site" in err
+
+
 def test_check_plugin_reports_every_check(cli):
     code, out, _ = cli("check-plugin", "random")
     assert code == 0 and out.strip().endswith("random: 12 passed, 0 failed")
