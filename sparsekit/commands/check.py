@@ -4,10 +4,8 @@ from __future__ import annotations
 
 import argparse
 
-import torch
-
 from sparsekit.recipe import load_recipe
-from sparsekit.train.build import build_detector
+from sparsekit.train.build import check_builds
 
 
 def add_set_option(parser: argparse.ArgumentParser) -> None:
@@ -30,10 +28,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     for path in args.recipes:
         recipe = load_recipe(path, args.overrides)
-        # The strategy meets the detector as training would build them (sites beyond its
-        # layers, ratios not one per site), with no weights allocated.
-        with torch.device("meta"):
-            build_detector(recipe)
+        check_builds(recipe)
         if len(args.recipes) > 1:
             print(f"# {path}")
         print(recipe.to_toml())

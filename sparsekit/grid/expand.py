@@ -28,6 +28,7 @@ from sparsekit.recipe.load import (
 )
 from sparsekit.recipe.schema import recipe_from_table
 from sparsekit.recipe.validate import build, to_table
+from sparsekit.train.build import check_builds
 
 # `--shard I/N`: ASCII digits only (`int` also takes "1_0", " 1" and other scripts' digits).
 SHARD = re.compile(r"([0-9]+)/([0-9]+)")
@@ -145,6 +146,10 @@ def expand(spec: GridSpec, here: Path, file: str, overrides: list[str], init: Pa
         ]
         strategy = to_table(recipes[0].strategy)  # seeds do not change a strategy
         bench = row_bench(spec, row, here, file, key, strategy["name"])
+        with named_in_grid(f"(row {row.name!r})", file, key):
+            check_builds(recipes[0])
+        with named_in_grid(f"(row {row.name!r}, its bench recipe)", file, key):
+            check_builds(bench)
         for seed, recipe in zip(spec.seeds, recipes, strict=True):
             runs.append(
                 Run(

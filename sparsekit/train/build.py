@@ -40,6 +40,14 @@ def build_detector(recipe: Recipe) -> Detector:
     return dense
 
 
+def check_builds(recipe: Recipe) -> None:
+    """Build the recipe's detector and strategy as training would, on the meta device (no
+    weights allocated), so what only meeting the detector reveals (a site beyond its layers,
+    ratios not one per site) is refused before any work starts."""
+    with torch.device("meta"):
+        build_detector(recipe)
+
+
 def spec_of(recipe: Recipe) -> DetectorSpec:
     """The detector shape a recipe builds (for strategies and benchmarks)."""
     return build_detector(recipe).spec

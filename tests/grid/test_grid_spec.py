@@ -143,6 +143,11 @@ BAD = [
     ),
     ('[[rows]]\nname = "a"\nrecipe = "nope.toml"\n', "rows[0].recipe: file 'nope.toml' not found"),
     ('[[rows]]\nname = "a"\nset = ["nosuch.key=1"]\n', "rows[0].nosuch: (row 'a', recipe"),
+    (
+        '[[rows]]\nname = "a"\nstrategy = { name = "random", queries = { ratios = [0.5, 0.4, '
+        "0.3, 0.2, 0.1, 0.05] } }\n",
+        "rows[0].strategy.queries.ratios: (row 'a') 6 values for the ",
+    ),
     ("", "rows: no rows"),
 ]
 
