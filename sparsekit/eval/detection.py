@@ -18,6 +18,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 
@@ -73,6 +74,20 @@ class DetectionConfig:
                 f"{self.min_recall} and {self.min_precision}"
             )
 
+    def serialize(self) -> dict[str, Any]:
+        """The settings as the devkit's `DetectionConfig.serialize` writes them (the `cfg` of
+        its `metrics_summary.json`); the yaw periods are fixed in the devkit, so not listed."""
+        return {
+            "class_range": dict(self.class_range),
+            "dist_fcn": "center_distance",
+            "dist_ths": list(self.dist_ths),
+            "dist_th_tp": self.dist_th_tp,
+            "min_recall": self.min_recall,
+            "min_precision": self.min_precision,
+            "max_boxes_per_sample": self.max_boxes_per_sample,
+            "mean_ap_weight": self.mean_ap_weight,
+        }
+
 
 DETECTION_CVPR_2019 = DetectionConfig(
     class_range={
@@ -116,7 +131,8 @@ def evaluate(gt: Source, pred: Source, config: DetectionConfig = DETECTION_CVPR_
     Returns:
         `mAP`, `NDS`, `mATE`, `mASE`, `mAOE`, `mAVE`, `mAAE`, and per class `label_aps`
         (AP at each threshold, keyed "0.5", "1.0", ...), `mean_dist_aps` and
-        `label_tp_errors` (NaN where undefined), plus the filtered box counts.
+        `label_tp_errors` (NaN where undefined), the devkit's summary keys (`mean_ap`,
+        `nd_score`, `tp_errors`, `tp_scores`, `cfg`) and the filtered box counts.
     """
     pair = load_pair(gt, pred, config)
     return detection_metrics(pair.gt, pair.pred, config)
@@ -284,7 +300,9 @@ def summarize(
     )
     out = {"mAP": mean_ap, "NDS": float(nds)}
     out |= {TP_SUMMARY_NAMES[m]: errors[m] for m in TP_METRICS}
-    # The devkit's `metrics_summary.json` keys besides ours, so its readers read this too.
+    # The devkit's `metrics_summary.json` keys besides ours, so its readers find them here too;
+    # all but `eval_time` (a wall time: the summary of two files is always the same here) and
+    # `meta` (the submission's own, which its readers do not read back).
     return out | {
         "mean_ap": mean_ap,
         "nd_score": float(nds),
@@ -293,4 +311,5 @@ def summarize(
         "label_tp_errors": {c: dict(v) for c, v in tp_errors.items()},
         "tp_errors": errors,
         "tp_scores": scores,
+        "cfg": config.serialize(),
     }
