@@ -159,7 +159,7 @@ def grid_file(
     [
         ("r" * 300 + ".toml", "{here}/" + "r" * 300 + ".toml", "cannot be looked at (File name"),
         (f"{NO_USER}/r.toml", f"{{here}}/{NO_USER}/r.toml", "not found"),
-        ("loop.toml", "{here}/loop.toml", "not found"),
+        ("loop.toml", "{here}/loop.toml", "is a symbolic link to nothing (dangling, or a loop)"),
     ],
 )
 def test_a_row_recipe_the_file_system_cannot_look_at_is_named(

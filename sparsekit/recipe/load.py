@@ -102,12 +102,16 @@ def resolve_chain(path: Path, _seen: tuple[Path, ...] = ()) -> dict[str, Any]:
 
 
 def file_state(path: Path) -> str:
-    """`file`, `is a folder`, `not found`, or why `path` cannot be looked at (a name too long
-    for the file system), as the error that names `path` says it."""
+    """`file`, `is a folder`, `not found`, a link to nothing, or why `path` cannot be looked at
+    (a name too long for the file system), as the error that names `path` says it."""
     try:
         if path.is_file():
             return "file"
-        return "is a folder" if path.is_dir() else "not found"
+        if path.is_dir():
+            return "is a folder"
+        if path.is_symlink():  # is_file follows links: a dangling one or a loop reads as missing
+            return "is a symbolic link to nothing (dangling, or a loop)"
+        return "not found"
     except OSError as err:
         return f"cannot be looked at ({err.strerror or err})"
 
