@@ -315,11 +315,16 @@ def _read_boxes(name: str, results: Mapping[str, Any], predictions: bool) -> Box
     size = column("size", 3)
     rotation = column("rotation", 4)
     velocity = column("velocity", 2)
+    with np.errstate(over="ignore", under="ignore"):
+        volume = np.prod(size, axis=1)  # the scale IoU's, which must be a float too
     checks = [
         (translation, np.isfinite(translation).all(axis=1), "translation",
          "must be 3 finite numbers"),
         (size, (np.isfinite(size) & (size > 0)).all(axis=1), "size",
          "must be 3 positive finite numbers [w, l, h]"),
+        (size, np.isfinite(volume) & (volume > 0), "size",
+         "must have a volume w * l * h that a float holds (it overflows or underflows to 0 "
+         "and the scale IoU is undefined); give [w, l, h] in metres"),
         (rotation, np.isfinite(rotation).all(axis=1) & rotation.any(axis=1), "rotation",
          "must be a non-zero quaternion [w, x, y, z] of finite numbers"),
         (velocity, ~np.isinf(velocity).any(axis=1), "velocity",

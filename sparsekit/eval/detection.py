@@ -200,7 +200,8 @@ def _match_errors(
     hit = np.flatnonzero(match >= 0)
     g, p = match[hit], pred.select(hit)
     inter = np.prod(np.minimum(p.size, gt.size[g]), axis=1)
-    union = np.prod(p.size, axis=1) + np.prod(gt.size[g], axis=1) - inter
+    with np.errstate(over="ignore"):  # two volumes near a float's end: IoU 0, as the devkit's
+        union = np.prod(p.size, axis=1) + np.prod(gt.size[g], axis=1) - inter
     periods = np.array([config.yaw_period.get(n, 2 * np.pi) for n in DETECTION_CLASSES])
     period = periods[p.label]
     yaw = (gt.yaw[g] - p.yaw + period / 2) % period - period / 2

@@ -116,7 +116,8 @@ def _has_ego(boxes: BoxTable) -> bool | None:
 
 def ego_distance(boxes: BoxTable) -> np.ndarray:
     """Distance in the ground plane from the ego to each box centre, as the devkit's `ego_dist`."""
-    return np.sqrt(np.sum(boxes.ego_translation[:, :2] ** 2, axis=1))
+    with np.errstate(over="ignore"):  # inf beyond a float: beyond every class range
+        return np.sqrt(np.sum(boxes.ego_translation[:, :2] ** 2, axis=1))
 
 
 def apply_official_filters(

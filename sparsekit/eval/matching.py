@@ -32,7 +32,8 @@ def planar_norm(diff: np.ndarray) -> np.ndarray:
     distance on paper. A stack of (1, 2) @ (2, 1) products runs the same dot routine.
     """
     d = np.ascontiguousarray(diff, dtype=np.float64)
-    return np.sqrt(np.matmul(d[:, None, :], d[:, :, None]).reshape(len(d)))
+    with np.errstate(over="ignore"):  # a length beyond a float is inf, as the devkit's is
+        return np.sqrt(np.matmul(d[:, None, :], d[:, :, None]).reshape(len(d)))
 
 
 def candidate_pairs(

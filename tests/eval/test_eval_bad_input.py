@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import math
+import warnings
 
 import pytest
-from eval_builders import box
+from eval_builders import box, files
 
 from sparsekit.errors import UserError
 from sparsekit.eval.detection import evaluate
+from sparsekit.eval.filters import SkippedBoxesWarning
 
 
 def good():
@@ -43,6 +45,8 @@ def test_invalid_json_names_the_line(tmp_path, write_json):
         ("size", [1.0, 0.0, 1.0], "must be 3 positive finite numbers"),
         ("size", [1.0, -2.0, 1.0], "must be 3 positive finite numbers"),
         ("size", [1.0, 2.0], "expected a list of 3 numbers"),
+        ("size", [2.0, 4.0, 1e308], "must have a volume w * l * h that a float holds"),
+        ("size", [1e-200, 1e-200, 1.0], "must have a volume w * l * h that a float holds"),
         ("translation", [1.0, math.inf, 0.0], "must be 3 finite numbers"),
         ("rotation", [0.0, 0.0, 0.0, 0.0], "non-zero quaternion"),
         ("detection_score", math.nan, "must be a finite number"),
@@ -128,3 +132,19 @@ def test_a_non_number_in_a_vector_is_named(write_json, value):
     pred["results"]["a"][0]["translation"] = value
     err = error_of(gt, pred, write_json)
     assert err.key == "results.a[0].translation" and "expected a list of 3 numbers" in err.message
+
+
+def test_lengths_beyond_a_float_are_inf_as_the_devkits_without_warnings(write_json):
+    # A prediction 1e308 m away is beyond every class range and one with a speed of 1e308 m/s
+    # has an infinite velocity error (np.linalg.norm overflows to inf in the devkit as well):
+    # no overflow warning on the way.
+    gt, pred = files(
+        [box("s0", 1, 0), box("s0", 9, 0)],
+        [box("s0", 1e308, 0, score=0.9), box("s0", 1, 0, score=0.8, velocity=(1e308, 0))],
+    )
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        with pytest.warns(SkippedBoxesWarning, match="1 of 2 predicted boxes not evaluated"):
+            m = evaluate(write_json("gt.json", gt), write_json("pred.json", pred))
+    assert m["label_tp_errors"]["car"]["vel_err"] == math.inf and m["mAVE"] == math.inf
+    assert m["label_tp_errors"]["car"]["trans_err"] == 0.0
