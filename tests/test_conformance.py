@@ -1,9 +1,11 @@
 """Every registered strategy passes the conformance kit: a new plugin is tested the day it lands."""
 
 import pytest
+import torch
 
 from sparsekit import registry
 from sparsekit.testing import CHECKS, RATIOS
+from sparsekit.testing.conformance import SPEC
 
 
 @pytest.mark.parametrize("tkr", RATIOS)
@@ -30,3 +32,31 @@ def test_kit_catches_a_strategy_that_loses_items():
 
     with pytest.raises(AssertionError, match="items after finish"):
         CHECKS["restores_dense_layout"](Lossy, 0.5)
+
+
+def test_a_router_of_ones_own_needs_only_route():
+    # The README's Router contract is `route`; the kit's count check allows such a router one
+    # item of rounding a row instead of asking it for a tolerance.
+    from sparsekit.sparsity import ComposedStrategy, DropBuffer, Routing, StreamPolicy
+    from sparsekit.sparsity.plan import SparseConfig, plan_schedule
+
+    class FirstItems:
+        def route(self, scores, keep, stream, ctx):
+            order = torch.arange(stream.count).expand(scores.shape[0], -1)
+            return Routing(keep=order[:, :keep], rest=order[:, keep:])
+
+    class First(ComposedStrategy):
+        config_class = SparseConfig
+
+        def __init__(self, config, spec):
+            super().__init__(config, spec)
+            self.policies["backbone"] = StreamPolicy(
+                scorer=None,
+                router=FirstItems(),
+                buffer=DropBuffer(),
+                schedule=plan_schedule(config, spec, "backbone", reactivate=False),
+            )
+
+    strategy = First(SparseConfig(name="first", tkr=0.5), SPEC)
+    assert strategy.count_tolerance("backbone") == 1
+    CHECKS["keep_counts"](First, 0.5)

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, ClassVar
+from typing import Any, ClassVar, cast
 
 from torch import Tensor, nn
 
@@ -148,31 +148,34 @@ class ComposedStrategy(Strategy):
         super().__init__(config, spec)
         self.policies = nn.ModuleDict()
 
+    def policy(self, kind: SiteKind) -> StreamPolicy | None:
+        """The policy of stream `kind`, or None where that stream passes through."""
+        return cast(StreamPolicy, self.policies[kind]) if kind in self.policies else None
+
     def enter(self, stream: Stream, ctx: SiteContext, state: SparsityState) -> Stream:
-        if ctx.kind in self.policies:
-            stream = self.policies[ctx.kind].enter(stream, ctx, state)
+        if (policy := self.policy(ctx.kind)) is not None:
+            stream = policy.enter(stream, ctx, state)
         state.record(ctx, stream)
         return stream
 
     def exit(self, stream: Stream, ctx: SiteContext, state: SparsityState) -> Stream:
-        if ctx.kind in self.policies:
-            stream = self.policies[ctx.kind].exit(stream, state, ctx.kind)
+        if (policy := self.policy(ctx.kind)) is not None:
+            stream = policy.exit(stream, state, ctx.kind)
         return stream
 
     def finish(self, stream: Stream, ctx: SiteContext, state: SparsityState) -> Stream:
-        if ctx.kind in self.policies:
-            stream = self.policies[ctx.kind].finish(stream, state, ctx.kind)
+        if (policy := self.policy(ctx.kind)) is not None:
+            stream = policy.finish(stream, state, ctx.kind)
         return stream
 
     def planned_ratios(self, kind: SiteKind) -> dict[int, float]:
-        if kind not in self.policies:
-            return {}
-        return self.policies[kind].schedule.schedule.ratios()
+        policy = self.policy(kind)
+        return {} if policy is None else policy.schedule.schedule.ratios()
 
     def planned_fractions(self, kind: SiteKind) -> list[float]:
-        if kind not in self.policies:
+        policy = self.policy(kind)
+        if policy is None:
             return super().planned_fractions(kind)
-        policy = self.policies[kind]
         return layer_fractions(
             policy.schedule.schedule.ratios(),
             self.spec.layers(kind),
@@ -181,10 +184,12 @@ class ComposedStrategy(Strategy):
         )
 
     def count_tolerance(self, kind: SiteKind) -> int:
-        if kind not in self.policies:
+        policy = self.policy(kind)
+        if policy is None:
             return 1
-        policy = self.policies[kind]
-        tolerance = policy.router.count_tolerance(self.spec)
+        # A router of one's own need only `route`; rounding then costs at most one item a row.
+        tolerance_of = getattr(policy.router, "count_tolerance", None)
+        tolerance = 1 if tolerance_of is None else int(tolerance_of(self.spec))
         # A merge buffer adds one representative per routing group; a router's tolerance is
         # one item per group, so the representatives add as much again.
         return 2 * tolerance if isinstance(policy.buffer, MergeBuffer) else tolerance
