@@ -107,8 +107,8 @@ def gt_boxes(
     labels: np.ndarray,
     global_from_ego: np.ndarray,
     attributes: Sequence[str] | None = None,
-    num_pts: Sequence[int] | None = None,
-    relevant: Sequence[bool] | None = None,
+    num_pts: Sequence[int] | np.ndarray | None = None,
+    relevant: Sequence[bool] | np.ndarray | None = None,
 ) -> list[dict]:
     """Ground-truth boxes of one sample, as `submission_boxes` without scores and with the
     optional `num_pts` (0 means not evaluated) and nuScenes-R `relevant` flags."""

@@ -297,7 +297,7 @@ class MultiViewDeformableAttention(nn.Module):
         slot = torch.argsort((~valid).to(torch.int8), dim=-1, stable=True)[..., :sv]
         ok = torch.gather(valid, -1, slot)  # [B, Q, P, S]
         slot_grid = torch.gather(grid, 3, slot.unsqueeze(-1).expand(-1, -1, -1, -1, 2))
-        order = self.logit_order
+        order = self.get_buffer("logit_order")
         logits = F.linear(query, self.weights.weight[order], self.weights.bias[order])
         # Rows (b, q, p, v) of heads x levels logits; keep those of each point's view slots.
         first = torch.arange(b * q * p, device=slot.device).view(b, q, p, 1) * v

@@ -104,11 +104,13 @@ class ProposalHead(nn.Module):
         self.ray_channels = ray_channels
         self.conv = nn.Conv2d(dim + 3 * ray_channels, hidden, 3, padding=1)
         self.out = nn.Conv2d(hidden, num_classes + 3, 1)
+        bias = self.out.bias
+        assert bias is not None  # Conv2d's default
         with torch.no_grad():
             self.out.weight.mul_(0.1)
-            self.out.bias.zero_()
-            self.out.bias[:num_classes] = FOCAL_PRIOR_LOGIT
-            self.out.bias[num_classes] = math.log(PRIOR_DEPTH)
+            bias.zero_()
+            bias[:num_classes] = FOCAL_PRIOR_LOGIT
+            bias[num_classes] = math.log(PRIOR_DEPTH)
 
     def forward(
         self, features: Tensor, views: int, stride: int, cams: Cameras | None = None

@@ -48,7 +48,9 @@ def anchor_paths(data: dict[str, Any], folder: Path) -> dict[str, Any]:
     """`[train] init`, where this file sets it relative, made absolute against `folder` (the
     file's own), so a base file's weights path means the same from every recipe built on it."""
     train = data.get("train")
-    init = train.get("init") if isinstance(train, dict) else None
+    if not isinstance(train, dict):
+        return data
+    init = train.get("init")
     if isinstance(init, str) and init and not init.startswith("~") and not Path(init).is_absolute():
         data = {**data, "train": {**train, "init": str(folder / init)}}
     return data

@@ -11,6 +11,7 @@ import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from torch import Tensor, nn
@@ -115,7 +116,7 @@ def build_strategy(cls: type[Strategy], tkr: float, spec: DetectorSpec = SPEC) -
     """The strategy with its default config at keep ratio `tkr`."""
     config_cls = cls.config_class
     names = {f.name for f in dataclasses.fields(config_cls)}
-    kwargs = {"tkr": tkr} if "tkr" in names else {}
+    kwargs: dict[str, Any] = {"tkr": tkr} if "tkr" in names else {}
     config: StrategyConfig = config_cls(**kwargs)
     config.validate()
     torch.manual_seed(0)
@@ -145,7 +146,7 @@ def run_pass(
     gen = torch.Generator().manual_seed(seed + 2)
     counts: dict[str, int] = {}
     outputs: dict[str, Stream] = {}
-    for kind, stream in (("backbone", tokens), ("decoder", queries)):
+    for kind, stream in zip(KINDS, (tokens, queries), strict=True):
         ctx = None
         for layer, block in enumerate(blocks[kind]):
             ctx = SiteContext(
@@ -226,8 +227,8 @@ def check_gradients_reach_scorers(cls: type[Strategy], tkr: float) -> None:
     if not params:
         return
     result = run_pass(strategy, training=True, identity=False)
-    loss = sum(out.x.square().mean() for out in result.outputs.values())
-    loss = loss + sum(result.losses.values())
+    loss = torch.stack([out.x.square().mean() for out in result.outputs.values()]).sum()
+    loss = loss + sum(result.losses.values(), torch.zeros(()))
     loss.backward()
     reached = [n for n, p in params if p.grad is not None and bool(p.grad.abs().sum() > 0)]
     assert reached, (

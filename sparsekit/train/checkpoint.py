@@ -5,7 +5,7 @@ from __future__ import annotations
 import random
 import re
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -41,7 +41,9 @@ def remove_stale_temps(folder: Path) -> list[Path]:
 
 def rng_state() -> dict[str, Any]:
     """Every global random generator a training step may draw from, as plain tensors."""
-    _, keys, pos, has_gauss, cached = np.random.get_state()
+    _, keys, pos, has_gauss, cached = cast(
+        tuple[str, np.ndarray, int, int, float], np.random.get_state(legacy=True)
+    )
     version, internal, gauss_next = random.getstate()
     return {
         "torch": torch.get_rng_state(),

@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator
-from typing import Any
+from typing import Any, cast
 
 import torch
 from torch.utils.data import DataLoader
 
-from sparsekit.data.loader import train_loader
+from sparsekit.data.loader import ShuffleBatchSampler, StreamBatchSampler, train_loader
 from sparsekit.errors import UserError
 from sparsekit.recipe import Recipe
 
@@ -26,7 +26,7 @@ def train_batches(
     loader = train_loader(
         recipe.data, cfg.batch_size, cfg.workers, seed=recipe.seed, rank=rank, world_size=world_size
     )
-    sampler = loader.batch_sampler
+    sampler = cast(StreamBatchSampler | ShuffleBatchSampler, loader.batch_sampler)
     sampler.set_epoch(0)
     if next(iter(sampler), None) is None:  # before a step, a progress bar or a file
         raise no_full_batch(recipe, world_size)

@@ -18,6 +18,7 @@ from sparsekit.eval.relevance import sample_relevance
 from sparsekit.model.detector import Detector
 from sparsekit.recipe import Recipe, atomic_write_text
 from sparsekit.sparsity import SparsityState
+from sparsekit.sparsity.site import SiteKind
 from sparsekit.train.build import build_detector, load_weights
 
 
@@ -65,7 +66,7 @@ def evaluate(recipe: Recipe, checkpoint: Path, out: Path, progress: bool = True)
     results: dict[str, list[dict]] = {}
     truth: dict[str, list[dict]] = {}
     poses: dict[str, np.ndarray] = {}
-    fractions = {"backbone": [], "decoder": []}
+    fractions: dict[SiteKind, list[float]] = {"backbone": [], "decoder": []}
     recall = TokenRecall()
     generator = torch.Generator().manual_seed(recipe.seed)
     start = time.monotonic()
