@@ -28,7 +28,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from sparsekit.model.rope import Rotary2D, apply_rope
+from sparsekit.model.rope import RopeTables, Rotary2D, apply_rope
 from sparsekit.sparsity.routers import window_ids
 
 
@@ -128,7 +128,7 @@ class TokenGeometry:
         """The window layout of the windowed layers."""
         return WindowLayout.build(self.pos, self.grid, self.window)
 
-    def _rope_tables(self, span: int) -> tuple[Tensor, Tensor]:
+    def _rope_tables(self, span: int) -> RopeTables:
         """RoPE tables `[B, N, d]` of the stream's tokens, looked up in tables of the grid.
 
         One cos/sin per grid cell rather than per token of every image: a lookup is a copy.
@@ -143,25 +143,23 @@ class TokenGeometry:
             ),
             -1,
         ).view(-1, 2)
-        cos, sin = self.rotary.tables(cells, span, self.dtype)  # [rows * cols, d]
+        tables = self.rotary.tables(cells, span, self.dtype)  # [rows * cols, d]
         flat = self.pos[..., 0] * cols + self.pos[..., 1]  # [B, N]
-        return cos[flat], sin[flat]
+        return tables.map(lambda t: t[flat])
 
     @cached_property
-    def rope_global(self) -> tuple[Tensor, Tensor] | None:
+    def rope_global(self) -> RopeTables | None:
         """RoPE tables `[B, 1, N, d]` for global layers (the grid's long side maps to ref_grid)."""
         if self.rotary is None:
             return None
-        cos, sin = self._rope_tables(max(self.grid))
-        return cos.unsqueeze(1), sin.unsqueeze(1)
+        return self._rope_tables(max(self.grid)).map(lambda t: t.unsqueeze(1))
 
     @cached_property
-    def rope_window(self) -> tuple[Tensor, Tensor] | None:
+    def rope_window(self) -> RopeTables | None:
         """RoPE tables `[G, 1, M, d]` in window layout for windowed layers."""
         if self.rotary is None:
             return None
-        cos, sin = self._rope_tables(self.window)
-        return self.windows.group(cos).unsqueeze(1), self.windows.group(sin).unsqueeze(1)
+        return self._rope_tables(self.window).map(lambda t: self.windows.group(t).unsqueeze(1))
 
 
 class Attention(nn.Module):
@@ -211,7 +209,7 @@ class Attention(nn.Module):
     def attend(
         self,
         qkv: Tensor,
-        rope: tuple[Tensor, Tensor] | None,
+        rope: RopeTables | None,
         key_mask: Tensor | None,
         key_policy: Tensor | None = None,
     ) -> Tensor:
@@ -226,9 +224,7 @@ class Attention(nn.Module):
         g, m, c3 = qkv.shape
         q, k, v = qkv.view(g, m, 3, self.heads, -1).permute(2, 0, 3, 1, 4).unbind(0)
         if rope is not None:
-            # Under autocast the projections run in low precision; the tables follow them.
-            cos, sin = (t.to(q.dtype) for t in rope)
-            q, k = apply_rope(q, cos, sin), apply_rope(k, cos, sin)
+            q, k = apply_rope(q, rope), apply_rope(k, rope)
         mask = None if key_mask is None else key_mask[:, None, None, :]
         if key_policy is None:
             out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)  # [G, heads, M, d]
@@ -331,22 +327,21 @@ class GridGeometry:
         return partition_windows(valid, self.window).squeeze(-1).repeat(self.batch, 1)
 
     @cached_property
-    def rope_window(self) -> tuple[Tensor, Tensor] | None:
+    def rope_window(self) -> RopeTables | None:
         """RoPE tables `[B * nW, 1, ws * ws, d]` of the padded grid's windows."""
         if self.rotary is None:
             return None
         pos = partition_windows(self._positions(self.padded), self.window)
-        cos, sin = self.rotary.tables(pos, self.window, self.dtype)
-        return cos.repeat(self.batch, 1, 1).unsqueeze(1), sin.repeat(self.batch, 1, 1).unsqueeze(1)
+        tables = self.rotary.tables(pos, self.window, self.dtype)
+        return tables.map(lambda t: t.repeat(self.batch, 1, 1).unsqueeze(1))
 
     @cached_property
-    def rope_global(self) -> tuple[Tensor, Tensor] | None:
+    def rope_global(self) -> RopeTables | None:
         """RoPE tables `[1, 1, H * W, d]` of the whole grid."""
         if self.rotary is None:
             return None
         pos = self._positions(self.grid).flatten(1, 2)
-        cos, sin = self.rotary.tables(pos, max(self.grid), self.dtype)
-        return cos.unsqueeze(1), sin.unsqueeze(1)
+        return self.rotary.tables(pos, max(self.grid), self.dtype).map(lambda t: t.unsqueeze(1))
 
 
 def partition_windows(x: Tensor, window: int) -> Tensor:

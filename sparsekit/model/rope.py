@@ -13,6 +13,10 @@ its window, and a sparse stream can carry absolute positions everywhere.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from dataclasses import dataclass
+from functools import cached_property
+
 import torch
 from torch import Tensor
 
@@ -38,8 +42,8 @@ class Rotary2D:
         bands = self.head_dim // 4
         return self.theta ** (-torch.arange(bands, dtype=torch.float64) / bands)
 
-    def tables(self, pos: Tensor, span: int, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
-        """`cos` and `sin` tables `[B, N, head_dim]` for grid positions `pos` `[B, N, 2]`.
+    def tables(self, pos: Tensor, span: int, dtype: torch.dtype) -> RopeTables:
+        """The tables (`cos`, `sin` `[B, N, head_dim]`) of grid positions `pos` `[B, N, 2]`.
 
         Args:
             pos: (row, col) of each token.
@@ -53,7 +57,7 @@ class Rotary2D:
         angles = pos.to(work).unsqueeze(-1) * scale * freqs
         # [B, N, 2, bands] -> [B, N, 2 * bands], rows first, each angle twice (one channel pair).
         angles = angles.flatten(-2).repeat_interleave(2, dim=-1)
-        return angles.cos().to(dtype), angles.sin().to(dtype)
+        return RopeTables(angles.cos().to(dtype), angles.sin().to(dtype))
 
 
 def rotate_pairs(x: Tensor) -> Tensor:
@@ -62,20 +66,41 @@ def rotate_pairs(x: Tensor) -> Tensor:
     return torch.stack((-pairs[..., 1], pairs[..., 0]), dim=-1).flatten(-2)
 
 
-def apply_rope(x: Tensor, cos: Tensor, sin: Tensor) -> Tensor:
-    """Rotate queries or keys `x` `[..., N, head_dim]` by tables broadcastable to it.
+@dataclass(frozen=True)
+class RopeTables:
+    """The rotation of every token's channel pairs: `cos` and `sin` `[..., N, head_dim]` (each
+    angle twice, once per channel of its pair), broadcastable to the queries and keys."""
+
+    cos: Tensor
+    sin: Tensor
+
+    @cached_property
+    def turn(self) -> Tensor:
+        """The same rotation as complex numbers `[..., N, head_dim // 2]`, made once per table
+        (a geometry's tables serve every block until the stream is routed again)."""
+        return torch.complex(self.cos[..., 0::2], self.sin[..., 0::2])
+
+    def map(self, fn: Callable[[Tensor], Tensor]) -> RopeTables:
+        """`fn` (a lookup, a regrouping, a new axis) applied to both tables."""
+        return RopeTables(fn(self.cos), fn(self.sin))
+
+
+def apply_rope(x: Tensor, tables: RopeTables) -> Tensor:
+    """Rotate queries or keys `x` `[..., N, head_dim]` by `tables`.
 
     Each channel pair `(x0, x1)` turns by its angle: `(x0 cos - x1 sin, x1 cos + x0 sin)`. As
     complex numbers that is one multiplication, a single pass over `x` where the real formula
     takes five (negate, interleave, two products, a sum: 6 ms a ViT-B block against 0.3 on two
     cores). The vectorised kernel rounds as the real formula does (the tiny and bench presets
     train and infer bit-identically either way); short rows may differ in the last bit.
-    Half-precision inputs have no complex type to view them as and take the real formula.
+    Half-precision inputs (autocast) have no complex type to view them as and take the real
+    formula, with the tables in their precision.
     """
-    if x.dtype in (torch.float32, torch.float64) and _pairs_viewable(x):
-        turn = torch.complex(cos[..., 0::2], sin[..., 0::2]).to(_COMPLEX[x.dtype])
+    if x.dtype in _COMPLEX and _pairs_viewable(x):
+        turn = tables.turn.to(_COMPLEX[x.dtype])
         pairs = torch.view_as_complex(x.unflatten(-1, (-1, 2)))
         return torch.view_as_real(pairs * turn).flatten(-2)
+    cos, sin = tables.cos.to(x.dtype), tables.sin.to(x.dtype)
     return x * cos + rotate_pairs(x) * sin
 
 
@@ -92,4 +117,4 @@ def _pairs_viewable(x: Tensor) -> bool:
     )
 
 
-__all__ = ["Rotary2D", "apply_rope", "rotate_pairs"]
+__all__ = ["RopeTables", "Rotary2D", "apply_rope", "rotate_pairs"]

@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from sparsekit.model.rope import _pairs_viewable, apply_rope, rotate_pairs
+from sparsekit.model.rope import RopeTables, _pairs_viewable, apply_rope, rotate_pairs
 
 
 def real_formula(x, cos, sin):
@@ -29,7 +29,10 @@ def test_queries_viewed_out_of_a_fused_projection_rotate_as_the_real_formula(dty
     for x in (q, k):
         assert _pairs_viewable(x)  # the complex path, not the fallback
         torch.testing.assert_close(
-            apply_rope(x, cos, sin), real_formula(x, cos, sin), rtol=2 * ulp, atol=2 * ulp
+            apply_rope(x, RopeTables(cos, sin)),
+            real_formula(x, cos, sin),
+            rtol=2 * ulp,
+            atol=2 * ulp,
         )
 
 
@@ -38,19 +41,19 @@ def test_a_layout_whose_pairs_are_not_adjacent_takes_the_real_formula():
     odd = base[..., 1:]  # pairs start at an odd offset: no complex view of them exists
     assert not _pairs_viewable(odd)
     cos, sin = tables((1, 4, 8))
-    assert torch.equal(apply_rope(odd, cos, sin), real_formula(odd, cos, sin))
+    assert torch.equal(apply_rope(odd, RopeTables(cos, sin)), real_formula(odd, cos, sin))
 
 
 def test_bfloat16_takes_the_real_formula():
     x = torch.randn(2, 4, 8).to(torch.bfloat16)
     cos, sin = (t.to(torch.bfloat16) for t in tables((2, 4, 8)))
-    assert torch.equal(apply_rope(x, cos, sin), real_formula(x, cos, sin))
+    assert torch.equal(apply_rope(x, RopeTables(cos, sin)), real_formula(x, cos, sin))
 
 
 def test_gradients_through_the_rotation_equal_the_formulas():
     x = torch.randn(2, 3, 5, 8, dtype=torch.float64, requires_grad=True)
     cos, sin = (t.to(torch.float64) for t in tables((2, 1, 5, 8)))
     weights = torch.randn(2, 3, 5, 8, dtype=torch.float64)
-    (grad,) = torch.autograd.grad((apply_rope(x, cos, sin) * weights).sum(), x)
+    (grad,) = torch.autograd.grad((apply_rope(x, RopeTables(cos, sin)) * weights).sum(), x)
     (want,) = torch.autograd.grad((real_formula(x, cos, sin) * weights).sum(), x)
     torch.testing.assert_close(grad, want, rtol=0, atol=1e-12)
