@@ -9,9 +9,14 @@ from pathlib import Path
 import torch
 
 from sparsekit.commands.check import add_set_option
+from sparsekit.commands.writable import check_writable
 from sparsekit.errors import UserError, check_below_folder
 from sparsekit.recipe import load_recipe
 from sparsekit.train.config import PROCESS_MAX
+
+# Timed or untimed rounds beyond this are a slip of the keyboard, not a benchmark: hours of
+# forwards even on the tiny preset, behind a progress bar (or, for --warmup, none at all).
+ROUNDS_MAX = 10_000
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -75,6 +80,9 @@ def check_options(args: argparse.Namespace) -> None:
         raise UserError(f"{args.repeats} is below 1; use 1 or more timed rounds", key="--repeats")
     if args.warmup < 0:
         raise UserError(f"{args.warmup} is negative; use 0 or more untimed rounds", key="--warmup")
+    for option, rounds in (("--repeats", args.repeats), ("--warmup", args.warmup)):
+        if rounds > ROUNDS_MAX:
+            raise UserError(f"{rounds} rounds are too many; use at most {ROUNDS_MAX}", key=option)
     if not 0 <= args.threads <= PROCESS_MAX:
         raise UserError(
             f"{args.threads} is outside [0, {PROCESS_MAX}]; use 0 (torch's choice) or a thread "
@@ -103,6 +111,7 @@ def check_plot(plot: Path, sweep: str | None) -> None:
     if plot.is_dir():
         raise UserError("is a folder; give a file such as sweep.png", file=str(plot))
     check_below_folder(plot, "a --plot file")
+    check_writable(plot.parent, "--plot a file in a folder")
 
 
 def check_device(name: str) -> None:

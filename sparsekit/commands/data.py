@@ -13,7 +13,9 @@ import time
 from pathlib import Path
 
 from sparsekit.commands.check import add_set_option
+from sparsekit.commands.writable import check_writable
 from sparsekit.recipe import load_recipe
+from sparsekit.train.config import PROCESS_MAX
 
 DEFAULT_VERSION = "v1.0-mini"
 # A table folder's name: one path component, never "", "." or "..".
@@ -34,7 +36,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def check_export_out(out: Path | None, version: str) -> None:
-    """An export goes into a new dataset folder: never over another dataset's tables."""
+    """An export goes into a new dataset folder: never over another dataset's tables or
+    images."""
     from sparsekit.errors import UserError, check_out_folder
 
     if out is None:
@@ -46,12 +49,22 @@ def check_export_out(out: Path | None, version: str) -> None:
             key="--version",
         )
     check_out_folder(out)
+    check_writable(out)
     tables = out / version
     if tables.exists() and (not tables.is_dir() or any(tables.iterdir())):
         raise UserError(
             f"already holds {version}; give a new --out (or delete it) so that no dataset is "
             "overwritten",
             file=str(tables),
+        )
+    samples = out / "samples"
+    if samples.exists() and (not samples.is_dir() or any(samples.iterdir())):
+        # Synthetic scenes are named by split and index, so another export's images carry the
+        # names of this one's: writing them would replace the images that dataset's tables name.
+        raise UserError(
+            "already holds the images of another dataset, which this export would overwrite; "
+            "give a new --out",
+            file=str(samples),
         )
 
 
@@ -64,6 +77,10 @@ def run(args: argparse.Namespace) -> int:
     recipe = load_recipe(args.recipe, args.overrides)
     if args.workers < 0:
         raise UserError(f"{args.workers} is negative; use 0 (all CPUs) or more", key="--workers")
+    if args.workers > PROCESS_MAX:
+        raise UserError(
+            f"{args.workers} is too many; use 0 (all CPUs) to {PROCESS_MAX}", key="--workers"
+        )
     if args.action == "export":
         check_export_out(args.out, args.version)
     elif args.out is not None or args.version != DEFAULT_VERSION:

@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from sparsekit.commands.check import add_set_option
+from sparsekit.commands.writable import check_writable
 from sparsekit.errors import check_out_folder
 from sparsekit.recipe import load_recipe
 
@@ -22,6 +23,7 @@ def run(args: argparse.Namespace) -> int:
 
     recipe = load_recipe(args.recipe, args.overrides)
     check_out_folder(args.out)
+    check_writable(args.out)
     summary = evaluate(recipe, args.checkpoint, args.out)
     print(" ".join(f"{k} {summary[k]:.4f}" for k in ("mAP", "NDS", "mAP_RA", "NDS_RA", "NDS_RM")))
     kept = [f"mkr {summary['mkr']:.3f}", f"query_keep {summary['query_keep']:.3f}"]

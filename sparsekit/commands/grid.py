@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from sparsekit.commands.check import add_set_option
+from sparsekit.commands.writable import check_writable
 from sparsekit.errors import UserError
 from sparsekit.train.config import PROCESS_MAX
 
@@ -64,6 +65,7 @@ def run(args: argparse.Namespace) -> int:
 def _need_out(args: argparse.Namespace) -> Path:
     if args.out is None:
         raise UserError("required; give the output folder, e.g. --out runs/abl1", file="--out")
+    check_writable(args.out)
     return args.out
 
 

@@ -17,6 +17,7 @@ import numpy as np
 from tqdm import tqdm
 
 from sparsekit.commands.check import add_set_option
+from sparsekit.commands.writable import check_writable
 from sparsekit.recipe import atomic_write_text, load_recipe
 
 
@@ -61,6 +62,7 @@ def run(args: argparse.Namespace) -> int:
         )
     recipe = load_recipe(args.recipe, args.overrides)
     check_out_folder(args.out)
+    check_writable(args.out)
     scenes = load_split(recipe.data, args.split)
     per_sample: dict[str, np.ndarray] = {}
     for scene in tqdm(scenes, desc=f"relevance {args.split}", unit="scene"):

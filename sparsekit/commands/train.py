@@ -6,11 +6,14 @@ import argparse
 from pathlib import Path
 
 from sparsekit.commands.check import add_set_option
+from sparsekit.commands.writable import check_writable
 from sparsekit.errors import UserError, check_out_folder
 from sparsekit.recipe import load_recipe
 
 # What a finished or interrupted run leaves that a fresh start would overwrite.
 TRAINED = ("last.pt", "final.pt")
+# The files a run writes into its folder.
+RUN_FILES = ("recipe.toml", "metrics.jsonl", *TRAINED)
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -35,8 +38,16 @@ def run(args: argparse.Namespace) -> int:
 
 
 def check_out(out: Path, resume: bool) -> None:
-    """Refuse a run folder that is a file, or one holding trained weights without --resume."""
+    """Refuse a run folder that is a file, that holds a folder where the run writes a file, or
+    that holds trained weights without --resume."""
     check_out_folder(out)
+    check_writable(out)
+    for name in RUN_FILES:
+        if (out / name).is_dir():
+            raise UserError(
+                f"is a folder where a run writes its {name}; move it away, or give a new --out",
+                file=str(out / name),
+            )
     found = [name for name in TRAINED if (out / name).is_file()]
     if found and not resume:
         raise UserError(

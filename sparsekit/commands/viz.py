@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from sparsekit.commands.writable import check_writable
 from sparsekit.errors import UserError, check_out_folder
 
 # An upscaled view wider than this is a mistake (a page holds six of them, in memory at once).
@@ -37,6 +38,7 @@ def run(args: argparse.Namespace) -> int:
     if not 0 <= args.score <= 1:
         raise UserError(f"{args.score} is not a score; use one in [0, 1], e.g. 0.3", key="--score")
     check_out_folder(args.out)
+    check_writable(args.out)
     recipe, checkpoint = open_run(args.run_dir)
     width = recipe.model.image_size[1]
     if args.scale * width > MAX_VIEW_WIDTH:

@@ -41,6 +41,10 @@ REQUIRED = (
 )
 MAX_VELOCITY_GAP = 1.5  # seconds, as in the devkit's box_velocity
 MAX_TIMESTAMP = 2**53  # microseconds (about the year 2255)
+# Metres, and metres per second: no nuScenes map spans more than a few kilometres, and a bound
+# far above that keeps every value derived from positions, sizes and speeds finite (the batch
+# format's float32 boxes and calibrations, squared distances), where 1e308 overflowed them.
+MAX_METRES = 1e6
 # v1.0-mini's scenes and the two the devkit's split (utils/splits.py) holds out as mini_val.
 MINI_SCENES = frozenset(
     f"scene-{n:04d}" for n in (61, 103, 553, 655, 757, 796, 916, 1077, 1094, 1100)
@@ -73,8 +77,12 @@ def _is_quaternion(v: Any) -> bool:
     return _is_vector(v, 4) and 0 < math.fsum(float(x) * float(x) for x in v) < math.inf
 
 
+def _is_metres(v: Any) -> bool:
+    return _is_vector(v, 3) and all(abs(x) <= MAX_METRES for x in v)
+
+
 def _is_velocity(v: Any) -> bool:
-    return _is_vector(v, 3, finite=False) and not any(map(math.isinf, v))
+    return _is_vector(v, 3, finite=False) and all(math.isnan(x) or abs(x) <= MAX_METRES for x in v)
 
 
 # What a field the reader uses must hold: a check and the words for a valid value.
@@ -82,8 +90,12 @@ KINDS = {
     "text": (_is_text, "a string"),
     "timestamp": (_is_timestamp, "microseconds since 1970, a number from 0 to 2^53"),
     "count": (lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= 0, "a count >= 0"),
-    "vec3": (lambda v: _is_vector(v, 3), "3 finite numbers"),
-    "velocity": (_is_velocity, "3 numbers [vx, vy, vz], finite or NaN (unknown)"),
+    "metres": (_is_metres, f"3 finite numbers of metres, of magnitude at most {MAX_METRES:,.0f}"),
+    "velocity": (
+        _is_velocity,
+        f"3 numbers [vx, vy, vz] in m/s, finite or NaN (unknown), of magnitude at most "
+        f"{MAX_METRES:,.0f}",
+    ),
     "flag": (lambda v: isinstance(v, bool), "true or false"),
     "quaternion": (_is_quaternion, "a non-zero quaternion [w, x, y, z] of finite numbers"),
     "texts": (lambda v: isinstance(v, list) and all(map(_is_text, v)), "a list of strings"),
@@ -91,17 +103,21 @@ KINDS = {
 # The fields each table's records need (every record has a `token` too), and optional ones.
 FIELDS: dict[str, dict[str, str]] = {
     "attribute": {"name": "text"},
-    "calibrated_sensor": {"sensor_token": "text", "translation": "vec3", "rotation": "quaternion"},
+    "calibrated_sensor": {
+        "sensor_token": "text",
+        "translation": "metres",
+        "rotation": "quaternion",
+    },
     "category": {"name": "text"},
-    "ego_pose": {"translation": "vec3", "rotation": "quaternion"},
+    "ego_pose": {"translation": "metres", "rotation": "quaternion"},
     "instance": {"category_token": "text"},
     "log": {},
     "sample": {"timestamp": "timestamp", "next": "text"},
     "sample_annotation": {
         "sample_token": "text",
         "instance_token": "text",
-        "translation": "vec3",
-        "size": "vec3",
+        "translation": "metres",
+        "size": "metres",
         "rotation": "quaternion",
     },
     "sample_data": {
@@ -224,7 +240,8 @@ def _keyframe_data(t: Tables, cameras: tuple[str, ...]) -> dict[str, dict[str, d
     """sample token -> channel -> keyframe sample_data (cameras and LIDAR_TOP)."""
     channel_of = {}
     for cs in t.rows["calibrated_sensor"]:
-        sensor = t.get("sensor", cs["sensor_token"], referrer=f"calibrated_sensor {cs['token']}")
+        where = f"calibrated_sensor {cs['token']}.sensor_token"
+        sensor = t.get("sensor", cs["sensor_token"], referrer=where)
         channel_of[cs["token"]] = sensor["channel"]
     wanted = set(cameras) | {"LIDAR_TOP"}
     out: dict[str, dict[str, dict]] = {}
@@ -319,7 +336,8 @@ def _intrinsic(t: Tables, cs: dict[str, Any]) -> np.ndarray:
 
 def _category_class(t: Tables, instance_token: str, referrer: str) -> int | None:
     inst = t.get("instance", instance_token, referrer=referrer)
-    cat = t.get("category", inst["category_token"], referrer=f"instance {instance_token}")
+    referrer = f"instance {instance_token}.category_token"
+    cat = t.get("category", inst["category_token"], referrer=referrer)
     if cat["name"] not in CATEGORY_TO_CLASS:
         raise UserError(
             f"unknown category {cat['name']!r}; expected a nuScenes v1.0 category "
@@ -353,7 +371,11 @@ def scene_samples(t: Tables, scene: dict[str, Any]) -> list[dict[str, Any]]:
             )
         seen.add(token)
         before = samples[-1] if samples else None
-        referrer = f"sample {before['token']}.next" if before else f"scene {scene['token']}"
+        referrer = (
+            f"sample {before['token']}.next"
+            if before
+            else f"scene {scene['token']}.first_sample_token"
+        )
         sample = t.get("sample", token, referrer=referrer)
         key = f"sample {token}"
         prev = before["token"] if before else ""
@@ -436,27 +458,30 @@ def read_scene(
                 key=f"sample {s['token']}",
             )
         ref = data.get("LIDAR_TOP", data[cameras[0]])
-        ego = _pose(
-            t.get("ego_pose", ref["ego_pose_token"], referrer=f"sample_data {ref['token']}")
-        )
+        referrer = f"sample_data {ref['token']}.ego_pose_token"
+        ego = _pose(t.get("ego_pose", ref["ego_pose_token"], referrer=referrer))
         ego_inv = invert(ego)
         ks, es, ps = [], [], []
         for cam in cameras:
             sd = data[cam]
-            cs = t.get(
-                "calibrated_sensor",
-                sd["calibrated_sensor_token"],
-                referrer=f"sample_data {sd['token']}",
-            )
+            where = f"sample_data {sd['token']}"
+            token = sd["calibrated_sensor_token"]
+            cs = t.get("calibrated_sensor", token, referrer=f"{where}.calibrated_sensor_token")
             cam_ego = _pose(
-                t.get("ego_pose", sd["ego_pose_token"], referrer=f"sample_data {sd['token']}")
+                t.get("ego_pose", sd["ego_pose_token"], referrer=f"{where}.ego_pose_token")
             )
             # camera <- camera-time ego <- global <- sample-time ego
             es.append(invert(_pose(cs)) @ invert(cam_ego) @ ego)
             ks.append(_intrinsic(t, cs))
             image = t.root / sd["filename"]
-            if not image.exists():
-                raise UserError("missing image", file=str(image), key=f"sample {s['token']}")
+            if not image.is_file():  # a filename "" names the dataset's own folder
+                what = "is a folder, not an image" if image.is_dir() else "missing image"
+                raise UserError(
+                    f"{what}; {where}.filename {sd['filename']!r} names it (relative to "
+                    "data.nuscenes_root); give the path of its JPEG",
+                    file=str(image),
+                    key=f"sample {s['token']}",
+                )
             ps.append(str(image))
         poses.append(ego)
         intrinsics.append(np.stack(ks))
@@ -477,7 +502,7 @@ def read_scene(
         }
         for ann in anns_of.get(s["token"], []):
             key = f"sample_annotation {ann['token']}"
-            label = _category_class(t, ann["instance_token"], key)
+            label = _category_class(t, ann["instance_token"], f"{key}.instance_token")
             if label is None:
                 continue
             box, gyaw = _box(t, ann, ego, ego_inv)

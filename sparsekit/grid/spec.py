@@ -8,11 +8,11 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from sparsekit.errors import UserError
-from sparsekit.recipe.schema import check_seed
+from sparsekit.recipe.schema import check_label, check_seed
 from sparsekit.recipe.validate import build
 from sparsekit.train.config import PROCESS_MAX, TrainConfig
 
-ROW_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
+ROW_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
 PRETRAIN_DIR = "pretrain"
 
 
@@ -111,7 +111,7 @@ class RowSpec:
     note: str = ""
 
     def validate(self) -> None:
-        if not ROW_NAME.match(self.name):
+        if not ROW_NAME.fullmatch(self.name):  # fullmatch: `$` lets a final newline through
             raise ValueError(
                 f"name: {self.name!r} is not a run-folder name; use letters, digits, '.', '_' "
                 "or '-', e.g. 'store3d-0.5'"
@@ -165,6 +165,7 @@ def check_spec(spec: GridSpec, file: str) -> None:
             file=file,
             key="bench.recipe",
         )
+    check_label(spec.name, file=file, key="name")
     if not spec.seeds:
         raise UserError("empty; give at least one seed, e.g. [0]", file=file, key="seeds")
     for i, seed in enumerate(spec.seeds):

@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import re
 import tempfile
+import unicodedata
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -94,6 +95,7 @@ def recipe_from_table(data: dict[str, Any], *, file: str) -> Recipe:
                 )
             values[key] = data[key]
     values.setdefault("name", Path(file).stem)
+    check_label(values["name"], file=file, key="name")
     values["strategy"] = strategy_config(data.get("strategy", {}), file=file)
     tables = dict(data)
     tables["model"] = model_table(data.get("model", {}), file=file)
@@ -174,6 +176,19 @@ def check_sites(strategy: StrategyConfig, model: DetectorConfig, *, file: str) -
                 file=file,
                 key=f"strategy.{key}.layers",
             )
+
+
+def check_label(name: str, *, file: str, key: str) -> None:
+    """A name that labels folders, table rows and progress bars: one line of printable text
+    (a line break or other control character would split the row, or hide in a folder name)."""
+    bad = next((c for c in name if unicodedata.category(c) in ("Cc", "Zl", "Zp")), None)
+    if bad is not None:
+        raise UserError(
+            f"{name!r} holds {bad!r}, a control character or line break; give a name of "
+            "printable characters on one line",
+            file=file,
+            key=key,
+        )
 
 
 def check_seed(seed: int, *, file: str, key: str) -> None:

@@ -26,7 +26,7 @@ from sparsekit.train.checkpoint import (
     save_checkpoint,
 )
 from sparsekit.train.distributed import World, all_mean, close_world, init_world
-from sparsekit.train.same_run import check_same_run
+from sparsekit.train.same_run import check_same_checkpoint_run, check_same_run
 
 LAST = "last.pt"
 
@@ -166,6 +166,7 @@ class Trainer:
             self.model.load_state_dict(data["model"])
         except UserError as err:  # another architecture; the detector does not know the file
             raise UserError(err.message, file=str(path)) from None
+        check_same_checkpoint_run(path, data.get("recipe"), self.recipe)
         try:
             self.optimizer.load_state_dict(data["optimizer"])
             self.scheduler.load_state_dict(data["scheduler"])

@@ -53,7 +53,8 @@ def check_same_run(out: Path, recipe: Recipe) -> None:
     """Refuse to resume the run in `out` with `recipe` where it differs from `out/recipe.toml`
     (the resolved recipe the run was started with) in a key outside `RESUMABLE_KEYS`.
 
-    A folder without `recipe.toml` has nothing to compare with and passes.
+    A folder without `recipe.toml` passes here; the recipe its last.pt keeps is compared when
+    that loads (`check_same_checkpoint_run`).
     """
     path = out / "recipe.toml"
     if not path.is_file():
@@ -66,6 +67,25 @@ def check_same_run(out: Path, recipe: Recipe) -> None:
             "it to resume the run, or give a new --out",
             file=str(path),
         ) from None
+    refuse_other_run(stored, recipe, path)
+
+
+def check_same_checkpoint_run(path: Path, stored: Any, recipe: Recipe) -> None:
+    """Refuse to resume from the checkpoint `path` with `recipe` where it differs from the
+    recipe `stored` that the checkpoint keeps (`Trainer.state`): a run folder whose
+    recipe.toml was lost, or whose last.pt is another run's, is refused as `check_same_run`
+    refuses a changed recipe. A checkpoint without a readable recipe passes."""
+    try:
+        table = tomllib.loads(stored) if isinstance(stored, str) else None
+    except tomllib.TOMLDecodeError:
+        table = None
+    if table is not None:
+        refuse_other_run(table, recipe, path)
+
+
+def refuse_other_run(stored: dict[str, Any], recipe: Recipe, path: Path) -> None:
+    """The refusal of both checks: the first key outside `RESUMABLE_KEYS` where `recipe`
+    differs from the `stored` one read from `path`, with both values."""
     new = tomllib.loads(recipe.to_toml())
     key = first_difference(stored, new)
     if key is None:
