@@ -27,6 +27,7 @@ test-slow: install
 lint: install
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
+	$(BIN)/mypy sparsekit
 
 format: install
 	$(BIN)/ruff format .

@@ -56,7 +56,13 @@ def build_parser(argv: list[str]) -> argparse.ArgumentParser:
     return parser
 
 
-def one_line_warning(message: Warning | str, category: type[Warning], *_: object) -> str:
+def one_line_warning(
+    message: Warning | str,
+    category: type[Warning],
+    filename: str,
+    lineno: int,
+    line: str | None = None,
+) -> str:
     """A warning as the command line shows it: `warning: <message>`, without source lines."""
     return f"warning: {message}\n"
 

@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
+from typing import Any, cast
 
 from sparsekit import registry
 from sparsekit.recipe import Recipe
+from sparsekit.sparsity.plan import SparseConfig
 
 LEVELS = (1.0, 0.5, 0.1)
 
@@ -17,7 +19,9 @@ def sweep_recipes(recipe: Recipe, axis: str) -> list[Recipe]:
     cls = registry.get("random")
     out = []
     for level in LEVELS:
-        config = cls.config_class(name="random", tkr=level, buffer="drop")
+        # random's config: the shared SparseConfig keys and its own `buffer`.
+        settings: dict[str, Any] = {"name": "random", "tkr": level, "buffer": "drop"}
+        config = cast(SparseConfig, cls.config_class(**settings))
         thin, dense = (
             (config.tokens, config.queries) if axis == "tokens" else (config.queries, config.tokens)
         )

@@ -423,10 +423,10 @@ def scene_chains(t: Tables) -> dict[str, list[dict[str, Any]]]:
                     key=f"sample {sample['token']}",
                 )
     for sample in t.rows["sample"]:
-        scene = t.by_token["scene"].get(sample.get("scene_token", ""))
-        if scene is not None and sample["token"] not in chained:
+        named = t.by_token["scene"].get(sample.get("scene_token", ""))
+        if named is not None and sample["token"] not in chained:
             raise UserError(
-                f"names scene {scene['name']!r}, whose chain of next links (from its "
+                f"names scene {named['name']!r}, whose chain of next links (from its "
                 "first_sample_token) never reaches this sample",
                 file=t.path("sample"),
                 key=f"sample {sample['token']}.scene_token",
