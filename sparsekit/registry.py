@@ -93,9 +93,14 @@ def names() -> list[str]:
 
 @functools.cache
 def _load(entry: PluginEntry) -> PluginInfo:
+    point = md.EntryPoint(entry.name, entry.value, GROUP)
+    if point.pattern.match(entry.value) is None:  # load() would fail on None.group
+        return PluginInfo(
+            entry, None, f"entry point value {entry.value!r} is not 'package.module:Class'"
+        )
     try:
-        obj = md.EntryPoint(entry.name, entry.value, GROUP).load()
-    except Exception as err:  # a broken plugin must not take the others down
+        obj = point.load()
+    except (Exception, SystemExit) as err:  # a broken plugin must not take the others down
         return PluginInfo(entry, None, f"{type(err).__name__}: {err}")
     if not (isinstance(obj, type) and issubclass(obj, Strategy)):
         return PluginInfo(

@@ -116,6 +116,32 @@ def test_broken_plugin_is_reported_and_the_others_keep_working(tmp_path, cli_pro
     assert "Traceback" not in used.stderr
 
 
+@pytest.mark.parametrize(
+    ("source", "value", "error"),
+    [
+        # A plugin that exits while it is imported is a plugin that failed to load.
+        ("import sys\nsys.exit(3)", "exiting_plugin:Strategy", "SystemExit: 3"),
+        (
+            "",
+            "exiting_plugin:",
+            "entry point value 'exiting_plugin:' is not 'package.module:Class'",
+        ),
+    ],
+)
+def test_a_plugin_that_exits_on_import_or_names_no_class_is_reported(
+    tmp_path, cli_process, source, value, error
+):
+    site = install_fake_distribution(
+        tmp_path / "site", "sparsekit-exiting", "exiting_plugin", source, {"exiting": value}
+    )
+    listed = cli_process("plugins", "--json", pythonpath=[site])
+    items = {p["name"]: p for p in json.loads(listed.stdout)}
+    assert listed.returncode == 0 and items["exiting"]["error"] == error
+    checked = cli_process("check-plugin", "exiting", pythonpath=[site])
+    assert checked.returncode == 1 and error in checked.stderr
+    assert "Traceback" not in checked.stderr
+
+
 def test_two_plugins_with_one_name_is_an_error_naming_both(tmp_path, cli_process):
     site = install_fake_distribution(
         tmp_path / "site",
