@@ -23,6 +23,9 @@ from sparsekit.sparsity.strategy import Strategy
 from sparsekit.train.build import build_detector, load_weights
 
 PARTS = ("backbone", "decoder")
+# Timed or untimed rounds beyond this are a slip of the keyboard, not a benchmark: hours of
+# forwards even on the tiny preset.
+ROUNDS_MAX = 10_000
 
 
 class PartTimer:

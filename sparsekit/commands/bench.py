@@ -8,15 +8,12 @@ from pathlib import Path
 
 import torch
 
+from sparsekit.bench.measure import ROUNDS_MAX
 from sparsekit.commands.check import add_set_option
 from sparsekit.commands.writable import check_writable
 from sparsekit.errors import UserError, check_below_folder
 from sparsekit.recipe import load_recipe
 from sparsekit.train.config import PROCESS_MAX
-
-# Timed or untimed rounds beyond this are a slip of the keyboard, not a benchmark: hours of
-# forwards even on the tiny preset, behind a progress bar (or, for --warmup, none at all).
-ROUNDS_MAX = 10_000
 
 
 def configure(parser: argparse.ArgumentParser) -> None:

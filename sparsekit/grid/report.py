@@ -98,8 +98,13 @@ def reference_row(rows: list[RowSummary]) -> RowSummary | None:
 def markdown_table(head: list[str], body: list[list[str]]) -> str:
     """A GitHub Markdown table."""
     lines = ["| " + " | ".join(head) + " |", "|" + "|".join("---" for _ in head) + "|"]
-    lines += ["| " + " | ".join(cells) + " |" for cells in body]
+    lines += ["| " + " | ".join(map(_escaped, cells)) + " |" for cells in body]
     return "\n".join(lines)
+
+
+def _escaped(cell: str) -> str:
+    """A cell that stays one cell: a row's note may hold `|` or line breaks."""
+    return " ".join(cell.replace("|", "\\|").split())
 
 
 def table4(rows: list[RowSummary]) -> str:

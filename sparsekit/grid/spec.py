@@ -7,6 +7,7 @@ import re
 from dataclasses import dataclass, field
 from typing import Any
 
+from sparsekit.bench.measure import ROUNDS_MAX
 from sparsekit.errors import UserError
 from sparsekit.recipe.schema import check_label, check_seed
 from sparsekit.recipe.validate import build
@@ -60,6 +61,11 @@ class BenchSpec:
         for key in ("warmup", "threads"):
             if getattr(self, key) < 0:
                 raise ValueError(f"{key}: {getattr(self, key)} is negative; use 0 or more")
+        for key in ("repeats", "warmup"):
+            if getattr(self, key) > ROUNDS_MAX:
+                raise ValueError(
+                    f"{key}: {getattr(self, key)} rounds are too many; use at most {ROUNDS_MAX}"
+                )
         if self.threads > PROCESS_MAX:
             raise ValueError(
                 f"threads: {self.threads} is too many; use 0 (torch's choice) to {PROCESS_MAX}"

@@ -111,6 +111,20 @@ def test_table5_has_a_column_per_switch_that_differs_between_a_strategys_rows():
     ]
 
 
+def test_a_note_with_a_pipe_or_a_line_break_stays_in_its_cell():
+    full = {"name": "store3d", "tkr": 0.1, "buffer": "store"}
+    v5 = {"name": "store3d", "tkr": 0.1, "buffer": "remove"}
+    records = [
+        record("v5", 0, strategy=v5, row_index=0, map_=0.20, note="store | remove\n(v5)"),
+        record("full", 0, strategy=full, row_index=1, map_=0.25),
+    ]
+    lines = table5(summarize(records)).splitlines()
+    assert lines[4] == (
+        "| v5 | store \\| remove (v5) | 0.1 | remove | 0.2000 | 0.4000 | 0.1000 | 0.2000 |"
+    )
+    assert len(lines) == 6
+
+
 def test_table5_is_empty_when_rows_differ_only_in_keep_ratio():
     records = grid_records() + [
         record("random-0.3", 0, strategy={**RANDOM, "tkr": 0.3}, row_index=2)

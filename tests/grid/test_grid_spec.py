@@ -166,6 +166,8 @@ BAD_TOP = [
     ('name = "t"', 'name = "t"\nreferense = "dense"', "referense: unknown key; did you mean"),
     ('name = "t"', 'name = "t"\nreference = "nope"', "reference: 'nope' is not a row"),
     ("repeats = 1", "repeats = 0", "bench.repeats: 0 is below 1"),
+    ("repeats = 1", "repeats = 10001", "bench.repeats: 10001 rounds are too many; use at most"),
+    ("warmup = 0", "warmup = 99999999", "bench.warmup: 99999999 rounds are too many"),
     ("warmup = 0", "warmup = 0\nseeds = [5]", "bench.seeds: [5] not in seeds [0]"),
     (f'recipe = "{MICRO}"\nseeds', 'recipe = "missing.toml"\nseeds', "recipe: file 'missing"),
     (
