@@ -28,11 +28,13 @@ def random_recipe(tmp_path: Path) -> Path:
 
 
 def test_bench_json_rows_in_the_order_given(cli, random_recipe: Path) -> None:
-    code, out, _ = cli(
+    code, out, err = cli(
         "bench", str(MICRO), str(random_recipe), "--json", "--repeats", "2", "--warmup", "0"
     )
     assert code == 0
     dense, rand = (json.loads(line) for line in out.splitlines())
+    # Progress goes to stderr, counting every timed forward: 2 recipes x 2 repeats.
+    assert "bench" in err and "4/4" in err
     assert (dense["strategy"], rand["strategy"]) == ("dense", "random")
     assert (dense["name"], rand["name"]) == ("micro", "micro-random")
     for row in (dense, rand):

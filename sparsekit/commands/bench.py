@@ -52,7 +52,7 @@ def run(args: argparse.Namespace) -> int:
         warmup=args.warmup,
         checkpoint=args.checkpoint,
         device=args.device,
-        progress=not args.json,
+        progress=True,  # on stderr: --json's lines on stdout stay clean
     )
     if args.json:
         for row in rows:
