@@ -8,6 +8,7 @@ Validation always walks the scenes in order.
 
 from __future__ import annotations
 
+from collections import Counter
 from collections.abc import Iterator
 from typing import Any
 
@@ -28,10 +29,28 @@ from sparsekit.data.config import AugmentConfig, DataConfig
 from sparsekit.data.scene import SceneRecord
 from sparsekit.errors import UserError
 
+JPEG_START, JPEG_END = b"\xff\xd8", b"\xff\xd9"
+
 
 def read_image(path: str, *, key: str) -> np.ndarray:
-    """An RGB uint8 image `[H, W, 3]`; a missing or unreadable file is a UserError."""
-    bgr = cv2.imread(path, cv2.IMREAD_COLOR)
+    """An RGB uint8 image `[H, W, 3]`; a missing, unreadable or truncated file is a UserError.
+
+    A JPEG cut short (a copy or download that stopped) still decodes, its missing rows grey,
+    with only libjpeg's warning on stderr: one whose data does not end in the end-of-image
+    marker is refused instead (trailing zero padding allowed).
+    """
+    try:
+        data = np.fromfile(path, np.uint8)
+    except OSError:
+        data = None
+    raw = data.tobytes() if data is not None else b""
+    if raw.startswith(JPEG_START) and not raw.rstrip(b"\0").endswith(JPEG_END):
+        raise UserError(
+            "is a truncated JPEG (its data ends before the end-of-image marker FF D9)",
+            file=path,
+            key=key,
+        )
+    bgr = cv2.imdecode(data, cv2.IMREAD_COLOR) if data is not None and data.size else None
     if bgr is None:
         raise UserError("missing or unreadable image", file=path, key=key)
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
@@ -71,13 +90,16 @@ class MultiViewDataset(Dataset):
         key = scene.sample_tokens[f]
         arrays = [read_image(p, key=f"sample {key}") for p in scene.image_paths[f]]
         intrinsics = scene.intrinsics[f]
-        src_hw = arrays[0].shape[:2]
+        # One resize and crop serves all views of a sample. The size most views share is the
+        # sample's (the first view's on a tie), so the odd image is the one named.
+        sizes = Counter(a.shape[:2] for a in arrays)
+        src_hw, count = sizes.most_common(1)[0]
         for path, array in zip(scene.image_paths[f], arrays, strict=True):
-            if array.shape[:2] != src_hw:  # one resize and crop serves all views of a sample
+            if array.shape[:2] != src_hw:
                 raise UserError(
-                    f"is {array.shape[1]}x{array.shape[0]} pixels where the sample's first "
-                    f"camera image is {src_hw[1]}x{src_hw[0]}; every camera image of a sample "
-                    "must have one size",
+                    f"is {array.shape[1]}x{array.shape[0]} pixels where {count} of the "
+                    f"sample's {len(arrays)} camera images are {src_hw[1]}x{src_hw[0]}; every "
+                    "camera image of a sample must have one size",
                     file=path,
                     key=f"sample {key}",
                 )

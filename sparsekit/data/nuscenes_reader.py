@@ -45,6 +45,8 @@ MAX_TIMESTAMP = 2**53  # microseconds (about the year 2255)
 # far above that keeps every value derived from positions, sizes and speeds finite (the batch
 # format's float32 boxes and calibrations, squared distances), where 1e308 overflowed them.
 MAX_METRES = 1e6
+# The smallest size float32 holds as a normal number: below it a box's size is 0 in the batch.
+MIN_METRES = float(np.finfo(np.float32).tiny)
 # v1.0-mini's scenes and the two the devkit's split (utils/splits.py) holds out as mini_val.
 MINI_SCENES = frozenset(
     f"scene-{n:04d}" for n in (61, 103, 553, 655, 757, 796, 916, 1077, 1094, 1100)
@@ -286,9 +288,10 @@ def _box(
     key = f"sample_annotation {ann['token']}"
     size = np.asarray(ann["size"], dtype=np.float64)
     centre = np.asarray(ann["translation"], dtype=np.float64)
-    if np.any(size <= 0):
+    if np.any(size < MIN_METRES):
         raise UserError(
-            f"size {ann['size']} has a non-positive entry; sizes are [w, l, h] > 0",
+            f"size {ann['size']} has an entry below {MIN_METRES:.3g} m (non-positive, or 0 in "
+            "the batch's float32 boxes); sizes are [w, l, h] > 0",
             file=t.path("sample_annotation"),
             key=key,
         )

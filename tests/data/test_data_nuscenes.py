@@ -9,6 +9,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import torch
 
 from sparsekit.data.loader import MultiViewDataset
 from sparsekit.data.nuscenes_format import TABLES, export_nuscenes
@@ -109,7 +110,38 @@ def test_corrupt_image_names_the_file_and_sample_when_loaded(exported, tmp_path)
     assert err.value.file == str(victim) and scenes[0].sample_tokens[0] in err.value.key
 
 
-@pytest.mark.parametrize("size", [[1.0, float("nan"), 1.0], [1.0, 0.0, 1.0], [-2.0, 4.0, 1.5]])
+def test_truncated_jpeg_is_refused_where_padding_after_its_end_is_read(exported, tmp_path):
+    # Cut at half, libjpeg decodes the rest as grey with only a warning; cut at its last two
+    # bytes (the end-of-image marker) it decodes whole. Both are refused; zeros after the
+    # marker (padding some writers add) are not a cut.
+    root = copy_of(exported, tmp_path)
+    scenes = read_nuscenes(root, "v1.0-mini")
+    victim = Path(scenes[0].image_paths[0][1])
+    data = victim.read_bytes()
+    assert data.endswith(b"\xff\xd9")
+    whole = MultiViewDataset(scenes, (64, 176))[0]["images"]
+    victim.write_bytes(data + bytes(16))
+    assert torch.equal(MultiViewDataset(scenes, (64, 176))[0]["images"], whole)
+    for cut in (data[: len(data) // 2], data[:-2]):
+        victim.write_bytes(cut)
+        with pytest.raises(UserError, match="truncated JPEG") as err:
+            MultiViewDataset(scenes, (64, 176))[0]
+        assert err.value.file == str(victim) and scenes[0].sample_tokens[0] in err.value.key
+    victim.write_bytes(b"")
+    with pytest.raises(UserError, match="unreadable image"):
+        MultiViewDataset(scenes, (64, 176))[0]
+
+
+@pytest.mark.parametrize(
+    "size",
+    [
+        [1.0, float("nan"), 1.0],
+        [1.0, 0.0, 1.0],
+        [-2.0, 4.0, 1.5],
+        [1.0, 1e-300, 1.0],
+        [1e-39, 1, 1],
+    ],
+)
 def test_bad_box_size_names_the_annotation(exported, tmp_path, size):
     root = copy_of(exported, tmp_path)
     token = {}
@@ -122,6 +154,22 @@ def test_bad_box_size_names_the_annotation(exported, tmp_path, size):
     with pytest.raises(UserError) as err:
         read_nuscenes(root, "v1.0-mini")
     assert err.value.file.endswith("sample_annotation.json") and token["t"] in err.value.key
+    if all(v == v for v in size):  # the nan is caught earlier, as not a number
+        assert err.value.message.startswith(f"size {size} has an entry below 1.18e-38 m")
+
+
+def test_small_but_representable_box_size_is_read(exported, tmp_path):
+    # A centimetre-thin box, and one at float32's smallest normal size: both stay positive.
+    root = copy_of(exported, tmp_path)
+    tiny = float(np.finfo(np.float32).tiny)
+
+    def thin(rows):
+        rows[3]["size"] = [0.01, rows[3]["size"][1], tiny]
+
+    edit_table(root, "sample_annotation", thin)
+    scenes = read_nuscenes(root, "v1.0-mini")
+    sizes = np.concatenate([b[:, 3:6] for s in scenes for b in s.boxes])
+    assert np.float32(tiny) in sizes and np.float32(0.01) in sizes
 
 
 def test_unknown_category_is_named(exported, tmp_path):
@@ -248,16 +296,22 @@ def test_large_images_are_resized_to_the_width_and_cropped_from_the_top(exported
     assert (large["images"] - small["images"]).abs().mean() < 0.05
 
 
-def test_a_camera_image_of_another_size_names_the_file_and_sample_when_loaded(exported, tmp_path):
+@pytest.mark.parametrize("view", [3, 0])
+def test_a_camera_image_of_another_size_names_the_file_and_sample_when_loaded(
+    exported, tmp_path, view
+):
+    # The first camera's image is the odd one too: the size the other five share is the
+    # sample's, so the message names that image, not the second.
     root = copy_of(exported, tmp_path)
     scenes = read_nuscenes(root, "v1.0-mini")
-    victim = Path(scenes[0].image_paths[0][3])
+    victim = Path(scenes[0].image_paths[0][view])
     h, w = cv2.imread(str(victim)).shape[:2]
     cv2.imwrite(str(victim), np.zeros((2 * h, 2 * w, 3), np.uint8))
     with pytest.raises(UserError) as err:
         MultiViewDataset(scenes, (64, 176))[0]
     assert err.value.file == str(victim) and scenes[0].sample_tokens[0] in err.value.key
+    views = len(scenes[0].image_paths[0])
     assert err.value.message == (
-        f"is {2 * w}x{2 * h} pixels where the sample's first camera image is {w}x{h}; every "
-        "camera image of a sample must have one size"
+        f"is {2 * w}x{2 * h} pixels where {views - 1} of the sample's {views} camera images are "
+        f"{w}x{h}; every camera image of a sample must have one size"
     )
