@@ -48,6 +48,19 @@ def describe_error(err: BaseException, *, inside: str | None = None) -> str:
     return text
 
 
+def not_utf8(err: UnicodeDecodeError) -> str:
+    """Where a file read as UTF-8 is not: `byte 0xe9 at line 2 (byte offset 40) is no UTF-8
+    character`, or that it is UTF-16."""
+    data = err.object
+    if data.startswith((b"\xff\xfe", b"\xfe\xff")):
+        return "it is UTF-16: it starts with a UTF-16 byte-order mark"
+    line = data.count(b"\n", 0, err.start) + 1
+    return (
+        f"byte 0x{data[err.start]:02x} at line {line} (byte offset {err.start}) is no UTF-8 "
+        "character"
+    )
+
+
 def check_out_folder(out: Path) -> None:
     """`--out` names a folder, or nothing yet: not a file, nor a path below one."""
     if out.exists() and not out.is_dir():

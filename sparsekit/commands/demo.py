@@ -26,8 +26,9 @@ def run(args: argparse.Namespace) -> int:
     from sparsekit.commands.grid import publish
     from sparsekit.grid.expand import load_grid
     from sparsekit.grid.runner import GridOptions, run_grid
+    from sparsekit.recipe.load import file_state
 
-    if not args.grid.is_file():
+    if file_state(args.grid) == "not found":  # a folder or a FIFO: reading it names which
         raise UserError("demo grid not found; run from a sparsekit checkout", file=str(args.grid))
     grid = load_grid(args.grid, args.overrides, out=args.out)
     resume = args.out.is_dir() and any(args.out.iterdir())

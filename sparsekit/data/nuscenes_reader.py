@@ -10,7 +10,6 @@ devkit derives them (centre difference of the neighbouring annotations, at most 
 
 from __future__ import annotations
 
-import json
 import math
 import warnings
 from pathlib import Path
@@ -24,7 +23,8 @@ from sparsekit.data.config import DataConfig
 from sparsekit.data.nuscenes_format import CATEGORY_TO_CLASS, VAL_PREFIX
 from sparsekit.data.poses import invert, matrix_yaw, quaternion_matrix, transform, wrap_angle
 from sparsekit.data.scene import ATTRIBUTES, FUTURE_STEPS, SceneRecord
-from sparsekit.errors import RecipeKeyError, UserError
+from sparsekit.errors import RecipeKeyError, UserError, not_utf8
+from sparsekit.strict_json import parse_json
 
 REQUIRED = (
     "attribute",
@@ -208,10 +208,16 @@ class Tables:
         if not path.exists():
             raise UserError("missing nuScenes table", file=str(path), key=name)
         try:
-            with open(path) as f:
-                rows = json.load(f)
-        except (OSError, ValueError) as err:
+            text = path.read_text(encoding="utf-8")
+        except UnicodeDecodeError as err:
+            raise UserError(
+                f"unreadable JSON: not UTF-8: {not_utf8(err)}; save it as UTF-8",
+                file=str(path),
+                key=name,
+            ) from None
+        except OSError as err:
             raise UserError(f"unreadable JSON: {err}", file=str(path), key=name) from None
+        rows = parse_json(text, file=str(path), key=name, invalid="unreadable JSON")
         if not isinstance(rows, list):
             raise UserError("expected a JSON list of records", file=str(path), key=name)
         check_records(rows, name, str(path))

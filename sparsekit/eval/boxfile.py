@@ -27,10 +27,7 @@ scanned box by box to name the culprit.
 
 from __future__ import annotations
 
-import json
 import math
-import re
-import sys
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, fields, replace
 from itertools import chain
@@ -40,7 +37,8 @@ from typing import Any
 import numpy as np
 
 from sparsekit.classes import DETECTION_CLASSES
-from sparsekit.errors import UserError
+from sparsekit.errors import UserError, not_utf8
+from sparsekit.strict_json import parse_json
 
 ATTRIBUTE_NAMES: tuple[str, ...] = (
     "pedestrian.moving",
@@ -131,77 +129,16 @@ def read_json(source: Source, what: str) -> tuple[str, Mapping[str, Any]]:
         raise UserError(f"no such {what} file", file=path) from None
     except IsADirectoryError:
         raise UserError(f"is a directory, expected a {what} JSON file", file=path) from None
-    except UnicodeDecodeError:
-        raise UserError("not a UTF-8 text file", file=path) from None
+    except UnicodeDecodeError as err:
+        raise UserError(
+            f"not a UTF-8 text file: {not_utf8(err)}; save it as UTF-8", file=path
+        ) from None
     except OSError as err:
         raise UserError(f"cannot read the {what} file ({err.strerror})", file=path) from None
-    try:
-        data = json.loads(text, object_pairs_hook=_unique_keys)
-    except json.JSONDecodeError as err:
-        raise UserError(
-            f"invalid JSON at line {err.lineno} column {err.colno}: {err.msg}", file=path
-        ) from None
-    except _DuplicateKeyError:
-        raise UserError(
-            "repeated in its object; give each key once (JSON readers keep only the last)",
-            file=path,
-            key=_first_repeated_key(json.loads(text, object_pairs_hook=_Pairs)),
-        ) from None
-    except RecursionError:
-        raise UserError("invalid JSON: nested too deeply to read", file=path) from None
-    except ValueError:  # an integer of more digits than Python converts
-        raise UserError(_long_integer(text), file=path) from None
+    data = parse_json(text, file=path)
     if not isinstance(data, dict):
         raise UserError(f"expected a JSON object, got {type(data).__name__}", file=path)
     return path, data
-
-
-class _DuplicateKeyError(Exception):
-    """An object of the JSON text repeats a key."""
-
-
-class _Pairs(list):
-    """A JSON object as its (key, value) pairs, repeated keys kept."""
-
-
-def _unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
-    obj = dict(pairs)
-    if len(obj) != len(pairs):
-        raise _DuplicateKeyError
-    return obj
-
-
-def _first_repeated_key(node: Any, path: str = "") -> str | None:
-    """The path (`results.TOKEN[0].size`) of the first repeated key in a tree of `_Pairs`."""
-    if isinstance(node, _Pairs):
-        seen: set[str] = set()
-        for key, _ in node:
-            if key in seen:
-                return f"{path}.{key}" if path else key
-            seen.add(key)
-        children = [(f"{path}.{key}" if path else key, value) for key, value in node]
-    elif isinstance(node, list):
-        children = [(f"{path}[{i}]", value) for i, value in enumerate(node)]
-    else:
-        return None
-    return next(
-        (found for at, value in children if (found := _first_repeated_key(value, at))), None
-    )
-
-
-def _long_integer(text: str) -> str:
-    """Where `text` holds an integer longer than Python converts, as an error message."""
-    limit = sys.get_int_max_str_digits()
-    found = re.search(rf"(?<![\w.\"])-?\d{{{limit + 1},}}", text)
-    if found is None:  # pragma: no cover - the limit is the only ValueError json.loads raises
-        return f"invalid JSON: an integer of more than {limit} digits"
-    line = text.count("\n", 0, found.start()) + 1
-    column = found.start() - (text.rfind("\n", 0, found.start()) + 1) + 1
-    digits = len(found.group().lstrip("-"))
-    return (
-        f"invalid JSON at line {line} column {column}: an integer of {digits} digits; "
-        f"at most {limit}"
-    )
 
 
 def load_box_file(source: Source, *, predictions: bool) -> BoxFile:

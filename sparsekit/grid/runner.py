@@ -161,12 +161,12 @@ MACHINE_LOCAL = frozenset({"train.init", "data.cache_dir"})
 def check_same_recipe(folder: Path, recipe: Recipe) -> None:
     """A run folder started by an earlier attempt must hold the same recipe (checkpoint and
     scene-cache paths aside), else resuming it would mix two configurations."""
-    from sparsekit.train.same_run import first_difference
+    from sparsekit.train.same_run import first_difference, read_stored_recipe
 
     path = folder / "recipe.toml"
     if not path.is_file():
         return
-    stored = tomllib.loads(path.read_text(encoding="utf-8"))
+    stored = read_stored_recipe(path, "delete the run folder to redo the run")
     if first_difference(stored, tomllib.loads(recipe.to_toml()), MACHINE_LOCAL) is not None:
         raise UserError(
             "this run folder holds another recipe (the grid or --set changed since it was "

@@ -3,22 +3,33 @@
 from __future__ import annotations
 
 import json
+import stat
 import tomllib
 from pathlib import Path
 from typing import Any
 
-from sparsekit.errors import UserError
+from sparsekit.errors import UserError, not_utf8
 
 
 def read_toml(path: Path) -> dict[str, Any]:
     """One TOML file as a table; missing files and syntax errors are user errors."""
+    special = special_file(path)
+    if special is not None:
+        raise UserError(
+            f"is {special}, not a file; give the path of a UTF-8 TOML file", file=str(path)
+        )
     try:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise UserError(
             "file not found; give the path of an existing TOML file", file=str(path)
         ) from None
-    except (IsADirectoryError, PermissionError, UnicodeDecodeError) as err:
+    except UnicodeDecodeError as err:
+        raise UserError(
+            f"cannot read (UnicodeDecodeError); give a UTF-8 TOML file ({not_utf8(err)})",
+            file=str(path),
+        ) from None
+    except (IsADirectoryError, PermissionError) as err:
         raise UserError(
             f"cannot read ({err.__class__.__name__}); give a UTF-8 TOML file", file=str(path)
         ) from None
@@ -27,10 +38,37 @@ def read_toml(path: Path) -> dict[str, Any]:
             f"cannot read ({err.strerror or err}); give the path of a UTF-8 TOML file",
             file=str(path),
         ) from None
+    if text.startswith("\ufeff"):
+        raise UserError(
+            "starts with a byte-order mark (U+FEFF), which TOML does not allow; save the file "
+            "as UTF-8 without a BOM",
+            file=str(path),
+        )
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
         raise UserError(f"TOML syntax error: {err}; fix the syntax there", file=str(path)) from None
+    except RecursionError:
+        raise UserError(
+            "TOML nested too deeply to read; a recipe nests tables and arrays a few levels deep",
+            file=str(path),
+        ) from None
+
+
+def special_file(path: Path) -> str | None:
+    """What `path` is when it exists but is neither a regular file nor a folder (a FIFO, which
+    reading would wait on for ever, or a device or socket); None otherwise."""
+    try:
+        mode = path.stat().st_mode
+    except (OSError, ValueError):  # missing, a loop, a NUL: reading names why
+        return None
+    if stat.S_ISFIFO(mode):
+        return "a named pipe (FIFO) or a process substitution"
+    if stat.S_ISCHR(mode) or stat.S_ISBLK(mode):
+        return "a device"
+    if stat.S_ISSOCK(mode):
+        return "a socket"
+    return None
 
 
 def deep_merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
@@ -62,6 +100,11 @@ def resolve_chain(path: Path, _seen: tuple[Path, ...] = ()) -> dict[str, Any]:
     `base` (and `[train] init`) are paths relative to the file that names them. Cycles are
     rejected.
     """
+    special = special_file(path)
+    if special is not None:  # before resolving: /dev/fd/N resolves to a name that is no file
+        raise UserError(
+            f"is {special}, not a file; give the path of a UTF-8 TOML file", file=str(path)
+        )
     try:
         path = path.resolve()
     except (OSError, RuntimeError) as err:  # Python 3.11 raises RuntimeError at a symlink loop
@@ -113,7 +156,8 @@ def file_state(path: Path) -> str:
             return "is a folder"
         if path.is_symlink():  # is_file follows links: a dangling one or a loop reads as missing
             return "is a symbolic link to nothing (dangling, or a loop)"
-        return "not found"
+        special = special_file(path)
+        return f"is {special}, not a file" if special else "not found"
     except OSError as err:
         return f"cannot be looked at ({err.strerror or err})"
 
@@ -134,7 +178,22 @@ def parse_override(text: str) -> tuple[list[str], Any]:
     try:
         value = tomllib.loads(f"v = {raw.strip()}")["v"]
     except tomllib.TOMLDecodeError:
+        if raw.strip()[0] in "[{\"'":
+            # Meant as an array, table or quoted string: read as plain text it would be set
+            # silently, brackets and quotes included.
+            raise UserError(
+                f"{text!r}: the value starts like a TOML array, table or string but is not "
+                "valid TOML; close its brackets and quotes, or quote a string that starts with "
+                "one (KEY='[...')",
+                file="--set",
+            ) from None
         value = raw.strip()
+    except RecursionError:
+        raise UserError(
+            f"{key.strip()}=...: the value is nested too deeply to read; give a value a few "
+            "levels deep",
+            file="--set",
+        ) from None
     return keys, value
 
 

@@ -13,6 +13,7 @@ from sparsekit import registry
 from sparsekit.errors import PluginError, UserError, describe_error
 from sparsekit.model.detector import Detector
 from sparsekit.recipe import Recipe
+from sparsekit.recipe.load import special_file
 from sparsekit.sparsity import DetectorSpec
 
 log = logging.getLogger(__name__)
@@ -66,7 +67,9 @@ def read_checkpoint(path: Path) -> dict[str, Any]:
             file=str(path),
         )
     if not path.is_file():
-        raise UserError("checkpoint not found; give the path of a .pt file", file=str(path))
+        special = special_file(path)  # a FIFO: reading it would wait for a writer
+        what = f"is {special}, not a file" if special else "checkpoint not found"
+        raise UserError(f"{what}; give the path of a .pt file", file=str(path))
     # torch warns about a file it then refuses (a pickle of another protocol): its warnings
     # are shown only when the file loads, so that a refusal stays one line.
     with warnings.catch_warnings(record=True) as caught:
@@ -115,7 +118,14 @@ def read_checkpoint(path: Path) -> dict[str, Any]:
             file=str(path),
             key=bad,
         )
-    bad = next((k for k, v in state.items() if not torch.isfinite(v).all()), None)
+    bad = next((k for k, v in state.items() if v.is_meta), None)
+    if bad is not None:
+        raise UserError(
+            f"holds a tensor without values (on the meta device); {_VALID_CHECKPOINT}",
+            file=str(path),
+            key=bad,
+        )
+    bad = next((k for k, v in state.items() if not _finite(v)), None)
     if bad is not None:
         raise UserError(
             "holds NaN or infinite values (weights of a diverged run?); give a checkpoint of "
@@ -124,6 +134,14 @@ def read_checkpoint(path: Path) -> dict[str, Any]:
             key=bad,
         )
     return data
+
+
+def _finite(tensor: torch.Tensor) -> bool:
+    """Whether every value is finite; torch has no `isfinite` for some 8-bit floats."""
+    try:
+        return bool(torch.isfinite(tensor).all())
+    except (NotImplementedError, RuntimeError):
+        return bool(torch.isfinite(tensor.float()).all())
 
 
 def _kind(dtype: torch.dtype) -> str:

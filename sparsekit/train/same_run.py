@@ -59,15 +59,20 @@ def check_same_run(out: Path, recipe: Recipe) -> None:
     path = out / "recipe.toml"
     if not path.is_file():
         return
+    stored = read_stored_recipe(path, "restore it to resume the run, or give a new --out")
+    refuse_other_run(stored, recipe, path)
+
+
+def read_stored_recipe(path: Path, remedy: str) -> dict[str, Any]:
+    """The resolved recipe a run folder keeps (`recipe.toml`); one that cannot be read is a
+    user error naming it, with `remedy`."""
     try:
-        stored = tomllib.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as err:
+        return tomllib.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError, RecursionError) as err:
         raise UserError(
-            f"cannot read the recipe this run was started with ({type(err).__name__}); restore "
-            "it to resume the run, or give a new --out",
+            f"cannot read the recipe this run was started with ({type(err).__name__}); {remedy}",
             file=str(path),
         ) from None
-    refuse_other_run(stored, recipe, path)
 
 
 def check_same_checkpoint_run(path: Path, stored: Any, recipe: Recipe) -> None:
