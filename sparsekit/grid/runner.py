@@ -155,7 +155,7 @@ def pretrained_checkpoint(grid: Grid, out: Path, nproc: int) -> Path:
 
 # Recipe keys that name places on this machine (the checkpoint a row starts from, the scene
 # cache), not what the run computes: a copied or moved grid folder resumes with other ones.
-MACHINE_LOCAL = frozenset({"train.init", "data.cache_dir"})
+MACHINE_LOCAL = frozenset({"train.init", "train.backbone_init", "data.cache_dir"})
 
 
 def check_same_recipe(folder: Path, recipe: Recipe) -> None:

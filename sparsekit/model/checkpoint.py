@@ -60,9 +60,14 @@ class LoadReport:
 
 def read_state_dict(path: str | Path) -> dict[str, Tensor]:
     """The tensors of a `.safetensors` or `.pth` checkpoint, unwrapped from `{"model": ...}`."""
+    from sparsekit.recipe.load import file_state  # sparsekit.recipe imports the model configs
+
     path = Path(path)
     if not path.is_file():
-        raise UserError("checkpoint file not found", file=str(path))
+        raise UserError(
+            f"checkpoint file {file_state(path)}; give the path of a .safetensors or .pth file",
+            file=str(path),
+        )
     state: Any
     try:
         if path.suffix == ".safetensors":
@@ -81,7 +86,29 @@ def read_state_dict(path: str | Path) -> dict[str, Tensor]:
         state = inner
     if not isinstance(state, dict) or not all(isinstance(v, Tensor) for v in state.values()):
         raise UserError("checkpoint holds no state dict of tensors", file=str(path))
+    for key, value in state.items():
+        if value.is_meta:
+            raise UserError(
+                "holds a tensor without values (on the meta device); give a checkpoint saved "
+                "from trained weights",
+                file=str(path),
+                key=key,
+            )
+        if not all_finite(value):
+            raise UserError(
+                "holds NaN or infinite values; give a checkpoint of finite weights",
+                file=str(path),
+                key=key,
+            )
     return {_timm_name(k): v for k, v in state.items()}
+
+
+def all_finite(tensor: Tensor) -> bool:
+    """Whether every value is finite; torch has no `isfinite` for some 8-bit floats."""
+    try:
+        return bool(torch.isfinite(tensor).all())
+    except (NotImplementedError, RuntimeError):
+        return bool(torch.isfinite(tensor.float()).all())
 
 
 def _timm_name(key: str) -> str:
@@ -254,6 +281,7 @@ def _first(*values: Tensor | None) -> Tensor | None:
 
 __all__ = [
     "LoadReport",
+    "all_finite",
     "load_eva02",
     "read_state_dict",
     "resize_patch_kernel",

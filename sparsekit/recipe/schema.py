@@ -115,14 +115,16 @@ def recipe_from_table(data: dict[str, Any], *, file: str) -> Recipe:
     check_seed(values.get("seed", 0), file=file, key="seed")
     check_seed(values["data"].seed, file=file, key="data.seed")
     recipe = Recipe(**values, source=file)
-    if recipe.train.init:
+    for key in ("init", "backbone_init"):
+        if not getattr(recipe.train, key):
+            continue
         # Written out absolute, so the resolved recipe in a run folder still finds it.
-        init = recipe.resolve_path(recipe.train.init)
+        path = recipe.resolve_path(getattr(recipe.train, key))
         try:
-            init = init.resolve()
+            path = path.resolve()
         except (OSError, RuntimeError):  # a symlink loop: left for loading it to name
-            init = init.absolute()
-        recipe.train.init = str(init)
+            path = path.absolute()
+        setattr(recipe.train, key, str(path))
     return recipe
 
 

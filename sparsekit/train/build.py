@@ -11,6 +11,7 @@ import torch
 
 from sparsekit import registry
 from sparsekit.errors import PluginError, UserError, describe_error
+from sparsekit.model.checkpoint import all_finite, load_eva02
 from sparsekit.model.detector import Detector
 from sparsekit.recipe import Recipe
 from sparsekit.recipe.load import special_file
@@ -125,7 +126,7 @@ def read_checkpoint(path: Path) -> dict[str, Any]:
             file=str(path),
             key=bad,
         )
-    bad = next((k for k, v in state.items() if not _finite(v)), None)
+    bad = next((k for k, v in state.items() if not all_finite(v)), None)
     if bad is not None:
         raise UserError(
             "holds NaN or infinite values (weights of a diverged run?); give a checkpoint of "
@@ -136,14 +137,6 @@ def read_checkpoint(path: Path) -> dict[str, Any]:
     return data
 
 
-def _finite(tensor: torch.Tensor) -> bool:
-    """Whether every value is finite; torch has no `isfinite` for some 8-bit floats."""
-    try:
-        return bool(torch.isfinite(tensor).all())
-    except (NotImplementedError, RuntimeError):
-        return bool(torch.isfinite(tensor.float()).all())
-
-
 def _kind(dtype: torch.dtype) -> str:
     """What a tensor's values are: bool, integer, floating or complex numbers."""
     if dtype == torch.bool:
@@ -151,6 +144,14 @@ def _kind(dtype: torch.dtype) -> str:
     if dtype.is_complex:
         return "complex"
     return "floating" if dtype.is_floating_point else "integer"
+
+
+def load_backbone(detector: Detector, path: Path) -> set[str]:
+    """Initialise the ViT from an EVA-02 checkpoint (`train.backbone_init`); returns the
+    detector's names of the entries it provided (those `init_lr_scale` slows)."""
+    report = load_eva02(detector.backbone, path)
+    missing = set(report.missing)
+    return {f"backbone.{k}" for k in detector.backbone.state_dict() if k not in missing}
 
 
 def load_weights(detector: Detector, path: Path, *, trained: bool = False) -> set[str]:

@@ -23,9 +23,15 @@ class TrainConfig:
         grad_clip: max gradient norm (0 disables clipping).
         bf16: autocast the forward pass to bfloat16.
         init: checkpoint to start from (a path relative to the recipe, or empty for scratch).
-        init_lr_scale: learning-rate multiplier of the parameters `init` provides; those it
-            lacks (a strategy's new scorers) train at the full `lr`. DynamicViT fine-tunes its
-            pretrained backbone at 0.01 of the predictors' rate (`bone_lr_scale`).
+        backbone_init: an EVA-02 checkpoint in timm's layout (`.safetensors`, or `.pth` read
+            with `weights_only=True`) that the ViT starts from, the rest of the detector fresh
+            (`sparsekit.model.checkpoint.load_eva02`: keys mapped, the patch kernel and the
+            position table resized, missing and unexpected keys logged); a path relative to
+            the recipe. Left unread when `init` is set: that checkpoint holds a backbone.
+        init_lr_scale: learning-rate multiplier of the parameters `init` (or `backbone_init`)
+            provides; those it lacks (a strategy's new scorers, or the decoder) train at the
+            full `lr`. DynamicViT fine-tunes its pretrained backbone at 0.01 of the
+            predictors' rate (`bone_lr_scale`); StreamPETR's configs train the backbone at 0.1.
         log_every: steps between `metrics.jsonl` lines.
         checkpoint_every: steps between checkpoints.
         max_minutes: stop early after this much wall-clock training (0: no limit).
@@ -42,6 +48,7 @@ class TrainConfig:
     grad_clip: float = 35.0
     bf16: bool = False
     init: str = ""
+    backbone_init: str = ""
     init_lr_scale: float = 1.0
     log_every: int = 10
     checkpoint_every: int = 200
@@ -72,12 +79,15 @@ class TrainConfig:
         ):
             if getattr(self, key) < 0:
                 raise ValueError(f"{key}: {getattr(self, key)} is negative; use 0 or more")
-        if self.init.startswith("~"):
+        for key in ("init", "backbone_init"):
+            path = getattr(self, key)
+            if not path.startswith("~"):
+                continue
             try:
-                Path(self.init).expanduser()
+                Path(path).expanduser()
             except RuntimeError:
                 raise ValueError(
-                    f"init: {self.init!r} names a home folder this machine does not know; give "
+                    f"{key}: {path!r} names a home folder this machine does not know; give "
                     "the checkpoint's path relative to the recipe, or an absolute one"
                 ) from None
         for key in ("threads", "workers"):

@@ -18,7 +18,7 @@ from tqdm import tqdm
 from sparsekit.errors import UserError
 from sparsekit.model.detector import Detector
 from sparsekit.recipe import Recipe, atomic_write_text
-from sparsekit.train.build import build_detector, load_weights, read_checkpoint
+from sparsekit.train.build import build_detector, load_backbone, load_weights, read_checkpoint
 from sparsekit.train.checkpoint import (
     remove_stale_temps,
     restore_rng_state,
@@ -104,6 +104,8 @@ class Trainer:
         loaded: set[str] = set()
         if cfg.init:
             loaded = load_weights(self.model, recipe.resolve_path(cfg.init))
+        elif cfg.backbone_init:
+            loaded = load_backbone(self.model, recipe.resolve_path(cfg.backbone_init))
         self.teacher = self.build_teacher() if self.model.strategy.wants_teacher else None
         self.net: nn.Module = self.model
         if world.size > 1:

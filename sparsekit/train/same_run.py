@@ -34,6 +34,8 @@ RESUMABLE_KEYS = frozenset(
         # grid resume allows. A checkpoint of other weight names would split the parameter
         # groups of init_lr_scale otherwise; last.pt's optimiser state then does not fit them.
         "train.init",
+        # Read only for the first weights, as train.init.
+        "train.backbone_init",
         # Where the synthetic scenes are cached; what is generated depends on the data keys.
         "data.cache_dir",
     }

@@ -1,6 +1,8 @@
 """Loading timm-layout EVA-02 state dicts (built here, never downloaded) into SparseViT."""
 
 import logging
+import os
+from pathlib import Path
 
 import pytest
 import torch
@@ -170,3 +172,84 @@ def test_missing_and_unreadable_files_are_user_errors(tmp_path):
     bad.write_text("not a checkpoint")
     with pytest.raises(UserError, match="bad.pth: cannot read checkpoint"):
         load_eva02(SparseViT(config()), bad)
+
+
+def test_nan_meta_and_pipe_checkpoints_are_named(tmp_path):
+    sd = timm_eva02()
+    sd["blocks.1.attn.proj.weight"][0, 0] = float("nan")
+    nan = tmp_path / "nan.pth"
+    torch.save(sd, nan)
+    with pytest.raises(UserError, match="NaN or infinite") as err:
+        load_eva02(SparseViT(config()), nan)
+    assert err.value.key == "blocks.1.attn.proj.weight"
+    meta = tmp_path / "meta.pth"
+    torch.save({**timm_eva02(), "pos_embed": torch.empty(1, 257, DIM, device="meta")}, meta)
+    with pytest.raises(UserError, match="without values") as err:
+        load_eva02(SparseViT(config()), meta)
+    assert err.value.key == "pos_embed"
+    fifo = tmp_path / "pipe.pth"
+    os.mkfifo(fifo)
+    with pytest.raises(UserError, match="named pipe"):  # reading would wait for a writer
+        load_eva02(SparseViT(config()), fifo)
+
+
+MICRO = Path(__file__).parents[1] / "train" / "micro.toml"
+# The micro recipe's ViT in EVA-02's shape (SwiGLU with sub-LN, a patch stem), so that
+# `timm_eva02` fits it.
+EVA_SHAPED = ["model.vit.mlp='swiglu'", f"model.vit.mlp_ratio={HIDDEN / DIM}",
+              "model.vit.mlp_norm=true", "model.vit.stem='patch'"]  # fmt: skip
+
+
+def trainer_of(recipe, out):
+    from sparsekit.train.distributed import World
+    from sparsekit.train.loop import Trainer
+
+    return Trainer(recipe, out, lambda *_: iter(()), World(0, 1))
+
+
+def test_train_backbone_init_starts_the_vit_from_eva02_at_init_lr_scale(tmp_path):
+    from sparsekit.recipe import load_recipe
+
+    sd = timm_eva02()
+    save_file(sd, str(tmp_path / "eva02.safetensors"))
+    (tmp_path / "r.toml").write_text(
+        f'base = "{MICRO}"\n[train]\nbackbone_init = "eva02.safetensors"\ninit_lr_scale = 0.1\n'
+    )
+    recipe = load_recipe(tmp_path / "r.toml", EVA_SHAPED)
+    assert recipe.train.backbone_init == str(tmp_path / "eva02.safetensors")  # made absolute
+    trainer = trainer_of(recipe, tmp_path / "run")
+    ours = trainer.model.state_dict()
+    assert torch.equal(ours["backbone.blocks.1.norm2.weight"], sd["blocks.1.norm2.weight"])
+    assert torch.equal(ours["backbone.patch_embed.proj.bias"], sd["patch_embed.proj.bias"])
+    lrs = {
+        name: group["lr"]
+        for group in trainer.optimizer.param_groups
+        for p in group["params"]
+        for name, q in trainer.model.named_parameters()
+        if p is q
+    }
+    assert lrs["backbone.blocks.0.attn.qkv.weight"] == pytest.approx(recipe.train.lr * 0.1)
+    assert lrs["decoder.layers.0.ffn.0.weight"] == pytest.approx(recipe.train.lr)
+
+
+def test_train_init_wins_over_backbone_init(tmp_path):
+    from sparsekit.recipe import load_recipe
+
+    save_file(timm_eva02(), str(tmp_path / "eva02.safetensors"))
+    dense = trainer_of(load_recipe(MICRO, EVA_SHAPED), tmp_path / "a").model
+    torch.save({"model": dense.state_dict()}, tmp_path / "dense.pt")
+    sets = [*EVA_SHAPED, f"train.init={tmp_path / 'dense.pt'}",
+            f"train.backbone_init={tmp_path / 'eva02.safetensors'}"]  # fmt: skip
+    model = trainer_of(load_recipe(MICRO, sets), tmp_path / "b").model
+    for key, value in dense.state_dict().items():
+        assert torch.equal(model.state_dict()[key], value), key
+
+
+def test_a_backbone_init_that_does_not_fit_is_one_line_exit_2(cli, tmp_path):
+    save_file(timm_eva02(), str(tmp_path / "eva02.safetensors"))
+    args = ["train", str(MICRO), "--out", str(tmp_path / "run"), "--set"]
+    code, _, err = cli(*args, f"train.backbone_init={tmp_path / 'eva02.safetensors'}")
+    assert code == 2 and len(err.strip().splitlines()) == 1
+    assert "eva02.safetensors" in err and "another architecture" in err
+    code, _, err = cli(*args, f"train.backbone_init={tmp_path / 'none.safetensors'}")
+    assert code == 2 and "none.safetensors: checkpoint file not found" in err
