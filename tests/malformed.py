@@ -7,6 +7,16 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ROOT / "recipes" / "base" / "tiny.toml"
 MICRO = ROOT / "tests" / "grid" / "micro.toml"
+# The commands that write an --out folder, with placeholders for the paths a test fills in.
+OUT_COMMANDS = [
+    ["train", "{recipe}", "--out", "{out}"],
+    ["eval", "{recipe}", "--checkpoint", "c.pt", "--out", "{out}"],
+    ["relevance", "{recipe}", "--out", "{out}"],
+    ["viz", "run", "--sample", "0", "--out", "{out}"],
+    ["data", "export", "{recipe}", "--out", "{out}"],
+    ["grid", "{grid}", "--out", "{out}", "--quiet"],
+    ["grid", "--merge", "{shard}", "--out", "{out}"],
+]
 
 
 def recipe(tmp_path: Path, text: str = "") -> str:
@@ -14,6 +24,18 @@ def recipe(tmp_path: Path, text: str = "") -> str:
     path = tmp_path / "r.toml"
     path.write_text(f'base = "{TINY}"\n{text}', encoding="utf-8")
     return str(path)
+
+
+def export_dataset(root: Path) -> Path:
+    """A nuScenes export of the synthetic world under `root`: one train and one val scene of
+    two frames each."""
+    from sparsekit.cli import main
+
+    tiny = [f"data.cache_dir={root / 'cache'}", "data.train_scenes=1", "data.val_scenes=1"]
+    tiny += ["data.frames_per_scene=2"]
+    sets = [a for s in tiny for a in ("--set", s)]
+    assert main(["data", "export", str(TINY), "--out", str(root / "ds"), *sets]) == 0
+    return root / "ds"
 
 
 def one_error_line(err: str) -> str:

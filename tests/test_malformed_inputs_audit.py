@@ -8,7 +8,7 @@ import shutil
 from pathlib import Path
 
 import pytest
-from malformed import MICRO, TINY, one_error_line, recipe
+from malformed import MICRO, TINY, export_dataset, one_error_line, recipe
 
 # --- recipe values --------------------------------------------------------------------------
 
@@ -208,14 +208,7 @@ def test_export_refuses_to_overwrite_a_dataset(cli, tmp_path):
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory) -> Path:
     """A one-frame nuScenes export of the synthetic world (train and val scene)."""
-    from sparsekit.cli import main
-
-    root = tmp_path_factory.mktemp("nuscenes")
-    tiny = [f"data.cache_dir={root / 'cache'}", "data.train_scenes=1", "data.val_scenes=1"]
-    tiny += ["data.frames_per_scene=2"]
-    sets = [a for s in tiny for a in ("--set", s)]
-    assert main(["data", "export", str(TINY), "--out", str(root / "ds"), *sets]) == 0
-    return root / "ds"
+    return export_dataset(tmp_path_factory.mktemp("nuscenes"))
 
 
 def spoil_first(table: str, change):

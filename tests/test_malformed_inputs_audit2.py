@@ -4,11 +4,12 @@ work starts, and nothing already written is lost."""
 
 from __future__ import annotations
 
+import os
 import shutil
 from pathlib import Path
 
 import pytest
-from malformed import MICRO, ROOT, TINY, one_error_line, recipe
+from malformed import MICRO, OUT_COMMANDS, ROOT, TINY, one_error_line, recipe
 
 
 def usage_error(capsys, *args: str) -> str:
@@ -530,6 +531,12 @@ def test_a_pretrained_checkpoint_that_is_no_checkpoint_fails_before_out_is_touch
         (lambda p: None, "checkpoint not found; give the path of a .pt file"),
         (lambda p: p.write_bytes(b""), "cannot read checkpoint (EOFError)"),
         (lambda p: p.write_text("hello"), "cannot read checkpoint ("),
+        # Reading a named pipe would wait for a writer for ever (audit 6).
+        (
+            os.mkfifo,
+            "is a named pipe (FIFO) or a process substitution, not a file; give the "
+            "path of a .pt file",
+        ),
     ],
 )
 @pytest.mark.parametrize("command", ["eval", "bench", "train"])
@@ -547,6 +554,7 @@ def test_a_checkpoint_that_is_not_one_is_named_by_every_command(
     }[command]
     code, _, err = cli(*args)
     assert code == 2 and one_error_line(err).startswith(f"error: {ckpt}: {message}")
+    assert not out.exists()
     assert not (out / "eval.json").exists() and not (out / "last.pt").exists()
 
 
@@ -613,13 +621,7 @@ def test_a_scene_cache_that_is_a_file_is_named_before_any_scene(
 @pytest.mark.parametrize(
     "args",
     [
-        ["train", "{recipe}", "--out", "{out}"],
-        ["eval", "{recipe}", "--checkpoint", "c.pt", "--out", "{out}"],
-        ["relevance", "{recipe}", "--out", "{out}"],
-        ["viz", "run", "--sample", "0", "--out", "{out}"],
-        ["data", "export", "{recipe}", "--out", "{out}"],
-        ["grid", "{grid}", "--out", "{out}", "--quiet"],
-        ["grid", "--merge", "{shard}", "--out", "{out}"],
+        *OUT_COMMANDS,
         ["bench", "{recipe}", "--sweep", "tokens", "--plot", "{out}/s.png"],
     ],
 )

@@ -11,7 +11,7 @@ import tempfile
 from pathlib import Path
 
 import pytest
-from malformed import MICRO, TINY, one_error_line, recipe
+from malformed import MICRO, OUT_COMMANDS, TINY, export_dataset, one_error_line, recipe
 
 # --- names ----------------------------------------------------------------------------------
 
@@ -62,14 +62,7 @@ def test_a_row_name_ending_in_a_newline_is_refused(cli, tmp_path):
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory) -> Path:
     """A nuScenes export of the synthetic world: one train and one val scene of two frames."""
-    from sparsekit.cli import main
-
-    root = tmp_path_factory.mktemp("nuscenes")
-    tiny = [f"data.cache_dir={root / 'cache'}", "data.train_scenes=1", "data.val_scenes=1"]
-    tiny += ["data.frames_per_scene=2"]
-    sets = [a for s in tiny for a in ("--set", s)]
-    assert main(["data", "export", str(TINY), "--out", str(root / "ds"), *sets]) == 0
-    return root / "ds"
+    return export_dataset(tmp_path_factory.mktemp("nuscenes"))
 
 
 def prepare(cli, root: Path) -> tuple[int, str]:
@@ -160,18 +153,7 @@ def unwritable(monkeypatch):
     monkeypatch.setattr(tempfile, "mkdtemp", refuse)
 
 
-@pytest.mark.parametrize(
-    "args",
-    [
-        ["train", "{recipe}", "--out", "{out}"],
-        ["eval", "{recipe}", "--checkpoint", "c.pt", "--out", "{out}"],
-        ["relevance", "{recipe}", "--out", "{out}"],
-        ["viz", "run", "--sample", "0", "--out", "{out}"],
-        ["data", "export", "{recipe}", "--out", "{out}"],
-        ["grid", "{grid}", "--out", "{out}", "--quiet"],
-        ["grid", "--merge", "{shard}", "--out", "{out}"],
-    ],
-)
+@pytest.mark.parametrize("args", OUT_COMMANDS)
 def test_an_out_that_cannot_be_made_is_named_before_any_work(cli, tmp_path, unwritable, args):
     """Before, each command did its work (or part of it) and died making the folder with a
     traceback."""

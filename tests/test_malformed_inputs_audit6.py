@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from malformed import MICRO, ROOT, TINY, one_error_line, recipe
+from malformed import MICRO, ROOT, TINY, export_dataset, one_error_line, recipe
 
 from sparsekit.errors import UserError
 from sparsekit.train.build import read_checkpoint
@@ -132,22 +132,6 @@ def test_a_demo_grid_that_is_a_folder_is_not_called_missing(cli, tmp_path):
     assert not out.exists()
 
 
-@posix_only
-@pytest.mark.parametrize("command", ["eval", "bench", "train"])
-def test_a_checkpoint_that_is_a_fifo_is_refused_not_waited_on(cli, tmp_path, command):
-    ckpt = tmp_path / "c.pt"
-    os.mkfifo(ckpt)
-    path = recipe(tmp_path)
-    out = tmp_path / "out"
-    args = {
-        "eval": ["eval", path, "--checkpoint", str(ckpt), "--out", str(out)],
-        "bench": ["bench", path, "--checkpoint", str(ckpt)],
-        "train": ["train", path, "--out", str(out), "--set", f"train.init={ckpt}"],
-    }[command]
-    assert refused(cli, *args) == f"error: {ckpt}: {PIPE}; give the path of a .pt file"
-    assert not out.exists()
-
-
 # --- --set values ---------------------------------------------------------------------------
 
 
@@ -205,14 +189,7 @@ def test_a_checkpoint_of_8_bit_floats_is_checked_for_finite_values(tmp_path):
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory) -> Path:
-    from sparsekit.cli import main
-
-    root = tmp_path_factory.mktemp("nuscenes6")
-    tiny = [f"data.cache_dir={root / 'cache'}", "data.train_scenes=1", "data.val_scenes=1"]
-    tiny += ["data.frames_per_scene=2"]
-    sets = [a for s in tiny for a in ("--set", s)]
-    assert main(["data", "export", str(TINY), "--out", str(root / "ds"), *sets]) == 0
-    return root / "ds"
+    return export_dataset(tmp_path_factory.mktemp("nuscenes6"))
 
 
 def prepare_spoilt(cli, tmp_path: Path, dataset: Path, table: str, spoil) -> tuple[str, Path]:
