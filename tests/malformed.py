@@ -17,6 +17,16 @@ OUT_COMMANDS = [
     ["grid", "{grid}", "--out", "{out}", "--quiet"],
     ["grid", "--merge", "{shard}", "--out", "{out}"],
 ]
+# One car of a detection box file (the devkit's submission layout, without its score).
+BOX = {
+    "sample_token": "s1",
+    "translation": [1.0, 2.0, 1.0],
+    "size": [2.0, 4.0, 1.5],
+    "rotation": [1.0, 0.0, 0.0, 0.0],
+    "velocity": [0.0, 0.0],
+    "detection_name": "car",
+    "attribute_name": "",
+}
 
 
 def recipe(tmp_path: Path, text: str = "") -> str:

@@ -8,7 +8,7 @@ import shutil
 from pathlib import Path
 
 import pytest
-from malformed import MICRO, TINY, export_dataset, one_error_line, recipe
+from malformed import BOX, MICRO, TINY, export_dataset, one_error_line, recipe
 
 # --- recipe values --------------------------------------------------------------------------
 
@@ -266,16 +266,6 @@ def test_a_malformed_nuscenes_table_is_named(cli, tmp_path, dataset, spoil, tabl
 
 
 # --- box files ------------------------------------------------------------------------------
-
-BOX = {
-    "sample_token": "s1",
-    "translation": [1.0, 2.0, 1.0],
-    "size": [2.0, 4.0, 1.5],
-    "rotation": [1.0, 0.0, 0.0, 0.0],
-    "velocity": [0.0, 0.0],
-    "detection_name": "car",
-    "attribute_name": "",
-}
 
 
 @pytest.mark.parametrize(

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from malformed import MICRO, ROOT, TINY, export_dataset, one_error_line, recipe
+from malformed import BOX, MICRO, ROOT, TINY, export_dataset, one_error_line, recipe
 
 from sparsekit.errors import UserError
 from sparsekit.train.build import read_checkpoint
@@ -243,18 +243,9 @@ def test_a_nuscenes_table_not_in_plain_utf8_is_named(cli, tmp_path, dataset, enc
 
 
 def box_files(tmp_path: Path) -> tuple[Path, Path]:
-    box = {
-        "sample_token": "s1",
-        "translation": [1.0, 2.0, 1.0],
-        "size": [2.0, 4.0, 1.5],
-        "rotation": [1.0, 0.0, 0.0, 0.0],
-        "velocity": [0.0, 0.0],
-        "detection_name": "car",
-        "attribute_name": "",
-    }
     gt, pred = tmp_path / "gt.json", tmp_path / "pred.json"
-    gt.write_text(json.dumps({"meta": {}, "results": {"s1": [box]}}))
-    pred.write_text(json.dumps({"meta": {}, "results": {"s1": [box | {"detection_score": 0.5}]}}))
+    gt.write_text(json.dumps({"meta": {}, "results": {"s1": [BOX]}}))
+    pred.write_text(json.dumps({"meta": {}, "results": {"s1": [BOX | {"detection_score": 0.5}]}}))
     return gt, pred
 
 
