@@ -41,7 +41,10 @@ class BenchSpec:
             `[strategy]`, and dense is this one with `strategy.name = "dense"`.
         set: overrides of every bench recipe.
         repeats: timed interleaved rounds.
-        warmup: untimed rounds first.
+        warmup: untimed rounds first. A grid times in the process that has just trained
+            and evaluated, whose first forwards of the large benchmark model run slow (the
+            allocator still growing): with 1 round the demo's first (dense) row measured
+            3926 ms against 1733 with 3, its later rows normally.
         threads: torch threads while timing (0: leave as is).
         seeds: time only the runs of these seeds (empty: every run). Timing uses random
             weights, so it does not depend on the seed; timing one seed per row saves the
@@ -51,7 +54,7 @@ class BenchSpec:
     recipe: str = ""
     set: list[str] = field(default_factory=list)
     repeats: int = 5
-    warmup: int = 1
+    warmup: int = 3
     threads: int = 0
     seeds: list[int] = field(default_factory=list)
 
