@@ -1,9 +1,10 @@
 """Planning-relevance labels of nuScenes-R (SToRe3D, "Defining Object Relevance").
 
 An agent is relevant when the closest distance between its future corridor and the ego's is
-at most `d_min`, with corridors swept over `H = 5 s`: the keyframes at tau = 0, 0.5, ..., 5 s
-(11 poses at 2 Hz, both ends included). `d_min` is chosen as the paper does: the 10th
-percentile of the corridor distances over a dataset (1.2 m on nuScenes), read off their CDF.
+at most `d_min` (eq. 2's `<=`; the prose's "below" differs only at equality), with corridors
+swept over `H = 5 s`: the keyframes at tau = 0, 0.5, ..., 5 s (11 poses at 2 Hz, both ends
+included). `d_min` is chosen as the paper does: the 10th percentile of the corridor distances
+over a dataset (1.2 m on nuScenes), read off their CDF.
 
 The boxes are footprints, not centres: each agent's box is its annotated one, and the ego's
 is `EGO_SIZE` centred at its pose (as planning metrics place the ego's box on its pose; on
