@@ -21,7 +21,7 @@ from sparsekit.classes import DETECTION_CLASSES
 from sparsekit.data.cameras import CAMERA_NAMES
 from sparsekit.data.config import DataConfig
 from sparsekit.data.nuscenes_format import CATEGORY_TO_CLASS, VAL_PREFIX
-from sparsekit.data.poses import invert, matrix_yaw, quaternion_matrix, transform, wrap_angle
+from sparsekit.data.poses import invert, matrix_yaw, quaternion_matrix, transform
 from sparsekit.data.scene import ATTRIBUTES, FUTURE_STEPS, SceneRecord
 from sparsekit.errors import RecipeKeyError, UserError, not_utf8
 from sparsekit.strict_json import parse_json
@@ -289,8 +289,8 @@ def _check_annotation_links(t: Tables) -> None:
 
 def _box(
     t: Tables, ann: dict[str, Any], world_from_ego: np.ndarray, ego_from_world: np.ndarray
-) -> tuple[np.ndarray, float]:
-    """Ego-frame box row (velocity filled later) and the annotation's global yaw."""
+) -> tuple[np.ndarray, np.ndarray]:
+    """Ego-frame box row (velocity filled later) and the annotation's global pose `[4, 4]`."""
     key = f"sample_annotation {ann['token']}"
     size = np.asarray(ann["size"], dtype=np.float64)
     centre = np.asarray(ann["translation"], dtype=np.float64)
@@ -305,7 +305,9 @@ def _box(
     p = ego_from_world @ np.append(centre, 1.0)
     yaw = matrix_yaw(ego_from_world[:3, :3] @ rot)
     w, l, h = size
-    return np.array([p[0], p[1], p[2], l, w, h, yaw, np.nan, np.nan]), float(matrix_yaw(rot))
+    world_from_box = np.eye(4)
+    world_from_box[:3, :3], world_from_box[:3, 3] = rot, centre
+    return np.array([p[0], p[1], p[2], l, w, h, yaw, np.nan, np.nan]), world_from_box
 
 
 def _velocity(t: Tables, ann: dict[str, Any], time_of: dict[str, float]) -> np.ndarray:
@@ -514,7 +516,7 @@ def read_scene(
             label = _category_class(t, ann["instance_token"], f"{key}.instance_token")
             if label is None:
                 continue
-            box, gyaw = _box(t, ann, ego, ego_inv)
+            box, world_from_box = _box(t, ann, ego, ego_inv)
             vel = ego_inv[:3, :3] @ _velocity(t, ann, time_of)
             box[7:9] = vel[:2]
             attrs = [attr_name.get(a, "") for a in ann.get("attribute_tokens", [])]
@@ -528,7 +530,7 @@ def read_scene(
             rows["visibility"].append(int(vis) if vis.isdigit() else 0)
             rows["instance"].append(instance_ids[ann["instance_token"]])
             rows["tokens"].append((ann["instance_token"], ann["token"]))
-            rows["global"].append((ann["translation"][0], ann["translation"][1], gyaw))
+            rows["global"].append(world_from_box)
         frames.append(rows)
     ego_poses = np.stack(poses)
     futures, ego_future = _futures(frames, ego_poses)
@@ -555,11 +557,12 @@ def read_scene(
     )
 
 
-def _to_frame(xy_yaw: np.ndarray, ego: np.ndarray) -> np.ndarray:
-    """Global `[..., 3]` [x, y, yaw] in the ego frame `ego` (global-from-ego)."""
-    inv = invert(ego)
-    xy = xy_yaw[..., :2] @ inv[:2, :2].T + inv[:2, 3]
-    return np.concatenate([xy, wrap_angle(xy_yaw[..., 2:] + matrix_yaw(inv))], axis=-1)
+def _to_frame(pose: np.ndarray, ego_from_world: np.ndarray) -> np.ndarray:
+    """A global pose `[4, 4]` (a box's or the ego's) as [x, y, yaw] in an ego frame: the whole
+    3D transform, as `_box` makes the box rows, then the bird's-eye part, so that a tilted ego
+    pose puts each future at tau = 0 on its box."""
+    local = ego_from_world @ pose
+    return np.array([local[0, 3], local[1, 3], matrix_yaw(local)])
 
 
 def _futures(
@@ -568,18 +571,18 @@ def _futures(
     """Agent futures from the instances' annotations at the next keyframes, and the ego's."""
     n = len(frames)
     where = [{inst: g for inst, g in zip(r["instance"], r["global"], strict=True)} for r in frames]
-    ego_xy_yaw = np.stack([ego_poses[:, 0, 3], ego_poses[:, 1, 3], matrix_yaw(ego_poses)], -1)
     futures, ego_future = [], np.full((n, FUTURE_STEPS, 3), np.nan)
     for f, rows in enumerate(frames):
+        ego_from_world = invert(ego_poses[f])
         fut = np.full((len(rows["instance"]), FUTURE_STEPS, 3), np.nan)
         for k in range(FUTURE_STEPS):
             if f + k >= n:
                 break
-            ego_future[f, k] = _to_frame(ego_xy_yaw[f + k], ego_poses[f])
+            ego_future[f, k] = _to_frame(ego_poses[f + k], ego_from_world)
             for m, inst in enumerate(rows["instance"]):
                 g = where[f + k].get(inst)
                 if g is not None:
-                    fut[m, k] = _to_frame(np.array(g), ego_poses[f])
+                    fut[m, k] = _to_frame(g, ego_from_world)
         futures.append(fut.astype(np.float32))
     return futures, ego_future.astype(np.float32)
 

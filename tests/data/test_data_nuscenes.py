@@ -78,6 +78,29 @@ def test_reader_derives_futures_from_the_annotation_chain(exported, tiny_train):
     assert np.isnan(b.ego_future[0, 4:]).all()  # the exported scene ends after 4 frames
 
 
+def test_futures_at_tau_0_sit_on_their_boxes_under_a_tilted_ego(exported, tmp_path):
+    # nuScenes ego poses carry pitch and roll and a height: futures take the same 3D transform
+    # as the box rows (before, a 2D one put them sin(pitch) x z off their boxes).
+    from scipy.spatial.transform import Rotation
+
+    root = copy_of(exported, tmp_path)
+    path = root / "v1.0-mini" / "ego_pose.json"
+    poses = json.loads(path.read_text())
+    for i, pose in enumerate(poses):
+        w, x, y, z = pose["rotation"]
+        tilt = Rotation.from_euler("xy", [2.0 + 0.1 * i, -3.0], degrees=True)
+        q = (Rotation.from_quat([x, y, z, w]) * tilt).as_quat()
+        pose["rotation"] = [q[3], q[0], q[1], q[2]]
+        pose["translation"][2] = 40.0
+    path.write_text(json.dumps(poses))
+    for scene in read_nuscenes(root, "v1.0-mini"):
+        for f, boxes in enumerate(scene.boxes):
+            now = scene.future[f][:, 0]
+            np.testing.assert_allclose(now[:, :2], boxes[:, :2], atol=1e-4)
+            np.testing.assert_allclose(wrap_angle(now[:, 2] - boxes[:, 6]), 0.0, atol=1e-5)
+            np.testing.assert_allclose(scene.ego_future[f, 0], 0.0, atol=1e-5)
+
+
 def test_reader_output_loads_as_batches(exported):
     sample = MultiViewDataset(read_nuscenes(exported, "v1.0-mini"), (64, 176))[0]
     assert sample["images"].shape == (6, 3, 64, 176)
