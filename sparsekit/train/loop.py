@@ -214,11 +214,13 @@ class Trainer:
             )
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        if cfg.grad_clip > 0:
-            torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.grad_clip)
+        # The norm before clipping, logged either way (max_norm inf only measures it).
+        limit = cfg.grad_clip if cfg.grad_clip > 0 else math.inf
+        grad_norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), limit)
         self.optimizer.step()
         self.scheduler.step()
         record = {k: float(v.detach()) for k, v in losses.items()}
+        record["grad_norm"] = float(grad_norm)
         record["keep_tokens"] = out.state.mean_fraction("backbone")
         record["keep_queries"] = out.state.mean_fraction("decoder")
         return record

@@ -38,6 +38,23 @@ def test_training_writes_recipe_metrics_and_checkpoints(cache, tmp_path):
     assert load_recipe(tmp_path / "recipe.toml").train == load_recipe(MICRO).train
 
 
+@pytest.mark.parametrize("clip", [0.0, 1e-3])
+def test_the_logged_gradient_norm_is_the_one_before_clipping(cache, tmp_path, clip):
+    from sparsekit.train.data import train_batches
+    from sparsekit.train.distributed import World
+    from sparsekit.train.loop import Trainer
+
+    recipe = load_recipe(MICRO, [f"train.grad_clip={clip}"])
+    trainer = Trainer(recipe, tmp_path, train_batches(recipe, 0, 1), World(0, 1))
+    record = trainer.step(next(trainer.stream()))
+    grads = [p.grad for p in trainer.model.parameters() if p.grad is not None]
+    after = float(torch.linalg.vector_norm(torch.stack([g.norm() for g in grads])))
+    if clip:  # the gradients were scaled down to the limit; the record keeps their norm
+        assert after == pytest.approx(clip, rel=1e-3) and record["grad_norm"] > 100 * clip
+    else:
+        assert record["grad_norm"] == pytest.approx(after, rel=1e-5)
+
+
 def test_resume_after_a_kill_continues_exactly(cache, tmp_path):
     straight = train(load_recipe(MICRO), tmp_path / "straight")
     run = tmp_path / "killed"
