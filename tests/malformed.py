@@ -48,6 +48,16 @@ def export_dataset(root: Path) -> Path:
     return root / "ds"
 
 
+def train_micro(root: Path) -> Path:
+    """A one-step run folder of the micro grid recipe under `root` (final.pt, last.pt,
+    recipe.toml, metrics.jsonl)."""
+    from sparsekit.cli import main
+
+    cache = f"data.cache_dir={root / 'cache'}"
+    assert main(["train", str(MICRO), "--out", str(root / "run"), "--set", cache]) == 0
+    return root / "run"
+
+
 def one_error_line(err: str) -> str:
     """The single `error:` line a user error prints (and nothing else)."""
     lines = err.strip().splitlines()

@@ -9,7 +9,7 @@ import shutil
 from pathlib import Path
 
 import pytest
-from malformed import MICRO, OUT_COMMANDS, ROOT, TINY, one_error_line, recipe
+from malformed import MICRO, OUT_COMMANDS, ROOT, TINY, one_error_line, recipe, train_micro
 
 
 def usage_error(capsys, *args: str) -> str:
@@ -367,12 +367,7 @@ def test_a_wrong_typed_value_at_any_level_is_named(cli, tmp_path, text, expected
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory) -> Path:
     """A one-step micro run folder (final.pt, last.pt, recipe.toml, metrics.jsonl)."""
-    from sparsekit.cli import main
-
-    root = tmp_path_factory.mktemp("trained")
-    cache = f"data.cache_dir={root / 'cache'}"
-    assert main(["train", str(MICRO), "--out", str(root / "run"), "--set", cache]) == 0
-    return root / "run"
+    return train_micro(tmp_path_factory.mktemp("trained"))
 
 
 def resumable(trained: Path, tmp_path: Path, change=None) -> Path:

@@ -11,7 +11,7 @@ import tempfile
 from pathlib import Path
 
 import pytest
-from malformed import MICRO, OUT_COMMANDS, TINY, export_dataset, one_error_line, recipe
+from malformed import MICRO, OUT_COMMANDS, TINY, export_dataset, one_error_line, recipe, train_micro
 
 # --- names ----------------------------------------------------------------------------------
 
@@ -205,12 +205,7 @@ def test_export_refuses_a_folder_holding_another_dataset_s_images(cli, tmp_path,
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory) -> Path:
     """A one-step micro run folder (final.pt, last.pt, recipe.toml, metrics.jsonl)."""
-    from sparsekit.cli import main
-
-    root = tmp_path_factory.mktemp("trained")
-    cache = f"data.cache_dir={root / 'cache'}"
-    assert main(["train", str(MICRO), "--out", str(root / "run"), "--set", cache]) == 0
-    return root / "run"
+    return train_micro(tmp_path_factory.mktemp("trained"))
 
 
 def contents(folder: Path) -> dict[str, bytes | None]:
