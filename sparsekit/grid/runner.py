@@ -24,6 +24,7 @@ from sparsekit.grid.expand import Grid, Run, anonymous, shard_runs
 from sparsekit.grid.results import RESULTS, append_result, cut_torn_tail, read_results
 from sparsekit.grid.spec import PRETRAIN_DIR, BenchSpec
 from sparsekit.recipe import Recipe, atomic_write_text
+from sparsekit.train.config import CHECKPOINT_KEYS
 
 METRICS = ("mAP", "NDS", "mAP_RA", "NDS_RA", "mAP_RM", "NDS_RM", "mkr", "token_recall",
            "query_keep")  # fmt: skip
@@ -155,7 +156,7 @@ def pretrained_checkpoint(grid: Grid, out: Path, nproc: int) -> Path:
 
 # Recipe keys that name places on this machine (the checkpoint a row starts from, the scene
 # cache), not what the run computes: a copied or moved grid folder resumes with other ones.
-MACHINE_LOCAL = frozenset({"train.init", "train.backbone_init", "data.cache_dir"})
+MACHINE_LOCAL = frozenset({*(f"train.{key}" for key in CHECKPOINT_KEYS), "data.cache_dir"})
 
 
 def check_same_recipe(folder: Path, recipe: Recipe) -> None:

@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from sparsekit.errors import UserError, not_utf8
+from sparsekit.train.config import CHECKPOINT_KEYS
 
 
 def read_toml(path: Path) -> dict[str, Any]:
@@ -83,22 +84,30 @@ def deep_merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
 
 
 def anchor_paths(data: dict[str, Any], folder: Path) -> dict[str, Any]:
-    """`[train] init`, where this file sets it relative, made absolute against `folder` (the
-    file's own), so a base file's weights path means the same from every recipe built on it."""
+    """`[train] init` and `backbone_init`, where this file sets them relative, made absolute
+    against `folder` (the file's own), so a base file's weights path means the same from every
+    recipe built on it."""
     train = data.get("train")
     if not isinstance(train, dict):
         return data
-    init = train.get("init")
-    if isinstance(init, str) and init and not init.startswith("~") and not Path(init).is_absolute():
-        data = {**data, "train": {**train, "init": str(folder / init)}}
-    return data
+    anchored = dict(train)
+    for key in CHECKPOINT_KEYS:
+        path = train.get(key)
+        if (
+            isinstance(path, str)
+            and path
+            and not path.startswith("~")
+            and not Path(path).is_absolute()
+        ):
+            anchored[key] = str(folder / path)
+    return {**data, "train": anchored}
 
 
 def resolve_chain(path: Path, _seen: tuple[Path, ...] = ()) -> dict[str, Any]:
     """A recipe with its `base` chain merged in (the base first, this file on top).
 
-    `base` (and `[train] init`) are paths relative to the file that names them. Cycles are
-    rejected.
+    `base` (and `[train] init`, `backbone_init`) are paths relative to the file that names
+    them. Cycles are rejected.
     """
     special = special_file(path)
     if special is not None:  # before resolving: /dev/fd/N resolves to a name that is no file

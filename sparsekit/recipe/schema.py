@@ -23,7 +23,7 @@ from sparsekit.recipe.load import apply_overrides, deep_merge, parse_override, r
 from sparsekit.recipe.validate import _unknown, build, to_table
 from sparsekit.sparsity.plan import SparseConfig
 from sparsekit.sparsity.strategy import StrategyConfig
-from sparsekit.train.config import TrainConfig
+from sparsekit.train.config import CHECKPOINT_KEYS, TrainConfig
 
 
 @dataclass
@@ -115,7 +115,7 @@ def recipe_from_table(data: dict[str, Any], *, file: str) -> Recipe:
     check_seed(values.get("seed", 0), file=file, key="seed")
     check_seed(values["data"].seed, file=file, key="data.seed")
     recipe = Recipe(**values, source=file)
-    for key in ("init", "backbone_init"):
+    for key in CHECKPOINT_KEYS:
         if not getattr(recipe.train, key):
             continue
         # Written out absolute, so the resolved recipe in a run folder still finds it.

@@ -7,6 +7,8 @@ from pathlib import Path
 
 # Threads and DataLoader workers beyond this overflow torch or fork without end.
 PROCESS_MAX = 1024
+# The keys naming a checkpoint file, relative to the recipe file that sets them.
+CHECKPOINT_KEYS = ("init", "backbone_init")
 
 
 @dataclass
@@ -79,7 +81,7 @@ class TrainConfig:
         ):
             if getattr(self, key) < 0:
                 raise ValueError(f"{key}: {getattr(self, key)} is negative; use 0 or more")
-        for key in ("init", "backbone_init"):
+        for key in CHECKPOINT_KEYS:
             path = getattr(self, key)
             if not path.startswith("~"):
                 continue

@@ -11,6 +11,7 @@ from typing import Any
 from sparsekit.errors import UserError
 from sparsekit.recipe import Recipe
 from sparsekit.recipe.load import flatten, toml_value
+from sparsekit.train.config import CHECKPOINT_KEYS
 
 # The keys a resume may change, in the dotted form of the resolved recipe. Each one is safe
 # because a resumed run takes its weights, optimiser and schedule state, data position and
@@ -33,9 +34,8 @@ RESUMABLE_KEYS = frozenset(
         # path moves with the run folder (a grid's OUT/pretrain/final.pt) or the checkout, as
         # grid resume allows. A checkpoint of other weight names would split the parameter
         # groups of init_lr_scale otherwise; last.pt's optimiser state then does not fit them.
-        "train.init",
-        # Read only for the first weights, as train.init.
-        "train.backbone_init",
+        # The same holds for train.backbone_init.
+        *(f"train.{key}" for key in CHECKPOINT_KEYS),
         # Where the synthetic scenes are cached; what is generated depends on the data keys.
         "data.cache_dir",
     }

@@ -211,12 +211,16 @@ def test_the_detector_spec_carries_the_models_range():
     assert Detector(cfg).spec.pc_range == tuple(cfg.pc_range)
 
 
-def test_init_is_relative_to_the_file_that_sets_it(tmp_path):
-    write(tmp_path, "base/common.toml", '[train]\ninit = "weights/w.pt"\n')
+@pytest.mark.parametrize("key", ["init", "backbone_init"])
+def test_init_is_relative_to_the_file_that_sets_it(tmp_path, key):
+    write(tmp_path, "base/common.toml", f'[train]\n{key} = "weights/w.pt"\n')
     leaf = write(tmp_path, "leaf/r.toml", 'base = "../base/common.toml"\n')
-    assert load_recipe(leaf).train.init == str((tmp_path / "base" / "weights" / "w.pt").resolve())
-    own = write(tmp_path, "leaf/own.toml", 'base = "../base/common.toml"\n[train]\ninit = "x.pt"\n')
-    assert load_recipe(own).train.init == str((tmp_path / "leaf" / "x.pt").resolve())
+    base_weights = str((tmp_path / "base" / "weights" / "w.pt").resolve())
+    assert getattr(load_recipe(leaf).train, key) == base_weights
+    own = write(
+        tmp_path, "leaf/own.toml", f'base = "../base/common.toml"\n[train]\n{key} = "x.pt"\n'
+    )
+    assert getattr(load_recipe(own).train, key) == str((tmp_path / "leaf" / "x.pt").resolve())
 
 
 @pytest.mark.parametrize(
