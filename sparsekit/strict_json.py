@@ -11,14 +11,19 @@ from typing import Any
 from sparsekit.errors import UserError
 
 
-def parse_json(text: str, *, file: str, key: str = "", invalid: str = "invalid JSON") -> Any:
+def parse_json(
+    text: str, *, file: str, key: str = "", invalid: str = "invalid JSON", expected: str = ""
+) -> Any:
     """The value of the JSON `text` read from `file`.
 
     Args:
         key: the path of the whole value in messages (`sample` for the table sample.json): a
             repeated key is named below it (`sample[3].prev`).
         invalid: how a message calls text that is not JSON.
+        expected: what the file should hold, added to the message about text that is not
+            JSON (e.g. "give a nuScenes submission: {...}").
     """
+    valid = f"; {expected}" if expected else ""
     where = key or None
     if text.startswith("\ufeff"):
         raise UserError(
@@ -31,7 +36,7 @@ def parse_json(text: str, *, file: str, key: str = "", invalid: str = "invalid J
         return json.loads(text, object_pairs_hook=_unique_keys)
     except json.JSONDecodeError as err:
         raise UserError(
-            f"{invalid} at line {err.lineno} column {err.colno}: {err.msg}",
+            f"{invalid} at line {err.lineno} column {err.colno}: {err.msg}{valid}",
             file=file,
             key=where,
         ) from None

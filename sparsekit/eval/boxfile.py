@@ -116,6 +116,10 @@ def yaw_from_quaternion(q: np.ndarray) -> np.ndarray:
     return np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
 
+# What a box file holds, for messages about one that holds something else.
+_LAYOUT = '{"meta": {...}, "results": {sample_token: [box, ...]}}'
+
+
 def read_json(source: Source, what: str) -> tuple[str, Mapping[str, Any]]:
     """The parsed object and its name; a missing file or invalid JSON is a `UserError`, and so
     is a key that one object repeats (a JSON reader would silently keep only the last)."""
@@ -135,9 +139,11 @@ def read_json(source: Source, what: str) -> tuple[str, Mapping[str, Any]]:
         ) from None
     except OSError as err:
         raise UserError(f"cannot read the {what} file ({err.strerror})", file=path) from None
-    data = parse_json(text, file=path)
+    data = parse_json(text, file=path, expected=f"give the {what} file as JSON, {_LAYOUT}")
     if not isinstance(data, dict):
-        raise UserError(f"expected a JSON object, got {type(data).__name__}", file=path)
+        raise UserError(
+            f"expected a JSON object, got {type(data).__name__}; give {_LAYOUT}", file=path
+        )
     return path, data
 
 

@@ -89,7 +89,10 @@ class ViTConfig:
             if getattr(self, key) < 1:
                 raise ValueError(f"{key}: {getattr(self, key)!r} must be a positive integer")
         if self.dim % self.heads:
-            raise ValueError(f"heads: {self.heads} does not divide dim {self.dim}")
+            raise ValueError(
+                f"heads: {self.heads} does not divide dim {self.dim}; use a divisor of dim "
+                "(or a dim that heads divides)"
+            )
         if self.rope and self.head_dim % 4:
             raise ValueError(
                 f"rope: head width {self.head_dim} (dim / heads) must be divisible by 4 for 2D "

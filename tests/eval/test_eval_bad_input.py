@@ -36,6 +36,20 @@ def test_invalid_json_names_the_line(tmp_path, write_json):
     with pytest.raises(UserError, match="invalid JSON at line 2") as err:
         evaluate(write_json("gt.json", good()[0]), tmp_path / "pred.json")
     assert err.value.file.endswith("pred.json")
+    # ... and says what the file should hold.
+    assert err.value.message.endswith(
+        '; give the prediction file as JSON, {"meta": {...}, "results": {sample_token: '
+        "[box, ...]}}"
+    )
+
+
+def test_json_that_is_not_an_object_says_what_the_file_should_hold(tmp_path, write_json):
+    with pytest.raises(UserError) as err:
+        evaluate(write_json("gt.json", good()[0]), write_json("pred.json", [1]))
+    assert err.value.message == (
+        'expected a JSON object, got list; give {"meta": {...}, "results": {sample_token: '
+        "[box, ...]}}"
+    )
 
 
 @pytest.mark.parametrize(

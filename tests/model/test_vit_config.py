@@ -32,7 +32,7 @@ def test_tiny_preset_builds_and_overrides_apply():
 @pytest.mark.parametrize(
     ("overrides", "message"),
     [
-        ({"heads": 5}, "heads: 5 does not divide dim 128"),
+        ({"heads": 5}, "heads: 5 does not divide dim 128; use a divisor of dim"),
         ({"dim": 120, "heads": 20}, "rope: head width 6"),
         ({"global_layers": (6,)}, r"global_layers: \[6\] outside 0..5"),
         ({"mlp": "relu"}, "mlp: 'relu' is unknown"),
