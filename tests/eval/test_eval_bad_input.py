@@ -37,10 +37,8 @@ def test_invalid_json_names_the_line(tmp_path, write_json):
         evaluate(write_json("gt.json", good()[0]), tmp_path / "pred.json")
     assert err.value.file.endswith("pred.json")
     # ... and says what the file should hold.
-    assert err.value.message.endswith(
-        '; give the prediction file as JSON, {"meta": {...}, "results": {sample_token: '
-        "[box, ...]}}"
-    )
+    layout = '{"meta": {...}, "results": {sample_token: [box, ...]}}'
+    assert err.value.message.endswith(f"; give the prediction file as JSON, {layout}")
 
 
 def test_json_that_is_not_an_object_says_what_the_file_should_hold(tmp_path, write_json):
