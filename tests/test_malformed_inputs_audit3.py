@@ -183,7 +183,7 @@ def test_a_null_sample_token_is_named_as_null_not_missing(cli, tmp_path):
     gt, pred = files()
     pred["results"]["a"][0]["sample_token"] = None
     message = refused(cli, tmp_path, gt, pred, "pred.json", "results.a[0].sample_token")
-    assert message == "None does not match the sample it is listed under"
+    assert message == "None does not match the sample it is listed under; give 'a'"
 
 
 def test_a_zero_quaternion_as_ego_rotation_is_refused(cli, tmp_path):

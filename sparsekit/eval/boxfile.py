@@ -169,7 +169,11 @@ def load_box_file(source: Source, *, predictions: bool) -> BoxFile:
     if predictions and "meta" not in data:
         raise UserError("missing; the submission format needs a meta object", file=name, key="meta")
     if not isinstance(meta, Mapping):
-        raise UserError("expected an object", file=name, key="meta")
+        raise UserError(
+            f'got {type(meta).__name__} {meta!r}; expected an object, e.g. {{"use_camera": true}}',
+            file=name,
+            key="meta",
+        )
     boxes = _read_boxes(name, results, predictions)
     ego_poses = None if predictions else _read_ego_poses(name, data, boxes.tokens)
     racks = None if predictions else _read_bike_racks(name, data, boxes.tokens)
@@ -247,10 +251,11 @@ def _read_boxes(name: str, results: Mapping[str, Any], predictions: bool) -> Box
     )
     i, found = next(mislabelled, (-1, None))
     if i >= 0:
+        listed = tokens[sample[i]]
         message = (
             "missing"
             if "sample_token" not in flat[i]
-            else (f"{found!r} does not match the sample it is listed under")
+            else f"{found!r} does not match the sample it is listed under; give {listed!r}"
         )
         raise fail(i, "sample_token", message)
 

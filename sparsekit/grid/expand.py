@@ -15,7 +15,14 @@ from pathlib import Path
 from typing import Any
 
 from sparsekit.errors import UserError
-from sparsekit.grid.spec import PRETRAIN_DIR, BenchSpec, GridSpec, RowSpec, check_spec
+from sparsekit.grid.spec import (
+    PRETRAIN_DIR,
+    BenchSpec,
+    GridSpec,
+    RowSpec,
+    check_grid_owned,
+    check_spec,
+)
 from sparsekit.recipe import Recipe
 from sparsekit.recipe.load import (
     apply_overrides,
@@ -107,6 +114,7 @@ def load_grid(
     file = str(path)
     spec = build(GridSpec, read_toml(path), file=file)
     check_spec(spec, file)
+    check_grid_owned(spec, file, overrides)
     here = path.resolve().parent
     checkpoint = _path(here, spec.pretrain.checkpoint) if spec.pretrain.checkpoint else None
     pretrain_recipe = None

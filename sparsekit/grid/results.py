@@ -8,6 +8,7 @@ readers ignore and the next append cuts away.
 from __future__ import annotations
 
 import json
+import math
 import os
 from pathlib import Path
 from typing import Any
@@ -162,9 +163,16 @@ def check_record(record: Any, where: str, file: str) -> None:
                 f"{where}: {key} is {value!r}; a run record has {_type_names(types)} there",
                 file=file,
             )
+        if found and reached == key and float in types and not _finite(value):
+            raise UserError(
+                f"{where}: {key} is {value!r}; a run record has a finite number there",
+                file=file,
+            )
     metrics = record.get("metrics")
     for key, value in metrics.items() if isinstance(metrics, dict) else ():
-        if value is not None and (not isinstance(value, int | float) or isinstance(value, bool)):
+        if value is not None and (
+            not isinstance(value, int | float) or isinstance(value, bool) or not _a_float(value)
+        ):
             raise UserError(
                 f"{where}: metrics.{key} is {value!r}; a run record has a number there (or "
                 "null where a run has none)",
@@ -174,14 +182,33 @@ def check_record(record: Any, where: str, file: str) -> None:
         return
     for key in BENCH_NUMBERS:
         reached, found, value = _field(record["bench"], key)
-        if not found or not isinstance(value, (int, float)) or isinstance(value, bool):
+        if (
+            not found
+            or not isinstance(value, (int, float))
+            or isinstance(value, bool)
+            or not _finite(value)
+        ):
             got = f"is {value!r}" if found else "is missing"
-            valid = "a number" if reached == key else "an object"
+            valid = "a finite number" if reached == key else "an object"
             raise UserError(
                 f"{where}: bench.{reached} {got}; a timed run record has {valid} there "
                 "(or bench null for an untimed run)",
                 file=file,
             )
+
+
+def _a_float(value: float) -> bool:
+    """Whether a JSON number converts to a float (an integer beyond 1e308 does not)."""
+    try:
+        float(value)
+    except OverflowError:
+        return False
+    return True
+
+
+def _finite(value: float) -> bool:
+    """Whether a JSON number is a finite float (not NaN, infinite or beyond 1e308)."""
+    return _a_float(value) and math.isfinite(value)
 
 
 def finished_ids(records: list[dict[str, Any]]) -> set[str]:

@@ -9,12 +9,25 @@ from typing import Any
 
 from sparsekit.bench.measure import ROUNDS_MAX
 from sparsekit.errors import UserError
+from sparsekit.recipe.load import flatten, parse_override
 from sparsekit.recipe.schema import check_label, check_seed
 from sparsekit.recipe.validate import build
 from sparsekit.train.config import PROCESS_MAX, TrainConfig
 
 ROW_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
 PRETRAIN_DIR = "pretrain"
+# Recipe keys the grid sets in every run itself, last (`expand.row_recipe`), so that a row's
+# value would be silently replaced: what the key is set from, and how to change it.
+_FINE_TUNED = (
+    "each fine-tunes from the pre-trained checkpoint (and backbone_init goes unread); give "
+    "the weights as pretrain.checkpoint"
+)
+GRID_OWNED = {
+    "train.init": _FINE_TUNED,
+    "train.backbone_init": _FINE_TUNED,
+    "seed": "each takes one of the grid's seeds; list them there, e.g. seeds = [0, 1]",
+    "name": "each is named ROW-sSEED; rename the row instead",
+}
 
 
 @dataclass
@@ -210,3 +223,40 @@ def check_spec(spec: GridSpec, file: str) -> None:
             build(TrainConfig, row.finetune, file=file, prefix=f"rows[{i}].finetune")
     except UserError as err:
         raise UserError(err.message, file=file, key=err.key) from None
+
+
+def check_grid_owned(
+    spec: GridSpec, file: str, overrides: list[str] | tuple[str, ...] = ()
+) -> None:
+    """Refuse a row's (or every row's) value for a key the grid sets itself (`GRID_OWNED`):
+    it would be replaced without a word, and still be listed among the row's changes."""
+    tables = [("finetune", spec.finetune)]
+    tables += [(f"rows[{i}].finetune", row.finetune) for i, row in enumerate(spec.rows)]
+    for where, table in tables:
+        for key in ("init", "backbone_init"):
+            if key in table:
+                raise UserError(
+                    f"{table[key]!r} for train.{key}, which the grid sets in every run itself: "
+                    f"{GRID_OWNED[f'train.{key}']}",
+                    file=file,
+                    key=f"{where}.{key}",
+                )
+    # The grid's own `set` and --set reach the pre-training too, whose checkpoint keys count.
+    sets = [("set", spec.set, ("seed", "name")), ("--set", list(overrides), ("seed", "name"))]
+    sets += [(f"rows[{i}].set", row.set, tuple(GRID_OWNED)) for i, row in enumerate(spec.rows)]
+    for where, texts, owned in sets:
+        for text in texts:
+            try:
+                keys, value = parse_override(text)
+            except UserError:  # named with its row where the recipe is built
+                continue
+            target = ".".join(keys)
+            paths = [f"{target}.{k}" for k in flatten(value)] if isinstance(value, dict) else []
+            hit = next((k for k in [target, *paths] if k in owned), None)
+            if hit is not None:
+                raise UserError(
+                    f"{text!r} sets {hit}, which the grid sets in every run itself: "
+                    f"{GRID_OWNED[hit]}",
+                    file="--set" if where == "--set" else file,
+                    key=None if where == "--set" else where,
+                )

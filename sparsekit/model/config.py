@@ -10,6 +10,10 @@ from sparsekit.model.vit import ViTConfig
 
 PresetName = Literal["tiny", "vit-b", "vit-l"]
 PRESETS: tuple[str, ...] = ("tiny", "vit-b", "vit-l")
+# The most boxes per sample a nuScenes submission may hold (the devkit's max_boxes_per_sample).
+MAX_BOXES = 500
+# Metres of magnitude beyond this lie off any map (the limit the dataset reader applies too).
+MAX_METRES = 1_000_000
 
 
 @dataclass
@@ -155,6 +159,21 @@ class LossConfig:
         ):
             if getattr(self, key) < 0:
                 raise ValueError(f"{key}: {getattr(self, key)} is negative; use 0 or more")
+        if any(w < 0 for w in self.code_weights):
+            # A negative weight rewards a box error: the loss falls without bound.
+            raise ValueError(
+                f"code_weights: {list(self.code_weights)} has a negative weight; use weights >= 0"
+            )
+        if not 0 <= self.focal_alpha <= 1:
+            raise ValueError(
+                f"focal_alpha: {self.focal_alpha} is outside [0, 1] (the weight of positives, "
+                "1 - alpha that of negatives); use e.g. 0.25"
+            )
+        if self.focal_gamma < 0:
+            raise ValueError(
+                f"focal_gamma: {self.focal_gamma} is negative (it would weigh the easy examples "
+                "most); use 0 or more, e.g. 2"
+            )
 
 
 @dataclass
@@ -252,8 +271,17 @@ class DetectorConfig:
             raise ValueError(
                 f"fpn_scales: {list(self.fpn_scales)} must be powers of two, e.g. [2, 1, 0.5]"
             )
-        if self.max_boxes < 1:
-            raise ValueError(f"max_boxes: {self.max_boxes} is below 1; nuScenes allows up to 500")
+        if any(abs(v) > MAX_METRES for v in self.pc_range):
+            raise ValueError(
+                f"pc_range: {list(self.pc_range)} has a bound beyond any map; give metres of "
+                f"magnitude at most {MAX_METRES:,}"
+            )
+        if not 1 <= self.max_boxes <= MAX_BOXES:
+            # More would make a submission the evaluation refuses, after the whole split ran.
+            raise ValueError(
+                f"max_boxes: {self.max_boxes} is outside [1, {MAX_BOXES}]; nuScenes allows up "
+                f"to {MAX_BOXES} boxes per sample"
+            )
         if not (math.isfinite(self.nms_radius) and self.nms_radius >= 0):
             raise ValueError(
                 f"nms_radius: {self.nms_radius} is not a distance; give metres >= 0 (0: no NMS)"
@@ -261,6 +289,21 @@ class DetectorConfig:
         self.vit.validate()
         self.decoder.validate()
         self.loss.validate()
+        # An upsampling level halves the ViT's width at each doubling of the resolution.
+        up = max(self.fpn_scales)
+        if up > 1 and self.vit.dim % round(up):
+            raise ValueError(
+                f"fpn_scales: {list(self.fpn_scales)} upsamples by {round(up)}, halving "
+                f"vit.dim {self.vit.dim} at each doubling; use scales up to "
+                f"{self.vit.dim & -self.vit.dim} (the largest power of two dividing vit.dim)"
+            )
+        grid = (h // p) * (w // p)
+        if self.decoder.image_queries > self.views * grid:
+            raise ValueError(
+                f"decoder.image_queries: {self.decoder.image_queries} exceeds the "
+                f"{self.views * grid} image tokens a sample has ({self.views} views of "
+                f"{h // p}x{w // p}); use at most that many"
+            )
         if self.fpn_dim < 1 or self.fpn_dim % self.decoder.heads:
             raise ValueError(
                 f"fpn_dim: {self.fpn_dim} is not a positive multiple of decoder.heads "

@@ -126,12 +126,6 @@ class Detector(nn.Module):
             num_queries=dec.num_queries,
             pc_range=tuple(cfg.pc_range),
         )
-        rows, cols = self.spec.grid
-        if dec.image_queries > cfg.views * rows * cols:
-            raise ValueError(
-                f"image_queries: {dec.image_queries} exceeds the {cfg.views * rows * cols} "
-                "image tokens a sample has; use at most that many"
-            )
         self.fpn = SimpleFeaturePyramid(
             cfg.vit.dim, cfg.fpn_dim, tuple(cfg.fpn_scales), in_stride=cfg.vit.patch
         )

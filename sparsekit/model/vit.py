@@ -108,6 +108,17 @@ class ViTConfig:
             raise ValueError(f"drop_path: {self.drop_path!r} is outside [0, 1)")
         if self.mlp_ratio <= 0:
             raise ValueError(f"mlp_ratio: {self.mlp_ratio!r} must be positive")
+        if self.mlp_hidden < 1:
+            raise ValueError(
+                f"mlp_ratio: {self.mlp_ratio!r} gives the MLP a hidden width of "
+                f"{self.mlp_hidden} (dim {self.dim} times the ratio); use a ratio of at least "
+                f"1 / dim, e.g. 4"
+            )
+        if self.rope and self.rope_theta <= 1:
+            # Frequencies theta ** (-k / n) that do not fall with k (or are not even finite).
+            raise ValueError(
+                f"rope_theta: {self.rope_theta!r} is not a frequency base above 1; use e.g. 10000"
+            )
         bad = [i for i in self.global_layers if not 0 <= i < self.depth]
         if bad:
             raise ValueError(f"global_layers: {bad} outside 0..{self.depth - 1} (0-based)")

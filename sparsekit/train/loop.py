@@ -15,7 +15,7 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
-from sparsekit.errors import UserError
+from sparsekit.errors import UserError, not_utf8
 from sparsekit.model.detector import Detector
 from sparsekit.recipe import Recipe, atomic_write_text
 from sparsekit.train.build import build_detector, load_backbone, load_weights, read_checkpoint
@@ -290,7 +290,14 @@ class Trainer:
         path = self.out / "metrics.jsonl"
         if not (self.world.main and path.exists()):
             return
-        lines = path.read_text(encoding="utf-8").splitlines()
+        try:
+            lines = path.read_text(encoding="utf-8").splitlines()
+        except UnicodeDecodeError as err:  # nothing this module writes: JSON is ASCII here
+            raise UserError(
+                f"cannot read the training log ({not_utf8(err)}); metrics.jsonl holds the JSON "
+                "lines `sparsekit train` writes: remove that line (or the file) and resume",
+                file=str(path),
+            ) from None
         kept = [ln for ln in lines if _logged_step(ln) <= self.position.step]
         atomic_write_text(path, "".join(ln + "\n" for ln in kept))
 
@@ -300,7 +307,7 @@ def _logged_step(line: str) -> float:
     a kill mid-write, which the resumed run writes again."""
     try:
         record = json.loads(line)
-    except json.JSONDecodeError:
+    except (ValueError, RecursionError):  # also an integer too long, nesting too deep
         return math.inf
     step = record.get("step") if isinstance(record, dict) else None
     return step if isinstance(step, int) else math.inf
