@@ -37,7 +37,8 @@ class TrainConfig:
         log_every: steps between `metrics.jsonl` lines.
         checkpoint_every: steps between checkpoints.
         max_minutes: stop early after this much wall-clock training (0: no limit).
-        threads: torch intra-op threads (0: torch's default).
+        threads: torch intra-op threads of training and of `sparsekit eval` (0: torch's
+            default).
         workers: DataLoader worker processes.
     """
 

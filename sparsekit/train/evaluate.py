@@ -59,6 +59,8 @@ def evaluate(recipe: Recipe, checkpoint: Path, out: Path, progress: bool = True)
     tokens (queries) the blocks processed, and `token_recall`, the same mean over the tokens
     under the target boxes' centres (`token_recall_sites` per site; None without any).
     """
+    if recipe.train.threads:  # as training does: `sparsekit eval` reads the same key
+        torch.set_num_threads(recipe.train.threads)
     model = build_detector(recipe)
     load_weights(model, checkpoint, trained=True)
     model.eval()
@@ -110,6 +112,7 @@ def evaluate(recipe: Recipe, checkpoint: Path, out: Path, progress: bool = True)
         seconds=round(seconds, 2),
         checkpoint=str(checkpoint),
         recipe=recipe.name,
+        strategy=recipe.strategy.name,
         detail={k: metrics[k] for k in ("standard", "RA", "RM")},
     )
     atomic_write_text(out / "eval.json", json.dumps(summary, indent=2, default=float))
