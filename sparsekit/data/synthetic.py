@@ -16,6 +16,7 @@ from typing import Any
 
 import cv2
 import numpy as np
+from tqdm import tqdm
 
 from sparsekit.data.cache import atomic_save_npz, atomic_write_bytes, config_hash
 from sparsekit.data.cameras import nuscenes_rig
@@ -209,10 +210,26 @@ def synthetic_split(cfg: DataConfig, split: str, workers: int = 0) -> list[Scene
     if missing:
         make_cache_folder(cfg, folder)
     workers = workers or (os.cpu_count() or 1)
-    # Starting a spawned worker costs seconds (it imports torch); only worth it for many scenes.
-    if len(missing) >= 8 and workers > 1:
-        # spawn, not fork: a forked child can deadlock in torch's thread pool.
-        ctx = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(min(workers, len(missing)), mp_context=ctx) as pool:
-            list(pool.map(_cached_scene_args, [(cfg, split, i) for i in missing]))
+    if missing:  # minutes on a fresh cache, before the first training step: say so
+        jobs = [(cfg, split, i) for i in missing]
+        with tqdm(
+            total=len(missing),
+            desc=f"generating {split} scenes (cached in {folder.parent})",
+            unit="scene",
+            dynamic_ncols=True,
+            # On a terminal only: a command whose input turns out bad after the data (a
+            # checkpoint of another detector) still prints its one error line and nothing else.
+            disable=None,
+        ) as bar:
+            # A spawned worker costs seconds to start (it imports torch): only for many scenes.
+            if len(missing) >= 8 and workers > 1:
+                # spawn, not fork: a forked child can deadlock in torch's thread pool.
+                ctx = multiprocessing.get_context("spawn")
+                with ProcessPoolExecutor(min(workers, len(missing)), mp_context=ctx) as pool:
+                    for _ in pool.map(_cached_scene_args, jobs):
+                        bar.update(1)
+            else:
+                for job in jobs:
+                    _cached_scene_args(job)
+                    bar.update(1)
     return [cached_scene(cfg, split, i) for i in range(count)]

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import sys
+from dataclasses import replace
+
 import numpy as np
 
 from sparsekit.data.poses import invert, matrix_yaw, wrap_angle
@@ -77,3 +80,21 @@ def test_barely_visible_agents_get_zero_points(tiny_config, tiny_train):
     pts = np.concatenate([p for s in tiny_train for p in s.num_pts])
     assert tiny_config.min_visible_pixels == 8
     assert np.all((pts == 0) | (pts >= 8))
+
+
+def test_generating_missing_scenes_shows_progress_and_a_cached_split_is_silent(
+    tiny_config, tmp_path, capsys, monkeypatch
+):
+    config = replace(tiny_config, cache_dir=str(tmp_path), frames_per_scene=2)
+    monkeypatch.setattr(sys.stderr, "isatty", lambda: True, raising=False)  # a terminal
+    synthetic_split(config, "val", workers=1)
+    shown = capsys.readouterr().err
+    assert "generating val scenes (cached in " in shown and "1/1" in shown
+    synthetic_split(config, "val", workers=1)  # all cached: nothing to wait for
+    assert capsys.readouterr().err == ""
+
+
+def test_the_progress_is_for_a_terminal_only(tiny_config, tmp_path, capsys):
+    # Piped (a log, a test's capture), a command's stderr holds its error line and nothing else.
+    synthetic_split(replace(tiny_config, cache_dir=str(tmp_path), frames_per_scene=2), "val", 1)
+    assert capsys.readouterr().err == ""
