@@ -33,7 +33,7 @@ def run(args: argparse.Namespace) -> int:
     recipe = load_recipe(args.recipe, args.overrides)
     check_out(args.out, args.resume)
     final = train(recipe, args.out, resume=args.resume)
-    print(f"trained {recipe.name}: {final}")
+    print(f"trained {recipe.name} (strategy {recipe.strategy.name}): {final}")
     return 0
 
 

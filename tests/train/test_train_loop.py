@@ -153,16 +153,41 @@ def test_two_processes_train_with_torchrun_on_gloo(cache, tmp_path):
 
 
 def test_eval_writes_the_metrics_of_the_data_issue(cache, tmp_path, cli):
-    final = train(load_recipe(MICRO), tmp_path / "run")
+    code, out, _ = cli("train", str(MICRO), "--out", str(tmp_path / "run"))
+    final = tmp_path / "run" / "final.pt"
+    assert (code, out.splitlines()[-1]) == (0, f"trained micro (strategy dense): {final}")
     code, out, _ = cli("eval", str(MICRO), "--checkpoint", str(final), "--out", str(tmp_path / "e"))
     assert code == 0 and "NDS" in out
     summary = json.loads((tmp_path / "e" / "eval.json").read_text())
     for key in ("mAP", "NDS", "mAP_RA", "NDS_RA", "NDS_RM"):
         assert 0.0 <= summary[key] <= 1.0
     assert summary["frames"] == 3
+    assert (summary["recipe"], summary["strategy"]) == ("micro", "dense")
     assert (tmp_path / "e" / "predictions.json").is_file() and (
         tmp_path / "e" / "gt.json"
     ).is_file()
+
+
+def test_eval_runs_on_the_threads_train_threads_names(cache, tmp_path, monkeypatch):
+    from sparsekit.train import evaluate as evaluation
+
+    final = train(load_recipe(MICRO), tmp_path / "run")
+    seen = []
+    real = evaluation.build_detector
+
+    def build(recipe):  # the thread count the predictions run on
+        seen.append(torch.get_num_threads())
+        return real(recipe)
+
+    monkeypatch.setattr(evaluation, "build_detector", build)
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        evaluation.evaluate(load_recipe(MICRO, ["train.threads=1"]), final, tmp_path / "e1")
+        evaluation.evaluate(load_recipe(MICRO, ["train.threads=0"]), final, tmp_path / "e0")
+    finally:
+        torch.set_num_threads(before)
+    assert seen == [1, 1]  # 0 leaves torch's setting as it is
 
 
 def test_too_few_scenes_for_a_batch_is_a_user_error_not_a_hang(cache, tmp_path):
