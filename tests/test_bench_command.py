@@ -51,6 +51,24 @@ def test_bench_json_rows_in_the_order_given(cli, random_recipe: Path) -> None:
     assert dense["buffer_bytes"] == 0 and rand["buffer_bytes"] > 0
 
 
+def test_a_recipe_of_another_detector_is_warned_about_not_refused(
+    cli, random_recipe: Path, tmp_path: Path
+) -> None:
+    from sparsekit.commands.bench import detector_differences
+    from sparsekit.recipe import load_recipe
+
+    other = tmp_path / "wide.toml"
+    other.write_text(f'base = "{MICRO.as_posix()}"\n\n[model]\nfpn_dim = 64\n')
+    recipes = [load_recipe(p) for p in (MICRO, random_recipe, other)]
+    assert detector_differences(recipes) == [
+        f"{other}: [model] differs from the first recipe's (model.fpn_dim); its speed-up "
+        "compares two detectors, not two strategies on one"
+    ]
+    code, out, err = cli("bench", str(MICRO), str(other), "--repeats", "1", "--warmup", "0")
+    assert code == 0 and "1 interleaved repeats" in out
+    assert f"warning: {other}: [model] differs from the first recipe's" in err
+
+
 class _Nested(Strategy):
     """`enter` calls `finish`: the clock must count the outer call only."""
 

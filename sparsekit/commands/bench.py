@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
+from dataclasses import asdict
 from pathlib import Path
 
 import torch
@@ -12,7 +14,8 @@ from sparsekit.bench.measure import ROUNDS_MAX
 from sparsekit.commands.check import add_set_option
 from sparsekit.commands.writable import check_writable
 from sparsekit.errors import UserError, check_below_folder
-from sparsekit.recipe import load_recipe
+from sparsekit.recipe import Recipe, load_recipe
+from sparsekit.recipe.load import flatten
 from sparsekit.train.config import PROCESS_MAX
 
 
@@ -44,6 +47,8 @@ def run(args: argparse.Namespace) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     recipes = [load_recipe(p, args.overrides) for p in args.recipes]
+    for line in detector_differences(recipes):
+        print(f"warning: {line}", file=sys.stderr)
     if args.sweep:
         recipes = sweep_recipes(recipes[0], args.sweep)
     rows = measure(
@@ -69,6 +74,23 @@ def run(args: argparse.Namespace) -> int:
             raise UserError(f"cannot write the plot ({err})", file=str(plot)) from None
         print(f"plot: {plot}")
     return 0
+
+
+def detector_differences(recipes: list[Recipe]) -> list[str]:
+    """A line for each recipe whose `[model]` differs from the first's: its speed-up would
+    compare two detectors, not two strategies on one (a tiny recipe beside a bench one)."""
+    first = flatten({"model": asdict(recipes[0].model)})
+    lines = []
+    for recipe in recipes[1:]:
+        table = flatten({"model": asdict(recipe.model)})
+        keys = sorted(k for k in first.keys() | table.keys() if first.get(k) != table.get(k))
+        if keys:
+            shown = ", ".join(keys[:3]) + (f" and {len(keys) - 3} more" if len(keys) > 3 else "")
+            lines.append(
+                f"{recipe.source or recipe.name}: [model] differs from the first recipe's "
+                f"({shown}); its speed-up compares two detectors, not two strategies on one"
+            )
+    return lines
 
 
 def check_options(args: argparse.Namespace) -> None:
