@@ -2,6 +2,7 @@
 
 from sparsekit.sparsity.buffers import DropBuffer, MergeBuffer, StoreBuffer
 from sparsekit.sparsity.interfaces import Buffer, Router, Schedule, Scorer
+from sparsekit.sparsity.plan import SparseConfig, StreamPlan, plan_schedule
 from sparsekit.sparsity.routers import GumbelTopKRouter, RandomRouter, TopKRouter, WindowTopKRouter
 from sparsekit.sparsity.schedules import (
     ExplicitSchedule,
@@ -34,14 +35,17 @@ __all__ = [
     "Scorer",
     "Scores",
     "SiteContext",
+    "SparseConfig",
     "SparsityState",
     "StoreBuffer",
     "Strategy",
     "StrategyConfig",
     "Stream",
+    "StreamPlan",
     "StreamPolicy",
     "TopKRouter",
     "Warmup",
     "WindowTopKRouter",
     "mean_keep_ratio",
+    "plan_schedule",
 ]
