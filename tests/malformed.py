@@ -64,3 +64,24 @@ def one_error_line(err: str) -> str:
     assert len(lines) == 1 and lines[0].startswith("error: "), err
     assert "Traceback" not in err
     return lines[0]
+
+
+# A grid results.jsonl record of a finished, timed dense run (the audits spoil one field each).
+RECORD = {"run": "dense-s0", "row": "dense", "row_index": 0, "seed": 0}
+BENCH = {
+    "latency_ms": {"total": 2.0, "backbone": 1.5, "decoder": 0.5},
+    "dense_latency_ms": {"total": 2.0},
+    "speedup": 1.0,
+    "gflops": {"total": 3.0},
+}
+
+
+def grid_file(tmp_path: Path, top: str = "", rows: str = '[[rows]]\nname = "dense"\n') -> str:
+    """A grid file of the micro recipe with one dense row (`top` before, `rows` replacing it)."""
+    path = tmp_path / "grid.toml"
+    path.write_text(
+        f'{top}recipe = "{MICRO}"\nseeds = [0]\n[pretrain]\nrecipe = "{MICRO}"\n'
+        f'[bench]\nrecipe = "{MICRO}"\n{rows}',
+        encoding="utf-8",
+    )
+    return str(path)

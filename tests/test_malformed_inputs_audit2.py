@@ -9,7 +9,17 @@ import shutil
 from pathlib import Path
 
 import pytest
-from malformed import MICRO, OUT_COMMANDS, ROOT, TINY, one_error_line, recipe, train_micro
+from malformed import (
+    BENCH,
+    MICRO,
+    OUT_COMMANDS,
+    RECORD,
+    ROOT,
+    TINY,
+    one_error_line,
+    recipe,
+    train_micro,
+)
 
 
 def usage_error(capsys, *args: str) -> str:
@@ -75,15 +85,6 @@ def test_a_shard_that_selects_no_run_is_refused_before_any_work(cli, tmp_path, l
     assert code == 2 and "--shard: 3/5 selects none of the grid's 1 runs" in line
     assert "use I below 1" in line
     assert not out.exists()
-
-
-RECORD = {"run": "dense-s0", "row": "dense", "row_index": 0, "seed": 0}
-BENCH = {
-    "latency_ms": {"total": 2.0, "backbone": 1.5, "decoder": 0.5},
-    "dense_latency_ms": {"total": 2.0},
-    "speedup": 1.0,
-    "gflops": {"total": 3.0},
-}
 
 
 @pytest.mark.parametrize(

@@ -11,7 +11,16 @@ import tempfile
 from pathlib import Path
 
 import pytest
-from malformed import MICRO, OUT_COMMANDS, TINY, export_dataset, one_error_line, recipe, train_micro
+from malformed import (
+    MICRO,
+    OUT_COMMANDS,
+    TINY,
+    export_dataset,
+    grid_file,
+    one_error_line,
+    recipe,
+    train_micro,
+)
 
 # --- names ----------------------------------------------------------------------------------
 
@@ -26,16 +35,6 @@ def test_a_recipe_name_with_a_control_character_is_refused(cli, tmp_path, name, 
         f"error: {path}: name: 'a{shown[1:-1]}b' holds {shown}, a control character or line "
         "break; give a name of printable characters on one line"
     )
-
-
-def grid_file(tmp_path: Path, top: str = "", rows: str = '[[rows]]\nname = "dense"\n') -> str:
-    path = tmp_path / "grid.toml"
-    path.write_text(
-        f'{top}recipe = "{MICRO}"\nseeds = [0]\n[pretrain]\nrecipe = "{MICRO}"\n'
-        f'[bench]\nrecipe = "{MICRO}"\n{rows}',
-        encoding="utf-8",
-    )
-    return str(path)
 
 
 def test_a_grid_name_with_a_control_character_is_refused(cli, tmp_path):

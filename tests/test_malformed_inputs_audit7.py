@@ -12,7 +12,7 @@ import json
 from pathlib import Path
 
 import pytest
-from malformed import BOX, MICRO, one_error_line, train_micro
+from malformed import BENCH, BOX, MICRO, RECORD, grid_file, one_error_line, train_micro
 
 HUGE = 10**400  # an integer JSON holds and no float does
 
@@ -121,16 +121,6 @@ def test_eval_refuses_too_many_boxes_before_writing_anything(cli, tmp_path):
 # --- grid keys the grid sets itself ---------------------------------------------------------
 
 
-def grid_file(tmp_path: Path, top: str = "", rows: str = '[[rows]]\nname = "dense"\n') -> str:
-    path = tmp_path / "grid.toml"
-    path.write_text(
-        f'{top}recipe = "{MICRO}"\nseeds = [0]\n[pretrain]\nrecipe = "{MICRO}"\n'
-        f'[bench]\nrecipe = "{MICRO}"\n{rows}',
-        encoding="utf-8",
-    )
-    return str(path)
-
-
 INIT = (
     "which the grid sets in every run itself: each fine-tunes from the pre-trained checkpoint "
     "(and backbone_init goes unread); give the weights as pretrain.checkpoint"
@@ -193,14 +183,6 @@ def test_a_grid_set_may_still_start_the_pretraining_from_weights(cli, tmp_path):
 
 
 # --- results.jsonl --------------------------------------------------------------------------
-
-RECORD = {"run": "dense-s0", "row": "dense", "row_index": 0, "seed": 0}
-BENCH = {
-    "latency_ms": {"total": 2.0, "backbone": 1.5, "decoder": 0.5},
-    "dense_latency_ms": {"total": 2.0},
-    "speedup": 1.0,
-    "gflops": {"total": 3.0},
-}
 
 
 @pytest.mark.parametrize(
