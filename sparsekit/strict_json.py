@@ -97,3 +97,12 @@ def _long_integer(text: str, invalid: str) -> str:
     return (
         f"{invalid} at line {line} column {column}: an integer of {digits} digits; at most {limit}"
     )
+
+
+def fits_a_float(value: float) -> bool:
+    """Whether a JSON number converts to a float (an integer beyond 1e308 does not)."""
+    try:
+        float(value)
+    except OverflowError:
+        return False
+    return True

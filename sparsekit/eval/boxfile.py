@@ -38,7 +38,7 @@ import numpy as np
 
 from sparsekit.classes import DETECTION_CLASSES
 from sparsekit.errors import UserError, not_utf8
-from sparsekit.strict_json import parse_json
+from sparsekit.strict_json import fits_a_float, parse_json
 
 ATTRIBUTE_NAMES: tuple[str, ...] = (
     "pedestrian.moving",
@@ -341,19 +341,10 @@ def _check_number_list(value: Any, width: int | None, fail) -> None:
         ok = isinstance(value, list) and len(value) == width
         items = value if ok else []
     ok = ok and all(isinstance(v, int | float) and not isinstance(v, bool) for v in items)
-    ok = ok and all(_fits_a_float(v) for v in items)
+    ok = ok and all(fits_a_float(v) for v in items)
     if not ok:
         expected = "a number" if width is None else f"a list of {width} numbers"
         raise fail(f"expected {expected}, got {value!r}")
-
-
-def _fits_a_float(value: float) -> bool:
-    """Whether a number converts to a float (an integer beyond 1e308 does not)."""
-    try:
-        float(value)
-    except OverflowError:
-        return False
-    return True
 
 
 def _optional_column(flat: list[dict], field: str, width: int, fail) -> np.ndarray:
@@ -434,7 +425,7 @@ def _fixed_vector(value: Any, width: int, name: str, key: str) -> np.ndarray:
         isinstance(value, list)
         and len(value) == width
         and all(isinstance(v, int | float) and not isinstance(v, bool) for v in value)
-        and all(_fits_a_float(v) and math.isfinite(v) for v in value)
+        and all(fits_a_float(v) and math.isfinite(v) for v in value)
     )
     if not ok:
         raise UserError(f"expected {width} finite numbers, got {value!r}", file=name, key=key)

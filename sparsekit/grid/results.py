@@ -15,6 +15,7 @@ from typing import Any
 
 from sparsekit.errors import UserError
 from sparsekit.recipe import atomic_write_text
+from sparsekit.strict_json import fits_a_float
 
 RESULTS = "results.jsonl"
 
@@ -171,7 +172,7 @@ def check_record(record: Any, where: str, file: str) -> None:
     metrics = record.get("metrics")
     for key, value in metrics.items() if isinstance(metrics, dict) else ():
         if value is not None and (
-            not isinstance(value, int | float) or isinstance(value, bool) or not _a_float(value)
+            not isinstance(value, int | float) or isinstance(value, bool) or not fits_a_float(value)
         ):
             raise UserError(
                 f"{where}: metrics.{key} is {value!r}; a run record has a number there (or "
@@ -197,18 +198,9 @@ def check_record(record: Any, where: str, file: str) -> None:
             )
 
 
-def _a_float(value: float) -> bool:
-    """Whether a JSON number converts to a float (an integer beyond 1e308 does not)."""
-    try:
-        float(value)
-    except OverflowError:
-        return False
-    return True
-
-
 def _finite(value: float) -> bool:
     """Whether a JSON number is a finite float (not NaN, infinite or beyond 1e308)."""
-    return _a_float(value) and math.isfinite(value)
+    return fits_a_float(value) and math.isfinite(value)
 
 
 def finished_ids(records: list[dict[str, Any]]) -> set[str]:
