@@ -242,7 +242,8 @@ def check_grid_owned(
                     key=f"{where}.{key}",
                 )
     # The grid's own `set` and --set reach the pre-training too, whose checkpoint keys count.
-    sets = [("set", spec.set, ("seed", "name")), ("--set", list(overrides), ("seed", "name"))]
+    run_keys: tuple[str, ...] = ("seed", "name")
+    sets = [("set", spec.set, run_keys), ("--set", list(overrides), run_keys)]
     sets += [(f"rows[{i}].set", row.set, tuple(GRID_OWNED)) for i, row in enumerate(spec.rows)]
     for where, texts, owned in sets:
         for text in texts:
