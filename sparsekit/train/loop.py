@@ -86,8 +86,10 @@ class Trainer:
     Args:
         recipe: the validated recipe.
         out: the run folder (`recipe.toml`, `metrics.jsonl`, `last.pt`, `final.pt`).
-        batches: `(epoch, skip) -> iterator of batches` for this process, deterministic in the
-            epoch, starting after `skip` batches of it.
+        make_batches: makes the `(epoch, skip) -> iterator of batches` of this process,
+            deterministic in the epoch, starting after `skip` batches of it; called once the
+            model and its checkpoint have loaded, so that a checkpoint of another detector is
+            refused before minutes of data generation.
         world: this process among the training processes.
     """
 
@@ -95,10 +97,10 @@ class Trainer:
         self,
         recipe: Recipe,
         out: Path,
-        batches: Callable[[int, int], Iterator[dict[str, Any]]],
+        make_batches: Callable[[], Callable[[int, int], Iterator[dict[str, Any]]]],
         world: World,
     ) -> None:
-        self.recipe, self.out, self.batches, self.world = recipe, out, batches, world
+        self.recipe, self.out, self.world = recipe, out, world
         cfg = recipe.train
         self.model: Detector = build_detector(recipe)
         loaded: set[str] = set()
@@ -123,6 +125,7 @@ class Trainer:
         )
         self.position = Position()
         self.generator = torch.Generator().manual_seed(recipe.seed * 1000 + world.rank)
+        self.batches = make_batches()
 
     def build_teacher(self) -> Detector:
         """The frozen dense detector a distilling strategy learns from: the recipe's `[model]`
@@ -327,8 +330,9 @@ def train(recipe: Recipe, out: Path, resume: bool = False) -> Path:
             check_same_run(out, recipe)
         if recipe.train.threads:
             torch.set_num_threads(recipe.train.threads)
-        # The data and the model first: a recipe they refuse leaves no run folder behind.
-        trainer = Trainer(recipe, out, train_batches(recipe, world.rank, world.size), world)
+        # The model, its checkpoint, then the data, before the run folder: a recipe they refuse
+        # leaves none behind.
+        trainer = Trainer(recipe, out, lambda: train_batches(recipe, world.rank, world.size), world)
         out.mkdir(parents=True, exist_ok=True)
         if world.main:  # what an earlier, killed attempt was writing when it died
             remove_stale_temps(out)

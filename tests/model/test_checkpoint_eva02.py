@@ -204,7 +204,7 @@ def trainer_of(recipe, out):
     from sparsekit.train.distributed import World
     from sparsekit.train.loop import Trainer
 
-    return Trainer(recipe, out, lambda *_: iter(()), World(0, 1))
+    return Trainer(recipe, out, lambda: lambda *_: iter(()), World(0, 1))
 
 
 def test_train_backbone_init_starts_the_vit_from_eva02_at_init_lr_scale(tmp_path):
@@ -247,9 +247,17 @@ def test_train_init_wins_over_backbone_init(tmp_path):
 
 def test_a_backbone_init_that_does_not_fit_is_one_line_exit_2(cli, tmp_path):
     save_file(timm_eva02(), str(tmp_path / "eva02.safetensors"))
+    cache = tmp_path / "cache"
     args = ["train", str(MICRO), "--out", str(tmp_path / "run"), "--set"]
-    code, _, err = cli(*args, f"train.backbone_init={tmp_path / 'eva02.safetensors'}")
+    code, _, err = cli(
+        *args,
+        f"data.cache_dir={cache}",
+        "--set",
+        f"train.backbone_init={tmp_path / 'eva02.safetensors'}",
+    )
     assert code == 2 and len(err.strip().splitlines()) == 1
     assert "eva02.safetensors" in err and "another architecture" in err
+    # ... before the data: no scene of the fresh cache was generated for a run that cannot start.
+    assert not list(cache.rglob("annotations.npz"))
     code, _, err = cli(*args, f"train.backbone_init={tmp_path / 'none.safetensors'}")
     assert code == 2 and "none.safetensors: checkpoint file not found" in err

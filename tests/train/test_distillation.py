@@ -73,7 +73,7 @@ def dense(cache, tmp_path_factory) -> Path:
 
 def test_the_teacher_is_the_frozen_dense_init_run_on_the_students_batch(dense, tmp_path):
     recipe = load_recipe(MICRO, distilling(dense))
-    trainer = Trainer(recipe, tmp_path, train_batches(recipe, 0, 1), World(0, 1))
+    trainer = Trainer(recipe, tmp_path, lambda: train_batches(recipe, 0, 1), World(0, 1))
     teacher = trainer.teacher
     assert teacher is not None and not teacher.training
     assert not any(p.requires_grad for p in teacher.parameters())
@@ -101,10 +101,10 @@ def test_the_teacher_is_the_frozen_dense_init_run_on_the_students_batch(dense, t
 def test_distilling_without_an_init_checkpoint_is_a_user_error(cache, tmp_path):
     recipe = load_recipe(MICRO, ["strategy.name=dynamicvit", "strategy.tkr=0.5"])
     with pytest.raises(UserError, match="distils from a dense teacher") as err:
-        Trainer(recipe, tmp_path, train_batches(recipe, 0, 1), World(0, 1))
+        Trainer(recipe, tmp_path, lambda: train_batches(recipe, 0, 1), World(0, 1))
     assert err.value.key == "train.init" and err.value.file == str(MICRO)
     off = load_recipe(MICRO, ["strategy.name=dynamicvit", "strategy.distill_weight=0"])
-    assert Trainer(off, tmp_path, train_batches(off, 0, 1), World(0, 1)).teacher is None
+    assert Trainer(off, tmp_path, lambda: train_batches(off, 0, 1), World(0, 1)).teacher is None
 
 
 def test_a_distilling_run_resumes_exactly(dense, tmp_path, monkeypatch):

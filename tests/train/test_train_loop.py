@@ -45,7 +45,7 @@ def test_the_logged_gradient_norm_is_the_one_before_clipping(cache, tmp_path, cl
     from sparsekit.train.loop import Trainer
 
     recipe = load_recipe(MICRO, [f"train.grad_clip={clip}"])
-    trainer = Trainer(recipe, tmp_path, train_batches(recipe, 0, 1), World(0, 1))
+    trainer = Trainer(recipe, tmp_path, lambda: train_batches(recipe, 0, 1), World(0, 1))
     record = trainer.step(next(trainer.stream()))
     grads = [p.grad for p in trainer.model.parameters() if p.grad is not None]
     after = float(torch.linalg.vector_norm(torch.stack([g.norm() for g in grads])))
@@ -216,7 +216,7 @@ def test_init_lr_scale_slows_the_pretrained_weights_not_the_new_scorers(cache, t
             "train.lr_warmup_steps=0",
         ],
     )
-    trainer = Trainer(recipe, tmp_path / "ft", train_batches(recipe, 0, 1), World(0, 1))
+    trainer = Trainer(recipe, tmp_path / "ft", lambda: train_batches(recipe, 0, 1), World(0, 1))
     before = {k: v.detach().clone() for k, v in trainer.model.named_parameters()}
     trainer.step(next(trainer.stream()))
     moved = {
