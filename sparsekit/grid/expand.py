@@ -8,7 +8,7 @@ import dataclasses
 import hashlib
 import json
 import re
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager, suppress
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,7 +33,7 @@ from sparsekit.recipe.load import (
     resolve_chain,
     toml_value,
 )
-from sparsekit.recipe.schema import recipe_from_table
+from sparsekit.recipe.schema import recipe_from_table, setter_of
 from sparsekit.recipe.validate import build, to_table
 from sparsekit.train.build import check_builds
 
@@ -132,7 +132,8 @@ def load_grid(
         pretrain_recipe = load_part(
             here,
             spec.pretrain.recipe,
-            [*spec.set, *spec.pretrain.set, *overrides],
+            [("set", spec.set), ("pretrain.set", spec.pretrain.set)],
+            list(overrides),
             file,
             "pretrain.recipe",
         )
@@ -227,7 +228,8 @@ def row_recipe(
     source = _existing(
         here, row.recipe or spec.recipe, file, f"{key}.recipe" if row.recipe else "recipe"
     )
-    with named_in_grid(f"(row {row.name!r}, recipe {source.name})", file, key):
+    what = f"(row {row.name!r}, recipe {source.name})"
+    with named_in_grid(what, file, key):
         data = apply_overrides(resolve_chain(source), spec.set)
         data = merge_strategy(data, row.strategy)
         train = deep_merge(deep_merge(data.get("train", {}), spec.finetune), row.finetune)
@@ -235,7 +237,38 @@ def row_recipe(
         data = apply_overrides(data, [*row.set, *overrides])
         data["train"] = {**data.get("train", {}), "init": str(init)}
         data.update(seed=seed, name=run_id)
+    try:
         return recipe_from_table(data, file=str(source))
+    except UserError as err:
+        written = {
+            **{f"strategy.{k}": v for k, v in flatten(row.strategy).items()},
+            **{f"train.{k}": v for k, v in flatten({**spec.finetune, **row.finetune}).items()},
+        }
+        sources = [(f"{key}.set", row.set, _never), ("set", spec.set, written.__contains__)]
+        raise _blamed(err, what, file, key, overrides, sources) from None
+
+
+def _blamed(
+    err: UserError,
+    what: str,
+    file: str,
+    key: str,
+    overrides: list[str],
+    sources: list[tuple[str, list[str], Callable[[str], bool]]],
+) -> UserError:
+    """A run recipe's error named where its value came from, as `sparsekit check` names a
+    `--set`: the command line's `--set` if it wrote the key, else the first of `sources`
+    (`(grid key, its set entries, whether a later table of the grid overrides the key)`,
+    latest applied first) that wrote it, else `key` (the row or recipe the grid names)."""
+    message = f"{what} {err.message}"
+    setter = setter_of(err.key, overrides)
+    if setter is not None:
+        return UserError(message, file=f"{file} (--set {setter})", key=err.key)
+    for where, texts, overridden in sources:
+        setter = setter_of(err.key, texts)
+        if setter is not None and not overridden(err.key or ""):
+            return UserError(f"{setter!r}: {err.key}: {message}", file=file, key=where)
+    return UserError(message, file=file, key=".".join(p for p in (key, err.key) if p))
 
 
 def row_bench(spec: GridSpec, row: RowSpec, here: Path, file: str, key: str, trains: str) -> Recipe:
@@ -265,13 +298,31 @@ def load_bench(
         return recipe_from_table(data, file=str(source))
 
 
-def load_part(here: Path, recipe: str, overrides: list[str], file: str, key: str) -> Recipe:
-    """A recipe named by the grid, with overrides, errors naming the grid's key."""
+def load_part(
+    here: Path,
+    recipe: str,
+    sets: list[tuple[str, list[str]]],
+    overrides: list[str],
+    file: str,
+    key: str,
+) -> Recipe:
+    """A recipe named by the grid with the grid's `sets` (`(grid key, entries)`, in the order
+    applied) and then `--set` over it; an error names the grid key (or `--set`) that wrote
+    the bad value."""
     source = _existing(here, recipe, file, key)
-    with named_in_grid(f"(recipe {source.name})", file, key):
-        return recipe_from_table(
-            apply_overrides(resolve_chain(source), overrides), file=str(source)
-        )
+    what = f"(recipe {source.name})"
+    with named_in_grid(what, file, key):
+        texts = [text for _, entries in sets for text in entries]
+        data = apply_overrides(resolve_chain(source), [*texts, *overrides])
+    try:
+        return recipe_from_table(data, file=str(source))
+    except UserError as err:
+        latest_first = [(where, entries, _never) for where, entries in reversed(sets)]
+        raise _blamed(err, what, file, key, overrides, latest_first) from None
+
+
+def _never(key: str) -> bool:
+    return False
 
 
 def merge_strategy(data: dict[str, Any], strategy: dict[str, Any]) -> dict[str, Any]:

@@ -224,14 +224,14 @@ def load_recipe(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -
     try:
         return recipe_from_table(data, file=file)
     except UserError as err:
-        setter = _setter_of(err.key, overrides)
+        setter = setter_of(err.key, overrides)
         if setter is None:
             raise
         # The bad value came from the command line, not the file: say which argument.
         raise UserError(err.message, file=f"{file} (--set {setter})", key=err.key) from None
 
 
-def _setter_of(key: str | None, overrides: list[str] | tuple[str, ...]) -> str | None:
+def setter_of(key: str | None, overrides: list[str] | tuple[str, ...]) -> str | None:
     """The last `--set` that wrote `key` (or the table or array holding it, or a key inside it:
     `model.vit.dim.x=1` makes `model.vit.dim` a table), if any did."""
     if not key:

@@ -142,7 +142,10 @@ BAD = [
         "rows[0].finetune.steps: got a string '3'; expected an integer",
     ),
     ('[[rows]]\nname = "a"\nrecipe = "nope.toml"\n', "rows[0].recipe: file 'nope.toml' not found"),
-    ('[[rows]]\nname = "a"\nset = ["nosuch.key=1"]\n', "rows[0].nosuch: (row 'a', recipe"),
+    (
+        '[[rows]]\nname = "a"\nset = ["nosuch.key=1"]\n',
+        "rows[0].set: 'nosuch.key=1': nosuch: (row 'a', recipe micro.toml) unknown key",
+    ),
     (
         '[[rows]]\nname = "a"\nstrategy = { name = "random", queries = { ratios = [0.5, 0.4, '
         "0.3, 0.2, 0.1, 0.05] } }\n",
@@ -290,3 +293,30 @@ def test_the_grids_readme_example_is_a_valid_grid():
     assert [r.id for r in grid.runs] == [
         f"{row}-s{seed}" for row in ("dense", "store3d-0.5") for seed in (0, 1, 2)
     ]
+
+
+def test_a_bad_value_is_blamed_on_the_set_that_wrote_it(tmp_path):
+    """As `sparsekit check` names a `--set`: the grid's `set`, a row's `set` (BAD above) or the
+    command line, whichever wrote the key last, not the first row of the grid file. The
+    pre-training recipe, checked first, takes the grid's `set` and `--set` too."""
+    path = write_grid(
+        tmp_path, HEADER.replace('name = "t"', 'name = "t"\nset = ["train.lr=-1"]') + ROWS
+    )
+    with pytest.raises(UserError) as info:
+        load_grid(path)
+    assert info.value.line() == (
+        f"{path}: set: 'train.lr=-1': train.lr: (recipe micro.toml) -1.0 is not "
+        "positive; use e.g. 4e-4"
+    )
+    with pytest.raises(UserError) as info:
+        load_grid(write_grid(tmp_path, HEADER + ROWS), ["strategy.tkr=1.5"])
+    assert info.value.line() == (
+        f"{tmp_path / 'grid.toml'} (--set strategy.tkr=1.5): strategy.tkr: (recipe micro.toml) "
+        "1.5 is outside (0, 1]; use a ratio such as 0.5"
+    )
+    # A row's own strategy table over the grid's `set`: the row is named, not the `set`.
+    rows = ROWS.replace("tkr = 0.5", "tkr = 2.0")
+    text = HEADER.replace('name = "t"', 'name = "t"\nset = ["strategy.tkr=0.5"]') + rows
+    with pytest.raises(UserError) as info:
+        load_grid(write_grid(tmp_path, text))
+    assert info.value.line().startswith(f"{tmp_path / 'grid.toml'}: rows[1].strategy.tkr: ")
