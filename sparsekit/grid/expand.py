@@ -317,7 +317,9 @@ def load_part(
     try:
         return recipe_from_table(data, file=str(source))
     except UserError as err:
-        latest_first = [(where, entries, _never) for where, entries in reversed(sets)]
+        latest_first: list[tuple[str, list[str], Callable[[str], bool]]] = [
+            (where, entries, _never) for where, entries in reversed(sets)
+        ]
         raise _blamed(err, what, file, key, overrides, latest_first) from None
 
 
