@@ -65,7 +65,7 @@ def test_a_recipe_of_another_detector_is_warned_about_not_refused(
         "compares two detectors, not two strategies on one"
     ]
     code, out, err = cli("bench", str(MICRO), str(other), "--repeats", "1", "--warmup", "0")
-    assert code == 0 and "1 interleaved repeats" in out
+    assert code == 0 and "1 interleaved repeat, medians" in out
     assert f"warning: {other}: [model] differs from the first recipe's" in err
 
 

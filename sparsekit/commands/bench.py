@@ -167,7 +167,8 @@ def print_table(rows: list[dict]) -> None:
             f"{flop_speed:>6.2f}x {speed / flop_speed:>9.2f} {lat['strategy'] / base:>7.1%} "
             f"{r['buffer_bytes'] / 1e6:>9.2f} {r['peak_mem_bytes'] / 1e6:>8.1f}"
         )
+    repeats, threads = rows[0]["repeats"], rows[0]["threads"]
     print(
-        f"{rows[0]['repeats']} interleaved repeats, medians; {rows[0]['threads']} threads; "
-        f"device {rows[0]['device']}"
+        f"{repeats} interleaved repeat{'s' * (repeats != 1)}, medians; {threads} "
+        f"thread{'s' * (threads != 1)}; device {rows[0]['device']}"
     )

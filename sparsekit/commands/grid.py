@@ -85,7 +85,8 @@ def listing(grid: Any, shard: tuple[int, int] | None, out: Path | None) -> str:
     count = f"{len(runs)} runs"
     if shard is not None:
         count = f"shard {shard[0]}/{shard[1]}, {len(runs)} of {len(grid.runs)} runs"
-    lines = [f"grid {grid.name}: {count} ({rows} rows x {seeds} seeds); from {source}"]
+    shape = f"{rows} row{'s' * (rows != 1)} x {seeds} seed{'s' * (seeds != 1)}"
+    lines = [f"grid {grid.name}: {count} ({shape}); from {source}"]
     width = max(len(r.id) for r in runs)
     row_width = max(len(r.row) for r in runs)
     status = "status  " if done is not None else ""

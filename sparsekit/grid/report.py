@@ -193,10 +193,11 @@ def markdown_report(records: list[dict[str, Any]], title: str) -> str:
         f"Relative changes against `{ref.row}`." if ref else "No dense row: no relative changes.",
     ]
     if bench:
+        repeats, threads = bench.get("repeats"), bench.get("threads")
         lines.append(
-            f"Speed on the benchmark preset: batch 1, median of {bench.get('repeats')} "
-            f"interleaved repeats with dense in the same process, {bench.get('threads')} threads, "
-            f"device {bench.get('device')}"
+            f"Speed on the benchmark preset: batch 1, median of {repeats} interleaved "
+            f"repeat{'s' * (repeats != 1)} with dense in the same process, {threads} "
+            f"thread{'s' * (threads != 1)}, device {bench.get('device')}"
             + (f"; {untimed} runs not timed (bench.seeds)." if untimed else ".")
         )
     lines += ["", "## Accuracy and speed (Table 4)", "", table4(rows), ""]

@@ -75,6 +75,14 @@ def run_grid(grid: Grid, options: GridOptions) -> list[dict[str, Any]]:
     check_same_grid(grid.name, done, results)
     check_finished_match(runs, done, results)
     pending = [r for r in runs if r.id not in done]
+    finished = len(runs) - len(pending)
+    if finished and options.progress:  # what --resume found, before anything runs
+        todo = ", ".join(r.id for r in pending) or "nothing"
+        print(
+            f"resuming grid {grid.name}: {finished} of {len(runs)} runs finished in {results}; "
+            f"to run: {todo}",
+            file=sys.stderr,
+        )
     if pending and grid.pretrain_checkpoint is not None:
         from sparsekit.train.build import read_checkpoint
 

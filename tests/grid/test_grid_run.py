@@ -70,13 +70,19 @@ def test_resume_after_a_kill_redoes_only_the_unfinished_run(finished, tmp_path):
     assert (out / "runs" / "random-0.5-s0" / "final.pt").is_file()
 
 
-def test_resume_of_a_finished_grid_runs_nothing_and_keeps_the_results(finished, tmp_path):
+def test_resume_of_a_finished_grid_runs_nothing_and_keeps_the_results(finished, tmp_path, cli):
     grid, done = finished
     out = tmp_path / "out"
     shutil.copytree(done, out)
     before = (out / "results.jsonl").read_bytes()
     assert main(["grid", str(grid), "--out", str(out), "--resume", "--quiet"]) == 0
     assert (out / "results.jsonl").read_bytes() == before
+    # Without --quiet it says what it found before running anything.
+    code, _, err = cli("grid", str(grid), "--out", str(out), "--resume")
+    assert code == 0
+    assert err.splitlines()[0] == (
+        f"resuming grid t: 2 of 2 runs finished in {out / 'results.jsonl'}; to run: nothing"
+    )
 
 
 def test_resume_after_a_row_changed_is_refused_naming_the_run(finished, tmp_path, cli):
