@@ -89,12 +89,21 @@ def listing(grid: Any, shard: tuple[int, int] | None, out: Path | None) -> str:
     lines = [f"grid {grid.name}: {count} ({shape}); from {source}"]
     width = max(len(r.id) for r in runs)
     row_width = max(len(r.row) for r in runs)
+    # What each run trains, resolved (a row's recipe file may set it): strategy and TKR.
+    trains = [f"{r.recipe.strategy.name} {r.recipe.strategy.tkr:g}" for r in runs]
+    trains_width = max(len("strategy tkr"), *map(len, trains))
     status = "status  " if done is not None else ""
-    lines.append(f"{'run':<{width}}  {'row':<{row_width}}  seed  {status}overrides")
-    for r in runs:
+    lines.append(
+        f"{'run':<{width}}  {'row':<{row_width}}  seed  {'strategy tkr':<{trains_width}}  "
+        f"{status}overrides"
+    )
+    for r, what in zip(runs, trains, strict=True):
         mark = f"{'done' if r.id in done else 'todo':<8}" if done is not None else ""
         changes = " ".join(r.overrides) or "(the grid's recipe)"
-        lines.append(f"{r.id:<{width}}  {r.row:<{row_width}}  {r.seed:<4}  {mark}{changes}")
+        lines.append(
+            f"{r.id:<{width}}  {r.row:<{row_width}}  {r.seed:<4}  {what:<{trains_width}}  "
+            f"{mark}{changes}"
+        )
     return "\n".join(lines)
 
 

@@ -209,11 +209,11 @@ def test_list_prints_each_run_with_its_row_seed_and_overrides(tmp_path, cli):
     assert code == 0
     assert out.splitlines() == [
         f"grid t: 4 runs (2 rows x 2 seeds); from pre-training {MICRO} into DIR/pretrain/",
-        "run            row         seed  overrides",
-        'dense-s0       dense       0     strategy.name="dense"',
-        'dense-s1       dense       1     strategy.name="dense"',
-        'random-0.5-s0  random-0.5  0     strategy.name="random" strategy.tkr=0.5',
-        'random-0.5-s1  random-0.5  1     strategy.name="random" strategy.tkr=0.5',
+        "run            row         seed  strategy tkr  overrides",
+        'dense-s0       dense       0     dense 1       strategy.name="dense"',
+        'dense-s1       dense       1     dense 1       strategy.name="dense"',
+        'random-0.5-s0  random-0.5  0     random 0.5    strategy.name="random" strategy.tkr=0.5',
+        'random-0.5-s1  random-0.5  1     random 0.5    strategy.name="random" strategy.tkr=0.5',
     ]
 
 
@@ -229,9 +229,9 @@ def test_list_of_a_shard_with_out_marks_finished_runs(tmp_path, cli):
     )
     assert code == 0
     assert out.splitlines()[0].startswith("grid t: shard 1/2, 2 of 4 runs (2 rows x 2 seeds); ")
-    assert [line.split()[:4] for line in out.splitlines()[2:]] == [
-        ["dense-s1", "dense", "1", "todo"],
-        ["random-0.5-s1", "random-0.5", "1", "done"],
+    assert [line.split()[:6] for line in out.splitlines()[2:]] == [
+        ["dense-s1", "dense", "1", "dense", "1", "todo"],
+        ["random-0.5-s1", "random-0.5", "1", "random", "0.5", "done"],
     ]
 
 
