@@ -14,6 +14,7 @@ import subprocess
 import sys
 import time
 import tomllib
+import warnings
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
@@ -242,6 +243,7 @@ def execute_run(
     run: Run, grid: Grid, out: Path, init: Path | None, nproc: int, progress: bool
 ) -> dict[str, Any]:
     """Fine-tune, evaluate and bench one run; returns its results record."""
+    from sparsekit.eval.filters import SkippedBoxesWarning
     from sparsekit.train.evaluate import evaluate
 
     folder = (out / RUNS_DIR / run.id).resolve()
@@ -262,7 +264,11 @@ def execute_run(
     if not (folder / FINAL).is_file():  # written last: training of this run is complete
         train_recipe(recipe, folder, nproc)
     trained = time.monotonic()
-    summary = evaluate(recipe, folder / FINAL, folder / "eval", progress=progress)
+    with warnings.catch_warnings():
+        # Every run of a grid evaluates the same split and skips the same boxes: two such
+        # lines per run would bury the runs' summaries (`sparsekit eval` of a run shows them).
+        warnings.simplefilter("ignore", SkippedBoxesWarning)
+        summary = evaluate(recipe, folder / FINAL, folder / "eval", progress=progress)
     evaluated = time.monotonic()
     timed = not grid.spec.bench.seeds or run.seed in grid.spec.bench.seeds
     bench = bench_run(run, grid.spec.bench, progress) if timed else None

@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import pytest
@@ -117,3 +118,28 @@ def test_a_grid_killed_mid_training_and_resumed_has_every_run_once(tmp_path, sce
     assert again.returncode == 0, again.stderr[-2000:]
     runs = [r["run"] for r in read_results(out / "results.jsonl")]
     assert runs == ["dense-s0", "random-0.5-s0"]
+
+
+def test_a_grid_does_not_repeat_the_skipped_boxes_warning_for_every_run(scene_cache, tmp_path, cli):
+    from sparsekit.eval.filters import SkippedBoxesWarning
+
+    grid = micro_grid(tmp_path, scene_cache)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        code, _, _ = cli("grid", str(grid), "--out", str(tmp_path / "out"), "--quiet")
+    assert code == 0
+    assert not [w for w in caught if issubclass(w.category, SkippedBoxesWarning)]
+    # ... which `sparsekit eval` of a run still gives.
+    run = tmp_path / "out" / "runs" / "dense-s0"
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        code, _, _ = cli(
+            "eval",
+            str(run / "recipe.toml"),
+            "--checkpoint",
+            str(run / "final.pt"),
+            "--out",
+            str(tmp_path / "e"),
+        )
+    assert code == 0
+    assert [w for w in caught if issubclass(w.category, SkippedBoxesWarning)]
