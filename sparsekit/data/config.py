@@ -7,6 +7,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
+# Metres, and metres per second: no nuScenes map spans more than a few kilometres, and a bound
+# far above that keeps every value derived from positions, sizes and speeds finite (the batch
+# format's float32 boxes and calibrations, squared distances), where 1e308 overflowed them.
+MAX_METRES = 1e6
+
 
 @dataclass
 class AugmentConfig:

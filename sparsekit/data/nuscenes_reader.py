@@ -19,7 +19,7 @@ import numpy as np
 
 from sparsekit.classes import DETECTION_CLASSES
 from sparsekit.data.cameras import CAMERA_NAMES
-from sparsekit.data.config import DataConfig
+from sparsekit.data.config import MAX_METRES, DataConfig
 from sparsekit.data.nuscenes_format import CATEGORY_TO_CLASS, VAL_PREFIX
 from sparsekit.data.poses import invert, matrix_yaw, quaternion_matrix, transform
 from sparsekit.data.scene import ATTRIBUTES, FUTURE_STEPS, SceneRecord
@@ -41,10 +41,6 @@ REQUIRED = (
 )
 MAX_VELOCITY_GAP = 1.5  # seconds, as in the devkit's box_velocity
 MAX_TIMESTAMP = 2**53  # microseconds (about the year 2255)
-# Metres, and metres per second: no nuScenes map spans more than a few kilometres, and a bound
-# far above that keeps every value derived from positions, sizes and speeds finite (the batch
-# format's float32 boxes and calibrations, squared distances), where 1e308 overflowed them.
-MAX_METRES = 1e6
 # The smallest size float32 holds as a normal number: below it a box's size is 0 in the batch.
 MIN_METRES = float(np.finfo(np.float32).tiny)
 # v1.0-mini's scenes and the two the devkit's split (utils/splits.py) holds out as mini_val.

@@ -6,14 +6,13 @@ import math
 from dataclasses import dataclass, field
 from typing import Literal
 
+from sparsekit.data.config import MAX_METRES
 from sparsekit.model.vit import ViTConfig
 
 PresetName = Literal["tiny", "vit-b", "vit-l"]
 PRESETS: tuple[str, ...] = ("tiny", "vit-b", "vit-l")
 # The most boxes per sample a nuScenes submission may hold (the devkit's max_boxes_per_sample).
 MAX_BOXES = 500
-# Metres of magnitude beyond this lie off any map (the limit the dataset reader applies too).
-MAX_METRES = 1_000_000
 
 
 @dataclass
@@ -274,7 +273,7 @@ class DetectorConfig:
         if any(abs(v) > MAX_METRES for v in self.pc_range):
             raise ValueError(
                 f"pc_range: {list(self.pc_range)} has a bound beyond any map; give metres of "
-                f"magnitude at most {MAX_METRES:,}"
+                f"magnitude at most {MAX_METRES:,.0f}"
             )
         if not 1 <= self.max_boxes <= MAX_BOXES:
             # More would make a submission the evaluation refuses, after the whole split ran.
