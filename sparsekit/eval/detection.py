@@ -43,6 +43,10 @@ UNDEFINED_TP = {
 N_RECALL = 101
 
 
+# detection_cvpr_2019: a submission holds at most this many boxes per sample.
+MAX_BOXES_PER_SAMPLE = 500
+
+
 @dataclass(frozen=True)
 class DetectionConfig:
     """The evaluation settings of the devkit's detection config."""
@@ -52,7 +56,7 @@ class DetectionConfig:
     dist_th_tp: float = 2.0
     min_recall: float = 0.1
     min_precision: float = 0.1
-    max_boxes_per_sample: int = 500
+    max_boxes_per_sample: int = MAX_BOXES_PER_SAMPLE
     mean_ap_weight: float = 5.0
     yaw_period: Mapping[str, float] = field(default_factory=lambda: {"barrier": np.pi})
 

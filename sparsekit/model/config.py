@@ -7,12 +7,11 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 from sparsekit.data.config import MAX_METRES
+from sparsekit.eval.detection import MAX_BOXES_PER_SAMPLE
 from sparsekit.model.vit import ViTConfig
 
 PresetName = Literal["tiny", "vit-b", "vit-l"]
 PRESETS: tuple[str, ...] = ("tiny", "vit-b", "vit-l")
-# The most boxes per sample a nuScenes submission may hold (the devkit's max_boxes_per_sample).
-MAX_BOXES = 500
 
 
 @dataclass
@@ -275,11 +274,11 @@ class DetectorConfig:
                 f"pc_range: {list(self.pc_range)} has a bound beyond any map; give metres of "
                 f"magnitude at most {MAX_METRES:,.0f}"
             )
-        if not 1 <= self.max_boxes <= MAX_BOXES:
+        if not 1 <= self.max_boxes <= MAX_BOXES_PER_SAMPLE:
             # More would make a submission the evaluation refuses, after the whole split ran.
             raise ValueError(
-                f"max_boxes: {self.max_boxes} is outside [1, {MAX_BOXES}]; nuScenes allows up "
-                f"to {MAX_BOXES} boxes per sample"
+                f"max_boxes: {self.max_boxes} is outside [1, {MAX_BOXES_PER_SAMPLE}]; nuScenes "
+                f"allows up to {MAX_BOXES_PER_SAMPLE} boxes per sample"
             )
         if not (math.isfinite(self.nms_radius) and self.nms_radius >= 0):
             raise ValueError(
