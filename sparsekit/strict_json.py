@@ -4,6 +4,7 @@ read or an integer too long to convert is named, not dropped or raised as a trac
 from __future__ import annotations
 
 import json
+import math
 import re
 import sys
 from typing import Any
@@ -106,3 +107,8 @@ def fits_a_float(value: float) -> bool:
     except OverflowError:
         return False
     return True
+
+
+def finite_number(value: float) -> bool:
+    """Whether a JSON number is a finite float (not NaN, infinite or beyond 1e308)."""
+    return fits_a_float(value) and math.isfinite(value)

@@ -27,7 +27,6 @@ scanned box by box to name the culprit.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, fields, replace
 from itertools import chain
@@ -38,7 +37,7 @@ import numpy as np
 
 from sparsekit.classes import DETECTION_CLASSES
 from sparsekit.errors import UserError, not_utf8
-from sparsekit.strict_json import fits_a_float, parse_json
+from sparsekit.strict_json import finite_number, fits_a_float, parse_json
 
 ATTRIBUTE_NAMES: tuple[str, ...] = (
     "pedestrian.moving",
@@ -425,7 +424,7 @@ def _fixed_vector(value: Any, width: int, name: str, key: str) -> np.ndarray:
         isinstance(value, list)
         and len(value) == width
         and all(isinstance(v, int | float) and not isinstance(v, bool) for v in value)
-        and all(fits_a_float(v) and math.isfinite(v) for v in value)
+        and all(finite_number(v) for v in value)
     )
     if not ok:
         raise UserError(f"expected {width} finite numbers, got {value!r}", file=name, key=key)

@@ -8,14 +8,13 @@ readers ignore and the next append cuts away.
 from __future__ import annotations
 
 import json
-import math
 import os
 from pathlib import Path
 from typing import Any
 
 from sparsekit.errors import UserError
 from sparsekit.recipe import atomic_write_text
-from sparsekit.strict_json import fits_a_float
+from sparsekit.strict_json import finite_number, fits_a_float
 
 RESULTS = "results.jsonl"
 
@@ -164,7 +163,7 @@ def check_record(record: Any, where: str, file: str) -> None:
                 f"{where}: {key} is {value!r}; a run record has {_type_names(types)} there",
                 file=file,
             )
-        if found and reached == key and float in types and not _finite(value):
+        if found and reached == key and float in types and not finite_number(value):
             raise UserError(
                 f"{where}: {key} is {value!r}; a run record has a finite number there",
                 file=file,
@@ -187,7 +186,7 @@ def check_record(record: Any, where: str, file: str) -> None:
             not found
             or not isinstance(value, (int, float))
             or isinstance(value, bool)
-            or not _finite(value)
+            or not finite_number(value)
         ):
             got = f"is {value!r}" if found else "is missing"
             valid = "a finite number" if reached == key else "an object"
@@ -196,11 +195,6 @@ def check_record(record: Any, where: str, file: str) -> None:
                 "(or bench null for an untimed run)",
                 file=file,
             )
-
-
-def _finite(value: float) -> bool:
-    """Whether a JSON number is a finite float (not NaN, infinite or beyond 1e308)."""
-    return fits_a_float(value) and math.isfinite(value)
 
 
 def finished_ids(records: list[dict[str, Any]]) -> set[str]:

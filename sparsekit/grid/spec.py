@@ -12,7 +12,7 @@ from sparsekit.errors import UserError
 from sparsekit.recipe.load import flatten, parse_override
 from sparsekit.recipe.schema import check_label, check_seed
 from sparsekit.recipe.validate import build
-from sparsekit.train.config import PROCESS_MAX, TrainConfig
+from sparsekit.train.config import CHECKPOINT_KEYS, PROCESS_MAX, TrainConfig
 
 ROW_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
 PRETRAIN_DIR = "pretrain"
@@ -23,8 +23,7 @@ _FINE_TUNED = (
     "the weights as pretrain.checkpoint"
 )
 GRID_OWNED = {
-    "train.init": _FINE_TUNED,
-    "train.backbone_init": _FINE_TUNED,
+    **{f"train.{key}": _FINE_TUNED for key in CHECKPOINT_KEYS},
     "seed": "each takes one of the grid's seeds; list them there, e.g. seeds = [0, 1]",
     "name": "each is named ROW-sSEED; rename the row instead",
 }
@@ -233,7 +232,7 @@ def check_grid_owned(
     tables = [("finetune", spec.finetune)]
     tables += [(f"rows[{i}].finetune", row.finetune) for i, row in enumerate(spec.rows)]
     for where, table in tables:
-        for key in ("init", "backbone_init"):
+        for key in CHECKPOINT_KEYS:
             if key in table:
                 raise UserError(
                     f"{table[key]!r} for train.{key}, which the grid sets in every run itself: "
