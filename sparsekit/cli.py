@@ -75,6 +75,29 @@ def recipe_named(args: argparse.Namespace) -> str | None:
     return str(run_dir / "recipe.toml") if run_dir is not None else None
 
 
+def close_progress_bars() -> None:
+    """End the progress bars an interrupt left open, so that the interrupt's line stands on a
+    line of its own and is the last one (an open bar is redrawn when it is collected)."""
+    tqdm = sys.modules.get("tqdm")
+    for bar in list(getattr(getattr(tqdm, "tqdm", None), "_instances", ())):
+        bar.close()
+
+
+def interrupted(args: argparse.Namespace) -> str:
+    """The line a Ctrl-C prints: what it left and how to go on (checkpoints are written
+    atomically, so the last one is whole)."""
+    out = getattr(args, "out", None)
+    if args.command not in RESUMABLE or not out or getattr(args, "merge", None):
+        return "interrupted"
+    if args.command == "train" and not (out / "last.pt").is_file():
+        return (
+            f"interrupted before the first checkpoint; nothing to resume in {out}: run the "
+            "same command again (without --resume) to start over"
+        )
+    kept = f"; {out / 'last.pt'}, the last checkpoint, is intact" if args.command == "train" else ""
+    return f"interrupted{kept}; continue with the same command and --resume (--out {out})"
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run one command; user errors print one line and exit with status 2."""
     warnings.formatwarning = one_line_warning
@@ -95,14 +118,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {err.line()}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        hint = ""
-        if (
-            args.command in RESUMABLE
-            and getattr(args, "out", None)
-            and not getattr(args, "merge", None)
-        ):
-            hint = f"; continue with the same command and --resume (--out {args.out})"
-        print(f"interrupted{hint}", file=sys.stderr)
+        close_progress_bars()
+        print(interrupted(args), file=sys.stderr)
         return 130
     except BrokenPipeError:
         # The reader (e.g. `head`) went away; that is not an error of ours.

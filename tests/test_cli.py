@@ -79,11 +79,18 @@ def test_an_interrupted_train_or_grid_says_how_to_resume(cli, monkeypatch, tmp_p
     for module in (sparsekit.commands.train, sparsekit.commands.grid):
         monkeypatch.setattr(module, "run", interrupt)
     recipe = Path(__file__).parent / "train" / "micro.toml"
-    code, _, err = cli("train", str(recipe), "--out", str(tmp_path / "t"))
+    (tmp_path / "t").mkdir()
+    (tmp_path / "t" / "last.pt").write_bytes(b"a checkpoint")
+    code, _, err = cli("train", str(recipe), "--out", str(tmp_path / "t"), "--resume")
     assert code == 130
-    assert (
-        err.strip()
-        == f"interrupted; continue with the same command and --resume (--out {tmp_path / 't'})"
+    assert err.strip() == (
+        f"interrupted; {tmp_path / 't' / 'last.pt'}, the last checkpoint, is intact; continue "
+        f"with the same command and --resume (--out {tmp_path / 't'})"
+    )
+    code, _, err = cli("grid", "g.toml", "--out", str(tmp_path / "g"))
+    assert (code, err.strip()) == (
+        130,
+        f"interrupted; continue with the same command and --resume (--out {tmp_path / 'g'})",
     )
     code, _, err = cli("grid", "--merge", str(tmp_path / "a"), "--out", str(tmp_path / "m"))
     assert (code, err.strip()) == (130, "interrupted")

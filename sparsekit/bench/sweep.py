@@ -8,6 +8,7 @@ from typing import Any, cast
 
 from sparsekit import registry
 from sparsekit.recipe import Recipe
+from sparsekit.recipe.schema import atomic_target
 from sparsekit.sparsity.plan import SparseConfig
 
 LEVELS = (1.0, 0.5, 0.1)
@@ -65,6 +66,9 @@ def write_sweep_plot(rows: list[dict], axis: str, path: Path) -> None:
     ax.grid(alpha=0.3)
     ax.legend()
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    try:
+        # Atomically: a kill or a full disk leaves the earlier figure, never half of one.
+        with atomic_target(path) as tmp:
+            fig.savefig(tmp, dpi=120, format=path.suffix.lstrip(".").lower())
+    finally:
+        plt.close(fig)

@@ -67,7 +67,7 @@ def run(args: argparse.Namespace) -> int:
     if args.sweep:
         for line in sensitivity_rows(rows, args.sweep):
             print(line)
-        plot = args.plot or Path(f"sweep-{args.sweep}.png")
+        plot = sweep_plot(args)
         try:
             write_sweep_plot(rows, args.sweep, plot)
         except OSError as err:
@@ -108,8 +108,19 @@ def check_options(args: argparse.Namespace) -> None:
             "count",
             key="--threads",
         )
-    if args.plot is not None:
-        check_plot(args.plot, args.sweep)
+    if args.sweep and len(args.recipes) > 1:
+        raise UserError(
+            f"sweeps one recipe, and {len(args.recipes)} were given ({', '.join(args.recipes)}); "
+            "give one RECIPE with --sweep, or drop --sweep to compare the recipes",
+            key="--sweep",
+        )
+    if args.plot is not None or args.sweep:
+        check_plot(sweep_plot(args), args.sweep)
+
+
+def sweep_plot(args: argparse.Namespace) -> Path:
+    """Where `--sweep` draws its figure: `--plot`, else `sweep-AXIS.png` here."""
+    return args.plot if args.plot is not None else Path(f"sweep-{args.sweep}.png")
 
 
 def check_plot(plot: Path, sweep: str | None) -> None:
@@ -143,6 +154,17 @@ def check_device(name: str) -> None:
         raise UserError(f"{name!r}: this machine has no CUDA device; use cpu", key="--device")
     if device.type not in ("cpu", "cuda"):
         raise UserError(f"{name!r}: only cpu and cuda are supported", key="--device")
+    if device.type == "cpu" and device.index not in (None, 0):
+        # torch takes any index for the CPU and runs on the one CPU device all the same.
+        raise UserError(f"{name!r}: there is one CPU device; use cpu", key="--device")
+    if device.type == "cuda" and device.index is not None:
+        count = torch.cuda.device_count()
+        if device.index >= count:
+            raise UserError(
+                f"{name!r}: this machine has {count} CUDA device{'s' * (count != 1)}; use cuda "
+                f"or cuda:0 to cuda:{count - 1}",
+                key="--device",
+            )
 
 
 def print_table(rows: list[dict]) -> None:

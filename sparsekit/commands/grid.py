@@ -40,10 +40,12 @@ def run(args: argparse.Namespace) -> int:
     if args.merge:
         if args.grid:
             raise UserError("give GRID or --merge DIR..., not both", file="--merge")
+        check_merge_options(args)
         return merge(args.merge, _need_out(args))
     if not args.grid:
         raise UserError("name a grid file, or --merge shard outputs", file="GRID")
-    shard = parse_shard(args.shard) if args.shard else None
+    # `is not None`: an empty --shard (an unset "$SHARD") is refused, not read as no shard.
+    shard = parse_shard(args.shard) if args.shard is not None else None
     if args.nproc is not None and not 1 <= args.nproc <= PROCESS_MAX:
         raise UserError(
             f"{args.nproc} is outside [1, {PROCESS_MAX}]; use 1 or more", file="--nproc"
@@ -60,6 +62,24 @@ def run(args: argparse.Namespace) -> int:
     records = run_grid(grid, options)
     publish(records, out, grid.name)
     return 0
+
+
+def check_merge_options(args: argparse.Namespace) -> None:
+    """`--merge` only combines finished runs: the options that select, list or run runs of a
+    grid would be ignored, and --list would write the merged output it promises not to."""
+    given = [
+        ("--list", args.list),
+        ("--shard", args.shard is not None),
+        ("--nproc", args.nproc is not None),
+        ("--set", bool(args.overrides)),
+    ]
+    for option, present in given:
+        if present:
+            raise UserError(
+                "does not apply to --merge, which combines the finished runs of shard outputs "
+                f"as they are; drop {option}, or run `sparsekit grid GRID {option} ...`",
+                key=option,
+            )
 
 
 def _need_out(args: argparse.Namespace) -> Path:

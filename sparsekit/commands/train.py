@@ -32,6 +32,7 @@ def run(args: argparse.Namespace) -> int:
 
     recipe = load_recipe(args.recipe, args.overrides)
     check_out(args.out, args.resume)
+    check_not_overwritten(Path(args.recipe), args.out, args.resume)
     final = train(recipe, args.out, resume=args.resume)
     print(f"trained {recipe.name} (strategy {recipe.strategy.name}): {final}")
     return 0
@@ -54,4 +55,22 @@ def check_out(out: Path, resume: bool) -> None:
             f"holds a trained run ({', '.join(found)}); add --resume to continue it, or give a "
             "new --out",
             file=str(out),
+        )
+
+
+def check_not_overwritten(recipe: Path, out: Path, resume: bool) -> None:
+    """A fresh run writes OUT/recipe.toml, resolved: never over the recipe file it was given
+    (its base, comments and layout would be lost). A resume may read its run's own copy."""
+    target = out / "recipe.toml"
+    if resume or not target.is_file():
+        return
+    try:
+        same = target.samefile(recipe)
+    except OSError:  # the recipe read a moment ago is gone: nothing of it to keep
+        return
+    if same:
+        raise UserError(
+            "is the recipe given and also where this run writes its resolved recipe, which "
+            f"would replace it; move the recipe out of {out}, or give a new --out",
+            file=str(recipe),
         )

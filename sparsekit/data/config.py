@@ -7,6 +7,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
+from sparsekit.errors import UserError
+
 # Metres, and metres per second: no nuScenes map spans more than a few kilometres, and a bound
 # far above that keeps every value derived from positions, sizes and speeds finite (the batch
 # format's float32 boxes and calibrations, squared distances), where 1e308 overflowed them.
@@ -134,4 +136,12 @@ class DataConfig:
         if self.cache_dir:
             return Path(self.cache_dir).expanduser()
         env = os.environ.get("SPARSEKIT_CACHE")
-        return Path(env).expanduser() if env else Path.home() / ".cache" / "sparsekit"
+        try:
+            return Path(env).expanduser() if env else Path.home() / ".cache" / "sparsekit"
+        except RuntimeError:  # `~user` of a user this machine does not know, or no home
+            what = f"{env!r} names a home folder" if env else "~/.cache/sparsekit is in a home"
+            raise UserError(
+                f"{what} this machine does not know; set $SPARSEKIT_CACHE to an absolute "
+                "path, or [data] cache_dir",
+                key="$SPARSEKIT_CACHE",
+            ) from None

@@ -207,7 +207,9 @@ def parse_override(text: str) -> tuple[list[str], Any]:
 
 
 def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
-    """The recipe table with each `--set key.path=value` applied in order."""
+    """The recipe table with each `--set key.path=value` applied in order. A table value merges
+    into the table there key by key, as a recipe's table merges into its base's
+    (`--set 'train={steps=3, lr=1e-3}'` sets two keys and keeps the recipe's `init`)."""
     out = deep_merge({}, data)
     for text in overrides:
         keys, value = parse_override(text)
@@ -222,6 +224,9 @@ def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any
                 )
             table[key] = nxt = dict(nxt)
             table = nxt
+        current = table.get(keys[-1])
+        if isinstance(value, dict) and isinstance(current, dict):
+            value = deep_merge(current, value)
         table[keys[-1]] = value
     return out
 
