@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from malformed import MICRO, RECORD, ROOT, grid_file, one_error_line, recipe
@@ -216,3 +217,26 @@ def test_a_cache_variable_naming_an_unknown_home_is_one_line(cli, monkeypatch):
         "error: $SPARSEKIT_CACHE: '~nosuchuser-sparsekit/cache' names a home folder this "
         "machine does not know; set $SPARSEKIT_CACHE to an absolute path, or [data] cache_dir"
     )
+
+
+def test_a_distance_plot_that_fails_to_write_keeps_the_earlier_one(tmp_path, monkeypatch):
+    """Before: `sparsekit relevance`'s cdf.png (and viz's pictures, written the same way now)
+    was written in place, so a kill or a full disk left half a file."""
+    import matplotlib.figure
+
+    from sparsekit.eval.relevance import plot_distance_cdf
+
+    path = tmp_path / "cdf.png"
+    plot_distance_cdf(np.array([0.5, 2.0, 7.0]), path, margin=1.2)
+    before = path.read_bytes()
+    assert before.startswith(b"\x89PNG")
+
+    def savefig(self, target, **kwargs):
+        Path(target).write_bytes(b"half a pic")
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", savefig)
+    with pytest.raises(OSError, match="No space"):
+        plot_distance_cdf(np.array([1.0]), path, margin=1.2)
+    assert path.read_bytes() == before
+    assert [p.name for p in tmp_path.iterdir()] == ["cdf.png"]

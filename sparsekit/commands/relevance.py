@@ -19,6 +19,7 @@ from tqdm import tqdm
 from sparsekit.commands.check import add_set_option
 from sparsekit.commands.writable import check_writable
 from sparsekit.recipe import atomic_write_text, load_recipe
+from sparsekit.recipe.schema import atomic_target
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -76,7 +77,8 @@ def run(args: argparse.Namespace) -> int:
     atomic_write_text(
         args.out / "labels.json", json.dumps({t: v.tolist() for t, v in labels.items()})
     )
-    np.save(args.out / "distances.npy", distances)
+    with atomic_target(args.out / "distances.npy") as tmp, open(tmp, "wb") as f:
+        np.save(f, distances)
     proposed = choose_margin(distances, args.percentile) if np.isfinite(distances).any() else None
     plot_distance_cdf(distances, args.out / "cdf.png", margin, args.percentile)
     counts = relevant_per_frame(list(labels.values()))

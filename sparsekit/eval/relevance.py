@@ -102,8 +102,12 @@ def plot_distance_cdf(
     ax.grid(alpha=0.3)
     ax.legend(loc="lower right")
     fig.tight_layout()
+    # Imported here: the recipe schema imports the evaluation's configuration.
+    from sparsekit.recipe.schema import atomic_target
+
     path = Path(path)
-    fig.savefig(path, dpi=120)
+    with atomic_target(path) as tmp:
+        fig.savefig(tmp, dpi=120, format="png")
     plt.close(fig)
     return path
 

@@ -18,6 +18,7 @@ import numpy as np
 from sparsekit.data.world import EGO_SIZE
 from sparsekit.eval.relevance import sample_relevance
 from sparsekit.model.postprocess import top_boxes
+from sparsekit.recipe.schema import atomic_target
 from sparsekit.viz.bev import BevPanel, BevScene, write_bev
 from sparsekit.viz.cameras import camera_page, camera_view, view_layout, view_name
 from sparsekit.viz.capture import RecordedSample
@@ -110,8 +111,11 @@ def write_token_pages(
         title = f"{heading} - tokens, stage {k + 1}/{len(starts)} ({label}): {shares(cats[s])}"
         path = out / f"tokens_stage{k + 1}_{sites[s].name}.png"
         page = camera_page(drawn, layout, title, present)
-        if not cv2.imwrite(str(path), cv2.cvtColor(page, cv2.COLOR_RGB2BGR)):
-            raise OSError(f"cannot write {path}")
+        ok, png = cv2.imencode(".png", cv2.cvtColor(page, cv2.COLOR_RGB2BGR))
+        if not ok:
+            raise OSError(f"cannot encode {path}")
+        with atomic_target(path) as tmp:  # the earlier picture or the new one, never a half
+            tmp.write_bytes(png.tobytes())
         paths.append(path)
     return paths
 
