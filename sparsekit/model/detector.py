@@ -213,8 +213,13 @@ class Detector(nn.Module):
                 generator=generator, batch=plain_batch, queries=stream, memory=memory,
             )  # fmt: skip
 
+        # The backbone's sites see the queries that exist before the backbone runs: anchors and
+        # propagated ones. The first `image_queries` slots are only placeholders until the
+        # image-lifted queries, made from the backbone's output, take them.
+        early = self.queries_before_backbone(queries)
+
         def backbone_site(i: int) -> SiteContext:
-            return site("backbone", i, queries)
+            return site("backbone", i, early)
 
         def decoder_site(i: int, stream: Stream) -> SiteContext:
             return site("decoder", i, stream)
@@ -224,8 +229,7 @@ class Detector(nn.Module):
         cams = self.cameras(batch)
         proposals = None
         if self.proposals is not None:
-            # The backbone's sites saw these queries at their anchors; from here on the first
-            # `image_queries` stand where the images show objects.
+            # From here on the first `image_queries` stand where the images show objects.
             proposals = self.proposals(features, self.cfg.views, self.cfg.vit.patch, cams)
             queries = self.image_queries(queries, proposals, cams, features)
         dn = self._denoising(batch, generator) if self.training else None
@@ -242,6 +246,17 @@ class Detector(nn.Module):
         return DetectorOutput(
             layers, logits, boxes, final, state, memory, denoising, proposals, features
         )
+
+    def queries_before_backbone(self, queries: Stream) -> Stream:
+        """The queries the backbone's sites hand a strategy: without the slots that the
+        image-lifted queries take after the backbone (their dense positions stay in `index`,
+        so what a strategy says of slot j is of the query the decoder then has at j)."""
+        n = self.cfg.decoder.image_queries if self.proposals is not None else 0
+        if not n:
+            return queries
+        b = queries.x.shape[0]
+        keep = torch.arange(n, queries.count, device=queries.x.device).expand(b, -1)
+        return queries.gather(keep)
 
     def normalised_images(self, batch: Mapping[str, Any]) -> Tensor:
         """The batch's camera images as the backbone takes them, `[B * V, 3, H, W]`."""

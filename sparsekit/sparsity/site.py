@@ -65,7 +65,9 @@ class SiteContext:
             camera-from-ego `[B, V, 4, 4]`, `ego_pose` `[B, 4, 4]`, ...), when the model has one.
         queries: the current object queries (`x` `[B, Q, D]`, field `"ref"` `[B, Q, 3]`). At
             backbone sites these are the queries that will enter the decoder (initialised and
-            propagated), so token scorers can use them from the first frame on.
+            propagated), so token scorers can use them from the first frame on; a detector
+            that makes some queries from the backbone's output (image-lifted ones) leaves their
+            slots out (`index` gives each query's position in the decoder's layout).
         memory: the detector's temporal memory (propagated queries of previous frames), if any.
         attention: the last layer's attention weights or sampling maps when the model exposes them.
     """

@@ -156,12 +156,38 @@ def test_every_site_sees_the_queries_and_the_memory() -> None:
         detector(make_batch())
     names = [ctx.name for ctx in seen]
     assert names[:2] == ["backbone.0", "backbone.1"] and names[-1] == "decoder.2"
-    q = small_config().decoder.num_queries
+    dec = small_config().decoder
+    q, lifted = dec.num_queries, dec.image_queries
     for ctx in seen:
-        assert ctx.queries is not None and ctx.queries.fields["ref"].shape == (2, q, 3)
-        assert ctx.memory is not None and ctx.memory.x.shape[0] == 2
-        assert ctx.batch is not None and "intrinsics" in ctx.batch
+        assert ctx.queries is not None and ctx.memory is not None and ctx.batch is not None
+        assert ctx.memory.x.shape[0] == 2 and "intrinsics" in ctx.batch
+        # The image-lifted queries are made from the backbone's output: its sites see the
+        # other slots, at their dense positions.
+        first = lifted if ctx.kind == "backbone" else 0
+        assert ctx.queries.fields["ref"].shape == (2, q - first, 3)
+        assert ctx.queries.total == q
+        assert ctx.queries.index.tolist() == [list(range(first, q))] * 2
     assert seen[-1].queries.fields["context"].shape == (2, q, 64)
+    anchors, _ = detector.initial_queries(seen[0].memory)
+    assert torch.equal(seen[0].queries.x, anchors.x[:, lifted:].expand(2, -1, -1))
+
+
+def test_without_image_lifted_queries_the_backbone_sees_every_query() -> None:
+    cfg = small_config()
+    cfg = replace(cfg, decoder=replace(cfg.decoder, image_queries=0, image_prior=False))
+    detector = Detector(cfg)
+    seen: list[SiteContext] = []
+
+    class Recorder(Strategy):
+        def enter(self, stream: Stream, ctx: SiteContext, state: SparsityState) -> Stream:
+            seen.append(ctx)
+            return super().enter(stream, ctx, state)
+
+    detector.strategy = Recorder(StrategyConfig(), detector.spec)
+    with torch.no_grad():
+        detector.eval()(make_batch())
+    q = cfg.decoder.num_queries
+    assert all(ctx.queries is not None and ctx.queries.count == q for ctx in seen)
 
 
 def test_the_next_frame_propagates_queries_and_a_new_scene_resets_them() -> None:
