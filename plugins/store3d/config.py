@@ -78,11 +78,12 @@ class SToRe3DConfig(SparseConfig):
             `flat` fine-tunes at the targets from the first step.
         warmup_steps: optimiser steps of the linear warm-up.
         rel_loss_on: `top` puts the relevance loss on the `top_queries` highest-relevance
-            queries of each prediction; `all` on every query.
+            queries of each prediction and on every relevant query (`targets.relevance_loss`
+            says why); `all` on every query.
         lambda_rel: weight of the query relevance loss (Gaussian focal).
         top_queries: K, the relevant queries whose attention defines token relevance (and
-            that `rel_loss_on = "top"` supervises); 0 takes the queries' target keep count
-            `floor(tkr * Q)`.
+            whose negatives `rel_loss_on = "top"` supervises); 0 takes the queries' target
+            keep count `floor(tkr * Q)`.
         tau: temperature of the Gumbel top-k straight-through relaxation.
         head_hidden: hidden width of the query relevance MLP; 0 takes the query width D.
         attn_dim: width of the light query-token attention that scores tokens.

@@ -103,8 +103,15 @@ def relevance_loss(
     Args:
         predictions: the heads' logits with the queries' dense positions.
         target: 0/1 relevance of every query of the dense layout.
-        top: supervise only the `top` highest-relevance queries of each prediction (the
-            paper's "Top Q"); None supervises all of them.
+        top: the paper's "Top Q": supervise the `top` highest-relevance queries of each
+            prediction and every relevant one; None supervises all of them ("All Q").
+
+    "Top Q" read literally, the top-K alone, can never raise a relevant query that the head
+    does not already rank in its top K: the Gaussian focal loss of a confident negative is
+    near zero (`(1 - y)^4 p^2 log(1 - p)`), so at the start of a fine-tune, with no relevant
+    query in any head's top K, the relevance loss is about 1e-4 and the heads do not learn.
+    Adding the relevant queries keeps what distinguishes the two settings, which negatives
+    are supervised: the hard ones the head ranks highest, or all of them.
     """
     terms = []
     for pred in predictions:
@@ -112,7 +119,7 @@ def relevance_loss(
         valid = None
         if top is not None and top < pred.logits.shape[1]:
             chosen = torch.topk(pred.logits.detach(), top, dim=1).indices
-            valid = torch.zeros_like(y, dtype=torch.bool).scatter(1, chosen, True)
+            valid = torch.zeros_like(y, dtype=torch.bool).scatter(1, chosen, True) | (y > 0)
         terms.append(gaussian_focal_loss(pred.logits, y, valid=valid))
     return torch.stack(terms).mean()
 

@@ -84,12 +84,17 @@ def test_plan_gt_relevance_follows_the_ground_truth_inside_the_range():
     assert plan_gt_relevance(targets, d_min=1.2)[0].tolist() == [True, True, False, False]
 
 
-def test_relevance_loss_on_top_queries_supervises_only_those():
+def test_relevance_loss_on_top_queries_supervises_those_and_the_relevant_ones():
     logits = torch.tensor([[2.0, -1.0, 0.5, -3.0, 1.0]], requires_grad=True)
     target = torch.tensor([[0.0, 1, 0, 0, 1]])
     pred = RelevancePrediction(logits, torch.arange(5)[None])
-    relevance_loss([pred], target, top=2).backward()
-    assert (logits.grad[0, [1, 2, 3]] == 0).all() and (logits.grad[0, [0, 4]] != 0).all()
+    loss = relevance_loss([pred], target, top=2)
+    # The top two are queries 0 and 4; query 1 is relevant though ranked fourth.
+    valid = torch.tensor([[True, True, False, False, True]])
+    assert torch.equal(loss, gaussian_focal_loss(logits, target, valid=valid))
+    loss.backward()
+    assert (logits.grad[0, [2, 3]] == 0).all() and (logits.grad[0, [0, 1, 4]] != 0).all()
+    assert logits.grad[0, 1] < 0  # the relevant query outside the top two is raised
     logits.grad = None
     relevance_loss([pred], target, top=None).backward()
     assert (logits.grad != 0).all()
