@@ -3,7 +3,9 @@
 What is reproduced (DYZhang09/ToC3D, `backbones/toc3d_eva_vit.py`, `backbones/toc3d_utils.py`,
 `losses/token_selection_loss.py`):
 
-- Scoring at 1/4, 2/4, 3/4 of the depth (one scorer per stage). With a valid temporal memory
+- Scoring at 1/4, 2/4, 3/4 of the depth (one scorer per stage), each at the next windowed
+  block where that one is global (`windowed_sites`: ToC3D asserts that no scoring layer is a
+  global one; explicit `tokens.layers` are taken as they are). With a valid temporal memory
   the scorer reads the newest `history` (64) memory queries, which the memory already moved
   into the current ego frame; their reference points are position-encoded, and queries and
   positions are modulated by StreamPETR's motion-aware layer norm; scores are the scaled dot
@@ -18,7 +20,8 @@ What is reproduced (DYZhang09/ToC3D, `backbones/toc3d_eva_vit.py`, `backbones/to
   attention and MLP residuals, and the full grid is restored after the block (`MergeBuffer`).
   A stage is scored once, at its first block, as in ToC3D; since the grid comes back complete
   after every block, every block of the stage keeps the same tokens, so the split is made once
-  and reused (`StagePolicy`). Global blocks are routed within the windows of windowed ones.
+  and reused (`StagePolicy`). Global blocks are routed within the windows of windowed ones
+  (ToC3D accelerates them within windows of their own, `global_window_size = 20`).
   Within a stage the unmerge is carried instead of repeated: a representative is the
   weighted mean of its merged tokens (weights summing to 1), and each block adds the same
   residual to all of them, so re-merging after an unmerge gives back exactly the
@@ -44,8 +47,10 @@ Where the public code does something odd, we do the evidently intended thing:
 - it supervises a Gumbel-noised soft mask; we supervise the predicted keep probability;
 - its 2D target box leaves out the last patch row and column when a box touches the image's
   right or bottom edge (an exclusive end clamped to size - 1); ours ends at the grid's edge;
-- the first-frame predictor's input is multiplied by the previous stage's global top-k mask
-  although every token is restored; here every token is scored as it is.
+- each stage's scorer input (both branches, `use_mask`) is multiplied by the previous stage's
+  keep mask, a Gumbel-noised soft keep probability (`hard_score` off), at inference too,
+  although every token is restored after the stage; here every stage scores the tokens as
+  they are.
 
 The memory exposes no per-entry ego pose, so the motion code is `[vx, vy, dt]` only (ToC3D
 also feeds the 12 entries of the entry's relative ego pose). Queries are never touched.
@@ -136,7 +141,7 @@ class ToC3DConfig(SparseConfig):
     def keep_schedule(self, spec: DetectorSpec) -> tuple[list[int], KeepSchedule]:
         """The stages' first blocks, and the keep ratio of every block from the first stage on."""
         depth = spec.backbone_layers
-        starts = sorted(set(self.tokens.layers)) or predictor_sites(depth)
+        starts = sorted(set(self.tokens.layers)) or windowed_sites(predictor_sites(depth), spec)
         ratios = self.stage_ratios()
         if len(ratios) != len(starts):
             raise ValueError(
@@ -157,6 +162,28 @@ class ToC3DConfig(SparseConfig):
         return starts, KeepSchedule(
             ExplicitSchedule(by_layer), Warmup(self.warmup, self.warmup_steps)
         )
+
+
+def windowed_sites(sites: list[int], spec: DetectorSpec) -> list[int]:
+    """`sites` with each global block moved to the next windowed one not taken yet: ToC3D
+    refuses to score at a global block (`ToC3DEVAViT`'s assertion). Where the windowed blocks
+    cannot hold one site each so (a backbone of alternating blocks), `sites` stay as they are.
+
+    On the SToRe3D supplement's ViT-B layout (global blocks 1, 3, .., 11, 0-based) 3, 6, 9
+    become 4, 6, 10; on its ViT-L (global 2, 5, .., 23) ToC3D's 6, 12, 18 stay, as on the tiny
+    preset (global 2, 5) its 1, 3, 4 do.
+    """
+    moved: list[int] = []
+    for site in sites:
+        later = [
+            i
+            for i in range(max([site, *(m + 1 for m in moved)]), spec.backbone_layers)
+            if i not in spec.global_layers
+        ]
+        if not later:
+            return list(sites)
+        moved.append(later[0])
+    return moved
 
 
 class ToC3DScorer(nn.Module):

@@ -4,7 +4,7 @@ import math
 import pytest
 import torch
 import torch.nn.functional as F
-from sparsekit_plugins.toc3d import RELEVANCE, ToC3DConfig, ToC3DStrategy
+from sparsekit_plugins.toc3d import RELEVANCE, ToC3DConfig, ToC3DStrategy, windowed_sites
 from sparsekit_plugins.toc3d.targets import (
     box_corners,
     box_patch_mask,
@@ -47,13 +47,26 @@ def test_named_schedule_must_agree_with_tkr():
 
 
 def test_every_block_of_a_stage_routes_at_the_stage_ratio():
+    # Stages at 1/4, 2/4, 3/4 of the depth, 3, 6, 9; 3 and 9 are global on this layout, and
+    # ToC3D scores at windowed blocks only: 4 and 10.
     ratios = build(VIT_B, tkr=0.5).planned_ratios("backbone")
-    assert ratios == {3: 0.7, 4: 0.7, 5: 0.7, 6: 0.5, 7: 0.5, 8: 0.5, 9: 0.5, 10: 0.5, 11: 0.5}
+    assert ratios == {4: 0.7, 5: 0.7, 6: 0.5, 7: 0.5, 8: 0.5, 9: 0.5, 10: 0.5, 11: 0.5}
 
 
 def test_grid_is_restored_after_every_block():
     fractions = build(VIT_B, tkr=0.3).planned_fractions("backbone")
-    assert fractions == pytest.approx([1.0] * 3 + [0.5] * 3 + [0.4] * 3 + [0.3] * 3)
+    assert fractions == pytest.approx([1.0] * 4 + [0.5] * 2 + [0.4] * 4 + [0.3] * 2)
+
+
+def test_stages_start_at_windowed_blocks():
+    assert windowed_sites([3, 6, 9], VIT_B) == [4, 6, 10]
+    vit_l = dataclasses.replace(SPEC, backbone_layers=24, global_layers=tuple(range(2, 24, 3)))
+    assert build(vit_l, tkr=0.5).policies["backbone"].scorer.starts == [6, 12, 18]
+    # Two sites moved onto one block would lose a stage: alternating blocks keep the sites.
+    assert windowed_sites([1, 3, 4], SPEC) == [1, 3, 4]
+    assert windowed_sites([1, 2], SPEC) == [2, 4]
+    explicit = build(VIT_B, tkr=0.5, tokens=StreamPlan(layers=[3, 6, 9]))
+    assert explicit.policies["backbone"].scorer.starts == [3, 6, 9]
 
 
 @pytest.mark.parametrize(
