@@ -23,6 +23,11 @@ class RandomConfig(SparseConfig):
     Attributes:
         buffer: `drop` removes the unkept items for good (random pruning, the paper's "Random"
             row); `store` keeps them aside and reactivates them before the final layer.
+
+    Tokens and queries are both thinned, as the issue that specified this baseline asks; the
+    paper's Random row looks token-only by its speed (1.14x, beside DynamicViT's 1.15x and
+    ToC3D's 1.13x, where only SToRe3D gains from query sparsity). `queries.enabled = false`
+    gives that row.
     """
 
     name: str = "random"

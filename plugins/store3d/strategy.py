@@ -6,6 +6,23 @@ their relevance head over `[q || c (|| e_t)]`. Gumbel top-k routes both in train
 top-k at inference); stored items return before the final layer of their stream. The query
 heads are supervised by a Gaussian focal relevance loss; the token scores only through
 routing, i.e. through the detection loss.
+
+Where this differs from the paper, and why:
+- Tokens are routed before the decoder runs, so the attention `A_{j->i}` that token
+  relevance averages cannot be the decoder's own cross-attention: each backbone site has a
+  light query-token attention of its own (`heads.TokenRelevance`), with a prior around each
+  query's reference point projected into the cameras, trained only through routing.
+- The backbone's query head scores the queries that exist before the backbone (anchors and
+  propagated ones; image-lifted queries are made from its output), with a zero context `c`:
+  the anchors' relevance is the same in every frame, so what adapts to the frame is the
+  propagated queries and the tokens' content.
+- Tokens are kept per camera image, the same count in each (the router ranks each image's
+  row of the token stream, which is rectangular), where the paper's `TopK(r_l, floor(rho_l N_l))`
+  ranks the tokens of all views together: a view full of relevant objects keeps no more
+  tokens than an empty one.
+- `buffer = "remove"` on queries is an early exit: a dropped query is processed no further
+  and its last prediction stays in the output, as a dropped token's last features stay in
+  the pyramid's dense layout (`DropBuffer`).
 """
 
 from __future__ import annotations

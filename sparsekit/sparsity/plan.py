@@ -84,8 +84,10 @@ class SparseConfig(StrategyConfig):
 
 
 def default_sites(spec: DetectorSpec, kind: SiteKind) -> list[int]:
-    """Default site layers: before the global blocks strictly between the first and the last
-    (backbone), or before every decoder layer but the first and the last (decoder)."""
+    """Default site layers. Backbone: before the inner global blocks (neither block 0 nor the
+    last) but the first of them, or before the one inner global block there is (the tiny
+    preset's 2), else before the middle block; ViT-B's are 3, 5, 7, 9 (the supplement's table,
+    `lkr_table`, uses 5, 7, 9). Decoder: before every layer but the first and the last."""
     if kind == "backbone":
         inner = [g for g in sorted(spec.global_layers) if g not in (0, spec.backbone_layers - 1)]
         return inner[1:] if len(inner) > 1 else inner or [spec.backbone_layers // 2]
