@@ -107,9 +107,9 @@ def relevance_loss(
             prediction and every relevant one; None supervises all of them ("All Q").
 
     "Top Q" read literally, the top-K alone, can never raise a relevant query that the head
-    does not already rank in its top K: the Gaussian focal loss of a confident negative is
-    near zero (`(1 - y)^4 p^2 log(1 - p)`), so at the start of a fine-tune, with no relevant
-    query in any head's top K, the relevance loss is about 1e-4 and the heads do not learn.
+    does not already rank in its top K, and the Gaussian focal loss of a confident negative
+    is near zero (`(1 - y)^4 p^2 log(1 - p)`): with no relevant query in a head's top K, as
+    in a freshly built detector's first pass, that head hardly learns.
     Adding the relevant queries keeps what distinguishes the two settings, which negatives
     are supervised: the hard ones the head ranks highest, or all of them.
     """
