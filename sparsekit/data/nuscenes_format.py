@@ -3,12 +3,16 @@
 `export_nuscenes` writes SceneRecords (synthetic ones, typically) as a dataset the nuScenes
 devkit and `nuscenes_reader` can read: JSON tables under `<root>/<version>/` and images
 under `<root>/samples/CAM_*/`. Field meanings follow the devkit's schema
-(docs/schema_nuscenes.md). One field beyond the schema rides along in sample_annotation,
-`velocity` (global, m/s): nuScenes derives velocity from neighbouring annotations instead,
-and the devkit ignores fields it does not know. The train/val split goes to
-`<version>/splits.json`, where the devkit looks for custom splits. The world has no lidar, yet
-each keyframe gets a LIDAR_TOP sample_data (an empty point cloud at the ego origin): the
-devkit's detection eval takes each sample's ego pose from it.
+(docs/schema_nuscenes.md). Fields beyond the schema ride along where the schema cannot say
+what the world knows (the devkit ignores fields it does not know): in sample_annotation,
+`velocity` (global, m/s), which nuScenes derives from neighbouring annotations instead, and
+`future`, the agent's [x, y, yaw] now and at the next ten keyframes in the ego frame of its
+sample, null where its annotations give them (it is simulated beyond the annotated range and
+the scene's last keyframe); in sample, `ego_future` likewise for the ego after the scene's
+last keyframe. The reader's futures, and so the relevance labels, are then the world's. The
+train/val split goes to `<version>/splits.json`, where the devkit looks for custom splits. The
+world has no lidar, yet each keyframe gets a LIDAR_TOP sample_data (an empty point cloud at
+the ego origin): the devkit's detection eval takes each sample's ego pose from it.
 """
 
 from __future__ import annotations
@@ -26,7 +30,7 @@ from sparsekit.classes import DETECTION_CLASSES
 from sparsekit.data.cache import atomic_write_bytes
 from sparsekit.data.loader import read_image
 from sparsekit.data.poses import invert, matrix_quaternion, yaw_quaternion
-from sparsekit.data.scene import ATTRIBUTES, SceneRecord
+from sparsekit.data.scene import ATTRIBUTES, FUTURE_STEPS, SceneRecord
 
 # Every nuScenes v1.0 category, and the detection class it counts as (None: not evaluated).
 CATEGORY_TO_CLASS: dict[str, str | None] = {
@@ -144,6 +148,16 @@ def _sample_data(
     }
 
 
+def _ride_along(future: np.ndarray, given: list[bool]) -> list[list[float] | None] | None:
+    """A future `[T, 3]` as the `future` field: null where `given` (the keyframes give the
+    step) or unknown; None when no step is left."""
+    out = [
+        None if known or np.isnan(pose).any() else [float(v) for v in pose]
+        for pose, known in zip(future, given, strict=True)
+    ]
+    return out if any(p is not None for p in out) else None
+
+
 def _scene_tables(scene: SceneRecord, t: dict[str, list[dict]], root: Path) -> None:
     """Append one scene's records to the tables and copy its images under `root`."""
     log_token = _tok("log", scene.token)
@@ -173,6 +187,13 @@ def _scene_tables(scene: SceneRecord, t: dict[str, list[dict]], root: Path) -> N
         {"token": tok, "timestamp": _us(ts), "scene_token": scene.token}
         for tok, ts in zip(scene.sample_tokens, scene.timestamps, strict=True)
     ]
+    n = len(samples)
+    for f, sample in enumerate(samples):
+        ego_future = _ride_along(scene.ego_future[f], [f + k < n for k in range(FUTURE_STEPS)])
+        if ego_future is not None:
+            sample["ego_future"] = ego_future
+    # Which instances each keyframe annotates: the reader takes those steps from the chain.
+    annotated = [set(scene.instance[f].tolist()) for f in range(n)]
     _link(samples)
     t["sample"] += samples
     calib_tokens = []
@@ -258,6 +279,10 @@ def _scene_tables(scene: SceneRecord, t: dict[str, list[dict]], root: Path) -> N
                 "num_radar_pts": 0,
                 "velocity": vel.tolist(),
             }
+            given = [f + j < n and inst in annotated[f + j] for j in range(FUTURE_STEPS)]
+            future = _ride_along(scene.future[f][k], given)
+            if future is not None:
+                ann["future"] = future
             chains.setdefault(inst, []).append(ann)
             category_of[inst] = cat_token[DETECTION_CLASSES[int(scene.labels[f][k])]]
     for records in per_channel.values():

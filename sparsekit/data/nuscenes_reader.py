@@ -6,6 +6,9 @@ Each camera's extrinsics map that ego frame to the camera at the camera's own ca
 so the small ego motion between the lidar sweep and each exposure is compensated. Sizes are
 read from nuScenes' [w, l, h]; velocities from the record if it has one, otherwise as the
 devkit derives them (centre difference of the neighbouring annotations, at most 1.5 s apart).
+Futures (for the relevance labels) come from each instance's annotations at the next keyframes;
+the steps those cannot give come from a synthetic export's `future` and `ego_future` fields
+(`nuscenes_format`) where the records carry them.
 """
 
 from __future__ import annotations
@@ -16,11 +19,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from PIL import Image, UnidentifiedImageError
 
 from sparsekit.classes import DETECTION_CLASSES
 from sparsekit.data.cameras import CAMERA_NAMES
 from sparsekit.data.config import MAX_METRES, DataConfig
-from sparsekit.data.nuscenes_format import CATEGORY_TO_CLASS, VAL_PREFIX
+from sparsekit.data.nuscenes_format import CATEGORY_TO_CLASS, VAL_PREFIX, VISIBILITY_LEVELS
 from sparsekit.data.poses import invert, matrix_yaw, quaternion_matrix, transform
 from sparsekit.data.scene import ATTRIBUTES, FUTURE_STEPS, SceneRecord
 from sparsekit.errors import RecipeKeyError, UserError, not_utf8
@@ -83,6 +87,16 @@ def _is_velocity(v: Any) -> bool:
     return _is_vector(v, 3, finite=False) and all(math.isnan(x) or abs(x) <= MAX_METRES for x in v)
 
 
+def _is_future(v: Any) -> bool:
+    # The export's poses of an agent (or the ego) now and at the next ten keyframes, in the ego
+    # frame of the record's sample: null where the annotations give them.
+    return (
+        isinstance(v, list)
+        and len(v) == FUTURE_STEPS
+        and all(p is None or _is_metres(p) for p in v)
+    )
+
+
 # What a field the reader uses must hold: a check and the words for a valid value.
 KINDS = {
     "text": (_is_text, "a string"),
@@ -97,6 +111,16 @@ KINDS = {
     "flag": (lambda v: isinstance(v, bool), "true or false"),
     "quaternion": (_is_quaternion, "a non-zero quaternion [w, x, y, z] of finite numbers"),
     "texts": (lambda v: isinstance(v, list) and all(map(_is_text, v)), "a list of strings"),
+    "visibility": (
+        lambda v: _is_text(v) and (v == "" or v in VISIBILITY_LEVELS),
+        f"a string: a visibility level's token, {', '.join(map(repr, VISIBILITY_LEVELS))}, or '' "
+        "(not annotated)",
+    ),
+    "future": (
+        _is_future,
+        f"{FUTURE_STEPS} entries, each null or [x, y, yaw] (3 finite numbers of magnitude at most "
+        f"{MAX_METRES:,.0f})",
+    ),
 }
 # The fields each table's records need (every record has a `token` too), and optional ones.
 FIELDS: dict[str, dict[str, str]] = {
@@ -129,6 +153,7 @@ FIELDS: dict[str, dict[str, str]] = {
     "sensor": {"channel": "text"},
 }
 OPTIONAL: dict[str, dict[str, str]] = {
+    "sample": {"ego_future": "future"},
     "sample_annotation": {
         "velocity": "velocity",
         "num_lidar_pts": "count",
@@ -136,8 +161,11 @@ OPTIONAL: dict[str, dict[str, str]] = {
         "prev": "text",
         "next": "text",
         "attribute_tokens": "texts",
-        "visibility_token": "text",
+        "visibility_token": "visibility",
+        "future": "future",
     },
+    "sample_data": {"width": "count", "height": "count"},
+    "scene": {"last_sample_token": "text", "nbr_samples": "count"},
 }
 
 
@@ -175,8 +203,11 @@ class Tables:
         self.root, self.folder = Path(root), Path(root) / version
         if not self.folder.is_dir():
             raise UserError(
-                "no such nuScenes table folder; set data.nuscenes_root to the folder that holds "
-                f"samples/ and {version}/*.json ({version!r}: data.nuscenes_version)",
+                "no such nuScenes table folder; "
+                + _other_versions(self.root, version)
+                + "set data.nuscenes_root to the folder that holds samples/ and "
+                f"{version}/*.json ({version!r}: data.nuscenes_version)"
+                + _relative_root(self.root),
                 file=str(self.folder),
             )
         self.rows: dict[str, list[dict[str, Any]]] = {n: self._load(n) for n in REQUIRED}
@@ -234,6 +265,30 @@ class Tables:
         return str(self.folder / f"{table}.json")
 
 
+def _other_versions(root: Path, version: str) -> str:
+    """What the root holds instead of `version`: its table folders (those with a scene.json)."""
+    try:
+        held = sorted(p.name for p in root.iterdir() if (p / "scene.json").is_file())
+    except OSError:
+        return ""
+    if not held:
+        return ""
+    return (
+        f"{root} holds the tables of {', '.join(map(repr, held))}, not of {version!r}: set "
+        f"data.nuscenes_version = {held[0]!r} to read them, or "
+    )
+
+
+def _relative_root(root: Path) -> str:
+    """Where a relative root that does not exist was looked for."""
+    if root.is_absolute() or root.exists():
+        return ""
+    return (
+        f"; a relative data.nuscenes_root is taken from the working directory ({Path.cwd()}), "
+        "not from the recipe's folder"
+    )
+
+
 def _pose(record: dict[str, Any]) -> np.ndarray:
     return transform(
         quaternion_matrix(np.array(record["rotation"])), np.array(record["translation"])
@@ -271,16 +326,69 @@ def _keyframe_data(t: Tables, cameras: tuple[str, ...]) -> dict[str, dict[str, d
     return out
 
 
+def _keyframe_channels(t: Tables, sample_token: str) -> list[str]:
+    """The channels of a sample's keyframe sample_data (for an error message)."""
+    sensors = {cs["token"]: cs["sensor_token"] for cs in t.rows["calibrated_sensor"]}
+    return sorted(
+        {
+            t.by_token["sensor"][sensors[sd["calibrated_sensor_token"]]]["channel"]
+            for sd in t.rows["sample_data"]
+            if sd["sample_token"] == sample_token and sd["is_key_frame"]
+        }
+    )
+
+
 def _check_annotation_links(t: Tables) -> None:
-    """Every annotation's sample, neighbours and attributes exist."""
+    """Every annotation's sample, neighbours and attributes exist, and it has at most one
+    attribute. Its `prev` and `next` are annotations of the same instance, earlier and later
+    than it, that link back to it: a chain that loops or runs on into another object would
+    give the derived velocity another object's centre."""
     for ann in t.rows["sample_annotation"]:
         where = f"sample_annotation {ann['token']}"
         t.get("sample", ann["sample_token"], referrer=f"{where}.sample_token")
+        t.get("instance", ann["instance_token"], referrer=f"{where}.instance_token")
         for link in ("prev", "next"):
             if ann.get(link):
                 t.get("sample_annotation", ann[link], referrer=f"{where}.{link}")
         for token in ann.get("attribute_tokens", []):
             t.get("attribute", token, referrer=f"{where}.attribute_tokens")
+    samples, anns = t.by_token["sample"], t.by_token["sample_annotation"]
+    for ann in t.rows["sample_annotation"]:
+        where = f"sample_annotation {ann['token']}"
+        sample = samples[ann["sample_token"]]
+        for link, back, order in (("prev", "next", "before"), ("next", "prev", "after")):
+            if not ann.get(link):
+                continue
+            other = anns[ann[link]]
+            when = samples[other["sample_token"]]["timestamp"]
+            problem = ""
+            if other["instance_token"] != ann["instance_token"]:
+                problem = (
+                    f"an annotation of instance {other['instance_token']!r}, not of this one's "
+                    f"{ann['instance_token']!r}"
+                )
+            elif not (when < sample["timestamp"] if link == "prev" else when > sample["timestamp"]):
+                problem = (
+                    f"of sample {other['sample_token']!r} at {when!r}, not {order} this "
+                    f"annotation's sample at {sample['timestamp']!r}"
+                )
+            elif other.get(back, ann["token"]) != ann["token"]:
+                problem = f"whose {back} is {other[back]!r}, not this annotation"
+            if problem:
+                raise UserError(
+                    f"{link} is {ann[link]!r}, {problem}; {link} must name an annotation of "
+                    f"the same instance {order} this one that links back to it",
+                    file=t.path("sample_annotation"),
+                    key=f"{where}.{link}",
+                )
+        attributes = ann.get("attribute_tokens", [])
+        if len(attributes) > 1:
+            raise UserError(
+                f"got {len(attributes)} attribute tokens {attributes!r}; a nuScenes annotation "
+                "has at most one (the devkit's detection evaluation refuses more)",
+                file=t.path("sample_annotation"),
+                key=f"{where}.attribute_tokens",
+            )
 
 
 def _box(
@@ -322,7 +430,8 @@ def _velocity(t: Tables, ann: dict[str, Any], time_of: dict[str, float]) -> np.n
 
 
 def _intrinsic(t: Tables, cs: dict[str, Any]) -> np.ndarray:
-    """A camera's 3x3 intrinsic matrix: finite, focal lengths > 0, invertible."""
+    """A camera's 3x3 intrinsic matrix: finite, [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with
+    focal lengths > 0, invertible."""
     k = cs.get("camera_intrinsic")
     if not (isinstance(k, list) and len(k) == 3 and all(_is_vector(r, 3) for r in k)):
         raise UserError(
@@ -331,7 +440,9 @@ def _intrinsic(t: Tables, cs: dict[str, Any]) -> np.ndarray:
             key=f"calibrated_sensor {cs['token']}",
         )
     m = np.asarray(k, dtype=np.float64)
-    if not (m[0, 0] > 0 and m[1, 1] > 0 and np.linalg.cond(m) < 1e12):
+    # The last row is what divides by depth: [0, 0, 2] would halve every projection.
+    form = m[1, 0] == 0 and bool((m[2] == (0.0, 0.0, 1.0)).all())
+    if not (form and m[0, 0] > 0 and m[1, 1] > 0 and np.linalg.cond(m) < 1e12):
         raise UserError(
             f"camera_intrinsic {k!r} is not a camera matrix; expected [[fx, s, cx], "
             "[0, fy, cy], [0, 0, 1]] with focal lengths fx, fy > 0 (invertible)",
@@ -339,6 +450,50 @@ def _intrinsic(t: Tables, cs: dict[str, Any]) -> np.ndarray:
             key=f"calibrated_sensor {cs['token']}",
         )
     return m
+
+
+def _check_image(image: Path, sd: dict[str, Any], *, key: str) -> None:
+    """A camera image's header (decoding waits for the loader): an image PIL knows, in colour
+    without alpha, of the size its sample_data declares (where it declares one), which is the
+    size the camera's intrinsics are for."""
+    where = f"sample_data {sd['token']}"
+    if image.stat().st_size == 0:
+        raise UserError(
+            f"is empty (0 bytes); {where}.filename names it: give the path of its JPEG",
+            file=str(image),
+            key=key,
+        )
+    try:
+        with Image.open(image) as im:
+            size, mode, bands, info = im.size, im.mode, im.getbands(), im.info
+    except (UnidentifiedImageError, OSError, Image.DecompressionBombError) as err:
+        why = "not an image format PIL knows" if isinstance(err, UnidentifiedImageError) else err
+        raise UserError(
+            f"unreadable image ({why}); {where}.filename names it: give the path of its JPEG",
+            file=str(image),
+            key=key,
+        ) from None
+    what = ""
+    if "A" in bands or "a" in bands or "transparency" in info:
+        what = f"has an alpha channel (mode {mode})"
+    elif len(bands) == 1 and mode != "P":
+        what = f"is a one-channel grayscale image (mode {mode})"
+    if what:
+        raise UserError(
+            f"{what}; camera images are colour without alpha, as nuScenes' RGB JPEGs: save it "
+            "as an RGB JPEG",
+            file=str(image),
+            key=key,
+        )
+    declared = (sd.get("width", 0), sd.get("height", 0))
+    if all(declared) and size != declared:
+        raise UserError(
+            f"is {size[0]}x{size[1]} pixels, yet {where} declares {declared[0]}x{declared[1]} "
+            "(width x height), the size its camera_intrinsic is for; give the image at that "
+            "size, or set width, height and camera_intrinsic for this one",
+            file=str(image),
+            key=key,
+        )
 
 
 def _category_class(t: Tables, instance_token: str, referrer: str) -> int | None:
@@ -438,7 +593,30 @@ def scene_chains(t: Tables) -> dict[str, list[dict[str, Any]]]:
                 file=t.path("sample"),
                 key=f"sample {sample['token']}.scene_token",
             )
+    for scene in t.rows["scene"]:
+        _check_chain_end(t, scene, chains[scene["token"]])
     return chains
+
+
+def _check_chain_end(t: Tables, scene: dict[str, Any], samples: list[dict[str, Any]]) -> None:
+    """A scene's last_sample_token and nbr_samples, where it has them, agree with its chain:
+    without scene_token, a next of '' cutting the chain short shows only there."""
+    key, last = f"scene {scene['token']}", samples[-1]["token"]
+    if scene.get("last_sample_token", last) != last:
+        raise UserError(
+            f"is {scene['last_sample_token']!r}, yet the next links from its first sample end "
+            f"at sample {last!r} ({len(samples)} in the chain); a chain cut short (a next of '') "
+            "would lose the scene's later samples",
+            file=t.path("scene"),
+            key=f"{key}.last_sample_token",
+        )
+    if scene.get("nbr_samples", len(samples)) != len(samples):
+        raise UserError(
+            f"is {scene['nbr_samples']!r}, yet the next links from its first sample reach "
+            f"{len(samples)} samples; a scene counts the samples of its chain",
+            file=t.path("scene"),
+            key=f"{key}.nbr_samples",
+        )
 
 
 def read_scene(
@@ -459,8 +637,12 @@ def read_scene(
         data = keyframes.get(s["token"], {})
         missing = [c for c in cameras if c not in data]
         if missing:
+            held = _keyframe_channels(t, s["token"])
             raise UserError(
-                f"no keyframe image for {', '.join(missing)}",
+                f"no keyframe image for {', '.join(missing)} (its keyframe sample_data are of "
+                f"{', '.join(held) if held else 'no channel'}); every sample needs a keyframe "
+                f"(is_key_frame true) of each camera {', '.join(cameras)}, the channel of its "
+                "calibrated_sensor's sensor",
                 file=t.path("sample_data"),
                 key=f"sample {s['token']}",
             )
@@ -489,6 +671,7 @@ def read_scene(
                     file=str(image),
                     key=f"sample {s['token']}",
                 )
+            _check_image(image, sd, key=f"sample {s['token']}")
             ps.append(str(image))
         poses.append(ego)
         intrinsics.append(np.stack(ks))
@@ -505,6 +688,7 @@ def read_scene(
                 "instance",
                 "tokens",
                 "global",
+                "future",
             )
         }
         for ann in anns_of.get(s["token"], []):
@@ -515,7 +699,16 @@ def read_scene(
             box, world_from_box = _box(t, ann, ego, ego_inv)
             vel = ego_inv[:3, :3] @ _velocity(t, ann, time_of)
             box[7:9] = vel[:2]
-            attrs = [attr_name.get(a, "") for a in ann.get("attribute_tokens", [])]
+            attrs = [attr_name[a] for a in ann.get("attribute_tokens", [])]
+            unknown = next((a for a in attrs if a not in ATTRIBUTES[1:]), None)
+            if unknown is not None:
+                token = ann["attribute_tokens"][attrs.index(unknown)]
+                raise UserError(
+                    f"unknown attribute {unknown!r} (of {key}); expected a nuScenes v1.0 "
+                    f"attribute: {', '.join(ATTRIBUTES[1:])}",
+                    file=t.path("attribute"),
+                    key=f"attribute {token}",
+                )
             rows["boxes"].append(box)
             rows["labels"].append(label)
             rows["attributes"].append(next((a for a in attrs if a in ATTRIBUTES), ""))
@@ -527,9 +720,10 @@ def read_scene(
             rows["instance"].append(instance_ids[ann["instance_token"]])
             rows["tokens"].append((ann["instance_token"], ann["token"]))
             rows["global"].append(world_from_box)
+            rows["future"].append(ann.get("future"))
         frames.append(rows)
     ego_poses = np.stack(poses)
-    futures, ego_future = _futures(frames, ego_poses)
+    futures, ego_future = _futures(frames, ego_poses, [s.get("ego_future") for s in samples])
     return SceneRecord(
         name=scene["name"],
         token=scene["token"],
@@ -561,10 +755,22 @@ def _to_frame(pose: np.ndarray, ego_from_world: np.ndarray) -> np.ndarray:
     return np.array([local[0, 3], local[1, 3], matrix_yaw(local)])
 
 
+def _fill(out: np.ndarray, poses: list[list[float] | None] | None) -> None:
+    """Steps `[T, 3]` of a future the keyframes left NaN, from an export's `future` (or
+    `ego_future`) field, where it has them."""
+    for k, pose in enumerate(poses or []):
+        if pose is not None and np.isnan(out[k]).any():
+            out[k] = pose
+
+
 def _futures(
-    frames: list[dict[str, list]], ego_poses: np.ndarray
+    frames: list[dict[str, list]],
+    ego_poses: np.ndarray,
+    ego_rides: list[list[list[float] | None] | None] | None = None,
 ) -> tuple[list[np.ndarray], np.ndarray]:
-    """Agent futures from the instances' annotations at the next keyframes, and the ego's."""
+    """Agent futures from the instances' annotations at the next keyframes, and the ego's;
+    steps they do not give (after the scene's last keyframe, or where an agent is not
+    annotated) from the export's `future` and `ego_future` fields where a record has them."""
     n = len(frames)
     where = [{inst: g for inst, g in zip(r["instance"], r["global"], strict=True)} for r in frames]
     futures, ego_future = [], np.full((n, FUTURE_STEPS, 3), np.nan)
@@ -579,6 +785,9 @@ def _futures(
                 g = where[f + k].get(inst)
                 if g is not None:
                     fut[m, k] = _to_frame(g, ego_from_world)
+        for m, poses in enumerate(rows.get("future", [])):
+            _fill(fut[m], poses)
+        _fill(ego_future[f], ego_rides[f] if ego_rides else None)
         futures.append(fut.astype(np.float32))
     return futures, ego_future.astype(np.float32)
 
@@ -601,8 +810,8 @@ def read_nuscenes(
     """
     t = tables if tables is not None else Tables(Path(root), version)
     keyframes = _keyframe_data(t, cameras)
-    _check_annotation_links(t)
     chains = scene_chains(t)
+    _check_annotation_links(t)  # after the chains: it compares the samples' times
     instance_ids = {r["token"]: i for i, r in enumerate(t.rows["instance"])}
     anns_of: dict[str, list[dict]] = {}
     for ann in t.rows["sample_annotation"]:

@@ -75,7 +75,8 @@ def test_reader_derives_futures_from_the_annotation_chain(exported, tiny_train):
     back = read_nuscenes(exported, "v1.0-mini")
     a, b = tiny_train[0], back[0]
     np.testing.assert_allclose(b.ego_future[0, :4], a.ego_future[0, :4], atol=1e-4)
-    assert np.isnan(b.ego_future[0, 4:]).all()  # the exported scene ends after 4 frames
+    # The exported scene ends after 4 frames: the steps after it are the export's ego_future.
+    np.testing.assert_array_equal(b.ego_future[0, 4:], a.ego_future[0, 4:])
 
 
 def test_futures_at_tau_0_sit_on_their_boxes_under_a_tilted_ego(exported, tmp_path):
@@ -307,6 +308,13 @@ def test_large_images_are_resized_to_the_width_and_cropped_from_the_top(exported
             r["camera_intrinsic"] = k.tolist()
 
     edit_table(root, "calibrated_sensor", enlarge)
+
+    def declare(rows):  # the cameras' sample_data declare the new size, as the reader checks
+        for r in rows:
+            if r["width"]:
+                r.update(width=2 * r["width"], height=2 * r["height"] + pad)
+
+    edit_table(root, "sample_data", declare)
     for path in (root / "samples").rglob("*.jpg"):
         big = cv2.resize(cv2.imread(str(path)), None, fx=2, fy=2, interpolation=cv2.INTER_LINEAR)
         cv2.imwrite(
