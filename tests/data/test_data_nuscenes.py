@@ -12,17 +12,10 @@ import pytest
 import torch
 
 from sparsekit.data.loader import MultiViewDataset
-from sparsekit.data.nuscenes_format import TABLES, export_nuscenes
+from sparsekit.data.nuscenes_format import TABLES
 from sparsekit.data.nuscenes_reader import read_nuscenes
 from sparsekit.data.poses import wrap_angle
 from sparsekit.errors import UserError
-
-
-@pytest.fixture(scope="module")
-def exported(tiny_train, tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("nusc")
-    export_nuscenes(tiny_train, root, "v1.0-mini")
-    return root
 
 
 def copy_of(exported: Path, tmp_path: Path) -> Path:

@@ -13,26 +13,13 @@ import numpy as np
 import pytest
 from malformed import TINY, one_error_line
 from test_data_nuscenes import copy_of, edit_table
+from test_nuscenes_reader_malformed import refused
 
 from sparsekit.data.config import DataConfig
-from sparsekit.data.nuscenes_format import export_nuscenes
 from sparsekit.data.nuscenes_reader import nuscenes_split, read_nuscenes
 from sparsekit.data.poses import wrap_angle
 from sparsekit.errors import UserError
 from sparsekit.eval.relevance import sample_relevance
-
-
-@pytest.fixture(scope="module")
-def exported(tiny_train, tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("nusc-journey")
-    export_nuscenes(tiny_train, root, "v1.0-mini")
-    return root
-
-
-def refused(root: Path) -> UserError:
-    with pytest.raises(UserError) as err:
-        read_nuscenes(root, "v1.0-mini")
-    return err.value
 
 
 def matched(a, b, f: int) -> list[int]:

@@ -10,16 +10,8 @@ import pytest
 from test_data_nuscenes import copy_of, edit_table
 
 from sparsekit.data.config import DataConfig
-from sparsekit.data.nuscenes_format import export_nuscenes
 from sparsekit.data.nuscenes_reader import nuscenes_split, read_nuscenes
 from sparsekit.errors import UserError
-
-
-@pytest.fixture(scope="module")
-def exported(tiny_train, tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("nusc-malformed")
-    export_nuscenes(tiny_train, root, "v1.0-mini")
-    return root
 
 
 def refused(root: Path) -> UserError:
