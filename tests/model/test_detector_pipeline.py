@@ -140,9 +140,8 @@ def test_focal_depth_reads_each_views_focal_length_from_the_batch() -> None:
     assert float(expected[0, back]) < float(expected[0, 0]) - 0.5
 
 
-def test_every_site_sees_the_queries_and_the_memory() -> None:
-    torch.manual_seed(0)
-    detector = Detector(small_config())
+def site_contexts(detector: Detector) -> list[SiteContext]:
+    """What every site of one eval-mode forward hands the strategy, in order."""
     seen: list[SiteContext] = []
 
     class Recorder(Strategy):
@@ -151,9 +150,15 @@ def test_every_site_sees_the_queries_and_the_memory() -> None:
             return super().enter(stream, ctx, state)
 
     detector.strategy = Recorder(StrategyConfig(), detector.spec)
-    detector.eval()
     with torch.no_grad():
-        detector(make_batch())
+        detector.eval()(make_batch())
+    return seen
+
+
+def test_every_site_sees_the_queries_and_the_memory() -> None:
+    torch.manual_seed(0)
+    detector = Detector(small_config())
+    seen = site_contexts(detector)
     names = [ctx.name for ctx in seen]
     assert names[:2] == ["backbone.0", "backbone.1"] and names[-1] == "decoder.2"
     dec = small_config().decoder
@@ -175,17 +180,7 @@ def test_every_site_sees_the_queries_and_the_memory() -> None:
 def test_without_image_lifted_queries_the_backbone_sees_every_query() -> None:
     cfg = small_config()
     cfg = replace(cfg, decoder=replace(cfg.decoder, image_queries=0, image_prior=False))
-    detector = Detector(cfg)
-    seen: list[SiteContext] = []
-
-    class Recorder(Strategy):
-        def enter(self, stream: Stream, ctx: SiteContext, state: SparsityState) -> Stream:
-            seen.append(ctx)
-            return super().enter(stream, ctx, state)
-
-    detector.strategy = Recorder(StrategyConfig(), detector.spec)
-    with torch.no_grad():
-        detector.eval()(make_batch())
+    seen = site_contexts(Detector(cfg))
     q = cfg.decoder.num_queries
     assert all(ctx.queries is not None and ctx.queries.count == q for ctx in seen)
 
