@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
+from sparsekit.data.nuscenes_reader import check_table_folder
 from sparsekit.recipe import load_recipe
 from sparsekit.train.build import check_builds
 
@@ -29,6 +31,9 @@ def run(args: argparse.Namespace) -> int:
     for path in args.recipes:
         recipe = load_recipe(path, args.overrides)
         check_builds(recipe)
+        if recipe.data.source == "nuscenes":
+            # The folder only: reading every table of v1.0-trainval takes minutes.
+            check_table_folder(Path(recipe.data.nuscenes_root), recipe.data.nuscenes_version)
         if len(args.recipes) > 1:
             print(f"# {path}")
         print(recipe.to_toml())

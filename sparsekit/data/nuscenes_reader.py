@@ -196,20 +196,28 @@ def check_records(rows: list[Any], table: str, file: str) -> None:
                 )
 
 
+def check_table_folder(root: Path, version: str) -> Path:
+    """`root/version`, the folder of a dataset version's tables; a UserError if there is none
+    (what `sparsekit check` looks at without reading the tables)."""
+    root = Path(root).expanduser()
+    folder = root / version
+    if not folder.is_dir():
+        raise UserError(
+            "no such nuScenes table folder; "
+            + _other_versions(root, version)
+            + "set data.nuscenes_root to the folder that holds samples/ and "
+            f"{version}/*.json ({version!r}: data.nuscenes_version)" + _relative_root(root),
+            file=str(folder),
+        )
+    return folder
+
+
 class Tables:
     """The JSON tables of one dataset version, each indexed by token."""
 
     def __init__(self, root: Path, version: str) -> None:
-        self.root, self.folder = Path(root), Path(root) / version
-        if not self.folder.is_dir():
-            raise UserError(
-                "no such nuScenes table folder; "
-                + _other_versions(self.root, version)
-                + "set data.nuscenes_root to the folder that holds samples/ and "
-                f"{version}/*.json ({version!r}: data.nuscenes_version)"
-                + _relative_root(self.root),
-                file=str(self.folder),
-            )
+        self.folder = check_table_folder(root, version)
+        self.root = self.folder.parent
         self.rows: dict[str, list[dict[str, Any]]] = {n: self._load(n) for n in REQUIRED}
         self.by_token = {n: self._index(n, "token") for n in REQUIRED}
         self._index("scene", "name")  # split lists name scenes: a name must be one scene

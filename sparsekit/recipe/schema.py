@@ -125,11 +125,19 @@ def recipe_from_table(data: dict[str, Any], *, file: str) -> Recipe:
         except (OSError, RuntimeError):  # a symlink loop: left for loading it to name
             path = path.absolute()
         setattr(recipe.train, key, str(path))
-    root = recipe.data.nuscenes_root
-    if root and not root.startswith("~") and not Path(root).is_absolute():
+    if recipe.data.nuscenes_root:
         # As mmdet3d's data_root: from the working directory (not the recipe's folder), and
         # written out absolute, so a run folder's recipe.toml reads the data from anywhere.
-        recipe.data.nuscenes_root = str(Path(root).absolute())
+        try:
+            root = Path(recipe.data.nuscenes_root).expanduser()
+        except RuntimeError:  # `~user` of a user this machine does not know
+            raise UserError(
+                f"{recipe.data.nuscenes_root!r} names a home folder this machine does not know; "
+                "give an absolute path",
+                file=file,
+                key="data.nuscenes_root",
+            ) from None
+        recipe.data.nuscenes_root = str(root.absolute())
     return recipe
 
 

@@ -289,5 +289,23 @@ def test_a_relative_nuscenes_root_is_read_from_the_working_directory_and_written
     )
     monkeypatch.chdir(tmp_path)
     assert load_recipe(recipe).data.nuscenes_root == str(tmp_path / "data" / "nusc")
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
     home = load_recipe(recipe, ["data.nuscenes_root='~/nusc'"]).data.nuscenes_root
-    assert home == "~/nusc"  # expanded where it is read
+    assert home == str(tmp_path / "home" / "nusc")
+
+
+def test_check_looks_for_the_nuscenes_table_folder(cli, exported, tmp_path, monkeypatch):
+    """Before: `sparsekit check` passed a recipe whose nuscenes_root held no dataset; the
+    mistake showed only when `train` or `eval` read it."""
+    monkeypatch.chdir(tmp_path)
+    nuscenes = ["--set", "data.source=nuscenes", "--set", "data.nuscenes_root=nusc"]
+    code, _, err = cli("check", str(TINY), *nuscenes)
+    assert code == 2
+    assert one_error_line(err) == (
+        f"error: {tmp_path / 'nusc' / 'v1.0-mini'}: no such nuScenes table folder; set "
+        "data.nuscenes_root to the folder that holds samples/ and v1.0-mini/*.json "
+        "('v1.0-mini': data.nuscenes_version)"
+    )
+    (tmp_path / "nusc").symlink_to(exported)
+    code, out, _ = cli("check", str(TINY), *nuscenes)
+    assert code == 0 and f'nuscenes_root = "{tmp_path / "nusc"}"' in out
