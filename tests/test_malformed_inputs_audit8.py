@@ -160,6 +160,24 @@ def test_training_into_the_folder_of_its_recipe_keeps_the_recipe(cli, tmp_path):
     assert sorted(p.name for p in run.iterdir()) == ["recipe.toml"]
 
 
+def test_training_into_the_folder_of_a_base_keeps_the_base(cli, tmp_path):
+    """Before: only the recipe given was looked at, so a recipe whose base is OUT/recipe.toml
+    had that base replaced by its resolved self."""
+    run = tmp_path / "exp"
+    run.mkdir()
+    base = run / "recipe.toml"
+    text = f'# the shared base\nbase = "{MICRO}"\n[data]\ncache_dir = "{tmp_path / "c"}"\n'
+    base.write_text(text, encoding="utf-8")
+    child = tmp_path / "child.toml"
+    child.write_text('base = "exp/recipe.toml"\n[train]\nsteps = 2\n', encoding="utf-8")
+    line = refused(cli, "train", str(child), "--out", str(run))
+    assert line == (
+        f"error: {base}: is a base of {child} and also where this run writes its resolved "
+        f"recipe, which would replace it; move the recipe out of {run}, or give a new --out"
+    )
+    assert base.read_text(encoding="utf-8") == text
+
+
 def micro_run(tmp_path: Path) -> list[str]:
     cache = f"data.cache_dir={tmp_path / 'cache'}"
     sets = [cache, "train.steps=3", "train.checkpoint_every=1", "train.log_every=1"]

@@ -9,6 +9,7 @@ from sparsekit.commands.check import add_set_option
 from sparsekit.commands.writable import check_writable
 from sparsekit.errors import UserError, check_out_folder
 from sparsekit.recipe import load_recipe
+from sparsekit.recipe.load import recipe_files
 
 # What a finished or interrupted run leaves that a fresh start would overwrite.
 TRAINED = ("last.pt", "final.pt")
@@ -60,17 +61,20 @@ def check_out(out: Path, resume: bool) -> None:
 
 def check_not_overwritten(recipe: Path, out: Path, resume: bool) -> None:
     """A fresh run writes OUT/recipe.toml, resolved: never over the recipe file it was given
-    (its base, comments and layout would be lost). A resume may read its run's own copy."""
+    or a base it chains to (its comments, layout and own base would be lost). A resume may read
+    its run's own copy."""
     target = out / "recipe.toml"
     if resume or not target.is_file():
         return
-    try:
-        same = target.samefile(recipe)
-    except OSError:  # the recipe read a moment ago is gone: nothing of it to keep
-        return
-    if same:
-        raise UserError(
-            "is the recipe given and also where this run writes its resolved recipe, which "
-            f"would replace it; move the recipe out of {out}, or give a new --out",
-            file=str(recipe),
-        )
+    for i, path in enumerate(recipe_files(recipe)):
+        try:
+            same = target.samefile(path)
+        except OSError:  # the file read a moment ago is gone: nothing of it to keep
+            continue
+        if same:
+            what = "the recipe given" if i == 0 else f"a base of {recipe}"
+            raise UserError(
+                f"is {what} and also where this run writes its resolved recipe, which would "
+                f"replace it; move the recipe out of {out}, or give a new --out",
+                file=str(path),
+            )

@@ -155,6 +155,15 @@ def resolve_chain(path: Path, _seen: tuple[Path, ...] = ()) -> dict[str, Any]:
     return deep_merge(resolve_chain(base_path, (*_seen, path)), data)
 
 
+def recipe_files(path: Path) -> list[Path]:
+    """The recipe file and the bases it chains to, the recipe first (a chain that
+    `resolve_chain` has read: it holds no cycle and every base exists)."""
+    files = [Path(path)]
+    while isinstance(base := read_toml(files[-1]).get("base"), str) and len(files) < 1000:
+        files.append(files[-1].parent / base)
+    return files
+
+
 def file_state(path: Path) -> str:
     """`file`, `is a folder`, `not found`, a link to nothing, or why `path` cannot be looked at
     (a name too long for the file system), as the error that names `path` says it."""
