@@ -77,8 +77,8 @@ def run(args: argparse.Namespace) -> int:
     atomic_write_text(
         args.out / "labels.json", json.dumps({t: v.tolist() for t, v in labels.items()})
     )
-    with atomic_target(args.out / "distances.npy") as tmp, open(tmp, "wb") as f:
-        np.save(f, distances)
+    with atomic_target(args.out / "distances.npy") as tmp, open(tmp, "wb") as stream:
+        np.save(stream, distances)
     proposed = choose_margin(distances, args.percentile) if np.isfinite(distances).any() else None
     plot_distance_cdf(distances, args.out / "cdf.png", margin, args.percentile)
     counts = relevant_per_frame(list(labels.values()))
