@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import argparse
+import warnings
 from pathlib import Path
 
 from sparsekit.data.nuscenes_reader import check_table_folder
+from sparsekit.errors import UserError
 from sparsekit.recipe import load_recipe
 from sparsekit.train.build import check_builds
 
@@ -32,8 +34,12 @@ def run(args: argparse.Namespace) -> int:
         recipe = load_recipe(path, args.overrides)
         check_builds(recipe)
         if recipe.data.source == "nuscenes":
-            # The folder only: reading every table of v1.0-trainval takes minutes.
-            check_table_folder(Path(recipe.data.nuscenes_root), recipe.data.nuscenes_version)
+            # The folder only: reading every table of v1.0-trainval takes minutes. A warning:
+            # the recipe is valid, and may be checked where its data is not (yet).
+            try:
+                check_table_folder(Path(recipe.data.nuscenes_root), recipe.data.nuscenes_version)
+            except UserError as err:
+                warnings.warn(f"{err.line()} (before train or eval read it)", stacklevel=1)
         if len(args.recipes) > 1:
             print(f"# {path}")
         print(recipe.to_toml())

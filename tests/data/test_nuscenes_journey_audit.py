@@ -5,6 +5,7 @@ when the dataset is read, never read silently wrong."""
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -299,13 +300,17 @@ def test_check_looks_for_the_nuscenes_table_folder(cli, exported, tmp_path, monk
     mistake showed only when `train` or `eval` read it."""
     monkeypatch.chdir(tmp_path)
     nuscenes = ["--set", "data.source=nuscenes", "--set", "data.nuscenes_root=nusc"]
-    code, _, err = cli("check", str(TINY), *nuscenes)
-    assert code == 2
-    assert one_error_line(err) == (
-        f"error: {tmp_path / 'nusc' / 'v1.0-mini'}: no such nuScenes table folder; set "
+    # A warning: the recipe is valid, and may be checked where its data is not (yet).
+    with pytest.warns(UserWarning) as caught:
+        code, out, _ = cli("check", str(TINY), *nuscenes)
+    assert code == 0 and f'nuscenes_root = "{tmp_path / "nusc"}"' in out
+    assert [str(w.message) for w in caught] == [
+        f"{tmp_path / 'nusc' / 'v1.0-mini'}: no such nuScenes table folder; set "
         "data.nuscenes_root to the folder that holds samples/ and v1.0-mini/*.json "
-        "('v1.0-mini': data.nuscenes_version)"
-    )
+        "('v1.0-mini': data.nuscenes_version) (before train or eval read it)"
+    ]
     (tmp_path / "nusc").symlink_to(exported)
-    code, out, _ = cli("check", str(TINY), *nuscenes)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        code, out, _ = cli("check", str(TINY), *nuscenes)
     assert code == 0 and f'nuscenes_root = "{tmp_path / "nusc"}"' in out
