@@ -37,12 +37,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 def check_export_out(out: Path | None, version: str) -> None:
     """An export goes into a new dataset folder: never over another dataset's tables or
-    images."""
+    images (those an interrupted export left, which no tables name, it writes again)."""
+    from sparsekit.data.nuscenes_format import INCOMPLETE
     from sparsekit.errors import UserError, check_out_folder
 
     if out is None:
         raise UserError("export needs --out DIR", key="--out")
-    if not VERSION.fullmatch(version) or version in (".", ".."):
+    if not VERSION.fullmatch(version) or version in (".", "..", INCOMPLETE):
         raise UserError(
             f"{version!r} is not a table folder name; use a plain name such as v1.0-mini "
             "(letters, digits, '.', '_', '-')",
@@ -58,7 +59,12 @@ def check_export_out(out: Path | None, version: str) -> None:
             file=str(tables),
         )
     samples = out / "samples"
-    if samples.exists() and (not samples.is_dir() or any(samples.iterdir())):
+    # An export began there and renamed no tables into place (a kill just after that leaves
+    # the folder, beside a whole dataset whose images are not to be written over).
+    interrupted = (out / INCOMPLETE).is_dir() and not any(
+        (p / "scene.json").is_file() for p in out.iterdir() if p.name != INCOMPLETE
+    )
+    if samples.exists() and (not samples.is_dir() or (any(samples.iterdir()) and not interrupted)):
         # Synthetic scenes are named by split and index, so another export's images carry the
         # names of this one's: writing them would replace the images that dataset's tables name.
         raise UserError(
@@ -103,6 +109,6 @@ def run(args: argparse.Namespace) -> int:
         )
         scenes += part
     if args.action == "export":
-        folder = export_nuscenes(scenes, args.out, args.version)
+        folder = export_nuscenes(scenes, args.out, args.version, progress=True)
         print(f"wrote {folder} and {args.out / 'samples'}")
     return 0

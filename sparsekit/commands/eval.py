@@ -19,12 +19,14 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from sparsekit.train.checkpoint import remove_stale_temps
     from sparsekit.train.evaluate import evaluate
 
     recipe = load_recipe(args.recipe, args.overrides)
     check_out_folder(args.out)
     check_writable(args.out)
     summary = evaluate(recipe, args.checkpoint, args.out)
+    remove_stale_temps(args.out)  # what an earlier eval killed mid-write left beside its files
     print(" ".join(f"{k} {summary[k]:.4f}" for k in ("mAP", "NDS", "mAP_RA", "NDS_RA", "NDS_RM")))
     kept = [f"mkr {summary['mkr']:.3f}", f"query_keep {summary['query_keep']:.3f}"]
     if summary["token_recall"] is not None:

@@ -28,6 +28,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from sparsekit.train.checkpoint import remove_stale_temps
     from sparsekit.viz.capture import open_run, record_sample
     from sparsekit.viz.figures import write_figures
 
@@ -48,6 +49,7 @@ def run(args: argparse.Namespace) -> int:
             key="--scale",
         )
     sample = record_sample(recipe, checkpoint, args.sample)
+    remove_stale_temps(args.out)  # what an earlier viz killed mid-write left beside its pictures
     try:
         paths = write_figures(sample, args.out, score=args.score, scale=args.scale)
     except OSError as err:

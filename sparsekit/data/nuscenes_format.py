@@ -13,18 +13,25 @@ last keyframe. The reader's futures, and so the relevance labels, are then the w
 train/val split goes to `<version>/splits.json`, where the devkit looks for custom splits. The
 world has no lidar, yet each keyframe gets a LIDAR_TOP sample_data (an empty point cloud at
 the ego origin): the devkit's detection eval takes each sample's ego pose from it.
+
+An export is whole or reads as absent: it makes `<root>/.sparsekit-export-incomplete/` first,
+writes the images (each atomically), then the tables into that folder, and renames them to
+`<root>/<version>/` last; a rerun into a folder an interrupted export left knows by that
+folder that the images there belong to no tables, and writes them again.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import os
 import shutil
 from datetime import UTC, datetime
 from pathlib import Path
 
 import cv2
 import numpy as np
+from tqdm import tqdm
 
 from sparsekit.classes import DETECTION_CLASSES
 from sparsekit.data.cache import atomic_write_bytes
@@ -94,6 +101,10 @@ TABLES = (
     "sensor",
     "visibility",
 )
+# In a dataset folder whose export has begun and not finished (its images, if any, belong to
+# no tables yet): made before the first image, it holds the tables until they are renamed into
+# place, and is removed then. Below it, a reader looking for table folders does not see them.
+INCOMPLETE = ".sparsekit-export-incomplete"
 
 
 def _tok(*parts: object) -> str:
@@ -228,17 +239,15 @@ def _scene_tables(scene: SceneRecord, t: dict[str, list[dict]], root: Path) -> N
     for f, sample_token in enumerate(scene.sample_tokens):
         ego = scene.ego_pose[f]
         name = f"samples/{LIDAR}/{scene.name}__{LIDAR}__{_us(scene.timestamps[f])}.pcd.bin"
-        (root / name).parent.mkdir(parents=True, exist_ok=True)
-        (root / name).write_bytes(b"")
+        atomic_write_bytes(root / name, b"")
         per_channel[LIDAR].append(
             _sample_data(sample_token, LIDAR, lidar_calib, name, "pcd", _us(scene.timestamps[f]))
         )
         for v, cam in enumerate(scene.camera_names):
             src = Path(scene.image_paths[f][v])
             name = f"samples/{cam}/{scene.name}__{cam}__{_us(scene.timestamps[f])}{src.suffix}"
-            dst = root / name
-            dst.parent.mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(src, dst)
+            # Atomically: a kill mid-copy leaves no truncated image for the tables to name.
+            atomic_write_bytes(root / name, src.read_bytes())
             per_channel[cam].append(
                 _sample_data(
                     sample_token,
@@ -302,16 +311,36 @@ def _scene_tables(scene: SceneRecord, t: dict[str, list[dict]], root: Path) -> N
         )
 
 
-def export_nuscenes(scenes: list[SceneRecord], root: Path, version: str = "v1.0-mini") -> Path:
-    """Write `scenes` as a nuScenes dataset under `root`; returns the table folder."""
+def remove_stale_temps_of_export(root: Path) -> None:
+    """Delete the temporary files a killed export left beside its images and mask."""
+    from sparsekit.train.checkpoint import remove_stale_temps
+
+    samples = root / "samples"
+    channels = sorted(samples.iterdir()) if samples.is_dir() else []
+    for folder in [root / "maps", *(c for c in channels if c.is_dir())]:
+        remove_stale_temps(folder)
+
+
+def export_nuscenes(
+    scenes: list[SceneRecord], root: Path, version: str = "v1.0-mini", progress: bool = False
+) -> Path:
+    """Write `scenes` as a nuScenes dataset under `root`; returns the table folder.
+
+    `root/version` appears (renamed into place, with every table) only once the images are
+    all written; a `root/version` that exists must be empty. `progress`: a bar over the scenes
+    on a terminal.
+    """
     root = Path(root)
+    (root / INCOMPLETE).mkdir(parents=True, exist_ok=True)
+    remove_stale_temps_of_export(root)  # of an export killed in this folder before
     t: dict[str, list] = {name: [] for name in TABLES}
     t.update(_vocabulary())
     t["sensor"] = [
         {"token": _tok("sensor", cam), "channel": cam, "modality": "camera"}
         for cam in (scenes[0].camera_names if scenes else ())
     ] + [{"token": _tok("sensor", LIDAR), "channel": LIDAR, "modality": "lidar"}]
-    for scene in scenes:
+    bar = tqdm(scenes, desc="writing nuScenes", unit="scene", disable=None if progress else True)
+    for scene in bar:
         _scene_tables(scene, t, root)
     # Image sizes: every camera of a scene shares one size; a point cloud has none (0 x 0).
     sizes: dict[str, tuple[int, int]] = {}
@@ -337,13 +366,19 @@ def export_nuscenes(scenes: list[SceneRecord], root: Path, version: str = "v1.0-
             "filename": mask,
         }
     ]
-    folder = root / version
+    folder, staging = root / version, root / INCOMPLETE / version
+    shutil.rmtree(staging, ignore_errors=True)  # an interrupted export's tables
     for name in TABLES:
-        atomic_write_bytes(folder / f"{name}.json", json.dumps(t[name], indent=0).encode())
+        atomic_write_bytes(staging / f"{name}.json", json.dumps(t[name], indent=0).encode())
     val = [s.name for s in scenes if s.name.startswith(VAL_PREFIX)]
     splits = {
         SPLIT_NAMES["train"]: [s.name for s in scenes if s.name not in set(val)],
         SPLIT_NAMES["val"]: val,
     }
-    atomic_write_bytes(folder / SPLITS_FILE, json.dumps(splits, indent=1).encode())
+    atomic_write_bytes(staging / SPLITS_FILE, json.dumps(splits, indent=1).encode())
+    # Every table at once, or none: a reader never finds some tables (or no splits.json).
+    if folder.is_dir():
+        folder.rmdir()  # empty (an OSError otherwise): no dataset's tables are replaced
+    os.replace(staging, folder)
+    shutil.rmtree(root / INCOMPLETE)
     return folder

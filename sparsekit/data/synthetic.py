@@ -10,6 +10,8 @@ from __future__ import annotations
 import hashlib
 import multiprocessing
 import os
+import threading
+import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -192,6 +194,19 @@ def _cached_scene_args(args: tuple[DataConfig, str, int]) -> SceneRecord:
     return cached_scene(*args)
 
 
+def _end_with_parent(parent: int) -> None:
+    """A pool worker's initializer: end the worker once `parent`, the process that started it,
+    is gone. A parent killed outright (SIGKILL, the OOM killer) never shuts its pool down, and
+    its workers would otherwise wait for work for good, each holding torch in memory."""
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(1.0)
+        os._exit(1)  # the scene it was generating stays missing: its annotations come last
+
+    threading.Thread(target=watch, name="end-with-parent", daemon=True).start()
+
+
 def synthetic_split(cfg: DataConfig, split: str, workers: int = 0) -> list[SceneRecord]:
     """All scenes of a split (`train_scenes` or `val_scenes` of them), generating missing ones.
 
@@ -225,7 +240,12 @@ def synthetic_split(cfg: DataConfig, split: str, workers: int = 0) -> list[Scene
             if len(missing) >= 8 and workers > 1:
                 # spawn, not fork: a forked child can deadlock in torch's thread pool.
                 ctx = multiprocessing.get_context("spawn")
-                with ProcessPoolExecutor(min(workers, len(missing)), mp_context=ctx) as pool:
+                with ProcessPoolExecutor(
+                    min(workers, len(missing)),
+                    mp_context=ctx,
+                    initializer=_end_with_parent,
+                    initargs=(os.getpid(),),
+                ) as pool:
                     for _ in pool.map(_cached_scene_args, jobs):
                         bar.update(1)
             else:

@@ -161,8 +161,10 @@ def write_gt(
 
 
 def _write(path: str | Path, obj: dict) -> Path:
+    from sparsekit.recipe.schema import atomic_write_text
+
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     # NaN velocities are legal in nuScenes files; json writes them as NaN, which json reads.
-    path.write_text(json.dumps(obj))
+    # Atomically: a kill mid-write leaves the earlier file (or none), never a truncated one.
+    atomic_write_text(path, json.dumps(obj))
     return path

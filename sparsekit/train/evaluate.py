@@ -74,7 +74,11 @@ def evaluate(recipe: Recipe, checkpoint: Path, out: Path, progress: bool = True)
     start = time.monotonic()
     loader = val_loader(recipe.data)
     with torch.inference_mode():
-        for batch in tqdm(loader, desc=f"eval {recipe.name}", unit="frame", disable=not progress):
+        # On a terminal only (disable=None): piped, stderr keeps to warnings and the error line.
+        frames = tqdm(
+            loader, desc=f"eval {recipe.name}", unit="frame", disable=None if progress else True
+        )
+        for batch in frames:
             output = model(batch, generator=generator)
             for kind, values in fractions.items():
                 values.append(output.state.mean_fraction(kind))
@@ -99,6 +103,9 @@ def evaluate(recipe: Recipe, checkpoint: Path, out: Path, progress: bool = True)
                 )
     seconds = time.monotonic() - start
     out.mkdir(parents=True, exist_ok=True)
+    # An earlier eval.json speaks of the files replaced next: a kill before the new one is
+    # written leaves none, not one that reads as this evaluation's.
+    (out / "eval.json").unlink(missing_ok=True)
     pred_path = write_submission(out / "predictions.json", results)
     gt_path = write_gt(out / "gt.json", truth, poses)
     metrics = evaluate_all(gt_path, pred_path)

@@ -106,15 +106,17 @@ def record_sample(
     model.eval()
     model.reset_memory()
     generator = torch.Generator().manual_seed(recipe.seed)  # as `evaluate` seeds it
-    frames = tqdm(loader, total=sample + 1, desc="viz", unit="frame", disable=not progress)
-    with torch.inference_mode():
-        for i, batch in enumerate(frames):
+    # On a terminal only (disable=None); counted by hand, so that it ends at the frames run.
+    bar = tqdm(total=sample + 1, desc="viz", unit="frame", disable=None if progress else True)
+    with bar, torch.inference_mode():
+        for i, batch in enumerate(loader):
             if i < sample:
                 model(batch, generator=generator)
+                bar.update(1)
                 continue
             with recorder.capture() as record:
                 output = model(batch, generator=generator)
-            frames.close()
+            bar.update(1)
             return RecordedSample(recipe, sample, batch, output, record, model.spec)
     raise AssertionError("the loader ended before the sample it has")
 
