@@ -20,6 +20,7 @@ from sparsekit.commands.check import add_set_option
 from sparsekit.commands.writable import check_writable
 from sparsekit.recipe import atomic_write_text, load_recipe
 from sparsekit.recipe.schema import atomic_target
+from sparsekit.train.checkpoint import remove_stale_temps
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -90,6 +91,7 @@ def run(args: argparse.Namespace) -> int:
         "relevant_per_frame": counts,
     }
     atomic_write_text(args.out / "summary.json", json.dumps(summary, indent=2))
+    remove_stale_temps(args.out)  # what an earlier run killed mid-write left beside its files
     print(
         f"{counts['frames']} frames, {distances.size} agents; relevant at d_min = {margin:.2f} m: "
         f"{counts['mean']:.2f} per frame (max {counts['max']}), {100 * counts['share']:.1f}% "

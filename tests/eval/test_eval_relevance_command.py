@@ -40,3 +40,21 @@ def test_relevance_command_writes_labels_cdf_and_counts(cli, tmp_path):
     flags = [f for v in labels.values() for f in v]
     assert sum(flags) / len(flags) == summary["relevant_per_frame"]["share"]
     assert (tmp_path / "r" / "cdf.png").stat().st_size > 1000
+
+
+def test_relevance_sweeps_what_a_killed_run_left(cli, tmp_path):
+    """Before: the temporary file of a write a kill interrupted stayed beside the outputs."""
+    os.environ.setdefault("SPARSEKIT_CACHE", str(tmp_path / "cache"))
+    out = tmp_path / "r"
+    out.mkdir()
+    stale = out / ".cdf.png.k1ll3d00.tmp"
+    stale.write_bytes(b"half a picture")
+    code, _, err = cli("relevance", str(MICRO), "--out", str(out))
+    assert code == 0, err
+    assert not stale.exists()
+    assert sorted(p.name for p in out.iterdir()) == [
+        "cdf.png",
+        "distances.npy",
+        "labels.json",
+        "summary.json",
+    ]
