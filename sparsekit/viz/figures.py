@@ -15,10 +15,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from sparsekit.data.cache import atomic_write_bytes
 from sparsekit.data.world import EGO_SIZE
 from sparsekit.eval.relevance import sample_relevance
 from sparsekit.model.postprocess import top_boxes
-from sparsekit.recipe.schema import atomic_target
 from sparsekit.viz.bev import BevPanel, BevScene, write_bev
 from sparsekit.viz.cameras import camera_page, camera_view, view_layout, view_name
 from sparsekit.viz.capture import RecordedSample
@@ -114,8 +114,7 @@ def write_token_pages(
         ok, png = cv2.imencode(".png", cv2.cvtColor(page, cv2.COLOR_RGB2BGR))
         if not ok:
             raise OSError(f"cannot encode {path}")
-        with atomic_target(path) as tmp:  # the earlier picture or the new one, never a half
-            tmp.write_bytes(png.tobytes())
+        atomic_write_bytes(path, png.tobytes())  # the earlier picture or the new one
         paths.append(path)
     return paths
 
