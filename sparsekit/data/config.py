@@ -113,14 +113,19 @@ class DataConfig:
             raise ValueError(f"min_visible_pixels: {self.min_visible_pixels}; use 0 or more")
         if not 0.0 <= self.agent_density <= 10.0:
             raise ValueError(f"agent_density: {self.agent_density}; use a value in [0, 10]")
-        if self.cache_dir.startswith("~"):
-            try:
-                Path(self.cache_dir).expanduser()
-            except RuntimeError:
-                raise ValueError(
-                    f"cache_dir: {self.cache_dir!r} names a home folder this machine does not "
-                    "know; give an absolute path, or leave it empty for $SPARSEKIT_CACHE"
-                ) from None
+        folders = {
+            "cache_dir": "give an absolute path, or leave it empty for $SPARSEKIT_CACHE",
+            "nuscenes_root": "give an absolute path",
+        }
+        for key, valid in folders.items():
+            value = getattr(self, key)
+            if value.startswith("~"):
+                try:
+                    Path(value).expanduser()
+                except RuntimeError:
+                    raise ValueError(
+                        f"{key}: {value!r} names a home folder this machine does not know; {valid}"
+                    ) from None
         if self.source == "nuscenes" and not self.nuscenes_root:
             raise ValueError("nuscenes_root: empty; name the folder that holds samples/ and v1.0-*")
         try:

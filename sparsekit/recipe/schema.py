@@ -127,16 +127,9 @@ def recipe_from_table(data: dict[str, Any], *, file: str) -> Recipe:
         setattr(recipe.train, key, str(path))
     if recipe.data.nuscenes_root:
         # As mmdet3d's data_root: from the working directory (not the recipe's folder), and
-        # written out absolute, so a run folder's recipe.toml reads the data from anywhere.
-        try:
-            root = Path(recipe.data.nuscenes_root).expanduser()
-        except RuntimeError:  # `~user` of a user this machine does not know
-            raise UserError(
-                f"{recipe.data.nuscenes_root!r} names a home folder this machine does not know; "
-                "give an absolute path",
-                file=file,
-                key="data.nuscenes_root",
-            ) from None
+        # written out absolute, so a run folder's recipe.toml reads the data from anywhere (a
+        # `~user` this machine does not know was refused by `DataConfig.validate`).
+        root = Path(recipe.data.nuscenes_root).expanduser()
         recipe.data.nuscenes_root = str(root.absolute())
     return recipe
 
