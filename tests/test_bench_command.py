@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
 import pytest
@@ -27,13 +28,14 @@ def random_recipe(tmp_path: Path) -> Path:
     return path
 
 
-def test_bench_json_rows_in_the_order_given(cli, random_recipe: Path) -> None:
+def test_bench_json_rows_in_the_order_given(cli, random_recipe: Path, monkeypatch) -> None:
+    monkeypatch.setattr(sys.stderr, "isatty", lambda: True, raising=False)  # a terminal
     code, out, err = cli(
         "bench", str(MICRO), str(random_recipe), "--json", "--repeats", "2", "--warmup", "0"
     )
     assert code == 0
     dense, rand = (json.loads(line) for line in out.splitlines())
-    # Progress goes to stderr, counting every timed forward: 2 recipes x 2 repeats (the bar
+    # On a terminal, progress goes to stderr, counting every timed forward: 2 recipes x 2 repeats (the bar
     # redraws at most every 0.1 s, so the count it last showed depends on the machine).
     assert "bench: " in err and "/4 [" in err
     assert (dense["strategy"], rand["strategy"]) == ("dense", "random")

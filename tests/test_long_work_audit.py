@@ -1,4 +1,5 @@
-"""Long work writes atomically and can be resumed; it shows progress on a terminal only.
+"""Long work writes atomically and can be resumed; it shows progress (live on a terminal, a
+line a minute in a log).
 
 Kills are simulated deterministically: a write that raises, a child process whose file-size
 limit kills it (SIGXFSZ) halfway through a write, or a child that SIGKILLs itself at a chosen
@@ -184,13 +185,15 @@ def test_scene_workers_end_when_the_command_that_started_them_is_killed(tmp_path
                 if int(stat.rsplit(")", 1)[1].split()[1]) == me:
                     yield pid
 
-        class KilledAtFirstScene(syn.tqdm):
+        from tqdm import tqdm
+
+        class KilledAtFirstScene(tqdm):
             def update(self, n=1):  # the first scene is back from a worker
                 with open({str(tmp_path / "pids")!r}, "w") as f:
                     f.write(" ".join(children(os.getpid())))
                 os.kill(os.getpid(), signal.SIGKILL)
 
-        syn.tqdm = KilledAtFirstScene
+        syn.progress_bar = lambda **options: KilledAtFirstScene(disable=True, **options)
         cfg = DataConfig(train_scenes=8, val_scenes=1, frames_per_scene=1, image_height=32,
                          image_width=96, cache_dir={str(tmp_path)!r})
         syn.synthetic_split(cfg, "train", workers=2)
@@ -302,23 +305,53 @@ def test_viz_piped_shows_no_progress_and_sweeps_an_earlier_kill_s_temporary_file
     assert all(not p.name.startswith(".") for p in out.iterdir())
 
 
-def test_viz_on_a_terminal_ends_its_bar_at_the_frames_it_ran(run_dir, monkeypatch):
+def test_viz_on_a_terminal_ends_its_bar_at_the_frames_it_ran(run_dir, monkeypatch, capsys):
     """Before, the bar was closed before its last frame was counted: `1/3` for three frames."""
     import sparsekit.viz.capture as capture
     from sparsekit.recipe import load_recipe
 
-    counts: list[tuple[int, int]] = []
-
-    class Bar(capture.tqdm):
-        def __init__(self, *args, **kwargs) -> None:
-            kwargs["disable"] = False  # as on a terminal
-            super().__init__(*args, **kwargs)
-
-        def close(self) -> None:
-            counts.append((self.n, self.total))
-            super().close()
-
-    monkeypatch.setattr(capture, "tqdm", Bar)
     recipe = load_recipe(run_dir / "recipe.toml")
+    monkeypatch.setattr(sys.stderr, "isatty", lambda: True, raising=False)  # a terminal
     capture.record_sample(recipe, run_dir / "final.pt", 1, progress=True)
-    assert counts[-1] == (2, 2)
+    last = capsys.readouterr().err.rstrip().split("\r")[-1]
+    assert last.startswith("viz: 100%") and "2/2" in last
+
+
+def test_a_scene_generated_again_sweeps_a_killed_generation_s_old_temporary_files_only(tmp_path):
+    """Before, a generation killed mid-write left its temporary files in the cache for good.
+    Young ones stay: another process may be generating the same scene into a shared cache."""
+    import sparsekit.data.synthetic as syn
+    from sparsekit.data.config import DataConfig
+
+    cfg = DataConfig(
+        train_scenes=1,
+        val_scenes=1,
+        frames_per_scene=1,
+        image_height=32,
+        image_width=96,
+        cache_dir=str(tmp_path),
+    )
+    scene = syn.split_folder(cfg, "val") / "scene-0000"
+    (scene / "CAM_FRONT").mkdir(parents=True)
+    old = scene / "CAM_FRONT" / ".000.jpg.a1b2c3d4.tmp"
+    old.write_bytes(b"half a JPEG")
+    long_ago = time.time() - syn.STALE_SCENE_TEMP_AGE_S - 1
+    os.utime(old, (long_ago, long_ago))
+    young = scene / ".annotations.npz.e5f6g7h8.tmp"
+    young.write_bytes(b"being written")
+    syn.synthetic_split(cfg, "val", workers=1)
+    assert (scene / "annotations.npz").is_file() and (scene / "CAM_FRONT" / "000.jpg").is_file()
+    assert not old.exists() and young.exists()
+
+
+def test_a_sweep_removes_the_temporary_file_a_kill_left_beside_its_plot_and_no_other(cli, tmp_path):
+    plot = tmp_path / "s.png"
+    mine = tmp_path / ".s.png.a1b2c3d4.tmp"
+    mine.write_bytes(b"half a picture")
+    other = tmp_path / ".s.png.bak.a1b2c3d4.tmp"  # the temporary file of `s.png.bak`
+    other.write_bytes(b"another writer's")
+    code, _, err = cli(
+        "bench", str(MICRO), "--sweep", "tokens", "--plot", str(plot), "--repeats", "1"
+    )
+    assert (code, err) == (0, "")
+    assert plot.is_file() and not mine.exists() and other.exists()

@@ -18,6 +18,7 @@ from sparsekit.bench.inputs import bench_batch
 from sparsekit.bench.memory import peak_forward_bytes
 from sparsekit.model.detector import Detector
 from sparsekit.model.flops import register_cpu_attention_flops
+from sparsekit.progress import progress_bar
 from sparsekit.recipe import Recipe
 from sparsekit.sparsity.strategy import Strategy
 from sparsekit.train.build import build_detector, load_weights
@@ -212,9 +213,7 @@ def measure(
 
 @contextmanager
 def _progress(total: int, enabled: bool) -> Iterator[Any]:
-    from tqdm import tqdm
-
-    bar = tqdm(total=total, disable=not enabled, desc="bench", unit="run", leave=False)
+    bar = progress_bar(total=total, enabled=enabled, desc="bench", unit="run", leave=False)
     try:
         yield lambda: bar.update(1)
     finally:

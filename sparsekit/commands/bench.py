@@ -41,6 +41,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from sparsekit.bench.measure import measure
     from sparsekit.bench.sweep import sensitivity_rows, sweep_recipes, write_sweep_plot
+    from sparsekit.train.checkpoint import remove_stale_temps
 
     check_options(args)
     check_device(args.device)
@@ -68,6 +69,7 @@ def run(args: argparse.Namespace) -> int:
         for line in sensitivity_rows(rows, args.sweep):
             print(line)
         plot = sweep_plot(args)
+        remove_stale_temps(plot.parent, name=plot.name)  # of a sweep killed while drawing it
         try:
             write_sweep_plot(rows, args.sweep, plot)
         except OSError as err:

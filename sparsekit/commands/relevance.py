@@ -14,10 +14,10 @@ import math
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 from sparsekit.commands.check import add_set_option
 from sparsekit.commands.writable import check_writable
+from sparsekit.progress import progress_bar
 from sparsekit.recipe import atomic_write_text, load_recipe
 from sparsekit.recipe.schema import atomic_target
 from sparsekit.train.checkpoint import remove_stale_temps
@@ -67,7 +67,7 @@ def run(args: argparse.Namespace) -> int:
     check_writable(args.out)
     scenes = load_split(recipe.data, args.split)
     per_sample: dict[str, np.ndarray] = {}
-    for scene in tqdm(scenes, desc=f"relevance {args.split}", unit="scene"):
+    for scene in progress_bar(iterable=scenes, desc=f"relevance {args.split}", unit="scene"):
         for f in range(len(scene)):
             per_sample[scene.sample_tokens[f]] = sample_corridor_distance(
                 scene.boxes[f], scene.future[f], scene.ego_future[f]

@@ -31,13 +31,13 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from tqdm import tqdm
 
 from sparsekit.classes import DETECTION_CLASSES
 from sparsekit.data.cache import atomic_write_bytes
 from sparsekit.data.loader import read_image
 from sparsekit.data.poses import invert, matrix_quaternion, yaw_quaternion
 from sparsekit.data.scene import ATTRIBUTES, FUTURE_STEPS, SceneRecord
+from sparsekit.progress import progress_bar
 
 # Every nuScenes v1.0 category, and the detection class it counts as (None: not evaluated).
 CATEGORY_TO_CLASS: dict[str, str | None] = {
@@ -339,7 +339,7 @@ def export_nuscenes(
         {"token": _tok("sensor", cam), "channel": cam, "modality": "camera"}
         for cam in (scenes[0].camera_names if scenes else ())
     ] + [{"token": _tok("sensor", LIDAR), "channel": LIDAR, "modality": "lidar"}]
-    bar = tqdm(scenes, desc="writing nuScenes", unit="scene", disable=None if progress else True)
+    bar = progress_bar(iterable=scenes, desc="writing nuScenes", unit="scene", enabled=progress)
     for scene in bar:
         _scene_tables(scene, t, root)
     # Image sizes: every camera of a scene shares one size; a point cloud has none (0 x 0).

@@ -18,7 +18,6 @@ from typing import Any
 
 import cv2
 import numpy as np
-from tqdm import tqdm
 
 from sparsekit.data.cache import atomic_save_npz, atomic_write_bytes, config_hash
 from sparsekit.data.cameras import nuscenes_rig
@@ -29,6 +28,7 @@ from sparsekit.data.render import FrameRender, SceneRenderer
 from sparsekit.data.scene import FUTURE_STEPS, SceneRecord, load_scene, save_scene
 from sparsekit.data.world import World, simulate_world
 from sparsekit.errors import UserError
+from sparsekit.progress import progress_bar
 
 GENERATOR_VERSION = 3  # bump when the world or renderer changes what a seed produces
 ANNOTATION_RANGE = 60.0  # metres (BEV) from the ego within which agents are annotated
@@ -168,9 +168,26 @@ def cached_scene(cfg: DataConfig, split: str, index: int) -> SceneRecord:
     path = folder / "annotations.npz"
     if path.exists():
         return load_scene(path)
+    remove_stale_scene_temps(folder)
     record = generate_scene(cfg, split, index, folder)
     atomic_save_npz(path, save_scene(record, folder))
     return load_scene(path)
+
+
+STALE_SCENE_TEMP_AGE_S = 600.0
+"""A scene's temporary files this old are a killed generation's (a live write takes
+milliseconds): younger ones may be another process's, generating the same scene into a shared
+cache (two shards of a grid) at the time."""
+
+
+def remove_stale_scene_temps(folder: Path) -> None:
+    """Delete what a generation of this scene killed mid-write left in its folder and camera
+    folders; it is about to be generated again."""
+    from sparsekit.train.checkpoint import remove_stale_temps  # it imports the recipe schema
+
+    if folder.is_dir():
+        for sub in [folder, *(p for p in folder.iterdir() if p.is_dir())]:
+            remove_stale_temps(sub, min_age_s=STALE_SCENE_TEMP_AGE_S)
 
 
 def make_cache_folder(cfg: DataConfig, folder: Path) -> None:
@@ -227,14 +244,12 @@ def synthetic_split(cfg: DataConfig, split: str, workers: int = 0) -> list[Scene
     workers = workers or (os.cpu_count() or 1)
     if missing:  # minutes on a fresh cache, before the first training step: say so
         jobs = [(cfg, split, i) for i in missing]
-        with tqdm(
+        # Off a terminal it is silent for a minute: a command whose input turns out bad after
+        # a few scenes' generation (a checkpoint of another detector) prints its one error line.
+        with progress_bar(
             total=len(missing),
             desc=f"generating {split} scenes (cached in {folder.parent})",
             unit="scene",
-            dynamic_ncols=True,
-            # On a terminal only: a command whose input turns out bad after the data (a
-            # checkpoint of another detector) still prints its one error line and nothing else.
-            disable=None,
         ) as bar:
             # A spawned worker costs seconds to start (it imports torch): only for many scenes.
             if len(missing) >= 8 and workers > 1:

@@ -24,6 +24,7 @@ from sparsekit.errors import UserError, check_out_folder
 from sparsekit.grid.expand import Grid, Run, anonymous, shard_runs
 from sparsekit.grid.results import RESULTS, append_result, cut_torn_tail, read_results
 from sparsekit.grid.spec import PRETRAIN_DIR, BenchSpec
+from sparsekit.progress import progress_bar
 from sparsekit.recipe import Recipe, atomic_write_text
 from sparsekit.train.config import CHECKPOINT_KEYS
 
@@ -65,8 +66,6 @@ def check_out(out: Path, resume: bool) -> None:
 
 def run_grid(grid: Grid, options: GridOptions) -> list[dict[str, Any]]:
     """Run the grid's (shard of) runs not yet in `out/results.jsonl`; returns all records."""
-    from tqdm import tqdm
-
     out = options.out
     check_out(out, options.resume)
     results = out / RESULTS
@@ -94,20 +93,19 @@ def run_grid(grid: Grid, options: GridOptions) -> list[dict[str, Any]]:
     cut_torn_tail(results)
     nproc = options.nproc or grid.spec.launch.nproc_per_node
     init = pretrained_checkpoint(grid, out, nproc) if pending else None
-    bar = tqdm(
+    bar = progress_bar(
         total=len(runs),
         initial=len(runs) - len(pending),
         desc=f"grid {grid.name}",
         unit="run",
-        disable=not options.progress,
-        dynamic_ncols=True,
+        enabled=options.progress,
     )
     for run in pending:
         bar.set_postfix_str(run.id)
         record = execute_run(run, grid, out, init, nproc, options.progress)
         append_result(results, record)
         bar.update(1)
-        tqdm.write(summary_line(record))
+        bar.write(summary_line(record))
     bar.close()
     return read_results(results)
 

@@ -9,13 +9,13 @@ from typing import Any
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from sparsekit.data.loader import val_loader
 from sparsekit.eval.export import gt_boxes, write_gt, write_submission
 from sparsekit.eval.nuscenes_r import evaluate_all
 from sparsekit.eval.relevance import sample_relevance
 from sparsekit.model.detector import Detector
+from sparsekit.progress import progress_bar
 from sparsekit.recipe import Recipe, atomic_write_text
 from sparsekit.sparsity import SparsityState
 from sparsekit.sparsity.site import SiteKind
@@ -75,8 +75,8 @@ def evaluate(recipe: Recipe, checkpoint: Path, out: Path, progress: bool = True)
     loader = val_loader(recipe.data)
     with torch.inference_mode():
         # On a terminal only (disable=None): piped, stderr keeps to warnings and the error line.
-        frames = tqdm(
-            loader, desc=f"eval {recipe.name}", unit="frame", disable=None if progress else True
+        frames = progress_bar(
+            iterable=loader, desc=f"eval {recipe.name}", unit="frame", enabled=progress
         )
         for batch in frames:
             output = model(batch, generator=generator)

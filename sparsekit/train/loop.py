@@ -13,10 +13,10 @@ from typing import Any
 
 import torch
 from torch import nn
-from tqdm import tqdm
 
 from sparsekit.errors import UserError, not_utf8
 from sparsekit.model.detector import Detector
+from sparsekit.progress import progress_bar
 from sparsekit.recipe import Recipe, atomic_write_text
 from sparsekit.train.build import build_detector, load_backbone, load_weights, read_checkpoint
 from sparsekit.train.checkpoint import (
@@ -246,13 +246,12 @@ class Trainer:
         """Train to `train.steps` (or `train.max_minutes`), checkpointing on the way."""
         cfg = self.recipe.train
         start = time.monotonic()
-        bar = tqdm(
+        bar = progress_bar(
             total=cfg.steps,
             initial=self.position.step,
-            disable=not self.world.main,
+            enabled=self.world.main,
             desc=self.recipe.name,
             unit="step",
-            dynamic_ncols=True,
         )
         recent: list[float] = []
         for batch in self.stream():
@@ -263,8 +262,11 @@ class Trainer:
             self.position.step += 1
             self.position.batch += 1
             recent = [*recent[-19:], time.monotonic() - tick]
+            # The postfix shows with the update's redraw: refreshing it too would draw every step.
+            bar.set_postfix(
+                loss=f"{record['loss']:.3f}", it_s=f"{len(recent) / sum(recent):.2f}", refresh=False
+            )
             bar.update(1)
-            bar.set_postfix(loss=f"{record['loss']:.3f}", it_s=f"{len(recent) / sum(recent):.2f}")
             if self.position.step % cfg.log_every == 0 or self.position.step == cfg.steps:
                 self.log(
                     {

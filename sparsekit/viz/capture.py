@@ -13,11 +13,11 @@ from pathlib import Path
 from typing import Any, cast
 
 import torch
-from tqdm import tqdm
 
 from sparsekit.data.loader import val_loader
 from sparsekit.errors import UserError
 from sparsekit.model.detector import DetectorOutput
+from sparsekit.progress import progress_bar
 from sparsekit.recipe import Recipe, load_recipe
 from sparsekit.sparsity import DetectorSpec
 from sparsekit.train.build import build_detector, load_weights
@@ -107,7 +107,7 @@ def record_sample(
     model.reset_memory()
     generator = torch.Generator().manual_seed(recipe.seed)  # as `evaluate` seeds it
     # On a terminal only (disable=None); counted by hand, so that it ends at the frames run.
-    bar = tqdm(total=sample + 1, desc="viz", unit="frame", disable=None if progress else True)
+    bar = progress_bar(total=sample + 1, desc="viz", unit="frame", enabled=progress)
     with bar, torch.inference_mode():
         for i, batch in enumerate(loader):
             if i < sample:
