@@ -14,6 +14,7 @@ import warnings
 from typing import NoReturn
 
 from sparsekit.errors import RecipeKeyError, UserError
+from sparsekit.malloc import keep_freed_memory
 
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -110,6 +111,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 2
+    keep_freed_memory()  # a tenth of a forward's time went to page faults (sparsekit.malloc)
     try:
         code = importlib.import_module(COMMANDS[args.command][0]).run(args)
     except UserError as err:

@@ -35,8 +35,9 @@ def test_bench_json_rows_in_the_order_given(cli, random_recipe: Path, monkeypatc
     )
     assert code == 0
     dense, rand = (json.loads(line) for line in out.splitlines())
-    # On a terminal, progress goes to stderr, counting every timed forward: 2 recipes x 2 repeats (the bar
-    # redraws at most every 0.1 s, so the count it last showed depends on the machine).
+    # On a terminal, progress goes to stderr, counting every timed forward: 2 recipes x 2
+    # repeats (the bar redraws at most every 0.1 s, so the count it last showed depends on the
+    # machine).
     assert "bench: " in err and "/4 [" in err
     assert (dense["strategy"], rand["strategy"]) == ("dense", "random")
     assert (dense["name"], rand["name"]) == ("micro", "micro-random")
