@@ -62,6 +62,6 @@ def progress_bar(*, enabled: bool = True, **options: Any) -> tqdm:
         ascii=True,
         delay=LOG_INTERVAL_S,
         mininterval=LOG_INTERVAL_S,
-        maxinterval=LOG_INTERVAL_S,
+        miniters=1,  # every update checks the clock; no monitor thread redraws in between
         **options,
     )
