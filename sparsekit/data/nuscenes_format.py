@@ -328,7 +328,7 @@ def export_nuscenes(
 
     `root/version` appears (renamed into place, with every table) only once the images are
     all written; a `root/version` that exists must be empty. `progress`: a bar over the scenes
-    on a terminal.
+    (`sparsekit.progress`).
     """
     root = Path(root)
     (root / INCOMPLETE).mkdir(parents=True, exist_ok=True)

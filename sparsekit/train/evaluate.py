@@ -74,7 +74,7 @@ def evaluate(recipe: Recipe, checkpoint: Path, out: Path, progress: bool = True)
     start = time.monotonic()
     loader = val_loader(recipe.data)
     with torch.inference_mode():
-        # On a terminal only (disable=None): piped, stderr keeps to warnings and the error line.
+        # Piped, an evaluation under a minute prints no bar: stderr keeps to warnings and errors.
         frames = progress_bar(
             iterable=loader, desc=f"eval {recipe.name}", unit="frame", enabled=progress
         )
