@@ -39,6 +39,16 @@ class LogLines:
         self.stream.flush()
 
 
+class LogBar(tqdm):
+    """tqdm writing into `LogLines`. Closing redraws the bar once more only if it has moved
+    since its last line: a bar whose last line already says `3/3` does not say it twice."""
+
+    def close(self) -> None:
+        if not self.disable and self.last_print_n == self.n:
+            self.leave = False  # tqdm then clears the bar instead: an empty line, not written
+        super().close()
+
+
 def on_terminal(stream: IO[str]) -> bool:
     """Whether STREAM is a terminal (a closed or detached stream is not)."""
     try:
@@ -56,12 +66,12 @@ def progress_bar(*, enabled: bool = True, **options: Any) -> tqdm:
         return tqdm(disable=True, **options)
     if on_terminal(stream):
         return tqdm(file=stream, dynamic_ncols=True, **options)
-    return tqdm(
-        file=LogLines(stream),
-        ncols=100,
-        ascii=True,
-        delay=LOG_INTERVAL_S,
-        mininterval=LOG_INTERVAL_S,
-        miniters=1,  # every update checks the clock; no monitor thread redraws in between
-        **options,
-    )
+    settings = {
+        "file": LogLines(stream),
+        "ncols": 100,
+        "ascii": True,
+        "delay": LOG_INTERVAL_S,
+        "mininterval": LOG_INTERVAL_S,
+        "miniters": 1,  # every update checks the clock; no monitor thread redraws in between
+    }
+    return LogBar(**{**settings, **options})

@@ -38,6 +38,18 @@ def test_off_a_terminal_a_bar_past_its_interval_prints_whole_lines(capsys, monke
     assert lines[0].startswith("train:   0%") and " 0/3 " in lines[0]
     assert lines[-1].startswith("train: 100%") and " 3/3 " in lines[-1]
     assert all(len(line) <= 100 for line in lines)
+    assert len(lines) == 4  # 0/3 to 3/3: closing does not repeat the last one
+
+
+def test_off_a_terminal_a_bar_that_moved_since_its_last_line_ends_with_its_count(
+    capsys, monkeypatch
+):
+    monkeypatch.setattr(progress, "LOG_INTERVAL_S", 0.0)
+    with progress_bar(total=3, desc="train", unit="step", miniters=2) as bar:
+        for _ in range(3):  # a line at 0/3 and 2/3 only
+            bar.update(1)
+    counts = [line.split("|")[2].split()[0] for line in capsys.readouterr().err.splitlines()]
+    assert counts == ["0/3", "2/3", "3/3"]
 
 
 def test_on_a_terminal_the_bar_is_redrawn_in_place(capsys, monkeypatch):

@@ -101,7 +101,9 @@ def run_grid(grid: Grid, options: GridOptions) -> list[dict[str, Any]]:
         enabled=options.progress,
     )
     for run in pending:
-        bar.set_postfix_str(run.id)
+        # Shown with the bar's next redraw: a forced one would print a line per run into a log
+        # (a terminal sees the run's own training bar, named after it, meanwhile).
+        bar.set_postfix_str(run.id, refresh=False)
         record = execute_run(run, grid, out, init, nproc, options.progress)
         append_result(results, record)
         bar.update(1)
