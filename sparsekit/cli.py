@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import signal
 import sys
 import warnings
 from typing import NoReturn
@@ -130,5 +131,14 @@ def main(argv: list[str] | None = None) -> int:
     return int(code or 0)
 
 
+def entry() -> NoReturn:
+    """The `sparsekit` console script and `python -m sparsekit`: `main`, then exit. Once the
+    command has finished, a Ctrl-C is ignored: arriving while the interpreter shuts down (its
+    exit handlers join worker processes and threads), it would print a traceback and no line."""
+    code = main()
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    sys.exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()

@@ -96,6 +96,29 @@ def test_an_interrupted_train_or_grid_says_how_to_resume(cli, monkeypatch, tmp_p
     assert (code, err.strip()) == (130, "interrupted")
 
 
+def test_a_ctrl_c_while_the_interpreter_shuts_down_after_a_command_prints_nothing():
+    """Before, a Ctrl-C among the exit handlers (joining worker processes) printed a traceback."""
+    child = (
+        "import atexit, os, signal, sys, time\n"
+        "atexit.register(lambda: (os.kill(os.getpid(), signal.SIGINT), time.sleep(0.2)))\n"
+        "sys.argv = ['sparsekit', 'plugins']\n"
+        "from sparsekit.cli import entry\n"
+        "entry()\n"
+    )
+    done = subprocess.run([sys.executable, "-c", child], capture_output=True, text=True)
+    assert (done.returncode, done.stderr) == (0, "")
+    assert "store3d" in done.stdout
+
+
+def test_the_console_script_and_python_m_run_the_same_entry():
+    import tomllib
+
+    root = Path(__file__).parents[1]
+    scripts = tomllib.loads((root / "pyproject.toml").read_text())["project"]["scripts"]
+    assert scripts == {"sparsekit": "sparsekit.cli:entry"}
+    assert "from sparsekit.cli import entry" in (root / "sparsekit" / "__main__.py").read_text()
+
+
 def test_warnings_print_as_one_line_without_source():
     # A command that warns (as evaluation does about skipped boxes) shows `warning: ...` only,
     # not Python's file:line and source line.
