@@ -8,7 +8,7 @@ from typing import Any, cast
 
 from sparsekit import registry
 from sparsekit.recipe import Recipe
-from sparsekit.recipe.schema import atomic_target
+from sparsekit.recipe.schema import atomic_save_figure
 from sparsekit.sparsity.plan import SparseConfig
 
 LEVELS = (1.0, 0.5, 0.1)
@@ -67,8 +67,6 @@ def write_sweep_plot(rows: list[dict], axis: str, path: Path) -> None:
     ax.legend()
     fig.tight_layout()
     try:
-        # Atomically: a kill or a full disk leaves the earlier figure, never half of one.
-        with atomic_target(path) as tmp:
-            fig.savefig(tmp, dpi=120, format=path.suffix.lstrip(".").lower())
+        atomic_save_figure(fig, path, dpi=120)
     finally:
         plt.close(fig)

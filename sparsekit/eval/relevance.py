@@ -103,11 +103,10 @@ def plot_distance_cdf(
     ax.legend(loc="lower right")
     fig.tight_layout()
     # Imported here: the recipe schema imports the evaluation's configuration.
-    from sparsekit.recipe.schema import atomic_target
+    from sparsekit.recipe.schema import atomic_save_figure
 
     path = Path(path)
-    with atomic_target(path) as tmp:
-        fig.savefig(tmp, dpi=120, format="png")
+    atomic_save_figure(fig, path, dpi=120)
     plt.close(fig)
     return path
 

@@ -6,7 +6,7 @@ from pathlib import Path
 from typing import Any
 
 from sparsekit.grid.report import RowSummary, ablation_switches, summarize
-from sparsekit.recipe.schema import atomic_target
+from sparsekit.recipe.schema import atomic_save_figure
 
 
 def curves(rows: list[RowSummary]) -> dict[str, list[RowSummary]]:
@@ -79,8 +79,7 @@ def write_frontier(records: list[dict[str, Any]], path: Path) -> Path | None:
     fig.suptitle("Latency-accuracy frontier (labels: TKR)")
     fig.tight_layout()
     try:
-        with atomic_target(path) as tmp:
-            fig.savefig(tmp, dpi=120, format="png")
+        atomic_save_figure(fig, path, dpi=120)
     finally:
         plt.close(fig)
     return path

@@ -10,7 +10,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import tomli_w
 
@@ -23,6 +23,9 @@ from sparsekit.recipe.load import apply_overrides, deep_merge, parse_override, r
 from sparsekit.recipe.validate import _unknown, build, to_table
 from sparsekit.sparsity.plan import SparseConfig
 from sparsekit.sparsity.strategy import StrategyConfig
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 from sparsekit.train.config import CHECKPOINT_KEYS, TrainConfig
 
 
@@ -297,9 +300,17 @@ def atomic_write_text(path: Path, text: str) -> None:
         os.fsync(f.fileno())
 
 
+def atomic_save_figure(fig: Figure, path: Path, dpi: int) -> None:
+    """Save a matplotlib figure so that readers see the earlier picture or the whole new one,
+    never half of one (a kill, a full disk), in the format its suffix names."""
+    with atomic_target(path) as tmp:  # named `.tmp`: the format cannot come from its name
+        fig.savefig(tmp, dpi=dpi, format=path.suffix.lstrip(".").lower())
+
+
 __all__ = [
     "Recipe",
     "SECTIONS",
+    "atomic_save_figure",
     "atomic_target",
     "atomic_write_text",
     "check_seed",

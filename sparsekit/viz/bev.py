@@ -15,7 +15,7 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Patch, Polygon
 
-from sparsekit.recipe.schema import atomic_target
+from sparsekit.recipe.schema import atomic_save_figure
 from sparsekit.viz.draw import CATEGORY_COLORS, PRED_COLOR, RELEVANT_COLOR
 from sparsekit.viz.project import box_footprints
 from sparsekit.viz.stages import CATEGORY_NAMES, DROPPED, KEPT, MERGED, REACTIVATED, STORED
@@ -162,8 +162,7 @@ def write_bev(
     fig.legend(handles=legend_handles(present), loc="lower center", ncol=min(8, 4 * n), fontsize=7,
                frameon=False)  # fmt: skip
     fig.subplots_adjust(left=0.12 / n, right=1 - 0.02 / n, top=0.78, bottom=0.14, wspace=0.25)
-    with atomic_target(path) as tmp:  # a kill leaves the earlier picture, never half of one
-        fig.savefig(tmp, dpi=dpi, format="png")
+    atomic_save_figure(fig, path, dpi=dpi)
     return round(1.25 * panel_inches * dpi), round(n * panel_inches * dpi)
 
 

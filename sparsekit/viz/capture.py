@@ -106,7 +106,7 @@ def record_sample(
     model.eval()
     model.reset_memory()
     generator = torch.Generator().manual_seed(recipe.seed)  # as `evaluate` seeds it
-    # On a terminal only (disable=None); counted by hand, so that it ends at the frames run.
+    # Counted by hand, so that it ends at the frames run.
     bar = progress_bar(total=sample + 1, desc="viz", unit="frame", enabled=progress)
     with bar, torch.inference_mode():
         for i, batch in enumerate(loader):
