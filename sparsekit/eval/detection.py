@@ -8,7 +8,9 @@ the cumulative mean over the matches, aligned to the recall points through the c
 and averaged from recall 0.1 to the largest recall reached (1.0 when that is below 0.1).
 Barriers have no attribute or velocity error and a yaw period of pi; traffic cones have no
 attribute, velocity or orientation error. A class without ground truth has AP 0 and TP
-errors 1. NDS = (5 mAP + sum of max(0, 1 - mTP)) / 10.
+errors 1. NDS = (5 mAP + sum of max(0, 1 - mTP)) / 10. Scores may lie outside [0, 1] as
+in the devkit, except where a negative one makes the devkit stop (an assertion that the
+interpolated confidences never rise): then a `UserError` names it and gives no metrics.
 
 Not applied: the devkit's bike-rack filter needs the bike-rack annotations, which the
 submission format does not carry; a ground-truth file may add them (see `boxfile`).
@@ -23,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from sparsekit.classes import DETECTION_CLASSES
+from sparsekit.errors import UserError
 from sparsekit.eval.boxfile import BoxTable, Source, load_box_file, with_relevance
 from sparsekit.eval.filters import EvalPair, apply_official_filters, pair_files
 from sparsekit.eval.matching import candidate_pairs, greedy_match, planar_norm
@@ -139,7 +142,7 @@ def evaluate(gt: Source, pred: Source, config: DetectionConfig = DETECTION_CVPR_
         `nd_score`, `tp_errors`, `tp_scores`, `cfg`) and the filtered box counts.
     """
     pair = load_pair(gt, pred, config)
-    return detection_metrics(pair.gt, pair.pred, config)
+    return detection_metrics(pair.gt, pair.pred, config, pred_name=pair.pred_name)
 
 
 def detection_metrics(
@@ -147,12 +150,16 @@ def detection_metrics(
     pred: BoxTable,
     config: DetectionConfig = DETECTION_CVPR_2019,
     ignore: BoxTable | None = None,
+    *,
+    pred_name: str | None = None,
 ) -> dict:
     """The metrics of already paired and filtered boxes (`pred.sample` indexes `gt.tokens`).
 
     `ignore`: ground truth that neither counts as positive nor produces false positives:
     after matching against `gt`, unmatched predictions are matched the same greedy way
     against `ignore`, and those that match are left out of the precision-recall curve.
+    `pred_name` names the submission in the error that negative scores can raise (see
+    `_check_confidence_falls`).
     """
     # Rank order: descending score, ties to the later box, as the devkit's reversed sort.
     rank = np.lexsort((-np.arange(len(pred)), -pred.score))
@@ -188,6 +195,7 @@ def detection_metrics(
                 if errors is None
                 else {k: v[rows[match[rows] >= 0]] for k, v in errors.items()},
             )
+            _check_confidence_falls(curves["confidence"], pred, rows, name, th, pred_name)
             aps[name][str(float(th))] = average_precision(curves["precision"], config)
             if errors is not None:
                 tp_errors[name] = {
@@ -222,6 +230,32 @@ def _match_errors(
     for m in TP_METRICS:
         out[m][hit] = values[m]
     return out
+
+
+def _check_confidence_falls(
+    confidence: np.ndarray,
+    pred: BoxTable,
+    rows: np.ndarray,
+    name: str,
+    th: float,
+    pred_name: str | None,
+) -> None:
+    """Refuse what the devkit refuses: `DetectionMetricData` asserts that the 101 interpolated
+    confidences never rise. Past the largest recall they are 0, so they rise there whenever
+    the confidence at the largest recall is negative: a negative score, of a true positive or
+    of a false positive ranked at that recall. The devkit then stops with an AssertionError
+    and gives no metrics; here a `UserError` names the first negative score of the class."""
+    if not (np.diff(confidence) > 0).any():
+        return
+    i = int(rows[np.flatnonzero(pred.score[rows] < 0)[0]])
+    raise UserError(
+        f"{float(pred.score[i])!r} is below 0, and the nuScenes devkit gives no metrics for this "
+        f"submission: the {name} confidences at the {th} m threshold then rise to 0 past the "
+        "largest recall, which its DetectionMetricData asserts never happens; give scores "
+        ">= 0 (e.g. probabilities)",
+        file=pred_name,
+        key=f"results.{pred.tokens[pred.sample[i]]}[{pred.index[i]}].detection_score",
+    )
 
 
 def cummean(x: np.ndarray) -> np.ndarray:
@@ -300,9 +334,10 @@ def summarize(
         m: float(np.nanmean([tp_errors[c][m] for c in DETECTION_CLASSES])) for m in TP_METRICS
     }
     scores = {m: max(0.0, 1.0 - errors[m]) for m in TP_METRICS}
-    nds = (config.mean_ap_weight * mean_ap + sum(scores.values())) / (
-        config.mean_ap_weight + len(scores)
-    )
+    # np.sum as the devkit's: from Python 3.12 on, the built-in sum of floats is compensated
+    # and can round the total differently.
+    total = config.mean_ap_weight * mean_ap + float(np.sum(list(scores.values())))
+    nds = total / (config.mean_ap_weight + len(scores))
     out = {"mAP": mean_ap, "NDS": float(nds)}
     out |= {TP_SUMMARY_NAMES[m]: errors[m] for m in TP_METRICS}
     # The devkit's `metrics_summary.json` keys besides ours, so its readers find them here too;

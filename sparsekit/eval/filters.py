@@ -15,7 +15,6 @@ counts, as the devkit does for boxes whose `ego_translation` was never set.
 
 from __future__ import annotations
 
-import math
 import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass, replace
@@ -24,7 +23,7 @@ import numpy as np
 
 from sparsekit.classes import DETECTION_CLASSES
 from sparsekit.errors import UserError
-from sparsekit.eval.boxfile import BoxFile, BoxTable
+from sparsekit.eval.boxfile import BoxFile, BoxTable, rotation_matrices
 
 _CYCLES = np.array([DETECTION_CLASSES.index("bicycle"), DETECTION_CLASSES.index("motorcycle")])
 
@@ -183,24 +182,6 @@ def _in_bike_rack(boxes: BoxTable, bike_racks: Mapping[str, np.ndarray] | None) 
     return inside
 
 
-def _rotation_matrix(q: np.ndarray) -> np.ndarray:
-    """The 3x3 rotation of quaternion `q` [w, x, y, z], rounded as pyquaternion's
-    `rotation_matrix` (which the devkit's `Box` uses).
-
-    `q` is divided by its norm unless its squared norm is within 1e-14 of 1; the matrix is the
-    lower-right block of the product of the quaternion's left-multiplication matrix with the
-    transpose of its right-multiplication matrix, one 4x4 BLAS product as there.
-    """
-    q = np.asarray(q, dtype=np.float64)
-    square = np.dot(q, q)
-    if not abs(1.0 - square) < 1e-14:
-        q = q / math.sqrt(square)
-    w, x, y, z = q
-    left = np.array([[w, -x, -y, -z], [x, w, -z, y], [y, z, w, -x], [z, -y, x, w]])
-    right = np.array([[w, -x, -y, -z], [x, w, z, -y], [y, -z, w, x], [z, y, -x, w]])
-    return np.dot(left, right.T)[1:][:, 1:]
-
-
 def _box_corners(centre: np.ndarray, size: np.ndarray, q: np.ndarray) -> np.ndarray:
     """The eight corners `(3, 8)` of a box (`size` [w, l, h]) in the order and rounding of the
     devkit's `Box.corners`: the first four at +l/2 (the first of them at +w/2, +h/2), rotated
@@ -210,4 +191,4 @@ def _box_corners(centre: np.ndarray, size: np.ndarray, q: np.ndarray) -> np.ndar
     sign_w = np.array([1, -1, -1, 1, 1, -1, -1, 1])
     sign_h = np.array([1, 1, -1, -1, 1, 1, -1, -1])
     local = np.vstack((length / 2 * sign_l, w / 2 * sign_w, h / 2 * sign_h))
-    return np.dot(_rotation_matrix(q), local) + np.asarray(centre, dtype=np.float64)[:, None]
+    return np.dot(rotation_matrices(q)[0], local) + np.asarray(centre, dtype=np.float64)[:, None]

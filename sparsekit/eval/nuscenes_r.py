@@ -68,7 +68,7 @@ def relevant_area_metrics(
         )
     gt = pair.gt.select(ego_distance(pair.gt) < area.radius)
     pred = pair.pred.select(ego_distance(pair.pred) < area.radius)
-    return detection_metrics(gt, pred, config)
+    return detection_metrics(gt, pred, config, pred_name=pair.pred_name)
 
 
 def relevant_motion_metrics(pair: EvalPair, config: DetectionConfig = DETECTION_CVPR_2019) -> dict:
@@ -84,7 +84,11 @@ def relevant_motion_metrics(pair: EvalPair, config: DetectionConfig = DETECTION_
             key=f"results.{pair.gt.tokens[pair.gt.sample[i]]}[{pair.gt.index[i]}].relevant",
         )
     return detection_metrics(
-        pair.gt.select(relevant == 1), pair.pred, config, ignore=pair.gt.select(relevant == 0)
+        pair.gt.select(relevant == 1),
+        pair.pred,
+        config,
+        ignore=pair.gt.select(relevant == 0),
+        pred_name=pair.pred_name,
     )
 
 
@@ -107,7 +111,7 @@ def evaluate_all(
         `standard`, `RA` and `RM`.
     """
     pair = load_pair(gt, pred, config, relevance)
-    standard = detection_metrics(pair.gt, pair.pred, config)
+    standard = detection_metrics(pair.gt, pair.pred, config, pred_name=pair.pred_name)
     ra = relevant_area_metrics(pair, area, config)
     rm = relevant_motion_metrics(pair, config)
     return {
