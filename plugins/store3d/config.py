@@ -32,8 +32,14 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
+from sparsekit.data.config import MAX_METRES
+from sparsekit.model.vit import SIZE_MAX, check_sizes
 from sparsekit.sparsity.plan import SparseConfig, StreamPlan
 from sparsekit.sparsity.site import SiteKind
+
+# The attention prior's spread in tokens: its features carry 1 / sigma^2, which below this
+# overflowed (or divided by zero) in the first step; above it, the prior is flat on any grid.
+ATTN_SIGMA_RANGE = (0.01, 1e4)
 
 # The supplement's Table "pruning": {backbone: (0-based site layers, {TKR: LKRs at those sites})}.
 LKR_TABLES: dict[str, tuple[tuple[int, ...], dict[float, tuple[float, ...]]]] = {
@@ -144,6 +150,18 @@ class SToRe3DConfig(SparseConfig):
                 raise ValueError(
                     f"{key}: {getattr(self, key)} is negative; use 0 (automatic) or a count"
                 )
+        check_sizes(self, ("attn_dim", "ego_dim", "head_hidden"), SIZE_MAX)
+        lo, hi = ATTN_SIGMA_RANGE
+        if self.attn_sigma and not lo <= self.attn_sigma <= hi:
+            raise ValueError(
+                f"attn_sigma: {self.attn_sigma} is outside [{lo}, {hi:g}] tokens; use e.g. 2, "
+                "or 0 to score tokens by content alone"
+            )
+        if self.d_min > MAX_METRES:
+            raise ValueError(
+                f"d_min: {self.d_min} is beyond any map; give metres of at most {MAX_METRES:,.0f}, "
+                "e.g. 1.2"
+            )
         if self.lkr_table != "none":
             if self.tokens.layers or self.tokens.ratios:
                 raise ValueError(

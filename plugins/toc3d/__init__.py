@@ -66,6 +66,7 @@ from typing import Any, Literal
 import torch
 from torch import Tensor, nn
 
+from sparsekit.model.vit import SIZE_MAX, check_sizes
 from sparsekit.sparsity import (
     ComposedStrategy,
     DetectorSpec,
@@ -126,6 +127,7 @@ class ToC3DConfig(SparseConfig):
             )
         if self.history < 1:
             raise ValueError(f"history: {self.history} is below 1; use e.g. 64")
+        check_sizes(self, ("history",), SIZE_MAX)
         if self.relevance_weight < 0:
             raise ValueError(f"relevance_weight: {self.relevance_weight} is negative; use e.g. 5")
 

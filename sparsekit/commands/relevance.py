@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 from pathlib import Path
 
 import numpy as np
@@ -40,6 +39,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from sparsekit.data.config import MAX_METRES
     from sparsekit.data.loader import load_split
     from sparsekit.errors import UserError, check_out_folder
     from sparsekit.eval.relevance import (
@@ -52,9 +52,10 @@ def run(args: argparse.Namespace) -> int:
     )
 
     margin = D_MIN if args.margin is None else args.margin
-    if not 0 <= margin < math.inf:
+    if not 0 <= margin <= MAX_METRES:  # beyond, squared distances overflowed
         raise UserError(
-            f"{margin} is not a margin; use a finite number of metres >= 0, e.g. {D_MIN}",
+            f"{margin} is not a margin; use a finite number of metres >= 0, at most "
+            f"{MAX_METRES:,.0f}, e.g. {D_MIN}",
             key="--margin",
         )
     if not 0 < args.percentile < 100:

@@ -10,11 +10,14 @@ from typing import Any
 from sparsekit.bench.measure import ROUNDS_MAX
 from sparsekit.errors import UserError
 from sparsekit.recipe.load import flatten, parse_override
-from sparsekit.recipe.schema import check_label, check_seed
+from sparsekit.recipe.schema import SEED_MAX, check_label, check_seed
 from sparsekit.recipe.validate import build
 from sparsekit.train.config import CHECKPOINT_KEYS, PROCESS_MAX, TrainConfig
 
 ROW_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
+# A run's folder is `ROW-sSEED`: the row's name leaves room for the longest seed within the 255
+# bytes a file name may have (a longer one failed to make the folder, after the pre-training).
+ROW_NAME_MAX = 255 - len(f"-s{SEED_MAX}")
 PRETRAIN_DIR = "pretrain"
 # Recipe keys the grid sets in every run itself, last (`expand.row_recipe`), so that a row's
 # value would be silently replaced: what the key is set from, and how to change it.
@@ -136,6 +139,11 @@ class RowSpec:
             raise ValueError(
                 f"name: {self.name!r} is not a run-folder name; use letters, digits, '.', '_' "
                 "or '-', e.g. 'store3d-0.5'"
+            )
+        if len(self.name) > ROW_NAME_MAX:
+            raise ValueError(
+                f"name: {self.name[:20]!r}... is {len(self.name)} characters long, too long for "
+                f"its runs' folder names (NAME-sSEED); use at most {ROW_NAME_MAX}"
             )
 
 

@@ -77,7 +77,12 @@ def read_state_dict(path: str | Path) -> dict[str, Tensor]:
         else:
             state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:  # any reader failure is a bad file, reported as such
-        raise UserError(f"cannot read checkpoint: {err}", file=str(path)) from err
+        detail = str(err).splitlines()[0][:200] if str(err).strip() else "no detail"
+        raise UserError(
+            f"cannot read checkpoint ({type(err).__name__}: {detail}); give a .safetensors or "
+            ".pth file of EVA-02 weights in timm's layout",
+            file=str(path),
+        ) from err
     # Training checkpoints nest the weights: {"model": {...}, "optimizer": {...}, ...}.
     while isinstance(state, dict):
         inner = next((state[k] for k in _WRAPPERS if isinstance(state.get(k), dict)), None)
@@ -174,10 +179,35 @@ def load_eva02(
     loaded: dict[str, Tensor] = {}
 
     def take(key: str) -> Tensor | None:
-        if key in source:
-            used.add(key)
-            return source[key]
-        return None
+        if key not in source:
+            return None
+        used.add(key)
+        if not source[key].is_floating_point():  # cast to float, its values would be nonsense
+            raise UserError(
+                f"dtype {source[key].dtype} holds no weights; give a checkpoint of floating-point "
+                "weights (float32, float16 or bfloat16)",
+                file=str(path),
+                key=key,
+            )
+        return source[key]
+
+    def cat(keys: list[str]) -> Tensor | None:
+        """The tensors of `keys` packed into one (q, k, v; SwiGLU's gate and value), or None
+        where one is missing; their shapes must agree but in the first dimension."""
+        found = [take(k) for k in keys]
+        parts = [t for t in found if t is not None]
+        if len(parts) < len(found):
+            return None
+        first = parts[0]
+        for key, t in zip(keys, parts, strict=True):
+            if t.ndim == 0 or t.ndim != first.ndim or t.shape[1:] != first.shape[1:]:
+                raise UserError(
+                    f"shape {list(t.shape)} does not pack with {keys[0]} {list(first.shape)} "
+                    "into one tensor: the checkpoint was made for another architecture",
+                    file=str(path),
+                    key=key,
+                )
+        return torch.cat(parts)
 
     def put(name: str, value: Tensor | None, key: str) -> None:
         if value is None:
@@ -194,14 +224,21 @@ def load_eva02(
 
     dim = model.config.dim
     if "patch_embed.proj.weight" in target and (w := take("patch_embed.proj.weight")) is not None:
-        _check_width(w, 0, dim, path, "patch_embed.proj.weight")
+        _check_width(w, 0, dim, path, "patch_embed.proj.weight", ndim=4)
+        if w.shape[-1] != w.shape[-2]:
+            raise UserError(
+                f"found shape {list(w.shape)}, a kernel of {w.shape[-2]}x{w.shape[-1]}; give a "
+                "checkpoint with square patches [C, 3, p, p]",
+                file=str(path),
+                key="patch_embed.proj.weight",
+            )
         if w.shape[-1] != model.config.patch:
             report.resized.append(f"patch_embed.proj.weight {w.shape[-1]} -> {model.config.patch}")
             w = resize_patch_kernel(w, model.config.patch)
         put("patch_embed.proj.weight", w, "patch_embed.proj.weight")
         put("patch_embed.proj.bias", take("patch_embed.proj.bias"), "patch_embed.proj.bias")
     if (table := take("pos_embed")) is not None:
-        _check_width(table, -1, dim, path, "pos_embed")
+        _check_width(table, -1, dim, path, "pos_embed", ndim=3)
         grid = (model.config.pos_grid[0], model.config.pos_grid[1])
         try:
             table, from_grid = resize_position_table(table, grid, checkpoint_grid)
@@ -211,7 +248,7 @@ def load_eva02(
             report.resized.append(f"pos_embed {from_grid[0]}x{from_grid[1]} -> {grid[0]}x{grid[1]}")
         put("pos_embed", table, "pos_embed")
     for i in range(len(model.blocks)):
-        _load_block(f"blocks.{i}.", take, put, target)
+        _load_block(f"blocks.{i}.", take, cat, put, target, path)
     model.load_state_dict(loaded, strict=False)
     report.missing = sorted(set(target) - set(loaded))
     report.unexpected = sorted(set(source) - used)
@@ -223,7 +260,14 @@ def load_eva02(
     return report
 
 
-def _check_width(t: Tensor, axis: int, dim: int, path: str | Path, key: str) -> None:
+def _check_width(t: Tensor, axis: int, dim: int, path: str | Path, key: str, ndim: int) -> None:
+    if t.ndim != ndim:
+        raise UserError(
+            f"found shape {list(t.shape)}, {t.ndim} dimensions; this model expects {ndim} "
+            f"(timm's layout): the checkpoint was made for another architecture",
+            file=str(path),
+            key=key,
+        )
     if t.shape[axis] != dim:
         raise UserError(
             f"found shape {list(t.shape)}, width {t.shape[axis]}; this model expects width "
@@ -233,7 +277,7 @@ def _check_width(t: Tensor, axis: int, dim: int, path: str | Path, key: str) -> 
         )
 
 
-def _load_block(p: str, take, put, target: dict[str, Tensor]) -> None:
+def _load_block(p: str, take, cat, put, target: dict[str, Tensor], path: str | Path) -> None:
     """Map one timm block `p` (e.g. `blocks.3.`) onto ours."""
     for name in ("norm1.weight", "norm1.bias", "norm2.weight", "norm2.bias"):
         put(p + name, take(p + name), p + name)
@@ -245,21 +289,27 @@ def _load_block(p: str, take, put, target: dict[str, Tensor]) -> None:
         q_bias, v_bias = take(p + "attn.q_bias"), take(p + "attn.v_bias")
         qkv_bias = take(p + "attn.qkv.bias")
     else:
-        parts = [take(p + f"attn.{n}_proj.weight") for n in "qkv"]
-        qkv = torch.cat(parts) if all(t is not None for t in parts) else None
+        qkv = cat([p + f"attn.{n}_proj.weight" for n in "qkv"])
         q_bias = _first(take(p + "attn.q_proj.bias"), take(p + "attn.q_bias"))
         v_bias = _first(take(p + "attn.v_proj.bias"), take(p + "attn.v_bias"))
         qkv_bias = None
     put(p + "attn.qkv.weight", qkv, p + "attn.qkv.weight")
     if qkv_bias is None and q_bias is not None and v_bias is not None:
+        if q_bias.ndim != 1 or q_bias.shape != v_bias.shape:
+            raise UserError(
+                f"shape {list(v_bias.shape)} does not pack with the query bias "
+                f"{list(q_bias.shape)} (a vector each): the checkpoint was made for another "
+                "architecture",
+                file=str(path),
+                key=p + "attn.v_bias",
+            )
         qkv_bias = torch.cat([q_bias, torch.zeros_like(q_bias), v_bias])
     put(p + "attn.qkv.bias", qkv_bias, p + "attn.q_bias")
     # MLP input: SwiGLU's separate gate and value layers pack into one (gate first).
     for suffix in ("weight", "bias"):
         fc1 = take(p + f"mlp.fc1.{suffix}")
         if fc1 is None:
-            gate, value = take(p + f"mlp.fc1_g.{suffix}"), take(p + f"mlp.fc1_x.{suffix}")
-            fc1 = torch.cat([gate, value]) if gate is not None and value is not None else None
+            fc1 = cat([p + f"mlp.fc1_g.{suffix}", p + f"mlp.fc1_x.{suffix}"])
         put(p + f"mlp.fc1.{suffix}", fc1, p + f"mlp.fc1.{suffix}")
     # Outputs, with layer scale (EVA-01 style gamma_1/gamma_2) folded into them.
     for layer, gamma_key in (("attn.proj", "gamma_1"), ("mlp.fc2", "gamma_2")):
@@ -269,6 +319,14 @@ def _load_block(p: str, take, put, target: dict[str, Tensor]) -> None:
             take(p + gamma_key),
         )
         if gamma is not None:
+            width = target[p + layer + ".bias"].shape[0]
+            if tuple(gamma.shape) != (width,):
+                raise UserError(
+                    f"shape {list(gamma.shape)} does not scale the {width} outputs of "
+                    f"{p + layer}: the checkpoint was made for another architecture",
+                    file=str(path),
+                    key=p + gamma_key,
+                )
             weight = None if weight is None else weight * gamma.unsqueeze(1)
             bias = None if bias is None else bias * gamma
         put(p + layer + ".weight", weight, p + layer + ".weight")

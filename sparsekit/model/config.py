@@ -8,7 +8,7 @@ from typing import Literal
 
 from sparsekit.data.config import MAX_METRES
 from sparsekit.eval.detection import MAX_BOXES_PER_SAMPLE
-from sparsekit.model.vit import ViTConfig
+from sparsekit.model.vit import DEPTH_MAX, SIZE_MAX, ViTConfig, check_sizes
 
 PresetName = Literal["tiny", "vit-b", "vit-l"]
 PRESETS: tuple[str, ...] = ("tiny", "vit-b", "vit-l")
@@ -90,6 +90,9 @@ class DecoderConfig:
         ):
             if getattr(self, key) < 1:
                 raise ValueError(f"{key}: {getattr(self, key)} is below 1; use a positive integer")
+        check_sizes(self, ("layers",), DEPTH_MAX)
+        sizes = ("dim", "heads", "ffn_dim", "points", "num_init_queries", "num_propagated")
+        check_sizes(self, (*sizes, "memory_frames", "view_slots", "dn_groups"), SIZE_MAX)
         if not 0 <= self.image_queries <= self.num_init_queries:
             raise ValueError(
                 f"image_queries: {self.image_queries} is outside [0, num_init_queries = "
@@ -301,6 +304,10 @@ class DetectorConfig:
                 f"decoder.image_queries: {self.decoder.image_queries} exceeds the "
                 f"{self.views * grid} image tokens a sample has ({self.views} views of "
                 f"{h // p}x{w // p}); use at most that many"
+            )
+        if self.fpn_dim > SIZE_MAX:
+            raise ValueError(
+                f"fpn_dim: {self.fpn_dim} is beyond any detector; use at most {SIZE_MAX:,}"
             )
         if self.fpn_dim < 1 or self.fpn_dim % self.decoder.heads:
             raise ValueError(

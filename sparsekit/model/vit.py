@@ -26,6 +26,20 @@ from sparsekit.sparsity.site import SiteContext, SparsityState
 from sparsekit.sparsity.strategy import Strategy
 from sparsekit.sparsity.stream import KEY_POLICY, Stream
 
+# No detector is wider or deeper (ViT-22B: 6,144 wide, 48 deep, MLP 24,576): a larger width or
+# count overflowed torch's size arithmetic, and a deeper stack took hours to build, before any
+# step could say so.
+SIZE_MAX = 2**16
+DEPTH_MAX = 2**10
+
+
+def check_sizes(config: Any, keys: tuple[str, ...], most: int) -> None:
+    """Raise `ValueError("key: ...")` for the first of `keys` of `config` above `most`."""
+    for key in keys:
+        value = getattr(config, key)
+        if value > most:
+            raise ValueError(f"{key}: {value} is beyond any detector; use at most {most:,}")
+
 
 @dataclass
 class ViTConfig:
@@ -88,6 +102,8 @@ class ViTConfig:
         for key in ("patch", "dim", "depth", "heads", "window", "rope_ref_grid"):
             if getattr(self, key) < 1:
                 raise ValueError(f"{key}: {getattr(self, key)!r} must be a positive integer")
+        check_sizes(self, ("patch", "dim", "heads", "window", "rope_ref_grid"), SIZE_MAX)
+        check_sizes(self, ("depth",), DEPTH_MAX)
         if self.dim % self.heads:
             raise ValueError(
                 f"heads: {self.heads} does not divide dim {self.dim}; use a divisor of dim "
@@ -108,6 +124,12 @@ class ViTConfig:
             raise ValueError(f"drop_path: {self.drop_path!r} is outside [0, 1)")
         if self.mlp_ratio <= 0:
             raise ValueError(f"mlp_ratio: {self.mlp_ratio!r} must be positive")
+        if self.dim * self.mlp_ratio > SIZE_MAX:  # before `mlp_hidden`: int(inf) raises
+            raise ValueError(
+                f"mlp_ratio: {self.mlp_ratio!r} gives the MLP a hidden width of "
+                f"{self.dim * self.mlp_ratio:g} (dim {self.dim} times the ratio), beyond any "
+                f"detector; use a ratio of at most {SIZE_MAX // self.dim:,}, e.g. 4"
+            )
         if self.mlp_hidden < 1:
             raise ValueError(
                 f"mlp_ratio: {self.mlp_ratio!r} gives the MLP a hidden width of "
@@ -124,6 +146,11 @@ class ViTConfig:
             raise ValueError(f"global_layers: {bad} outside 0..{self.depth - 1} (0-based)")
         if len(self.pos_grid) != 2 or min(self.pos_grid) < 1:
             raise ValueError(f"pos_grid: {self.pos_grid!r} must be (rows, cols), both positive")
+        if max(self.pos_grid) > SIZE_MAX:
+            raise ValueError(
+                f"pos_grid: {list(self.pos_grid)} is beyond any detector; use at most "
+                f"{SIZE_MAX:,} rows and columns"
+            )
 
 
 PRESETS: dict[str, ViTConfig] = {

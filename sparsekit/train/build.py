@@ -23,7 +23,16 @@ log = logging.getLogger(__name__)
 def build_detector(recipe: Recipe) -> Detector:
     """The recipe's detector with the recipe's strategy at its sites."""
     torch.manual_seed(recipe.seed)
-    dense = Detector(recipe.model)
+    try:
+        dense = Detector(recipe.model)
+    except (RuntimeError, MemoryError) as err:  # sizes within bounds whose product is not
+        first = str(err).splitlines()[0] if str(err) else "no detail"
+        raise UserError(
+            f"the detector's weights do not fit in memory ({type(err).__name__}: {first}); "
+            "use smaller widths, depths or query counts",
+            file=recipe.source,
+            key="model",
+        ) from None
     cls = registry.get(recipe.strategy.name)
     try:
         strategy = cls(recipe.strategy, dense.spec)

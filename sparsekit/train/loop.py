@@ -124,6 +124,7 @@ class Trainer:
             lambda s: lr_factor(s, cfg.lr_warmup_steps, cfg.steps, cfg.min_lr_ratio),
         )
         self.position = Position()
+        self.update_lr = self.scheduler.get_last_lr()[0]  # the lr of the latest update
         self.generator = torch.Generator().manual_seed(recipe.seed * 1000 + world.rank)
         self.batches = make_batches()
 
@@ -188,30 +189,66 @@ class Trainer:
             ) from None
 
     def save(self, name: str = LAST) -> None:
+        """Write the checkpoint `name`; raises `TrainingDiverged` instead where the weights are
+        not finite (every rank checks, so all of them stop alike)."""
+        if not self.weights_finite():
+            raise self.weights_diverged()
         if self.world.main:
             save_checkpoint(self.out / name, self.state())
+
+    def weights_finite(self) -> bool:
+        """Whether every trainable weight is a finite number (one pass over them: checked where
+        a checkpoint is written or a step fails, not every step)."""
+        params = [p for p in self.model.parameters() if p.requires_grad]
+        largest = torch.nn.utils.get_total_norm(params, norm_type=math.inf)  # NaN propagates
+        return not params or bool(torch.isfinite(largest))
+
+    def weights_diverged(self) -> TrainingDiverged:
+        """The error for weights that an update made infinite or NaN (a huge lr): their loss can
+        still be finite, so only the weights tell."""
+        return TrainingDiverged(
+            f"the weights are not finite after step {self.position.step} (updated at lr "
+            f"{self.update_lr:g}); {self.kept()}; lower train.lr",
+            file=str(self.out),
+            key="weights",
+        )
 
     def log(self, record: dict[str, Any]) -> None:
         if self.world.main:
             with open(self.out / "metrics.jsonl", "a", encoding="utf-8") as f:
                 f.write(json.dumps(record) + "\n")
 
+    def kept(self) -> str:
+        """Where a diverged run's last good weights are (checkpoints are saved only after a
+        step whose loss and weights were finite)."""
+        if (self.out / LAST).is_file():
+            return f"the last good checkpoint is {self.out / LAST}"
+        return "no checkpoint was written before"
+
     def step(self, batch: dict[str, Any]) -> dict[str, float]:
-        """One optimiser step; raises `TrainingDiverged` before touching the weights."""
+        """One optimiser step; raises `TrainingDiverged` where the loss, or the weights that the
+        step before left, are not finite."""
         cfg = self.recipe.train
         self.net.train()
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
-            out = self.net(batch, step=self.position.step, generator=self.generator)
-        teacher = None
-        if self.teacher is not None:
-            with torch.no_grad():
-                teacher = self.teacher.image_outputs(batch)
-        losses = self.model.losses(out, batch, teacher)
+        try:
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
+                out = self.net(batch, step=self.position.step, generator=self.generator)
+            teacher = None
+            if self.teacher is not None:
+                with torch.no_grad():
+                    teacher = self.teacher.image_outputs(batch)
+            losses = self.model.losses(out, batch, teacher)
+        except (RuntimeError, ValueError):
+            # Weights that the last update made infinite fail here (the Hungarian matching
+            # refuses NaN costs) before any loss can say so.
+            if not self.weights_finite():
+                raise self.weights_diverged() from None
+            raise
         loss = losses["loss"]
         if not torch.isfinite(all_mean(loss, self.world)):
             raise TrainingDiverged(
-                f"loss is {loss.item()} at step {self.position.step}; the last good checkpoint "
-                f"is {self.out / LAST}; lower train.lr or enable train.grad_clip",
+                f"loss is {loss.item()} at step {self.position.step}; {self.kept()}; lower "
+                "train.lr or enable train.grad_clip",
                 file=str(self.out),
                 key="loss",
             )
@@ -220,6 +257,7 @@ class Trainer:
         # The norm before clipping, logged either way (max_norm inf only measures it).
         limit = cfg.grad_clip if cfg.grad_clip > 0 else math.inf
         grad_norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), limit)
+        self.update_lr = self.scheduler.get_last_lr()[0]
         self.optimizer.step()
         self.scheduler.step()
         record = {k: float(v.detach()) for k, v in losses.items()}
