@@ -213,8 +213,18 @@ def test_the_longest_row_name_still_lists(cli, tmp_path):
             "dtype torch.bool holds no weights; give a checkpoint of floating-point weights "
             "(float32, float16 or bfloat16)",
         ),
+        # Before: counted as used, then dropped without a word.
+        (
+            {
+                "blocks.0.attn.qkv.weight": torch.ones(96, 32),
+                "blocks.0.attn.q_bias": torch.ones(32),
+            },
+            "blocks.0.attn.q_bias",
+            "a q bias without a v bias; EVA-02's attention has both (its key bias is zero): give "
+            "both, or neither",
+        ),
     ],
-    ids=["qkv", "swiglu", "gamma", "scalar-gamma", "flat-pos-embed", "int8", "bool"],
+    ids=["qkv", "swiglu", "gamma", "scalar-gamma", "flat-pos-embed", "int8", "bool", "q-bias"],
 )
 def test_a_backbone_init_that_does_not_load_is_named_with_its_tensor(
     cli, tmp_path, tensors, key, message
@@ -234,6 +244,37 @@ def test_a_backbone_init_that_cannot_be_read_says_what_would_be(cli, tmp_path):
         f"error: {path}: cannot read checkpoint (SafetensorError: Error while deserializing "
         "header: header too small); give a .safetensors or .pth file of EVA-02 weights in "
         "timm's layout"
+    )
+
+
+# --- sizes of the synthetic world -----------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("setting", "key", "most"),
+    [
+        ("data.train_scenes=1000000000000", "data.train_scenes", "100,000"),
+        ("data.val_scenes=100001", "data.val_scenes", "100,000"),
+        ("data.frames_per_scene=10001", "data.frames_per_scene", "10,000"),
+    ],
+)
+def test_a_synthetic_world_larger_than_any_dataset_is_refused_by_check(cli, setting, key, most):
+    # Before: accepted, and generated scene by scene for weeks before anything failed.
+    line = refused(cli, "check", str(MICRO), "--set", setting)
+    value = setting.split("=")[1]
+    assert line == (
+        f"error: {MICRO} (--set {setting}): {key}: {value} is beyond any dataset; use at most "
+        f"{most}"
+    )
+
+
+def test_a_merge_source_whose_results_file_is_a_folder_says_so(cli, tmp_path):
+    (tmp_path / "shard" / "results.jsonl").mkdir(parents=True)
+    out = tmp_path / "merged"
+    line = refused(cli, "grid", "--merge", str(tmp_path / "shard"), "--out", str(out))
+    assert line == (
+        f"error: {tmp_path / 'shard'}: results.jsonl is no file; give output folders of "
+        "`sparsekit grid`"
     )
 
 

@@ -139,8 +139,9 @@ def merge(folders: list[Path], out: Path) -> int:
     for folder in folders:
         path = folder / RESULTS
         if not path.is_file():
+            what = "is no file" if path.exists() else "is missing"
             raise UserError(
-                f"no {RESULTS}; give output folders of `sparsekit grid`", file=str(folder)
+                f"{RESULTS} {what}; give output folders of `sparsekit grid`", file=str(folder)
             )
         sources.append((str(folder), read_results(path)))
     own = out / RESULTS

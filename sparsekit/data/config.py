@@ -15,6 +15,10 @@ from sparsekit.errors import UserError
 MAX_METRES = 1e6
 
 
+# Upper bounds of the synthetic world's size (nuScenes: 1,000 scenes of about 40 keyframes).
+SPLIT_SIZE_MAX = {"train_scenes": 100_000, "val_scenes": 100_000, "frames_per_scene": 10_000}
+
+
 @dataclass
 class AugmentConfig:
     """Training-time image augmentation that keeps the calibration consistent.
@@ -102,9 +106,12 @@ class DataConfig:
             raise ValueError(
                 f"clip_frames: {self.clip_frames} is negative; use 0 (whole scenes) or more"
             )
-        for key in ("train_scenes", "val_scenes", "frames_per_scene"):
-            if getattr(self, key) < 1:
-                raise ValueError(f"{key}: {getattr(self, key)} is below 1; use a positive integer")
+        for key, most in SPLIT_SIZE_MAX.items():
+            value = getattr(self, key)
+            if value < 1:
+                raise ValueError(f"{key}: {value} is below 1; use a positive integer")
+            if value > most:  # generated one by one, it would run for weeks before failing
+                raise ValueError(f"{key}: {value} is beyond any dataset; use at most {most:,}")
         for key in ("image_height", "image_width"):
             value = getattr(self, key)
             if not 16 <= value <= 4096 or value % 16:

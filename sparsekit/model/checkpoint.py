@@ -294,6 +294,14 @@ def _load_block(p: str, take, cat, put, target: dict[str, Tensor], path: str | P
         v_bias = _first(take(p + "attn.v_proj.bias"), take(p + "attn.v_bias"))
         qkv_bias = None
     put(p + "attn.qkv.weight", qkv, p + "attn.qkv.weight")
+    if qkv_bias is None and (q_bias is None) != (v_bias is None):  # one alone would be dropped
+        found, lacking = ("q", "v") if v_bias is None else ("v", "q")
+        raise UserError(
+            f"a {found} bias without a {lacking} bias; EVA-02's attention has both (its key bias "
+            "is zero): give both, or neither",
+            file=str(path),
+            key=p + f"attn.{found}_bias",
+        )
     if qkv_bias is None and q_bias is not None and v_bias is not None:
         if q_bias.ndim != 1 or q_bias.shape != v_bias.shape:
             raise UserError(

@@ -100,5 +100,6 @@ def test_merge_of_a_folder_without_results_is_a_user_error(tmp_path, cli):
     code, _, err = cli("grid", "--merge", str(tmp_path / "empty"), "--out", str(tmp_path / "m"))
     assert code == 2
     assert err == (
-        f"error: {tmp_path / 'empty'}: no results.jsonl; give output folders of `sparsekit grid`\n"
+        f"error: {tmp_path / 'empty'}: results.jsonl is missing; give output folders of "
+        "`sparsekit grid`\n"
     )
