@@ -10,6 +10,7 @@ from sparsekit.data.nuscenes_reader import check_table_folder
 from sparsekit.errors import UserError
 from sparsekit.recipe import load_recipe
 from sparsekit.train.build import check_builds
+from sparsekit.train.config import CHECKPOINT_KEYS
 
 
 def add_set_option(parser: argparse.ArgumentParser) -> None:
@@ -40,6 +41,18 @@ def run(args: argparse.Namespace) -> int:
                 check_table_folder(Path(recipe.data.nuscenes_root), recipe.data.nuscenes_version)
             except UserError as err:
                 warnings.warn(f"{err.line()} (before train or eval read it)", stacklevel=1)
+        for key in CHECKPOINT_KEYS:
+            # A warning too: the weights may be made later (a grid's pre-training, say).
+            value = getattr(recipe.train, key)
+            weights = recipe.resolve_path(value) if value else None
+            if weights is not None and not weights.is_file():
+                missing = UserError(
+                    f"{weights} is no file (before train reads it); give the path of a "
+                    "checkpoint, relative to the recipe that sets it, or absolute",
+                    file=recipe.source,
+                    key=f"train.{key}",
+                )
+                warnings.warn(missing.line(), stacklevel=1)
         if len(args.recipes) > 1:
             print(f"# {path}")
         print(recipe.to_toml())

@@ -1,3 +1,4 @@
+import warnings
 from pathlib import Path
 
 import pytest
@@ -242,3 +243,25 @@ def test_sites_beyond_the_detector_fail_at_validation(tmp_path, key, value, mess
     path = write(tmp_path, "r.toml", '[model]\npreset = "tiny"\n[strategy]\nname = "random"\n')
     err = error_of(path, [f"strategy.{key}.layers={value}"])
     assert err.key == f"strategy.{key}.layers" and message in str(err)
+
+
+def test_check_warns_where_a_recipe_copied_elsewhere_has_lost_its_init_checkpoint(cli, tmp_path):
+    # The shipped tiny recipes set `init = "../../checkpoints/tiny-dense.pt"`: copied out of the
+    # repository with only `base` made absolute, it points nowhere, which training alone found.
+    shipped = Path(__file__).resolve().parents[2] / "recipes" / "tiny" / "store3d-1_2.toml"
+    base = shipped.parent.parent / "base" / "tiny.toml"
+    text = shipped.read_text(encoding="utf-8").replace('"../base/tiny.toml"', f'"{base}"')
+    copy = tmp_path / "work" / "recipes" / "edge-1_2.toml"
+    copy.parent.mkdir(parents=True)
+    copy.write_text(text, encoding="utf-8")
+    with pytest.warns(UserWarning) as caught:
+        code, out, _ = cli("check", str(copy))
+    assert code == 0 and 'name = "store3d"' in out
+    assert [str(w.message) for w in caught] == [
+        f"{copy}: train.init: {tmp_path / 'checkpoints' / 'tiny-dense.pt'} is no file (before "
+        "train reads it); give the path of a checkpoint, relative to the recipe that sets it, or "
+        "absolute"
+    ]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert cli("check", str(shipped))[0] == 0
