@@ -1,200 +1,172 @@
 """The conformance kit: checks that every registered strategy must pass on synthetic streams.
 
-Each check builds the strategy for a small synthetic detector, runs token and query streams
-through its sites with simple real blocks in between, and raises `AssertionError` with a
-message when the strategy breaks a rule of the house. `run_checks` runs them all.
+Each check builds the strategy for a small synthetic detector (`sparsekit.testing.synthetic`),
+runs token and query streams through its sites with simple real blocks in between, and raises
+`AssertionError` with a message when the strategy breaks a rule of the house. `run_checks`
+runs them all.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
 
 import torch
 from torch import Tensor, nn
 
 from sparsekit import registry
 from sparsekit.errors import describe_error
-from sparsekit.sparsity import DetectorSpec, SiteContext, SparsityState, Strategy, Stream
-from sparsekit.sparsity.site import SiteKind
-from sparsekit.sparsity.strategy import StrategyConfig
-
-SPEC = DetectorSpec(
-    backbone_layers=6,
-    backbone_dim=32,
-    global_layers=(1, 3, 5),
-    window=4,
-    grid=(8, 12),
-    views=2,
-    decoder_layers=4,
-    decoder_dim=32,
-    num_queries=40,
+from sparsekit.sparsity import Strategy
+from sparsekit.testing.synthetic import (
+    BATCH,
+    KINDS,
+    NUM_CLASSES,
+    SHIFT,
+    SPEC,
+    PassResult,
+    SyntheticBlock,
+    build_strategy,
+    run_pass,
+    synthetic_batch,
+    synthetic_streams,
 )
-BATCH = 2
-NUM_CLASSES = 10  # nuScenes' detection classes: K of the query stream's "logits"
-KINDS: tuple[SiteKind, ...] = ("backbone", "decoder")
+
+# A linear warm-up long enough that the kit's steps 0 and half of it fall inside it.
+WARMUP_STEPS = 100
+WARMUP = {"warmup": "linear", "warmup_steps": WARMUP_STEPS}
 
 
-def synthetic_batch(spec: DetectorSpec, batch: int, seed: int) -> dict[str, Tensor]:
-    """Camera calibration and ego pose for `batch` samples: a ring of cameras around the ego."""
-    g = torch.Generator().manual_seed(seed)
-    intr = torch.tensor([[200.0, 0, 176], [0, 200.0, 64], [0, 0, 1]]).expand(
-        batch, spec.views, 3, 3
-    )
-    extr = torch.zeros(batch, spec.views, 4, 4)
-    for v in range(spec.views):
-        yaw = 2 * math.pi * v / spec.views
-        c, s = math.cos(yaw), math.sin(yaw)
-        # camera-from-ego: camera z looks along the ego's (c, s, 0), camera y points down.
-        rot = torch.tensor([[-s, c, 0.0], [0, 0, -1.0], [c, s, 0]])
-        extr[:, v, :3, :3] = rot
-        extr[:, v, :3, 3] = -rot @ torch.tensor([1.0, 0, 1.5])
-        extr[:, v, 3, 3] = 1
-    pose = torch.eye(4).repeat(batch, 1, 1)
-    pose[:, :2, 3] = torch.randn(batch, 2, generator=g) * 10
-    return {
-        "intrinsics": intr.clone(),
-        "extrinsics": extr,
-        "ego_pose": pose,
-        "image_size": torch.tensor([128, 352]),
-    }
+def _mode(training: bool) -> str:
+    return "training" if training else "inference"
 
 
-def synthetic_streams(spec: DetectorSpec, batch: int, seed: int) -> tuple[Stream, Stream]:
-    """A token stream `[B*V, H*W, C]` with grid positions and a query stream `[B, Q, D]`.
-
-    The query stream carries every field the detector's decoder gives its queries (see
-    `sparsekit.model.decoder`): `"ref"` `[B, Q, 3]`, `"logits"` `[B, Q, K]`, `"boxes"`
-    `[B, Q, 10]` (centre first) and `"context"` `[B, Q, D]`, so that a scorer reading any of
-    them runs here as it does in the detector.
-    """
-    g = torch.Generator().manual_seed(seed)
-    rows, cols = spec.grid
-    n = rows * cols
-    tokens = torch.randn(batch * spec.views, n, spec.backbone_dim, generator=g)
-    pos = torch.stack(torch.meshgrid(torch.arange(rows), torch.arange(cols), indexing="ij"), -1)
-    pos = pos.reshape(1, n, 2).expand(batch * spec.views, n, 2)
-    queries = torch.randn(batch, spec.num_queries, spec.decoder_dim, generator=g)
-    ref = torch.rand(batch, spec.num_queries, 3, generator=g)
-    logits = torch.randn(batch, spec.num_queries, NUM_CLASSES, generator=g)
-    boxes = torch.randn(batch, spec.num_queries, 10, generator=g)
-    boxes[..., :3] = ref
-    context = torch.randn(batch, spec.num_queries, spec.decoder_dim, generator=g)
-    fields = {"ref": ref, "logits": logits, "boxes": boxes, "context": context}
-    return Stream.dense(tokens, {"pos": pos}), Stream.dense(queries, fields)
-
-
-class SyntheticBlock(nn.Module):
-    """A residual block that mixes items (through their mean) like attention would."""
-
-    def __init__(self, dim: int, identity: bool) -> None:
-        super().__init__()
-        self.identity = identity
-        self.proj = nn.Linear(dim, dim)
-
-    def forward(self, x: Tensor) -> Tensor:
-        if self.identity:
-            return x
-        return x + torch.tanh(self.proj(x + x.mean(1, keepdim=True)))
-
-
-@dataclass
-class PassResult:
-    """What one synthetic forward pass produced."""
-
-    outputs: dict[str, Stream]
-    state: SparsityState
-    counts: dict[str, int]
-    totals: dict[str, int]
-    losses: dict[str, Tensor]
-
-
-def build_strategy(cls: type[Strategy], tkr: float, spec: DetectorSpec = SPEC) -> Strategy:
-    """The strategy with its default config at keep ratio `tkr`."""
-    config_cls = cls.config_class
-    names = {f.name for f in dataclasses.fields(config_cls)}
-    kwargs: dict[str, Any] = {"tkr": tkr} if "tkr" in names else {}
-    config: StrategyConfig = config_cls(**kwargs)
-    config.validate()
-    torch.manual_seed(0)
-    return cls(config, spec)
-
-
-def run_pass(
-    strategy: Strategy,
-    *,
-    training: bool,
-    identity: bool,
-    seed: int = 0,
-    spec: DetectorSpec = SPEC,
-    batch: int = BATCH,
-    step: int = 10**6,
-) -> PassResult:
-    """Both streams through every site of the synthetic detector."""
-    strategy.train(training)
-    tokens, queries = synthetic_streams(spec, batch, seed)
-    data = synthetic_batch(spec, batch, seed)
-    torch.manual_seed(seed + 1)
-    blocks = {
-        kind: [SyntheticBlock(spec.dim(kind), identity) for _ in range(spec.layers(kind))]
-        for kind in KINDS
-    }
-    state = SparsityState()
-    gen = torch.Generator().manual_seed(seed + 2)
-    counts: dict[str, int] = {}
-    outputs: dict[str, Stream] = {}
-    for kind, stream in zip(KINDS, (tokens, queries), strict=True):
-        ctx = None
-        for layer, block in enumerate(blocks[kind]):
-            ctx = SiteContext(
-                kind=kind,
-                layer=layer,
-                spec=spec,
-                training=training,
-                step=step,
-                generator=gen,
-                batch=data,
-                queries=queries,
+def index_problem(index: Tensor, total: int) -> str | None:
+    """What is wrong with a complete stream's `index` `[R, total]`, or None if every row is
+    `0 .. total - 1` in order."""
+    want = torch.arange(total, device=index.device)
+    for r, row in enumerate(index):
+        if torch.equal(row, want):
+            continue
+        inside = row[(row >= 0) & (row < total)]
+        counts = torch.bincount(inside, minlength=total)
+        missing = (counts == 0).nonzero().flatten().tolist()
+        repeated = (counts > 1).nonzero().flatten().tolist()
+        if missing or repeated:
+            return (
+                f"row {r} lost items {missing[:5]} and holds items {repeated[:5]} more than "
+                "once: every original item must come back exactly once"
             )
-            stream = strategy.enter(stream, ctx, state)
-            counts[ctx.name] = stream.count
-            stream = stream.with_x(block(stream.x))
-            stream = strategy.exit(stream, ctx, state)
-        assert ctx is not None
-        outputs[kind] = strategy.finish(stream, ctx, state)
-    losses = strategy.losses(state, {"batch": data})
-    return PassResult(
-        outputs, state, counts, {"backbone": tokens.total, "decoder": queries.total}, losses
-    )
+        p = int((row != want).nonzero()[0])
+        return (
+            f"row {r} holds every item but out of order (position {p} holds item "
+            f"{int(row[p])}): sort the stream back (`Stream.sorted`)"
+        )
+    return None
+
+
+def assert_dense_layout(result: PassResult, what: str) -> None:
+    """Every kind came back complete, in order, bit-exactly as it went in (identity blocks)."""
+    for kind, original in result.inputs.items():
+        out = result.outputs[kind]
+        assert out.count == original.total, (
+            f"{kind} stream has {out.count} items after finish ({what}); expected all "
+            f"{original.total}"
+        )
+        problem = index_problem(out.index, original.total)
+        assert problem is None, f"{kind} items after finish ({what}): {problem}"
+        same = (out.x.detach() == original.x).all(-1)
+        if not bool(same.all()):
+            r, i = (~same).nonzero()[0].tolist()
+            raise AssertionError(
+                f"{kind} features changed through identity blocks ({what}): item {i} of row "
+                f"{r} came back with other values; kept, stored and merged items keep theirs "
+                "exactly (a straight-through mask's forward value is exactly 0 or 1)"
+            )
+        for name, value in original.fields.items():
+            assert name in out.fields and torch.equal(out.fields[name], value), (
+                f"{kind} field {name!r} changed ({what})"
+            )
+
+
+def assert_residuals_accounted(result: PassResult, what: str) -> None:
+    """With blocks that add `SHIFT`, each item came back with one `SHIFT` per block that
+    processed it, and at most one more per block that processed a representative in its
+    row: no stale features, no unmerge that flips, repeats or shares out a residual."""
+    for kind, original in result.inputs.items():
+        out = result.outputs[kind]
+        steps = (out.x.detach() - original.x) / SHIFT  # [R, total, C]
+        got = steps.mean(-1)
+        # A whole number of residuals, alike in every channel.
+        whole = ((steps - got.unsqueeze(-1)).abs().amax(-1) < 1e-3) & (
+            (got - got.round()).abs() < 1e-3
+        )
+        processed, represented = result.processed[kind], result.represented[kind]
+        # A representative's residual reaches the items it stands for only through an
+        # unmerge; a fused token that unmerges nothing (EViT's) leaves them as dropped.
+        bad = ~whole | (got < processed - 1e-3) | (got > processed + represented + 1e-3)
+        if not bool(bad.any()):
+            continue
+        r, i = (bad.nonzero()[0]).tolist()
+        k, p, m = float(got[r, i]), int(processed[r, i]), int(represented[r, i])
+        through = f"{p} blocks processed it" + (f" and {m} a representative of it" if m else "")
+        if not bool(whole[r, i]):
+            hint = (
+                "an unmerge must give each merged item its representative's whole residual "
+                "(output minus input), not a share of it"
+            )
+        elif k < p and not m:
+            hint = (
+                "stale features: restore and reactivate must return each item as the last "
+                "block that processed it left it"
+            )
+        elif m:
+            hint = (
+                "a merged item gets its representative's residual (output minus input) once "
+                "for every block the representative went through: the unmerge flips or "
+                "repeats it, or features went stale"
+            )
+        else:
+            hint = "it came back with the residual of a block that never processed it"
+        raise AssertionError(
+            f"{kind} item {i} of row {r} came back with {k:.2f} blocks' residuals after "
+            f"finish ({what}), but {through}: {hint}"
+        )
 
 
 def check_restores_dense_layout(cls: type[Strategy], tkr: float) -> None:
-    """With identity blocks, the complete stream after `finish` equals the input bit-exactly."""
-    tokens, queries = synthetic_streams(SPEC, BATCH, 0)
+    """After `finish` every item is back, in order: bit-exactly as it went in through identity
+    blocks (also early in a linear warm-up); through blocks that shift features, with the
+    residual of every block that processed it and of no block that did not process it or a
+    representative of it; and no hook changes the streams, queries or batch it is handed in
+    place."""
     for training in (False, True):
         result = run_pass(build_strategy(cls, tkr), training=training, identity=True)
-        for kind, original in (("backbone", tokens), ("decoder", queries)):
-            out = result.outputs[kind]
-            mode = "training" if training else "inference"
-            assert out.count == original.total, (
-                f"{kind} stream has {out.count} items after finish ({mode}); expected all "
-                f"{original.total}"
-            )
-            assert torch.equal(out.index, original.index), f"{kind} items out of order ({mode})"
-            assert torch.equal(out.x.detach(), original.x), (
-                f"{kind} features changed through identity blocks ({mode})"
-            )
-            for name, value in original.fields.items():
-                assert torch.equal(out.fields[name], value), f"{kind} field {name!r} changed"
+        mode = _mode(training)
+        assert not result.mutated, (
+            f"{result.mutated[0]} in place ({mode}); work on copies: the detector still "
+            "holds what it hands a strategy"
+        )
+        assert_dense_layout(result, mode)
+        assert not result.malformed, f"the stream at {result.malformed[0]} ({mode})"
+        shifted = run_pass(build_strategy(cls, tkr), training=training, identity=False, shift=True)
+        assert_residuals_accounted(shifted, mode)
+    for step in (0, WARMUP_STEPS // 2):
+        what = f"training, step {step} of a linear warm-up over {WARMUP_STEPS}"
+        strategy = build_strategy(cls, tkr, overrides=WARMUP)
+        try:
+            result = run_pass(strategy, training=True, identity=True, step=step)
+        except Exception as err:
+            # Early in a warm-up keep ratios are near dense and a site may route nothing.
+            raise AssertionError(
+                f"{what} (keep ratios near dense, some sites route nothing): "
+                f"{describe_error(err, inside=__file__)}"
+            ) from err
+        assert_dense_layout(result, what)
 
 
-def check_keep_counts(cls: type[Strategy], tkr: float) -> None:
-    """Each site processes the scheduled number of items, within the strategy's tolerance."""
-    strategy = build_strategy(cls, tkr)
-    result = run_pass(strategy, training=False, identity=False)
+def assert_sites_keep_plan(strategy: Strategy, result: PassResult, mode: str) -> None:
+    """Each site processed `planned_fractions` of the layout within `count_tolerance`."""
     for kind in KINDS:
         planned = strategy.planned_fractions(kind)
         total = result.totals[kind]
@@ -203,58 +175,184 @@ def check_keep_counts(cls: type[Strategy], tkr: float) -> None:
             got = result.counts[f"{kind}.{layer}"]
             want = fraction * total
             assert abs(got - want) <= slack, (
-                f"{kind}.{layer} processed {got} of {total} items; the schedule says "
-                f"{fraction:.3f} ({want:.1f}), tolerance {slack}"
+                f"{kind}.{layer} processed {got} of {total} items ({mode}); the schedule "
+                f"(`planned_fractions`) says {fraction:.3f} ({want:.1f}), tolerance {slack}"
             )
+
+
+def assert_sites_recorded(result: PassResult, exact: bool, mode: str) -> None:
+    """Every site recorded what its block processed (`state.record(ctx, stream)`)."""
+    for name, count in result.counts.items():
+        kind = name.split(".")[0]
+        assert name in result.state.fractions, (
+            f"{name} was not recorded ({mode}): a strategy that writes its own `enter` ends it "
+            "with `state.record(ctx, stream)` on the stream the block processes"
+        )
+        if not exact:
+            continue
+        fraction = result.state.fractions[name]
+        want = count / result.totals[kind]
+        recorded = result.state.indices.get(name)
+        assert math.isclose(fraction, want) and (
+            recorded is not None and torch.equal(recorded, result.site_index[name])
+        ), (
+            f"{name} recorded a keep fraction of {fraction:.3f} but its block processed {count} "
+            f"of {result.totals[kind]} items ({want:.3f}) ({mode}): record the stream the "
+            "block processes, after thinning"
+        )
+
+
+def check_keep_counts(cls: type[Strategy], tkr: float) -> None:
+    """Each site processes the scheduled number of distinct items, within the strategy's
+    tolerance (in training too, where the strategy removes items there), its stream's fields
+    belong to its items, and it records its keep fraction in the pass's state."""
+    for training in (False, True):
+        strategy = build_strategy(cls, tkr)
+        result = run_pass(strategy, training=training, identity=False)
+        mode = _mode(training)
+        assert not result.malformed, f"the stream at {result.malformed[0]} ({mode})"
+        thinned = any(result.counts[n] < result.totals[n.split(".")[0]] for n in result.counts)
+        if not training or thinned:  # masked training (DynamicViT's) removes nothing
+            assert_sites_keep_plan(strategy, result, mode)
+        assert_sites_recorded(result, exact=not training, mode=mode)
+
+
+def module_attributes(module: nn.Module) -> dict[str, tuple[int, int | None]]:
+    """Every plain attribute of a module and its submodules: the identity of its value (and
+    the length of a list, dict or set), to tell whether a pass set or changed one."""
+    internal = set(vars(nn.Module())) | {"training"}
+    out = {}
+    for path, sub in module.named_modules():
+        for attr, value in vars(sub).items():
+            if attr in internal:
+                continue
+            size = len(value) if isinstance(value, list | dict | set) else None
+            out[f"{path}.{attr}" if path else attr] = (id(value), size)
+    return out
 
 
 def check_seeded_determinism(cls: type[Strategy], tkr: float) -> None:
-    """The same seed gives the same result, in training and at inference."""
+    """The same seed gives the same result, in training and at inference: from two instances,
+    and on a second pass of the same instance (per-pass state lives in the `SparsityState`,
+    never on the module).
+
+    Both passes start torch's global generator alike: the trainer seeds it and keeps its state
+    in every checkpoint, so a scorer's dropout or `F.gumbel_softmax`, which draw from it, are
+    as reproducible as `ctx.generator` (the pass's own generator, seeded per process)."""
     for training in (False, True):
-        a = run_pass(build_strategy(cls, tkr), training=training, identity=False, seed=3)
-        b = run_pass(build_strategy(cls, tkr), training=training, identity=False, seed=3)
+        strategy = build_strategy(cls, tkr)
+        a = run_pass(strategy, training=training, identity=False, seed=3, global_seed=11)
+        b = run_pass(
+            build_strategy(cls, tkr), training=training, identity=False, seed=3, global_seed=11
+        )
         for kind in KINDS:
-            assert torch.equal(a.outputs[kind].x, b.outputs[kind].x), (
-                f"{kind} output differs between two runs with seed 3 (training={training})"
+            same = torch.equal(a.outputs[kind].x, b.outputs[kind].x) and torch.equal(
+                a.outputs[kind].index, b.outputs[kind].index
             )
-            assert torch.equal(a.outputs[kind].index, b.outputs[kind].index)
+            assert same, (
+                f"{kind} output differs between two runs with seed 3 (training={training}): "
+                "draw random numbers from `ctx.generator` (or torch's global generator, which "
+                "the trainer seeds), never from the clock, os.urandom or an unseeded generator"
+            )
+        # Compared after the first pass, so that a cache made once (a table) is no state.
+        before = module_attributes(strategy)
+        c = run_pass(strategy, training=training, identity=False, seed=3, global_seed=11)
+        changed = sorted(k for k, v in module_attributes(strategy).items() if before.get(k) != v)
+        assert not changed, (
+            f"the strategy sets {', '.join(changed[:4])} on itself in every forward pass "
+            f"(training={training}): per-pass state (stashes, routings, scores) belongs in "
+            "the SparsityState handed to every call, never on the module"
+        )
+        for kind in KINDS:
+            same = torch.equal(a.outputs[kind].x, c.outputs[kind].x) and torch.equal(
+                a.outputs[kind].index, c.outputs[kind].index
+            )
+            assert same, (
+                f"{kind} output of a second pass with seed 3 differs from the first on the same "
+                f"strategy instance (training={training}): per-pass state belongs in the "
+                "SparsityState, never on the module"
+            )
+
+
+def parameter_groups(strategy: Strategy) -> dict[str, list[tuple[str, nn.Parameter]]]:
+    """Trainable parameters by the policy that holds them (`policies.<kind>`); the others
+    (a strategy's own scorers) in one group of the strategy's own."""
+    groups: dict[str, list[tuple[str, nn.Parameter]]] = {}
+    policies = getattr(strategy, "policies", None)
+    for name, p in strategy.named_parameters():
+        if not p.requires_grad:
+            continue
+        parts = name.split(".")
+        by_policy = isinstance(policies, nn.ModuleDict) and parts[0] == "policies"
+        groups.setdefault(".".join(parts[:2]) if by_policy else "strategy", []).append((name, p))
+    return groups
 
 
 def check_gradients_reach_scorers(cls: type[Strategy], tkr: float) -> None:
-    """In training, the loss's gradients reach the strategy's trainable parameters."""
+    """In training, the loss's gradients reach the trainable parameters of every policy
+    (each stream's scorer), or any trainable parameter of a strategy without policies."""
     strategy = build_strategy(cls, tkr)
-    params = [(n, p) for n, p in strategy.named_parameters() if p.requires_grad]
-    if not params:
+    groups = parameter_groups(strategy)
+    if not groups:
         return
     result = run_pass(strategy, training=True, identity=False)
     loss = torch.stack([out.x.square().mean() for out in result.outputs.values()]).sum()
     loss = loss + sum(result.losses.values(), torch.zeros(()))
-    loss.backward()
-    reached = [n for n, p in params if p.grad is not None and bool(p.grad.abs().sum() > 0)]
-    assert reached, (
-        f"no gradient reached any of the {len(params)} trainable parameters "
-        f"({', '.join(n for n, _ in params[:4])}, ...)"
-    )
-    for name, p in params:
-        if p.grad is not None:
-            assert torch.isfinite(p.grad).all(), f"gradient of {name} is not finite"
+    if loss.requires_grad:
+        loss.backward()
+
+    def reached(params: list[tuple[str, nn.Parameter]]) -> bool:
+        return any(p.grad is not None and bool(p.grad.abs().sum() > 0) for _, p in params)
+
+    policies = {k: v for k, v in groups.items() if k != "strategy"}
+    required = policies or groups
+    for group, params in required.items():
+        names = ", ".join(n for n, _ in params[:4])
+        where = "any of" if group == "strategy" else f"the {group} parameters among"
+        assert reached(params), (
+            f"no gradient reached {where} the {len(params)} trainable parameters ({names}, ...) "
+            "in training: is the score detached, or the router not differentiable (its "
+            "straight-through mask scales the kept and set-aside items)?"
+        )
+    for _, params in groups.items():
+        for name, p in params:
+            if p.grad is not None:
+                assert torch.isfinite(p.grad).all(), f"gradient of {name} is not finite"
 
 
 def check_batch_rows_independent(cls: type[Strategy], tkr: float) -> None:
-    """Batches of several samples run, and every sample and view gets its full layout back."""
+    """Batches of several samples run, every sample and view gets its full layout back, and
+    at inference no sample's result depends on another's inputs."""
     result = run_pass(build_strategy(cls, tkr), training=False, identity=False, batch=3)
     assert result.outputs["backbone"].x.shape[0] == 3 * SPEC.views
     assert result.outputs["decoder"].x.shape[0] == 3
     for kind in KINDS:
-        index = result.outputs[kind].index
-        want = torch.arange(result.totals[kind]).expand_as(index)
-        assert torch.equal(index, want), f"{kind} rows lost or repeated items with batch 3"
+        problem = index_problem(result.outputs[kind].index, result.totals[kind])
+        assert problem is None, f"{kind} items after finish with batch 3: {problem}"
+    # At inference only: in training a batch norm in a scorer mixes samples by design.
+    other = run_pass(
+        build_strategy(cls, tkr), training=False, identity=False, batch=3, perturb_first=True
+    )
+    for kind in KINDS:
+        rows = SPEC.views if kind == "backbone" else 1  # sample 0's rows
+        a, b = result.outputs[kind], other.outputs[kind]
+        same = torch.equal(a.x[rows:], b.x[rows:]) and torch.equal(a.index[rows:], b.index[rows:])
+        assert same, (
+            f"{kind} output of samples 1 and 2 changed when only sample 0's inputs did "
+            "(inference): a sample must not see another (a mean or norm over the batch "
+            "dimension, one row's routing used for all)"
+        )
 
 
 def check_no_nan(cls: type[Strategy], tkr: float) -> None:
-    """Outputs and auxiliary losses are finite, in training and at inference."""
+    """Scores, outputs and auxiliary losses are free of NaN (and outputs and losses finite),
+    in training and at inference."""
     for training in (False, True):
         result = run_pass(build_strategy(cls, tkr), training=training, identity=False)
+        assert not result.nan_scores, (
+            f"{result.nan_scores[0]} hold NaN (training={training}): top-k then picks "
+            "arbitrary items"
+        )
         for kind, out in result.outputs.items():
             assert torch.isfinite(out.x).all(), f"{kind} output has NaN/inf (training={training})"
         for name, value in result.losses.items():
@@ -303,3 +401,21 @@ def run_checks(name: str) -> list[CheckResult]:
             except Exception as err:  # a failing check is reported, not raised
                 results.append(CheckResult(check, tkr, False, describe_error(err, inside=__file__)))
     return results
+
+
+__all__ = [
+    "BATCH",
+    "CHECKS",
+    "KINDS",
+    "NUM_CLASSES",
+    "RATIOS",
+    "SPEC",
+    "CheckResult",
+    "PassResult",
+    "SyntheticBlock",
+    "build_strategy",
+    "run_checks",
+    "run_pass",
+    "synthetic_batch",
+    "synthetic_streams",
+]
