@@ -23,6 +23,14 @@ Where this differs from the paper, and why:
 - `buffer = "remove"` on queries is an early exit: a dropped query is processed no further
   and its last prediction stays in the output, as a dropped token's last features stay in
   the pyramid's dense layout (`DropBuffer`).
+
+Where the paper leaves a gap, and what fills it:
+- Its Section 3.4 says the keep fractions are "regularized toward targets in Section 3.5",
+  but the joint loss of Section 3.5 has no ratio term; the counts here are exact, as in its
+  `TopK(r_l, floor(rho_l N_l))`, so no ratio loss is needed.
+- The supplement gives the quadratic LKR schedule for the backbone's tokens only; queries
+  follow the same formula over the decoder's layers, at its sites (every decoder layer but
+  the first and the last by default), and return before the last layer.
 """
 
 from __future__ import annotations

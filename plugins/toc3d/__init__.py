@@ -43,8 +43,17 @@ Where the public code does something odd, we do the evidently intended thing:
   so the least likely keep gets the most weight); we weight by the keep probabilities,
   normalised within the window (the softmax of the log-probabilities, `MergeBuffer`);
 - it pads partial windows with zero tokens scored -1e6 that can be merged into the
-  representative; here a partial window is a smaller window and has no padding at all;
-- it supervises a Gumbel-noised soft mask; we supervise the predicted keep probability;
+  representative, and keeps `int(ws^2 * ratio)` slots of every padded window, so that a
+  partial window keeps more of its real tokens and its stage more than its ratio says (on
+  ViT-L's 20 x 50 grid with window 16, 0.769 / 0.616 / 0.460 of the real tokens at the nominal
+  0.7 / 0.5 / 0.3; on the tiny preset's 8 x 22, 0.955 / 0.682 / 0.409); here a partial window is a
+  smaller window without padding and keeps `floor(size * ratio)` of its real tokens, so the
+  keep ratios are the schedule's and the comparison with other strategies is at the TKR
+  stated;
+- it supervises a Gumbel-noised soft mask; we supervise the predicted keep probability; and
+  on a first frame its mask is the Gumbel softmax of two equal logits (the `PredictorLG`
+  score broadcast into both), noise without a gradient, so its first-frame predictor is never
+  trained by the focal loss; ours is;
 - its 2D target box leaves out the last patch row and column when a box touches the image's
   right or bottom edge (an exclusive end clamped to size - 1); ours ends at the grid's edge;
 - each stage's scorer input (both branches, `use_mask`) is multiplied by the previous stage's
@@ -53,7 +62,18 @@ Where the public code does something odd, we do the evidently intended thing:
   they are.
 
 The memory exposes no per-entry ego pose, so the motion code is `[vx, vy, dt]` only (ToC3D
-also feeds the 12 entries of the entry's relative ego pose). Queries are never touched.
+reads its history queries from StreamPETR's memory before the frame's update, and so feeds the
+entry's absolute timestamp, negated, and the 12 entries of its global ego pose at push time;
+the elapsed time is the evidently intended input). Queries are never touched.
+
+Not reproduced, and why: ToC3D trains its scorers at the backbone's learning rate (the
+image backbone's `lr_mult = 0.1`, 1e-5 against the head's 1e-4) over 24 epochs; the tiny
+recipes' 1,500-step fine-tunes train them at 1e-3 with the detector at 0.02 of that, as
+DynamicViT's. Its accelerated blocks add their residuals without stochastic depth; ours keep
+the block's drop path (0 on the tiny preset; ViT-L's paper recipes train with 0.3). Its
+scorers start from timm's truncated-normal initialisation (keep probabilities 0.500 +- 0.001
+on a first batch), ours from PyTorch's default (0.456 +- 0.033): with top-k routing this only
+changes which arbitrary ranking the first steps use.
 """
 
 from __future__ import annotations

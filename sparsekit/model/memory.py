@@ -5,6 +5,12 @@ with their embedding, reference point, velocity, score and timestamp. Points and
 are kept in the global frame, so reading the memory at the next frame moves them into that
 frame's ego frame exactly (and the points forward by velocity x elapsed time). The memory is a
 FIFO of `frames` pushes, newest first, zeroed per batch element on a scene change.
+
+StreamPETR moves its memory's reference points by the ego motion only and leaves the objects'
+own motion to its motion-aware layer norm (`MotionNorm` here, which reads the same velocity and
+elapsed time); moving them forward by the predicted velocity as well is this detector's
+choice, and reaches the strategies that read the memory (ToC3D's history queries, SToRe3D's
+propagated queries).
 """
 
 from __future__ import annotations
