@@ -48,13 +48,21 @@ def test_site_layers_that_repeat_or_are_unsorted_are_refused(
     [
         # The file does not set model.vit.dim (the preset does), so the --set made it a table.
         ("model.vit.dim.x=1", "model.vit.dim: got a table; expected an integer"),
-        ('"train".steps=1', "\"train\": unknown key; did you mean 'train'?"),
     ],
 )
 def test_a_set_that_makes_a_key_a_table_is_named(cli, tmp_path, text, expected):
     path = recipe(tmp_path)
     code, _, err = cli("check", path, "--set", text)
     assert code == 2 and one_error_line(err).startswith(f"error: {path} (--set {text}): {expected}")
+
+
+def test_a_set_key_in_quotes_is_refused_as_no_recipe_key(cli, tmp_path):
+    """Audit 10: was `"train": unknown key; did you mean 'train'?` (the quotes read as part of
+    the key's name)."""
+    code, _, err = cli("check", recipe(tmp_path), "--set", '"train".steps=1')
+    assert code == 2 and one_error_line(err).startswith(
+        "error: --set: '\"train\".steps=1': '\"train\"' is no recipe key; write KEY as unquoted"
+    )
 
 
 # --- paths the file system cannot look at ---------------------------------------------------

@@ -41,23 +41,31 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--ra-radius",
         type=float,
-        default=RelevantArea().radius,
         metavar="M",
-        help="radius of the relevant area around the ego (default %(default)s m)",
+        help=f"with --nuscenes-r: radius of the relevant area around the ego (default "
+        f"{RelevantArea().radius} m)",
     )
 
 
 def run(args: argparse.Namespace) -> int:
     """Evaluate and print; input mistakes surface as `UserError` to the CLI."""
-    if not 0 < args.ra_radius < math.inf:
+    radius = RelevantArea().radius if args.ra_radius is None else args.ra_radius
+    if not 0 < radius < math.inf:
         raise UserError(
-            f"{args.ra_radius} is not a radius; use a positive number of metres, e.g. 20",
+            f"{radius} is not a radius; use a positive number of metres, e.g. 20",
+            key="--ra-radius",
+        )
+    if args.ra_radius is not None and not args.nuscenes_r:
+        # Only the nuScenes-R metrics have a relevant area: the radius would change nothing.
+        raise UserError(
+            f"{args.ra_radius:g} applies only to the nuScenes-R metrics; add --nuscenes-r or "
+            "drop --ra-radius",
             key="--ra-radius",
         )
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         if args.nuscenes_r:
-            everything = evaluate_all(args.gt, args.pred, area=RelevantArea(args.ra_radius))
+            everything = evaluate_all(args.gt, args.pred, area=RelevantArea(radius))
             metrics = everything["standard"] | {k: everything[k] for k in R_NAMES}
         else:
             metrics = evaluate(args.gt, args.pred)

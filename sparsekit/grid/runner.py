@@ -109,7 +109,24 @@ def run_grid(grid: Grid, options: GridOptions) -> list[dict[str, Any]]:
         bar.update(1)
         bar.write(summary_line(record))
     bar.close()
-    return read_results(results)
+    return of_this_grid(read_results(results), grid, results)
+
+
+def of_this_grid(records: list[dict[str, Any]], grid: Grid, path: Path) -> list[dict[str, Any]]:
+    """The records of runs the grid still has. A row or seed removed from the grid file since
+    its runs finished would otherwise stay in the tables (a removed seed in a row's mean); its
+    lines stay in results.jsonl, and putting the row back tabulates them again."""
+    ids = {run.id for run in grid.runs}
+    stale = [r["run"] for r in records if r["run"] not in ids]
+    if stale:
+        shown = ", ".join(stale[:5]) + (f" and {len(stale) - 5} more" if len(stale) > 5 else "")
+        print(
+            f"warning: {path}: {shown} finished but the grid no longer has "
+            f"{'them' if len(stale) > 1 else 'it'} (a row or seed removed); left out of the "
+            "tables, kept in results.jsonl",
+            file=sys.stderr,
+        )
+    return [r for r in records if r["run"] in ids]
 
 
 def remove_stale_temps_of_grid(out: Path) -> None:

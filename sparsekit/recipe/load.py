@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import json
+import re
 import stat
 import tomllib
 from pathlib import Path
 from typing import Any
 
 from sparsekit.errors import UserError, not_utf8
+from sparsekit.recipe.validate import BARE_KEY
 from sparsekit.train.config import CHECKPOINT_KEYS
 
 
@@ -164,6 +166,31 @@ def recipe_files(path: Path) -> list[Path]:
     return files
 
 
+def file_setting(path: Path, key: str) -> Path | None:
+    """The file of `path`'s base chain (the recipe first) whose own table sets `key` (a dotted
+    TOML path, `[i]` indices dropped), or sets a value where `key` goes through a table; None
+    where no file does (a default, a preset's value, or a key naming two fields)."""
+    try:
+        nested: Any = tomllib.loads(re.sub(r"\[\d+\]", "", key) + " = 0")
+    except tomllib.TOMLDecodeError:
+        return None
+    parts: list[str] = []
+    while isinstance(nested, dict):
+        part, nested = next(iter(nested.items()))
+        parts.append(part)
+    for file in recipe_files(path):
+        value: Any = read_toml(file)
+        for part in parts:
+            if not isinstance(value, dict) or part not in value:
+                break
+            value = value[part]
+        else:
+            return file
+        if not isinstance(value, dict):  # a scalar where the key needs a table
+            return file
+    return None
+
+
 def file_state(path: Path) -> str:
     """`file`, `is a folder`, `not found`, a link to nothing, or why `path` cannot be looked at
     (a name too long for the file system), as the error that names `path` says it."""
@@ -186,6 +213,14 @@ def parse_override(text: str) -> tuple[list[str], Any]:
     keys = [k.strip() for k in key.split(".")]
     if not sep or not all(keys):
         raise UserError(f"{text!r} is not KEY=VALUE; write e.g. strategy.tkr=0.3", file="--set")
+    odd = next((k for k in keys if not BARE_KEY.fullmatch(k)), None)
+    if odd is not None:
+        # Quotes are not read as TOML's: `"train.steps"=3` would set a key named `"train`.
+        raise UserError(
+            f"{text!r}: {odd!r} is no recipe key; write KEY as unquoted names of letters, "
+            "digits, _ and - joined by dots, e.g. strategy.tkr=0.3",
+            file="--set",
+        )
     if not raw.strip():
         # Most often an unset shell variable; an empty string is written as a TOML string.
         raise UserError(

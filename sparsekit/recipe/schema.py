@@ -19,8 +19,14 @@ from sparsekit.data.cameras import CAMERA_NAMES
 from sparsekit.data.config import DataConfig
 from sparsekit.errors import UserError
 from sparsekit.model.config import PRESETS, DetectorConfig
-from sparsekit.recipe.load import apply_overrides, deep_merge, parse_override, resolve_chain
-from sparsekit.recipe.validate import _unknown, build, to_table
+from sparsekit.recipe.load import (
+    apply_overrides,
+    deep_merge,
+    file_setting,
+    parse_override,
+    resolve_chain,
+)
+from sparsekit.recipe.validate import _unknown, build, to_table, toml_key
 from sparsekit.sparsity.plan import SparseConfig
 from sparsekit.sparsity.strategy import StrategyConfig
 
@@ -81,7 +87,7 @@ def recipe_from_table(data: dict[str, Any], *, file: str) -> Recipe:
     known = {"name", "seed", "strategy", *SECTIONS}
     for key in data:
         if key not in known:
-            raise UserError(_unknown(key, sorted(known)), file=file, key=key)
+            raise UserError(_unknown(key, sorted(known)), file=file, key=toml_key(key))
     values: dict[str, Any] = {}
     for key in ("name", "seed"):
         if key in data:
@@ -234,10 +240,16 @@ def load_recipe(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -
         return recipe_from_table(data, file=file)
     except UserError as err:
         setter = setter_of(err.key, overrides)
-        if setter is None:
+        if setter is not None:
+            # The bad value came from the command line, not the file: say which argument.
+            raise UserError(err.message, file=f"{file} (--set {setter})", key=err.key) from None
+        source = file_setting(Path(path), err.key) if err.key and err.file == file else None
+        if source is None or source == Path(path):
             raise
-        # The bad value came from the command line, not the file: say which argument.
-        raise UserError(err.message, file=f"{file} (--set {setter})", key=err.key) from None
+        # The bad value is written in a base, which the recipe given does not show.
+        raise UserError(
+            err.message, file=f"{source.resolve()} (base of {file})", key=err.key
+        ) from None
 
 
 def setter_of(key: str | None, overrides: list[str] | tuple[str, ...]) -> str | None:

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import json
 import math
+import re
 import types
 import typing
 from typing import Any, Literal, TypeVar, get_args, get_origin
@@ -13,6 +15,8 @@ from sparsekit.errors import UserError
 
 T = TypeVar("T")
 
+# A key TOML writes unquoted; every recipe key is one.
+BARE_KEY = re.compile(r"[A-Za-z0-9_-]+")
 # TOML integers are 64-bit signed; a longer one cannot be written back or reach torch.
 INT_RANGE = (-(2**63), 2**63 - 1)
 
@@ -35,7 +39,7 @@ def build(cls: type[T], data: dict[str, Any], *, file: str, prefix: str = "") ->
     fields = {f.name: f for f in dataclasses.fields(cls) if f.init}  # type: ignore[arg-type]
     values: dict[str, Any] = {}
     for key, value in data.items():
-        path = f"{prefix}.{key}" if prefix else key
+        path = f"{prefix}.{toml_key(key)}" if prefix else toml_key(key)
         if key not in fields:
             raise UserError(_unknown(key, list(fields)), file=file, key=path)
         values[key] = _convert(hints[key], value, file=file, path=path)
@@ -61,6 +65,12 @@ def build(cls: type[T], data: dict[str, Any], *, file: str, prefix: str = "") ->
             full = ".".join(p for p in (prefix, key) if p)
             raise UserError(message, file=file, key=full or None) from None
     return instance
+
+
+def toml_key(key: str) -> str:
+    """`key` as TOML writes it in a dotted path: bare, or quoted where it holds a dot, a space
+    or nothing (`"train.steps"` is one key, not `train.steps`)."""
+    return key if BARE_KEY.fullmatch(key) else json.dumps(key, ensure_ascii=False)
 
 
 def _unknown(key: str, valid: list[str]) -> str:
