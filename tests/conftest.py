@@ -1,4 +1,5 @@
-"""Shared fixtures: running the `sparsekit` command line in-process and as a real process."""
+"""Shared fixtures: running the `sparsekit` command line in-process and as a real process, and
+torch's thread count restored after every test."""
 
 from __future__ import annotations
 
@@ -8,8 +9,24 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 ROOT = Path(__file__).resolve().parents[1]
+
+
+# torch's thread count when the tests began (a fresh process's, as the subprocesses get).
+THREADS = torch.get_num_threads()
+
+
+@pytest.fixture(autouse=True)
+def _torch_threads_restored():
+    """A command run in-process with `train.threads` (or `--threads`) sets torch's thread count
+    for the whole process, in a test or in a fixture it uses: put it back after every test, so
+    that no later one runs on another count (float sums then round differently, and exact
+    comparisons with a run in a subprocess fail)."""
+    yield
+    if torch.get_num_threads() != THREADS:
+        torch.set_num_threads(THREADS)
 
 
 @pytest.fixture

@@ -32,6 +32,7 @@ def run(args: argparse.Namespace) -> int:
         raise UserError("demo grid not found; run from a sparsekit checkout", file=str(args.grid))
     grid = load_grid(args.grid, args.overrides, out=args.out)
     resume = args.out.is_dir() and any(args.out.iterdir())
-    records = run_grid(grid, GridOptions(args.out, resume, None, None, progress=True))
-    publish(records, args.out, grid.name)
+    options = GridOptions(args.out, resume, None, None, progress=True)
+    # The tables are written while OUT is held, as `sparsekit grid` writes them.
+    run_grid(grid, options, then=lambda records: publish(records, args.out, grid.name))
     return 0

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from contextlib import ExitStack
 from pathlib import Path
 from typing import Any
 
@@ -59,8 +60,8 @@ def run(args: argparse.Namespace) -> int:
 
     out = _need_out(args)
     options = GridOptions(out, args.resume, shard, args.nproc, progress=not args.quiet)
-    records = run_grid(grid, options)
-    publish(records, out, grid.name)
+    # The tables are written while OUT is still held: another grid's sweep would remove them.
+    run_grid(grid, options, then=lambda records: publish(records, out, grid.name))
     return 0
 
 
@@ -129,12 +130,33 @@ def listing(grid: Any, shard: tuple[int, int] | None, out: Path | None) -> str:
 
 def merge(folders: list[Path], out: Path) -> int:
     """Combine results of shard outputs (deduplicated by run id) and write the tables."""
-    from sparsekit.grid.results import RESULTS, merge_results, read_results, write_results
+    from sparsekit.grid.results import RESULTS, write_results
     from sparsekit.grid.runner import check_out
     from sparsekit.train.checkpoint import remove_stale_temps
+    from sparsekit.train.lock import hold_folder
 
     check_out(out, resume=True)  # merging adds to what OUT holds; it must be a folder
-    remove_stale_temps(out)  # of an earlier merge killed while writing there
+    with ExitStack() as held:
+        if out.is_dir():  # before its results are read: a grid running there appends to them
+            held.enter_context(hold_folder(out, "a grid or merge"))
+        records = merged(folders, out)
+        out.mkdir(parents=True, exist_ok=True)
+        held.enter_context(hold_folder(out, "a grid or merge"))
+        remove_stale_temps(out)  # of an earlier merge killed while writing there
+        write_results(out / RESULTS, records)
+        grid = next((str(r["grid"]) for r in records if r.get("grid")), out.name)
+        print(
+            f"merged {len(records)} runs from {len(folders)} folders into {out / RESULTS}",
+            file=sys.stderr,
+        )
+        publish(records, out, grid)
+    return 0
+
+
+def merged(folders: list[Path], out: Path) -> list[dict[str, Any]]:
+    """The records of the shard outputs `folders` and of OUT's own results, one per run."""
+    from sparsekit.grid.results import RESULTS, merge_results, read_results
+
     sources = []
     for folder in folders:
         path = folder / RESULTS
@@ -147,12 +169,7 @@ def merge(folders: list[Path], out: Path) -> int:
     own = out / RESULTS
     if own.is_file() and out.resolve() not in {f.resolve() for f in folders}:
         sources.append((str(out), read_results(own)))
-    records = merge_results(sources)
-    write_results(own, records)
-    grid = next((str(r["grid"]) for r in records if r.get("grid")), out.name)
-    print(f"merged {len(records)} runs from {len(folders)} folders into {own}", file=sys.stderr)
-    publish(records, out, grid)
-    return 0
+    return merge_results(sources)
 
 
 def publish(records: list[dict[str, Any]], out: Path, title: str) -> None:

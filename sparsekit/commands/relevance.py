@@ -3,7 +3,8 @@
 Writes `labels.json` (per sample token, one flag per ground-truth box in order),
 `distances.npy` (every agent's corridor distance), `cdf.png` (their CDF with the margin
 marked) and `summary.json` (the margin in use, the paper's 10th-percentile choice, and the
-relevant agents per frame: mean and max).
+relevant agents per frame: mean and max), written last: a folder without it holds a run
+interrupted before its end (the others may be of that run or an earlier one).
 """
 
 from __future__ import annotations
@@ -76,6 +77,9 @@ def run(args: argparse.Namespace) -> int:
     distances = np.concatenate(list(per_sample.values())) if per_sample else np.zeros(0)
     labels = {t: relevant_within(d, margin) for t, d in per_sample.items()}
     args.out.mkdir(parents=True, exist_ok=True)
+    # summary.json, written last, says the files beside it are whole and of its margin: an
+    # earlier run's would speak for the files replaced next, should a kill stop this one.
+    (args.out / "summary.json").unlink(missing_ok=True)
     atomic_write_text(
         args.out / "labels.json", json.dumps({t: v.tolist() for t, v in labels.items()})
     )

@@ -15,6 +15,8 @@ import sys
 import time
 import tomllib
 import warnings
+from collections.abc import Callable
+from contextlib import ExitStack
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
@@ -27,6 +29,7 @@ from sparsekit.grid.spec import PRETRAIN_DIR, BenchSpec
 from sparsekit.progress import progress_bar
 from sparsekit.recipe import Recipe, atomic_write_text
 from sparsekit.train.config import CHECKPOINT_KEYS
+from sparsekit.train.lock import hold_folder
 
 METRICS = ("mAP", "NDS", "mAP_RA", "NDS_RA", "mAP_RM", "NDS_RM", "mkr", "token_recall",
            "query_keep")  # fmt: skip
@@ -64,52 +67,66 @@ def check_out(out: Path, resume: bool) -> None:
         )
 
 
-def run_grid(grid: Grid, options: GridOptions) -> list[dict[str, Any]]:
-    """Run the grid's (shard of) runs not yet in `out/results.jsonl`; returns all records."""
+def run_grid(
+    grid: Grid,
+    options: GridOptions,
+    then: Callable[[list[dict[str, Any]]], None] | None = None,
+) -> list[dict[str, Any]]:
+    """Run the grid's (shard of) runs not yet in `out/results.jsonl`; returns all records, after
+    `then(records)` (the tables: `commands.grid.publish`) while OUT is still held: one process
+    at a time runs a grid in OUT (`train.lock.hold_folder`), held before anything there is read
+    where it exists, else from when it is made."""
     out = options.out
-    check_out(out, options.resume)
-    results = out / RESULTS
-    # Everything already in `out` is checked before anything there is written.
-    done = {r["run"]: r for r in read_results(results)}
-    runs = shard_runs(grid.runs, options.shard)
-    check_same_grid(grid.name, done, results)
-    check_finished_match(runs, done, results)
-    pending = [r for r in runs if r.id not in done]
-    finished = len(runs) - len(pending)
-    if finished and options.progress:  # what --resume found, before anything runs
-        todo = ", ".join(r.id for r in pending) or "nothing"
-        print(
-            f"resuming grid {grid.name}: {finished} of {len(runs)} runs finished in {results}; "
-            f"to run: {todo}",
-            file=sys.stderr,
-        )
-    if pending and grid.pretrain_checkpoint is not None:
-        from sparsekit.train.build import read_checkpoint
+    with ExitStack() as held:
+        if out.is_dir():
+            held.enter_context(hold_folder(out, "a grid"))
+        check_out(out, options.resume)
+        results = out / RESULTS
+        # Everything already in `out` is checked before anything there is written.
+        done = {r["run"]: r for r in read_results(results)}
+        runs = shard_runs(grid.runs, options.shard)
+        check_same_grid(grid.name, done, results)
+        check_finished_match(runs, done, results)
+        pending = [r for r in runs if r.id not in done]
+        finished = len(runs) - len(pending)
+        if finished and options.progress:  # what --resume found, before anything runs
+            todo = ", ".join(r.id for r in pending) or "nothing"
+            print(
+                f"resuming grid {grid.name}: {finished} of {len(runs)} runs finished in {results}; "
+                f"to run: {todo}",
+                file=sys.stderr,
+            )
+        if pending and grid.pretrain_checkpoint is not None:
+            from sparsekit.train.build import read_checkpoint
 
-        read_checkpoint(grid.pretrain_checkpoint)  # a file that is no checkpoint fails here
-    out.mkdir(parents=True, exist_ok=True)
-    remove_stale_temps_of_grid(out)
-    atomic_write_text(out / "grid.toml", grid.path.read_text(encoding="utf-8"))
-    cut_torn_tail(results)
-    nproc = options.nproc or grid.spec.launch.nproc_per_node
-    init = pretrained_checkpoint(grid, out, nproc) if pending else None
-    bar = progress_bar(
-        total=len(runs),
-        initial=len(runs) - len(pending),
-        desc=f"grid {grid.name}",
-        unit="run",
-        enabled=options.progress,
-    )
-    for run in pending:
-        # Shown with the bar's next redraw: a forced one would print a line per run into a log
-        # (a terminal sees the run's own training bar, named after it, meanwhile).
-        bar.set_postfix_str(run.id, refresh=False)
-        record = execute_run(run, grid, out, init, nproc, options.progress)
-        append_result(results, record)
-        bar.update(1)
-        bar.write(summary_line(record))
-    bar.close()
-    return of_this_grid(read_results(results), grid, results)
+            read_checkpoint(grid.pretrain_checkpoint)  # a file that is no checkpoint fails here
+        out.mkdir(parents=True, exist_ok=True)
+        held.enter_context(hold_folder(out, "a grid"))
+        remove_stale_temps_of_grid(out)
+        atomic_write_text(out / "grid.toml", grid.path.read_text(encoding="utf-8"))
+        cut_torn_tail(results)
+        nproc = options.nproc or grid.spec.launch.nproc_per_node
+        init = pretrained_checkpoint(grid, out, nproc) if pending else None
+        bar = progress_bar(
+            total=len(runs),
+            initial=len(runs) - len(pending),
+            desc=f"grid {grid.name}",
+            unit="run",
+            enabled=options.progress,
+        )
+        for run in pending:
+            # Shown with the bar's next redraw: a forced one would print a line per run into a log
+            # (a terminal sees the run's own training bar, named after it, meanwhile).
+            bar.set_postfix_str(run.id, refresh=False)
+            record = execute_run(run, grid, out, init, nproc, options.progress)
+            append_result(results, record)
+            bar.update(1)
+            bar.write(summary_line(record))
+        bar.close()
+        records = of_this_grid(read_results(results), grid, results)
+        if then is not None:
+            then(records)
+        return records
 
 
 def of_this_grid(records: list[dict[str, Any]], grid: Grid, path: Path) -> list[dict[str, Any]]:

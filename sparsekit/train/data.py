@@ -6,7 +6,7 @@ from collections.abc import Callable, Iterator
 from typing import Any, cast
 
 import torch
-from torch.utils.data import DataLoader
+from torch.utils.data import DataLoader, Dataset
 
 from sparsekit.data.loader import ShuffleBatchSampler, StreamBatchSampler, train_loader
 from sparsekit.errors import UserError
@@ -20,7 +20,8 @@ def train_batches(
 
     The batch order of an epoch depends only on the seed and the epoch, and skipped batches are
     never loaded, so a resumed run's augmentation draws the same numbers the uninterrupted run
-    drew (with `train.workers = 0`; worker processes seed themselves from the moment they start).
+    drew: from the main process's generator, which the checkpoint keeps, with `train.workers =
+    0`; with worker processes, from one seeded per sample (`SeededSamples`).
     """
     cfg = recipe.train
     loader = train_loader(
@@ -38,7 +39,9 @@ def train_batches(
         # global generator, and a resumed run (which creates one more) would drift.
         seed = torch.Generator().manual_seed(recipe.seed * 7919 + epoch * 104729 + rank)
         rest = DataLoader(
-            loader.dataset,
+            loader.dataset
+            if not cfg.workers
+            else SeededSamples(loader.dataset, recipe.seed, epoch),
             batch_sampler=plan,
             collate_fn=loader.collate_fn,
             num_workers=cfg.workers,
@@ -47,6 +50,25 @@ def train_batches(
         yield from rest
 
     return batches
+
+
+class SeededSamples(Dataset):
+    """`dataset` with the random draws of each sample (its augmentation) made from torch's
+    generator seeded by the run's seed, the epoch and the sample. Worker processes seed
+    themselves once, when they start, and deal the batches out in turn: what a sample drew
+    depended on which worker loaded it and how many it had loaded before, so a resumed run,
+    whose workers start mid-epoch, augmented every later sample differently. Used only in
+    worker processes: the main process's generator is the run's own (dropout, routing)."""
+
+    def __init__(self, dataset: Any, seed: int, epoch: int) -> None:
+        self.dataset, self.seed, self.epoch = dataset, seed, epoch
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, i: int) -> Any:
+        torch.manual_seed(((self.seed * 1_000_003 + self.epoch) * 1_000_003 + i) % 2**63)
+        return self.dataset[i]
 
 
 def no_full_batch(recipe: Recipe, world_size: int) -> UserError:

@@ -7,6 +7,7 @@ import json
 import math
 import time
 from collections.abc import Callable, Collection, Iterator
+from contextlib import ExitStack
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -26,6 +27,7 @@ from sparsekit.train.checkpoint import (
     save_checkpoint,
 )
 from sparsekit.train.distributed import World, all_mean, close_world, init_world
+from sparsekit.train.lock import hold_folder
 from sparsekit.train.same_run import check_same_checkpoint_run, check_same_run
 
 LAST = "last.pt"
@@ -363,7 +365,12 @@ def train(recipe: Recipe, out: Path, resume: bool = False) -> Path:
     from sparsekit.train.data import train_batches
 
     world = init_world()
-    try:
+    with ExitStack() as held:
+        held.callback(close_world, world)  # run last: after the folder is let go
+        # One process at a time per run folder (`lock.hold_folder`): held before anything in it
+        # is read where it exists, else from when it is made.
+        if world.main and out.is_dir():
+            held.enter_context(hold_folder(out, "a training"))
         if resume and not (out / LAST).is_file():
             raise UserError(f"nothing to resume: no {LAST}; run without --resume", file=str(out))
         if resume:  # before any work: a changed data table would generate scenes first
@@ -374,11 +381,17 @@ def train(recipe: Recipe, out: Path, resume: bool = False) -> Path:
         # leaves none behind.
         trainer = Trainer(recipe, out, lambda: train_batches(recipe, world.rank, world.size), world)
         out.mkdir(parents=True, exist_ok=True)
-        if world.main:  # what an earlier, killed attempt was writing when it died
-            remove_stale_temps(out)
+        if world.main:
+            held.enter_context(hold_folder(out, "a training"))
+            remove_stale_temps(out)  # what an earlier, killed attempt was writing when it died
         if resume:
             trainer.resume(out / LAST)
             trainer.trim_log()
+            if world.main and trainer.position.step < recipe.train.steps:
+                # A final.pt that a train.max_minutes stop wrote holds weights this run moves on
+                # from: a kill before the new one would leave it reading as the run's result
+                # (and a grid would take the run for trained).
+                (out / "final.pt").unlink(missing_ok=True)
         elif (out / "metrics.jsonl").exists() and world.main:
             (out / "metrics.jsonl").unlink()
         # Only once the checkpoint has loaded: a failed --resume leaves the folder as it was.
@@ -386,5 +399,3 @@ def train(recipe: Recipe, out: Path, resume: bool = False) -> Path:
         if world.main:
             atomic_write_text(out / "recipe.toml", recipe.to_toml())
         return trainer.run()
-    finally:
-        close_world(world)
