@@ -82,6 +82,25 @@ def killed_at_step(monkeypatch, n: int, then=None) -> None:
     monkeypatch.setattr(Trainer, "step", counted)
 
 
+def killed_at_third_step(argv: list[str]) -> str:
+    """A Python program that runs `sparsekit ARGV` and SIGKILLs itself at the third step."""
+    return textwrap.dedent(
+        f"""
+        import os, signal, sys
+        from sparsekit.cli import main
+        from sparsekit.train.loop import Trainer
+        step, calls = Trainer.step, [0]
+        def killed_at_third(self, batch):
+            calls[0] += 1
+            if calls[0] == 3:
+                os.kill(os.getpid(), signal.SIGKILL)
+            return step(self, batch)
+        Trainer.step = killed_at_third
+        sys.exit(main({argv!r}))
+        """
+    )
+
+
 @pytest.fixture(scope="module")
 def cache(tmp_path_factory) -> Path:
     folder = tmp_path_factory.mktemp("audit2-cache")
@@ -228,21 +247,7 @@ def test_a_run_with_worker_processes_killed_mid_epoch_resumes_exactly(cache, tmp
     assert main(["train", str(STREAMS), "--out", str(straight), *common]) == 0
     run = tmp_path / "run"
     argv = ["train", str(STREAMS), "--out", str(run), *common]
-    child = textwrap.dedent(
-        f"""
-        import os, signal, sys
-        from sparsekit.cli import main
-        from sparsekit.train.loop import Trainer
-        step, calls = Trainer.step, [0]
-        def killed_at_third(self, batch):  # last.pt holds step 2, within the first epoch
-            calls[0] += 1
-            if calls[0] == 3:
-                os.kill(os.getpid(), signal.SIGKILL)
-            return step(self, batch)
-        Trainer.step = killed_at_third
-        sys.exit(main({argv!r}))
-        """
-    )
+    child = killed_at_third_step(argv)  # last.pt holds step 2, within the first epoch
     # No pipes: the orphaned workers would hold them open.
     code = subprocess.run(
         [sys.executable, "-c", child],
@@ -317,21 +322,7 @@ def test_sigkill_leaves_no_lock_behind(cache, tmp_path):
     resumes at once, and the lock leaves no file in it."""
     run = tmp_path / "run"
     argv = ["train", str(MICRO), "--out", str(run), *sets(cache, "train.steps=3")]
-    child = textwrap.dedent(
-        f"""
-        import os, signal, sys
-        from sparsekit.cli import main
-        from sparsekit.train.loop import Trainer
-        step, calls = Trainer.step, [0]
-        def killed_at_third(self, batch):
-            calls[0] += 1
-            if calls[0] == 3:
-                os.kill(os.getpid(), signal.SIGKILL)
-            return step(self, batch)
-        Trainer.step = killed_at_third
-        sys.exit(main({argv!r}))
-        """
-    )
+    child = killed_at_third_step(argv)
     done = subprocess.run([sys.executable, "-c", child], cwd=ROOT, capture_output=True)
     assert done.returncode == -signal.SIGKILL, done.stderr.decode()[-2000:]
     assert sorted(os.listdir(run)) == ["last.pt", "metrics.jsonl", "recipe.toml"]
