@@ -66,6 +66,13 @@ def one_error_line(err: str) -> str:
     return lines[0]
 
 
+def refused(cli, *args: str) -> str:
+    """The one error line of a command that must exit with 2."""
+    code, _, err = cli(*args)
+    assert code == 2, err
+    return one_error_line(err)
+
+
 # A grid results.jsonl record of a finished, timed dense run (the audits spoil one field each).
 RECORD = {"run": "dense-s0", "row": "dense", "row_index": 0, "seed": 0}
 BENCH = {

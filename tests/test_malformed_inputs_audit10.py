@@ -12,15 +12,7 @@ import json
 from pathlib import Path
 
 import pytest
-from malformed import BOX, TINY, grid_file, one_error_line
-
-
-def refused(cli, *args: str) -> str:
-    """The one error line of a command that must exit with 2."""
-    code, _, err = cli(*args)
-    assert code == 2, err
-    return one_error_line(err)
-
+from malformed import BOX, TINY, grid_file, refused
 
 # --- a bad value in a base file -------------------------------------------------------------
 

@@ -14,19 +14,12 @@ from pathlib import Path
 
 import pytest
 import torch
-from malformed import BOX, MICRO, ROOT, TINY, export_dataset, one_error_line, recipe
+from malformed import BOX, MICRO, ROOT, TINY, export_dataset, recipe, refused
 
 from sparsekit.errors import UserError
 from sparsekit.train.build import read_checkpoint
 
 DEEP = "[" * 5000 + "]" * 5000
-
-
-def refused(cli, *args: str) -> str:
-    """The one error line of a command that must exit with 2."""
-    code, _, err = cli(*args)
-    assert code == 2, err
-    return one_error_line(err)
 
 
 # --- recipe and grid text -------------------------------------------------------------------

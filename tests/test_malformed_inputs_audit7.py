@@ -12,16 +12,9 @@ import json
 from pathlib import Path
 
 import pytest
-from malformed import BENCH, BOX, MICRO, RECORD, grid_file, one_error_line, train_micro
+from malformed import BENCH, BOX, MICRO, RECORD, grid_file, refused, train_micro
 
 HUGE = 10**400  # an integer JSON holds and no float does
-
-
-def refused(cli, *args: str) -> str:
-    """The one error line of a command that must exit with 2."""
-    code, _, err = cli(*args)
-    assert code == 2, err
-    return one_error_line(err)
 
 
 # --- [model] keys ---------------------------------------------------------------------------

@@ -13,14 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from malformed import MICRO, RECORD, ROOT, grid_file, one_error_line, recipe
-
-
-def refused(cli, *args: str) -> str:
-    """The one error line of a command that must exit with 2."""
-    code, _, err = cli(*args)
-    assert code == 2, err
-    return one_error_line(err)
+from malformed import MICRO, RECORD, ROOT, grid_file, recipe, refused
 
 
 @pytest.fixture

@@ -12,15 +12,8 @@ from pathlib import Path
 
 import pytest
 import torch
-from malformed import MICRO, grid_file, one_error_line
+from malformed import MICRO, grid_file, refused
 from safetensors.torch import save_file
-
-
-def refused(cli, *args: str) -> str:
-    """The one error line of a command that must exit with 2."""
-    code, _, err = cli(*args)
-    assert code == 2, err
-    return one_error_line(err)
 
 
 def train_args(tmp_path: Path, *sets: str) -> list[str]:
