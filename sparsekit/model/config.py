@@ -305,10 +305,7 @@ class DetectorConfig:
                 f"{self.views * grid} image tokens a sample has ({self.views} views of "
                 f"{h // p}x{w // p}); use at most that many"
             )
-        if self.fpn_dim > SIZE_MAX:
-            raise ValueError(
-                f"fpn_dim: {self.fpn_dim} is beyond any detector; use at most {SIZE_MAX:,}"
-            )
+        check_sizes(self, ("fpn_dim",), SIZE_MAX)
         if self.fpn_dim < 1 or self.fpn_dim % self.decoder.heads:
             raise ValueError(
                 f"fpn_dim: {self.fpn_dim} is not a positive multiple of decoder.heads "

@@ -29,10 +29,10 @@ from sparsekit.recipe.load import (
 from sparsekit.recipe.validate import _unknown, build, to_table, toml_key
 from sparsekit.sparsity.plan import SparseConfig
 from sparsekit.sparsity.strategy import StrategyConfig
+from sparsekit.train.config import CHECKPOINT_KEYS, TrainConfig
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
-from sparsekit.train.config import CHECKPOINT_KEYS, TrainConfig
 
 
 @dataclass
