@@ -338,7 +338,7 @@ def run_pass(
     state = SparsityState()
     gen = torch.Generator().manual_seed(seed + 2)
     result = PassResult({}, state, {}, {"backbone": tokens.total, "decoder": queries.total}, {})
-    pristine = {"queries": snapshot(queries)}
+    pristine_queries = snapshot(queries)
     pristine_batch = {k: v.clone() for k, v in data.items()}
     watch = ScoreWatch(strategy)
     try:
@@ -386,8 +386,7 @@ def run_pass(
         watch.remove()
     result.nan_scores = watch.found
     result.mutated += [
-        f"a hook changed the {part} of ctx.queries"
-        for part in changes(pristine["queries"], queries)
+        f"a hook changed the {part} of ctx.queries" for part in changes(pristine_queries, queries)
     ]
     result.mutated += [
         f"a hook changed ctx.batch[{k!r}]"
