@@ -13,7 +13,7 @@ import time
 import numpy as np
 
 from sparsekit.eval.corridor import corridor_distance
-from sparsekit.eval.relevance import D_MIN, HORIZON_STEPS
+from sparsekit.eval.relevance import D_MIN, HORIZON_STEPS, relevant_within
 
 
 def synthetic_futures(agents: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -46,7 +46,7 @@ def main(argv: list[str] | None = None) -> None:
         distance = corridor_distance(ego, agents)
         best = min(best, time.perf_counter() - t0)
         best_cpu = min(best_cpu, time.process_time() - c0)
-    relevant = float(np.mean(distance <= D_MIN))
+    relevant = float(np.mean(relevant_within(distance, D_MIN)))
     print(
         f"corridor_distance: {args.agents} agents x {HORIZON_STEPS} steps: {best:.3f} s wall = "
         f"{args.agents / best:,.0f} agents/s; {best_cpu:.3f} s CPU = "

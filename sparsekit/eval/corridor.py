@@ -2,6 +2,9 @@
 
 The corridor of an object over a horizon is the convex hull of the union of its oriented BEV
 boxes at the future timesteps; since a box is convex, that is the hull of all box corners.
+That needs no polygon overlay, which matters: shapely's `unary_union` of near-degenerate boxes
+(slivers narrower than the coordinates resolve, at global nuScenes coordinates) can lose parts
+of the union or return an empty one, while the hull of the corners stays exact.
 Geometry is left to shapely 2's vectorised functions: one geometry holding each agent's
 corners, one convex hull each, one distance call for all of them. The corners are held in a
 LineString rather than a MultiPoint only because shapely builds those fifty times faster; the

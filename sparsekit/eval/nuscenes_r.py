@@ -30,6 +30,7 @@ errors 1, so on small sets, where some classes have no relevant agent, NDS_RM is
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
@@ -51,6 +52,14 @@ class RelevantArea:
     """The fixed area of the RA metrics: a disc of `radius` metres around the ego (BEV)."""
 
     radius: float = 20.0
+
+    def __post_init__(self) -> None:
+        # 0, below 0 or NaN would keep no box and score every class 0; inf is no area at all.
+        if not 0 < self.radius < math.inf:
+            raise UserError(
+                f"radius {self.radius}; give a positive, finite number of metres, e.g. 20",
+                key="radius",
+            )
 
 
 def relevant_area_metrics(

@@ -6,11 +6,20 @@ swept over `H = 5 s`: the keyframes at tau = 0, 0.5, ..., 5 s (11 poses at 2 Hz,
 included). `d_min` is chosen as the paper does: the 10th percentile of the corridor distances
 over a dataset (1.2 m on nuScenes), read off their CDF.
 
+The paper also calls this a "buffered-intersection test": with an exact round buffer, a corridor
+grown by `d_min` meets another exactly when their distance is at most `d_min`. We test the
+distance itself, as eq. 2 writes it: shapely's `buffer` is a polygon inscribed in the rounded
+corners, so a test against it would drop agents just inside the margin (by up to a few mm at
+1.2 m, depending on the segments per quarter circle) off a corridor's corner.
+
 The boxes are footprints, not centres: each agent's box is its annotated one, and the ego's
 is `EGO_SIZE` centred at its pose (as planning metrics place the ego's box on its pose; on
 nuScenes the pose is the middle of the rear axle, so the body reaches about 1.4 m further
 forward than this box). Near the end of a scene the futures run out; the corridors are then
-swept over the keyframes that remain, for the ego and the agents alike.
+swept over the keyframes that remain, for the ego and the agents alike. Each corridor is swept
+over the steps its own future gives (the paper is silent on missing steps): an agent's step is
+not dropped because the ego's is absent there, nor the other way round, since the corridors
+are compared as regions, not time step by time step.
 """
 
 from __future__ import annotations
@@ -64,6 +73,11 @@ def relevant_within(distance: np.ndarray, margin: float = D_MIN) -> np.ndarray:
 def choose_margin(distances: np.ndarray, percentile: float = MARGIN_PERCENTILE) -> float:
     """The margin `d_min`: the given percentile of corridor distances over a dataset (NaN
     ignored), so that about that share of agents is labelled relevant."""
+    if not 0 <= percentile <= 100:
+        raise UserError(
+            f"percentile {percentile}; give a percentile in [0, 100], e.g. {MARGIN_PERCENTILE:g}",
+            key="percentile",
+        )
     distances = np.asarray(distances, dtype=float)
     finite = distances[np.isfinite(distances)]
     if finite.size == 0:
