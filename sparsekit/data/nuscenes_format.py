@@ -267,11 +267,14 @@ def _scene_tables(scene: SceneRecord, t: dict[str, list[dict]], root: Path) -> N
                     "rotation": matrix_quaternion(ego[:3, :3]).tolist(),
                 }
             )
-        ego_yaw = np.arctan2(ego[1, 0], ego[0, 0])
         for k, box in enumerate(scene.boxes[f]):
             inst = int(scene.instance[f][k])
             centre = ego @ np.array([box[0], box[1], box[2], 1.0], dtype=np.float64)
             vel = ego[:3, :3] @ np.array([box[7], box[8], 0.0], dtype=np.float64)
+            # The global heading `sparsekit.eval.export` gives the box (R_ego @ Rz(yaw), its x
+            # axis on the ground), as a rotation about z: the reader's yaw comes back under a
+            # tilted ego too, where ego yaw + yaw would not.
+            heading = ego[:2, :2] @ np.array([np.cos(box[6]), np.sin(box[6])], dtype=np.float64)
             attr = scene.attributes[f][k]
             ann = {
                 "token": _tok("sample_annotation", sample_token, inst),
@@ -283,7 +286,7 @@ def _scene_tables(scene: SceneRecord, t: dict[str, list[dict]], root: Path) -> N
                 "attribute_tokens": [_tok("attribute", attr)] if attr else [],
                 "translation": centre[:3].tolist(),
                 "size": [float(box[4]), float(box[3]), float(box[5])],
-                "rotation": yaw_quaternion(ego_yaw + float(box[6])).tolist(),
+                "rotation": yaw_quaternion(np.arctan2(heading[1], heading[0])).tolist(),
                 "num_lidar_pts": int(scene.num_pts[f][k]),
                 "num_radar_pts": 0,
                 "velocity": vel.tolist(),

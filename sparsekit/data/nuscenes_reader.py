@@ -5,7 +5,11 @@ sample (the LIDAR_TOP keyframe's ego pose, or the first camera's where there is 
 Each camera's extrinsics map that ego frame to the camera at the camera's own capture time,
 so the small ego motion between the lidar sweep and each exposure is compensated. Sizes are
 read from nuScenes' [w, l, h]; velocities from the record if it has one, otherwise as the
-devkit derives them (centre difference of the neighbouring annotations, at most 1.5 s apart).
+devkit's `box_velocity` derives them (centre difference of the neighbouring annotations, at
+most 1.5 s apart, 3 s for a centred one, times taken as it takes them). A heading and a
+velocity come out as the ego-frame ones that `sparsekit.eval.export` writes back as the
+annotation's global heading and [vx, vy] (`ground_from_global`), so that the ground truth
+written from the boxes is the devkit's `load_gt`'s under a tilted ego pose too.
 Futures (for the relevance labels) come from each instance's annotations at the next keyframes;
 the steps those cannot give come from a synthetic export's `future` and `ego_future` fields
 (`nuscenes_format`) where the records carry them.
@@ -25,7 +29,7 @@ from sparsekit.classes import DETECTION_CLASSES
 from sparsekit.data.cameras import CAMERA_NAMES
 from sparsekit.data.config import MAX_METRES, DataConfig
 from sparsekit.data.nuscenes_format import CATEGORY_TO_CLASS, VAL_PREFIX, VISIBILITY_LEVELS
-from sparsekit.data.poses import invert, matrix_yaw, quaternion_matrix, transform
+from sparsekit.data.poses import invert, quaternion_matrix, transform
 from sparsekit.data.scene import ATTRIBUTES, FUTURE_STEPS, SceneRecord
 from sparsekit.errors import RecipeKeyError, UserError, not_utf8
 from sparsekit.strict_json import parse_json
@@ -44,6 +48,9 @@ REQUIRED = (
     "sensor",
 )
 MAX_VELOCITY_GAP = 1.5  # seconds, as in the devkit's box_velocity
+# Below this |cos| of the ego's tilt (its z axis all but level) the ground-plane block of its
+# rotation is all but singular: headings and velocities then take its transpose.
+MIN_GROUND_COS = 1e-6
 MAX_TIMESTAMP = 2**53  # microseconds (about the year 2255)
 # The smallest size float32 holds as a normal number: below it a box's size is 0 in the batch.
 MIN_METRES = float(np.finfo(np.float32).tiny)
@@ -347,10 +354,10 @@ def _keyframe_channels(t: Tables, sample_token: str) -> list[str]:
 
 
 def _check_annotation_links(t: Tables) -> None:
-    """Every annotation's sample, neighbours and attributes exist, and it has at most one
-    attribute. Its `prev` and `next` are annotations of the same instance, earlier and later
-    than it, that link back to it: a chain that loops or runs on into another object would
-    give the derived velocity another object's centre."""
+    """Every annotation's sample, neighbours and attributes exist. Its `prev` and `next` are
+    annotations of the same instance, earlier and later than it, that link back to it: a chain
+    that loops or runs on into another object would give the derived velocity another object's
+    centre."""
     for ann in t.rows["sample_annotation"]:
         where = f"sample_annotation {ann['token']}"
         t.get("sample", ann["sample_token"], referrer=f"{where}.sample_token")
@@ -389,20 +396,38 @@ def _check_annotation_links(t: Tables) -> None:
                     file=t.path("sample_annotation"),
                     key=f"{where}.{link}",
                 )
-        attributes = ann.get("attribute_tokens", [])
-        if len(attributes) > 1:
-            raise UserError(
-                f"got {len(attributes)} attribute tokens {attributes!r}; a nuScenes annotation "
-                "has at most one (the devkit's detection evaluation refuses more)",
-                file=t.path("sample_annotation"),
-                key=f"{where}.attribute_tokens",
-            )
+
+
+def ground_from_global(world_from_ego: np.ndarray) -> np.ndarray:
+    """`[2, 2]`: a global ground-plane vector (a heading's direction, a velocity's [vx, vy]) to
+    the ego-frame [x, y] that `sparsekit.eval.export.to_global` turns back into it
+    (`R_ego @ [x, y, 0]` cut to x, y): the inverse of the rotation's upper-left block.
+
+    Under a level ego this is the block's transpose, the rotation's inverse. Under a tilted one
+    (nuScenes' poses pitch and roll) the inverse rotation cut to the ground would not come back:
+    a 3.6 degree tilt put the written heading 2.4 mrad and the velocity 0.04 m/s off the
+    annotation's `quaternion_yaw` and `box_velocity[:2]`, which the devkit evaluates against.
+    """
+    rotation = np.asarray(world_from_ego, dtype=np.float64)[:3, :3]
+    block = rotation[:2, :2]
+    # A rotation's block has the determinant rotation[2, 2], the cosine of the ego's tilt.
+    if abs(rotation[2, 2]) < MIN_GROUND_COS:
+        return block.T
+    return np.linalg.inv(block)
+
+
+def _ground_yaw(ground: np.ndarray, rotation: np.ndarray) -> float:
+    """Ego-frame yaw of a global rotation `[3, 3]`: its x axis on the ground, as the devkit's
+    `quaternion_yaw` takes it, through `ground_from_global`'s `ground`."""
+    heading = ground @ rotation[:2, 0]
+    return float(np.arctan2(heading[1], heading[0]))
 
 
 def _box(
     t: Tables, ann: dict[str, Any], world_from_ego: np.ndarray, ego_from_world: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Ego-frame box row (velocity filled later) and the annotation's global pose `[4, 4]`."""
+    """Ego-frame box row (velocity filled later) and the annotation's global pose `[4, 4]`: the
+    centre by the whole 3D transform, the yaw through `ground_from_global`."""
     key = f"sample_annotation {ann['token']}"
     size = np.asarray(ann["size"], dtype=np.float64)
     centre = np.asarray(ann["translation"], dtype=np.float64)
@@ -415,15 +440,20 @@ def _box(
         )
     rot = quaternion_matrix(np.array(ann["rotation"], dtype=np.float64))
     p = ego_from_world @ np.append(centre, 1.0)
-    yaw = matrix_yaw(ego_from_world[:3, :3] @ rot)
+    yaw = _ground_yaw(ground_from_global(world_from_ego), rot)
     w, l, h = size
     world_from_box = np.eye(4)
     world_from_box[:3, :3], world_from_box[:3, 3] = rot, centre
     return np.array([p[0], p[1], p[2], l, w, h, yaw, np.nan, np.nan]), world_from_box
 
 
-def _velocity(t: Tables, ann: dict[str, Any], time_of: dict[str, float]) -> np.ndarray:
-    """Global velocity [vx, vy, vz] of an annotation (NaN when it cannot be derived)."""
+def _velocity(t: Tables, ann: dict[str, Any]) -> np.ndarray:
+    """Global velocity [vx, vy, vz] of an annotation (NaN when it cannot be derived).
+
+    As the devkit's `box_velocity`: each neighbour's sample time is `1e-6 * timestamp` and the
+    gap their difference, whose rounding decides a gap of exactly 1.5 s (3 s); the neighbours'
+    samples are looked up in the whole table, as an instance's chain may leave its scene.
+    """
     if "velocity" in ann:
         return np.asarray(ann["velocity"], dtype=np.float64)
     prev = t.by_token["sample_annotation"].get(ann.get("prev", ""))
@@ -431,7 +461,11 @@ def _velocity(t: Tables, ann: dict[str, Any], time_of: dict[str, float]) -> np.n
     first, last = prev or ann, nxt or ann
     if first is last:
         return np.full(3, np.nan)
-    dt = time_of[last["sample_token"]] - time_of[first["sample_token"]]
+    samples = t.by_token["sample"]
+    dt = (
+        1e-6 * samples[last["sample_token"]]["timestamp"]
+        - 1e-6 * samples[first["sample_token"]]["timestamp"]
+    )
     diff = np.asarray(last["translation"]) - np.asarray(first["translation"])
     limit = 2 * MAX_VELOCITY_GAP if prev and nxt else MAX_VELOCITY_GAP
     return diff / dt if 0 < dt <= limit else np.full(3, np.nan)
@@ -637,7 +671,6 @@ def read_scene(
     anns_of: dict[str, list[dict]],
 ) -> SceneRecord:
     """One scene's keyframes (its `samples`, in order) as a SceneRecord."""
-    time_of = {s["token"]: s["timestamp"] / 1e6 for s in samples}
     attr_name = {a["token"]: a["name"] for a in t.rows["attribute"]}
     poses, intrinsics, extrinsics, paths = [], [], [], []
     frames: list[dict[str, list]] = []
@@ -657,7 +690,7 @@ def read_scene(
         ref = data.get("LIDAR_TOP", data[cameras[0]])
         referrer = f"sample_data {ref['token']}.ego_pose_token"
         ego = _pose(t.get("ego_pose", ref["ego_pose_token"], referrer=referrer))
-        ego_inv = invert(ego)
+        ego_inv, ground = invert(ego), ground_from_global(ego)
         ks, es, ps = [], [], []
         for cam in cameras:
             sd = data[cam]
@@ -705,9 +738,19 @@ def read_scene(
             if label is None:
                 continue
             box, world_from_box = _box(t, ann, ego, ego_inv)
-            vel = ego_inv[:3, :3] @ _velocity(t, ann, time_of)
-            box[7:9] = vel[:2]
-            attrs = [attr_name[a] for a in ann.get("attribute_tokens", [])]
+            box[7:9] = ground @ _velocity(t, ann)[:2]
+            tokens = ann.get("attribute_tokens", [])
+            if len(tokens) > 1:
+                # As the devkit's load_gt: only for the boxes it evaluates (those of the split,
+                # of a detection class); other annotations may carry several.
+                raise UserError(
+                    f"got {len(tokens)} attribute tokens {tokens!r}; a nuScenes annotation of a "
+                    "detection class has at most one (the devkit's detection evaluation refuses "
+                    "more)",
+                    file=t.path("sample_annotation"),
+                    key=f"{key}.attribute_tokens",
+                )
+            attrs = [attr_name[a] for a in tokens]
             unknown = next((a for a in attrs if a not in ATTRIBUTES[1:]), None)
             if unknown is not None:
                 token = ann["attribute_tokens"][attrs.index(unknown)]
@@ -755,12 +798,12 @@ def read_scene(
     )
 
 
-def _to_frame(pose: np.ndarray, ego_from_world: np.ndarray) -> np.ndarray:
-    """A global pose `[4, 4]` (a box's or the ego's) as [x, y, yaw] in an ego frame: the whole
-    3D transform, as `_box` makes the box rows, then the bird's-eye part, so that a tilted ego
-    pose puts each future at tau = 0 on its box."""
+def _to_frame(pose: np.ndarray, ego_from_world: np.ndarray, ground: np.ndarray) -> np.ndarray:
+    """A global pose `[4, 4]` (a box's or the ego's) as [x, y, yaw] in an ego frame as `_box`
+    makes the box rows (the centre by the whole 3D transform, the yaw through the frame's
+    `ground_from_global`), so that a tilted ego pose puts each future at tau = 0 on its box."""
     local = ego_from_world @ pose
-    return np.array([local[0, 3], local[1, 3], matrix_yaw(local)])
+    return np.array([local[0, 3], local[1, 3], _ground_yaw(ground, pose[:3, :3])])
 
 
 def _fill(out: np.ndarray, poses: list[list[float] | None] | None) -> None:
@@ -783,16 +826,16 @@ def _futures(
     where = [{inst: g for inst, g in zip(r["instance"], r["global"], strict=True)} for r in frames]
     futures, ego_future = [], np.full((n, FUTURE_STEPS, 3), np.nan)
     for f, rows in enumerate(frames):
-        ego_from_world = invert(ego_poses[f])
+        ego_from_world, ground = invert(ego_poses[f]), ground_from_global(ego_poses[f])
         fut = np.full((len(rows["instance"]), FUTURE_STEPS, 3), np.nan)
         for k in range(FUTURE_STEPS):
             if f + k >= n:
                 break
-            ego_future[f, k] = _to_frame(ego_poses[f + k], ego_from_world)
+            ego_future[f, k] = _to_frame(ego_poses[f + k], ego_from_world, ground)
             for m, inst in enumerate(rows["instance"]):
                 g = where[f + k].get(inst)
                 if g is not None:
-                    fut[m, k] = _to_frame(g, ego_from_world)
+                    fut[m, k] = _to_frame(g, ego_from_world, ground)
         for m, poses in enumerate(rows.get("future", [])):
             _fill(fut[m], poses)
         _fill(ego_future[f], ego_rides[f] if ego_rides else None)

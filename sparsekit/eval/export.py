@@ -4,6 +4,8 @@ sparsekit boxes are rows `[x, y, z, l, w, h, yaw, vx, vy]` in the ego frame (see
 `sparsekit.classes`); the files are in the global frame: centre `global_from_ego @ [x, y, z, 1]`,
 size `[w, l, h]`, rotation the quaternion `[w, x, y, z]` of `R_ego @ Rz(yaw)`, and velocity
 `R_ego @ [vx, vy, 0]` cut to x, y (the velocity is over the ground, expressed in ego axes).
+The nuScenes reader's ego-frame headings and velocities are those this maps back onto the
+annotations' (`nuscenes_reader.ground_from_global`), also under a tilted ego pose.
 Ground-truth files also get `ego_poses`, so the class ranges and RA metrics apply.
 """
 
