@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import re
 import signal
 import sys
 import warnings
@@ -38,21 +39,60 @@ COMMANDS: dict[str, tuple[str, str]] = {
 RESUMABLE = ("train", "grid")
 
 
+# argparse's refusal of an option whose value it read as another option.
+_NO_VALUE = re.compile(r"argument (\S+): expected (?:one|at least one) argument")
+
+
 class OneLineParser(argparse.ArgumentParser):
     """An `ArgumentParser` whose usage errors are one line, `error: OPTION: what is wrong; see
-    --help`, with status 2, like every other user error (argparse prints the usage first)."""
+    --help`, with status 2, like every other user error (argparse prints the usage first).
+
+    Attributes:
+        argv: the command line being parsed, where an error quotes the value it is about.
+    """
+
+    argv: list[str] = []
 
     def error(self, message: str) -> NoReturn:
+        message = self.option_like_value(message) or message
         message = message.removeprefix("argument ").replace("\n", " ")
         self.exit(2, f"error: {message}; see `{self.prog} --help`\n")
+
+    def option_like_value(self, message: str) -> str | None:
+        """For `--shard -1/2` or `--margin -1e3`, which argparse refuses as an option without
+        its value (a value starting with `-` reads as an option unless it is a plain negative
+        number): the message naming that value and how to give it; None for any other error."""
+        match = _NO_VALUE.fullmatch(message)
+        if match is None:
+            return None
+        names = match[1].split("/")
+        options = self._option_string_actions
+        for option, value in zip(self.argv, self.argv[1:], strict=False):
+            named = option in names or (
+                option.startswith("--")
+                and len(option) > 2
+                and any(n.startswith(option) for n in names)
+            )
+            # Another option of this command after it: the value is missing, as argparse says.
+            known = value.partition("=")[0] in options or (
+                value.startswith("--") and any(o.startswith(value) for o in options)
+            )
+            if named and value.startswith("-") and len(value) > 1 and not known:
+                return (
+                    f"{match[1]}: the value {value!r} starts with '-' and reads as an option; "
+                    f"write {names[-1]}={value} to give it as the value"
+                )
+        return None
 
 
 def build_parser(argv: list[str]) -> argparse.ArgumentParser:
     """The parser, with the sub-parser of the command named in `argv` configured."""
     parser = OneLineParser(prog="sparsekit", description=__doc__.splitlines()[0])
+    parser.argv = argv
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (module, help_text) in COMMANDS.items():
         p = sub.add_parser(name, help=help_text, description=help_text)
+        p.argv = argv
         if name in argv:
             importlib.import_module(module).configure(p)
     return parser

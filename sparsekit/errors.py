@@ -68,6 +68,28 @@ def check_out_folder(out: Path) -> None:
     check_below_folder(out, "a folder for --out")
 
 
+def check_out_paths(
+    out: Path, what: str, files: tuple[str, ...] = (), folders: tuple[str, ...] = ()
+) -> None:
+    """Nothing in `out` stands where `what` (e.g. "a run") writes: no folder at one of its
+    `files`, no file at one of its `folders` (paths relative to `out`). Checked before any
+    work, so that a long run does not end in a traceback when it writes its results."""
+    for name in folders:
+        if (out / name).exists() and not (out / name).is_dir():
+            raise UserError(
+                f"is a file where {what} makes its {Path(name).name} folder; move it away, or "
+                "give a new --out",
+                file=str(out / name),
+            )
+    for name in files:
+        if (out / name).is_dir():
+            raise UserError(
+                f"is a folder where {what} writes its {Path(name).name}; move it away, or give a "
+                "new --out",
+                file=str(out / name),
+            )
+
+
 def check_below_folder(path: Path, what: str) -> None:
     """`path` can be created: its nearest existing ancestor is a folder, not a file."""
     above = next((p for p in path.absolute().parents if p.exists()), None)

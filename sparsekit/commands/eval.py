@@ -7,8 +7,9 @@ from pathlib import Path
 
 from sparsekit.commands.check import add_set_option
 from sparsekit.commands.writable import check_writable
-from sparsekit.errors import check_out_folder
+from sparsekit.errors import check_out_folder, check_out_paths
 from sparsekit.recipe import load_recipe
+from sparsekit.train.config import EVAL_FILES
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -25,6 +26,7 @@ def run(args: argparse.Namespace) -> int:
     recipe = load_recipe(args.recipe, args.overrides)
     check_out_folder(args.out)
     check_writable(args.out)
+    check_out_paths(args.out, "the evaluation", files=EVAL_FILES)
     summary = evaluate(recipe, args.checkpoint, args.out)
     remove_stale_temps(args.out)  # what an earlier eval killed mid-write left beside its files
     print(" ".join(f"{k} {summary[k]:.4f}" for k in ("mAP", "NDS", "mAP_RA", "NDS_RA", "NDS_RM")))

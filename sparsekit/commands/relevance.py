@@ -22,6 +22,9 @@ from sparsekit.recipe import atomic_write_text, load_recipe
 from sparsekit.recipe.schema import atomic_target
 from sparsekit.train.checkpoint import remove_stale_temps
 
+# The files written into --out, summary.json last.
+FILES = ("labels.json", "distances.npy", "cdf.png", "summary.json")
+
 
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("recipe", metavar="RECIPE")
@@ -42,7 +45,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from sparsekit.data.config import MAX_METRES
     from sparsekit.data.loader import load_split
-    from sparsekit.errors import UserError, check_out_folder
+    from sparsekit.errors import UserError, check_out_folder, check_out_paths
     from sparsekit.eval.relevance import (
         D_MIN,
         choose_margin,
@@ -67,6 +70,7 @@ def run(args: argparse.Namespace) -> int:
     recipe = load_recipe(args.recipe, args.overrides)
     check_out_folder(args.out)
     check_writable(args.out)
+    check_out_paths(args.out, "relevance", files=FILES)
     scenes = load_split(recipe.data, args.split)
     per_sample: dict[str, np.ndarray] = {}
     for scene in progress_bar(iterable=scenes, desc=f"relevance {args.split}", unit="scene"):

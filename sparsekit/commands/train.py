@@ -7,14 +7,13 @@ from pathlib import Path
 
 from sparsekit.commands.check import add_set_option
 from sparsekit.commands.writable import check_writable
-from sparsekit.errors import UserError, check_out_folder
+from sparsekit.errors import UserError, check_out_folder, check_out_paths
 from sparsekit.recipe import load_recipe
 from sparsekit.recipe.load import recipe_files
+from sparsekit.train.config import RUN_FILES
 
 # What a finished or interrupted run leaves that a fresh start would overwrite.
 TRAINED = ("last.pt", "final.pt")
-# The files a run writes into its folder.
-RUN_FILES = ("recipe.toml", "metrics.jsonl", *TRAINED)
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -44,12 +43,7 @@ def check_out(out: Path, resume: bool) -> None:
     that holds trained weights without --resume."""
     check_out_folder(out)
     check_writable(out)
-    for name in RUN_FILES:
-        if (out / name).is_dir():
-            raise UserError(
-                f"is a folder where a run writes its {name}; move it away, or give a new --out",
-                file=str(out / name),
-            )
+    check_out_paths(out, "a run", files=RUN_FILES)
     found = [name for name in TRAINED if (out / name).is_file()]
     if found and not resume:
         raise UserError(

@@ -36,6 +36,11 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(
             f"{args.scale} is negative; use 0 (automatic) or a factor >= 1", key="--scale"
         )
+    if args.sample < 0:  # the split's size is known once its scenes are loaded; no size is < 0
+        raise UserError(
+            f"{args.sample} is negative; use a position in the validation split, 0 or more",
+            key="--sample",
+        )
     if not 0 <= args.score <= 1:
         raise UserError(f"{args.score} is not a score; use one in [0, 1], e.g. 0.3", key="--score")
     check_out_folder(args.out)

@@ -22,19 +22,21 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from sparsekit.errors import UserError, check_out_folder
+from sparsekit.errors import UserError, check_out_folder, check_out_paths
 from sparsekit.grid.expand import Grid, Run, anonymous, shard_runs
 from sparsekit.grid.results import RESULTS, append_result, cut_torn_tail, read_results
 from sparsekit.grid.spec import PRETRAIN_DIR, BenchSpec
 from sparsekit.progress import progress_bar
 from sparsekit.recipe import Recipe, atomic_write_text
-from sparsekit.train.config import CHECKPOINT_KEYS
+from sparsekit.train.config import CHECKPOINT_KEYS, EVAL_FILES, RUN_FILES
 from sparsekit.train.lock import hold_folder
 
 METRICS = ("mAP", "NDS", "mAP_RA", "NDS_RA", "mAP_RM", "NDS_RM", "mkr", "token_recall",
            "query_keep")  # fmt: skip
 RUNS_DIR = "runs"
 LAST, FINAL = "last.pt", "final.pt"
+# What a grid (or a merge) writes into OUT: its results and the tables made of them.
+TABLES = (RESULTS, "results.csv", "results.md", "frontier.png")
 
 
 @dataclass
@@ -57,7 +59,8 @@ class GridOptions:
 
 
 def check_out(out: Path, resume: bool) -> None:
-    """Refuse to write a fresh grid over an existing one, or into a file."""
+    """Refuse to write a fresh grid over an existing one, or into a file (or into a folder
+    that holds a folder where the tables go)."""
     check_out_folder(out)
     if not resume and out.exists() and any(out.iterdir()):
         raise UserError(
@@ -65,6 +68,25 @@ def check_out(out: Path, resume: bool) -> None:
             "a new --out",
             file=str(out),
         )
+    check_out_paths(out, "a grid", files=TABLES)
+
+
+def check_run_paths(out: Path, runs: list[Run], pretrain: bool, nproc: int) -> None:
+    """Nothing in OUT stands where the pending `runs` (and the pre-training, if it is to be
+    trained) write, before the first of them starts: a folder at a file's place, or a file at
+    a folder's, would otherwise end the grid in a traceback when its turn came."""
+    trained = RUN_FILES + (("run.toml",) if nproc > 1 else ())
+    folders = [RUNS_DIR]
+    files = ["grid.toml"]
+    if pretrain:
+        folders.append(PRETRAIN_DIR)
+        files += [f"{PRETRAIN_DIR}/{name}" for name in trained]
+    for run in runs:
+        folder = f"{RUNS_DIR}/{run.id}"
+        folders += [folder, f"{folder}/eval"]
+        files += [f"{folder}/{name}" for name in trained]
+        files += [f"{folder}/eval/{name}" for name in EVAL_FILES]
+    check_out_paths(out, "a grid", files=tuple(files), folders=tuple(folders))
 
 
 def run_grid(
@@ -88,6 +110,8 @@ def run_grid(
         check_same_grid(grid.name, done, results)
         check_finished_match(runs, done, results)
         pending = [r for r in runs if r.id not in done]
+        nproc = options.nproc or grid.spec.launch.nproc_per_node
+        check_run_paths(out, pending, bool(pending) and grid.pretrain_checkpoint is None, nproc)
         finished = len(runs) - len(pending)
         if finished and options.progress:  # what --resume found, before anything runs
             todo = ", ".join(r.id for r in pending) or "nothing"
@@ -105,7 +129,6 @@ def run_grid(
         remove_stale_temps_of_grid(out)
         atomic_write_text(out / "grid.toml", grid.path.read_text(encoding="utf-8"))
         cut_torn_tail(results)
-        nproc = options.nproc or grid.spec.launch.nproc_per_node
         init = pretrained_checkpoint(grid, out, nproc) if pending else None
         bar = progress_bar(
             total=len(runs),

@@ -201,6 +201,10 @@ def check_spec(spec: GridSpec, file: str) -> None:
         check_seed(seed, file=file, key=f"seeds[{i}]")
     if len(set(spec.seeds)) != len(spec.seeds):
         raise UserError(f"{spec.seeds} repeats a seed; give each once", file=file, key="seeds")
+    if len(set(spec.bench.seeds)) != len(spec.bench.seeds):  # [0, 0] for [0, 1]: one timed
+        raise UserError(
+            f"{spec.bench.seeds} repeats a seed; give each once", file=file, key="bench.seeds"
+        )
     unknown = sorted(set(spec.bench.seeds) - set(spec.seeds))
     if unknown:
         raise UserError(

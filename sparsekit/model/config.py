@@ -106,6 +106,13 @@ class DecoderConfig:
             raise ValueError(f"dim: {self.dim} is odd; the 3D sine embedding needs an even width")
         if not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"dropout: {self.dropout} is outside [0, 1)")
+        if abs(self.offset_scale) > MAX_METRES:
+            # The ring is a float32 bias: beyond float32 it is infinite, and any ring far
+            # beyond the map samples nothing (the first step's gradients were NaN).
+            raise ValueError(
+                f"offset_scale: {self.offset_scale} is beyond any map; give metres of at most "
+                f"{MAX_METRES:,.0f}, e.g. 1.0"
+            )
 
 
 # DETR3D's L1 weights of the encoded box: velocity at a fifth.
@@ -272,6 +279,14 @@ class DetectorConfig:
             raise ValueError(
                 f"fpn_scales: {list(self.fpn_scales)} must be powers of two, e.g. [2, 1, 0.5]"
             )
+        if min(self.fpn_scales) < 1 / SIZE_MAX:
+            # A level is the stride-16 map pooled by 1 / scale: below 2^-1023 that factor is
+            # no float, and far above it every level is one cell already.
+            raise ValueError(
+                f"fpn_scales: {list(self.fpn_scales)} has a level {min(self.fpn_scales):g} "
+                f"coarser than any token grid; use scales of at least 1/{SIZE_MAX:,} "
+                "(2^-16), e.g. [2, 1, 0.5]"
+            )
         if any(abs(v) > MAX_METRES for v in self.pc_range):
             raise ValueError(
                 f"pc_range: {list(self.pc_range)} has a bound beyond any map; give metres of "
@@ -292,9 +307,9 @@ class DetectorConfig:
         self.loss.validate()
         # An upsampling level halves the ViT's width at each doubling of the resolution.
         up = max(self.fpn_scales)
-        if up > 1 and self.vit.dim % round(up):
+        if up > 1 and (up > SIZE_MAX or self.vit.dim % round(up)):
             raise ValueError(
-                f"fpn_scales: {list(self.fpn_scales)} upsamples by {round(up)}, halving "
+                f"fpn_scales: {list(self.fpn_scales)} upsamples by {up:g}, halving "
                 f"vit.dim {self.vit.dim} at each doubling; use scales up to "
                 f"{self.vit.dim & -self.vit.dim} (the largest power of two dividing vit.dim)"
             )

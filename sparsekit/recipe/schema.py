@@ -120,6 +120,7 @@ def recipe_from_table(data: dict[str, Any], *, file: str) -> Recipe:
                 cls, data_table if key == "data" else tables.get(key, {}), file=file, prefix=key
             )
     check_consistency(values["model"], values["data"], file=file)
+    check_version_name(values["data"].nuscenes_version, file=file)
     check_sites(values["strategy"], values["model"], file=file)
     check_seed(values.get("seed", 0), file=file, key="seed")
     check_seed(values["data"].seed, file=file, key="data.seed")
@@ -174,6 +175,19 @@ def check_consistency(model: DetectorConfig, data: DataConfig, *, file: str) -> 
             f"{list(model.image_size)}; set both to the same size",
             file=file,
             key="data.image_height/image_width",
+        )
+
+
+def check_version_name(version: str, *, file: str) -> None:
+    """`data.nuscenes_version` names one folder inside `nuscenes_root`, as the devkit joins it:
+    an absolute path replaced the root (`/etc` read /etc), and `..` or `a/b` put the table folder
+    elsewhere, with the images then looked for beside it."""
+    if version in ("", ".", "..") or "/" in version or os.sep in version:
+        raise UserError(
+            f"{version!r} is not a table folder name; give the name of the folder inside "
+            "data.nuscenes_root that holds the tables, e.g. v1.0-mini or v1.0-trainval",
+            file=file,
+            key="data.nuscenes_version",
         )
 
 

@@ -9,6 +9,9 @@ from pathlib import Path
 PROCESS_MAX = 1024
 # The keys naming a checkpoint file, relative to the recipe file that sets them.
 CHECKPOINT_KEYS = ("init", "backbone_init")
+# The files `sparsekit train` writes into a run folder, and `sparsekit eval` into its --out.
+RUN_FILES = ("recipe.toml", "metrics.jsonl", "last.pt", "final.pt")
+EVAL_FILES = ("eval.json", "predictions.json", "gt.json")
 
 
 @dataclass
@@ -82,6 +85,16 @@ class TrainConfig:
         ):
             if getattr(self, key) < 0:
                 raise ValueError(f"{key}: {getattr(self, key)} is negative; use 0 or more")
+        if self.weight_decay > 1 and self.lr * self.weight_decay > 1:
+            # AdamW scales every decayed weight by 1 - lr * weight_decay a step: past 1 that
+            # overshoots zero (past 2 it grows the weights without bound), which the run only
+            # showed as weights gone infinite, blamed on train.lr. With a decay of at most 1,
+            # only an lr above 1 gets there: the lr's mistake, which training names.
+            raise ValueError(
+                f"weight_decay: {self.weight_decay:g} at lr {self.lr:g} scales the weights by "
+                f"1 - lr * weight_decay = {1 - self.lr * self.weight_decay:g} a step, which does "
+                "not decay them; keep lr * weight_decay at most 1, e.g. weight_decay = 0.01"
+            )
         for key in CHECKPOINT_KEYS:
             path = getattr(self, key)
             if not path.startswith("~"):

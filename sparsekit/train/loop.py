@@ -215,6 +215,29 @@ class Trainer:
             key="weights",
         )
 
+    def loss_diverged(self, losses: dict[str, torch.Tensor]) -> TrainingDiverged:
+        """The error for a loss that is not finite, naming the first term that is not. At step
+        0 no update has been made yet, so no learning rate is to blame: a loss weight so large
+        that the weighted term overflows float32 (`model.loss.cls_weight = 1e300`) is."""
+        bad = next(
+            (k for k, v in losses.items() if k != "loss" and not torch.isfinite(v).all()), None
+        )
+        term = f" (its term {bad} is {losses[bad].item()})" if bad is not None else ""
+        why, remedy = "", "lower train.lr or enable train.grad_clip"
+        if self.position.step == 0:
+            why = ", before any update (so not from train.lr)"
+            what = "that loss" if bad is not None else "the losses"
+            remedy = (
+                f"lower the weight of {what} ([model.loss] or the strategy's), or look for "
+                "values in the data that are not finite"
+            )
+        return TrainingDiverged(
+            f"loss is {losses['loss'].item()} at step {self.position.step}{term}{why}; "
+            f"{self.kept()}; {remedy}",
+            file=str(self.out),
+            key="loss",
+        )
+
     def log(self, record: dict[str, Any]) -> None:
         if self.world.main:
             with open(self.out / "metrics.jsonl", "a", encoding="utf-8") as f:
@@ -248,12 +271,7 @@ class Trainer:
             raise
         loss = losses["loss"]
         if not torch.isfinite(all_mean(loss, self.world)):
-            raise TrainingDiverged(
-                f"loss is {loss.item()} at step {self.position.step}; {self.kept()}; lower "
-                "train.lr or enable train.grad_clip",
-                file=str(self.out),
-                key="loss",
-            )
+            raise self.loss_diverged(losses)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         # The norm before clipping, logged either way (max_norm inf only measures it).
