@@ -116,4 +116,19 @@ def write_ground_truth(
     from sparsekit.eval import write_gt
 
     results, poses = ground_truth_results(scenes, with_relevance=with_relevance, margin=margin)
-    return write_gt(path, results, poses, meta={"scenes": [s.name for s in scenes]})
+    meta = {"scenes": [s.name for s in scenes]}
+    return write_gt(path, results, poses, meta=meta, bike_racks=bike_racks(scenes))
+
+
+def bike_racks(scenes: list[SceneRecord]) -> dict[str, list[dict]] | None:
+    """The bicycle racks of every keyframe that has one, by sample token (the ground-truth
+    file's `bike_racks`), or None where no scene carries racks (the synthetic world)."""
+    if all(scene.bike_racks is None for scene in scenes):
+        return None
+    return {
+        token: racks
+        for scene in scenes
+        if scene.bike_racks is not None
+        for token, racks in zip(scene.sample_tokens, scene.bike_racks, strict=True)
+        if racks
+    }

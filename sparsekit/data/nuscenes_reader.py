@@ -47,6 +47,7 @@ REQUIRED = (
     "scene",
     "sensor",
 )
+RACK = "static_object.bicycle_rack"  # the devkit leaves bicycles and motorcycles in one out
 MAX_VELOCITY_GAP = 1.5  # seconds, as in the devkit's box_velocity
 # Below this |cos| of the ego's tilt (its z axis all but level) the ground-plane block of its
 # rotation is all but singular: headings and velocities then take its transpose.
@@ -538,7 +539,8 @@ def _check_image(image: Path, sd: dict[str, Any], *, key: str) -> None:
         )
 
 
-def _category_class(t: Tables, instance_token: str, referrer: str) -> int | None:
+def _category(t: Tables, instance_token: str, referrer: str) -> str:
+    """The nuScenes category name of an instance (refused unless it is a v1.0 one)."""
     inst = t.get("instance", instance_token, referrer=referrer)
     referrer = f"instance {instance_token}.category_token"
     cat = t.get("category", inst["category_token"], referrer=referrer)
@@ -549,8 +551,31 @@ def _category_class(t: Tables, instance_token: str, referrer: str) -> int | None
             file=t.path("category"),
             key=f"category {cat['token']}",
         )
-    name = CATEGORY_TO_CLASS[cat["name"]]
-    return None if name is None else DETECTION_CLASSES.index(name)
+    return cat["name"]
+
+
+def _rack(t: Tables, ann: dict[str, Any]) -> dict[str, list[float]]:
+    """A `static_object.bicycle_rack` annotation as the ground-truth file's `bike_racks` entry
+    (global translation, size [w, l, h], rotation [w, x, y, z], as the table holds them)."""
+    key = f"sample_annotation {ann['token']}"
+    out = {}
+    for field, n in (("translation", 3), ("size", 3), ("rotation", 4)):
+        value = np.asarray(ann.get(field), dtype=np.float64)
+        if value.shape != (n,) or not np.isfinite(value).all():
+            raise UserError(
+                f"got {ann.get(field)!r}; a bicycle rack's {field} is {n} finite numbers",
+                file=t.path("sample_annotation"),
+                key=f"{key}.{field}",
+            )
+        out[field] = value.tolist()
+    if min(out["size"]) <= 0 or not any(out["rotation"]):
+        raise UserError(
+            f"got size {out['size']} and rotation {out['rotation']}; a bicycle rack needs a "
+            "positive size and a non-zero quaternion [w, x, y, z]",
+            file=t.path("sample_annotation"),
+            key=key,
+        )
+    return out
 
 
 def scene_samples(t: Tables, scene: dict[str, Any]) -> list[dict[str, Any]]:
@@ -674,6 +699,7 @@ def read_scene(
     attr_name = {a["token"]: a["name"] for a in t.rows["attribute"]}
     poses, intrinsics, extrinsics, paths = [], [], [], []
     frames: list[dict[str, list]] = []
+    bike_racks: list[list[dict[str, list[float]]]] = []
     for s in samples:
         data = keyframes.get(s["token"], {})
         missing = [c for c in cameras if c not in data]
@@ -732,11 +758,15 @@ def read_scene(
                 "future",
             )
         }
+        racks: list[dict[str, list[float]]] = []
         for ann in anns_of.get(s["token"], []):
             key = f"sample_annotation {ann['token']}"
-            label = _category_class(t, ann["instance_token"], f"{key}.instance_token")
-            if label is None:
+            category = _category(t, ann["instance_token"], f"{key}.instance_token")
+            if category == RACK:
+                racks.append(_rack(t, ann))
+            if CATEGORY_TO_CLASS[category] is None:
                 continue
+            label = DETECTION_CLASSES.index(CATEGORY_TO_CLASS[category])
             box, world_from_box = _box(t, ann, ego, ego_inv)
             box[7:9] = ground @ _velocity(t, ann)[:2]
             tokens = ann.get("attribute_tokens", [])
@@ -773,6 +803,7 @@ def read_scene(
             rows["global"].append(world_from_box)
             rows["future"].append(ann.get("future"))
         frames.append(rows)
+        bike_racks.append(racks)
     ego_poses = np.stack(poses)
     futures, ego_future = _futures(frames, ego_poses, [s.get("ego_future") for s in samples])
     return SceneRecord(
@@ -795,6 +826,7 @@ def read_scene(
         ego_future=ego_future,
         instance_tokens=[[a for a, _ in r["tokens"]] for r in frames],
         annotation_tokens=[[b for _, b in r["tokens"]] for r in frames],
+        bike_racks=bike_racks,
     )
 
 

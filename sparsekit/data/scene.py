@@ -51,6 +51,10 @@ class SceneRecord:
         ego_future: `[F, 11, 3]` float32 the ego's own future poses, likewise.
         instance_tokens: per frame `[M]` instance tokens (nuScenes), or empty lists.
         annotation_tokens: per frame `[M]` sample_annotation tokens (nuScenes), or empty lists.
+        bike_racks: per frame the `static_object.bicycle_rack` annotations (nuScenes), each
+            `{"translation", "size", "rotation"}` in the global frame as the table has it: the
+            devkit evaluates no bicycle or motorcycle whose centre lies inside one. None where
+            the source has none (the synthetic world).
     """
 
     name: str
@@ -72,6 +76,7 @@ class SceneRecord:
     ego_future: np.ndarray
     instance_tokens: list[list[str]] | None = None
     annotation_tokens: list[list[str]] | None = None
+    bike_racks: list[list[dict[str, list[float]]]] | None = None
 
     def __len__(self) -> int:
         return len(self.sample_tokens)

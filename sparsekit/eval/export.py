@@ -156,10 +156,16 @@ def write_gt(
     results: Mapping[str, list[dict]],
     global_from_ego: Mapping[str, np.ndarray],
     meta: Mapping | None = None,
+    bike_racks: Mapping[str, list[dict]] | None = None,
 ) -> Path:
-    """Write a ground-truth file: boxes per sample and each sample's ego pose (4x4)."""
+    """Write a ground-truth file: boxes per sample, each sample's ego pose (4x4) and, where
+    given, the samples' bicycle racks (`{"translation", "size", "rotation"}`, global; samples
+    without one are left out)."""
     poses = {t: ego_pose_entry(global_from_ego[t]) for t in results}
-    return _write(path, {"meta": dict(meta or {}), "results": dict(results), "ego_poses": poses})
+    data = {"meta": dict(meta or {}), "results": dict(results), "ego_poses": poses}
+    if bike_racks is not None:
+        data["bike_racks"] = {t: list(r) for t, r in bike_racks.items() if r and t in results}
+    return _write(path, data)
 
 
 def _write(path: str | Path, obj: dict) -> Path:

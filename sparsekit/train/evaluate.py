@@ -10,7 +10,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from sparsekit.data.loader import val_loader
+from sparsekit.data.ground_truth import bike_racks
+from sparsekit.data.loader import load_split, val_loader
 from sparsekit.eval.export import gt_boxes, write_gt, write_submission
 from sparsekit.eval.nuscenes_r import evaluate_all
 from sparsekit.eval.relevance import sample_relevance
@@ -72,7 +73,8 @@ def evaluate(recipe: Recipe, checkpoint: Path, out: Path, progress: bool = True)
     recall = TokenRecall()
     generator = torch.Generator().manual_seed(recipe.seed)
     start = time.monotonic()
-    loader = val_loader(recipe.data)
+    scenes = load_split(recipe.data, "val")
+    loader = val_loader(recipe.data, scenes=scenes)
     with torch.inference_mode():
         # Piped, an evaluation under a minute prints no bar: stderr keeps to warnings and errors.
         frames = progress_bar(
@@ -107,7 +109,7 @@ def evaluate(recipe: Recipe, checkpoint: Path, out: Path, progress: bool = True)
     # written leaves none, not one that reads as this evaluation's.
     (out / "eval.json").unlink(missing_ok=True)
     pred_path = write_submission(out / "predictions.json", results)
-    gt_path = write_gt(out / "gt.json", truth, poses)
+    gt_path = write_gt(out / "gt.json", truth, poses, bike_racks=bike_racks(scenes))
     metrics = evaluate_all(gt_path, pred_path)
     summary = {key: metrics[key] for key in ("mAP", "NDS", "mAP_RA", "NDS_RA", "mAP_RM", "NDS_RM")}
     summary.update(
