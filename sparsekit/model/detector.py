@@ -133,6 +133,7 @@ class Detector(nn.Module):
             dec, cfg.fpn_dim, cfg.views, len(cfg.fpn_scales), self.num_classes, cfg.pc_range
         )
         # Anchors and the first frame's stand-ins for propagated queries, normalised to the range.
+        # Both are trained (StreamPETR freezes its pseudo reference points at their random start).
         self.anchors = nn.Parameter(torch.rand(dec.num_init_queries, 3))
         self.pseudo_anchors = nn.Parameter(torch.rand(dec.num_propagated, 3))
         self.query_init = PointEmbedding(dec.dim)

@@ -64,10 +64,15 @@ def hungarian_match(
     if target.labels.numel() == 0:
         empty = torch.zeros(0, dtype=torch.long, device=logits.device)
         return empty, empty
+    # As StreamPETR's assigner: both sides scaled by the code weights before the L1 cost, so
+    # that the matching weighs the coordinates as the regression loss does.
+    weights = boxes.new_tensor(cfg.code_weights[:MATCH_DIMS], dtype=torch.float32)
     cost = cfg.match_cls * focal_cost(
         logits.float(), target.labels, cfg.focal_alpha, cfg.focal_gamma
     ) + cfg.match_l1 * torch.cdist(
-        boxes[:, :MATCH_DIMS].float(), target.boxes[:, :MATCH_DIMS].float(), p=1
+        boxes[:, :MATCH_DIMS].float() * weights,
+        target.boxes[:, :MATCH_DIMS].float() * weights,
+        p=1,
     )
     rows, cols = linear_sum_assignment(cost.cpu().numpy())
     device = logits.device
@@ -75,8 +80,13 @@ def hungarian_match(
 
 
 def _weighted_l1(pred: Tensor, target: Tensor, cfg: LossConfig) -> Tensor:
-    weights = pred.new_tensor(cfg.code_weights)
-    return ((pred - target).abs() * weights).sum()
+    """Code-weighted L1 summed over boxes; a target coordinate that is not finite (a nuScenes
+    velocity the devkit cannot derive is NaN) adds nothing, and no gradient. StreamPETR leaves
+    such a box out of the regression altogether; here its centre, size and heading still count.
+    """
+    known = torch.isfinite(target)
+    weights = pred.new_tensor(cfg.code_weights) * known
+    return ((pred - torch.where(known, target, 0.0)).abs() * weights).sum()
 
 
 def set_loss(
@@ -119,8 +129,9 @@ def denoise_queries(
 
     Each of `groups` copies of every target gets its centre moved by up to `noise` half-sizes
     per axis; a copy moved further than `DN_SPLIT` (in half-sizes) must predict background.
-    Samples are padded to the same count. With a `budget` (StreamPETR: the number of
-    matching queries), crowded scenes get fewer groups, at least one.
+    Samples are padded to the same count. With a `budget` (the number of matching queries),
+    crowded scenes get fewer groups, at least one; StreamPETR's head computes such a count but
+    its release repeats all of its groups whatever the scene.
 
     Returns:
         None without targets; else metric reference points `[B, E, 3]`, labels `[B, E]`
@@ -162,7 +173,10 @@ def denoise_queries(
 def denoise_loss(
     logits: Tensor, boxes: Tensor, labels: Tensor, target_boxes: Tensor, cfg: LossConfig
 ) -> dict[str, Tensor]:
-    """Losses of denoising queries with known targets.
+    """Losses of denoising queries with known targets: focal over the real ones, L1 over the
+    positives only (a query noised past `DN_SPLIT` learns to call its place background, not to
+    regress a box it is not on; StreamPETR's release regresses the negatives too, towards the
+    box they were noised from).
 
     Args:
         logits: `[B, E, K]`; boxes: `[B, E, 10]`.

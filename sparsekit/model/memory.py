@@ -11,6 +11,14 @@ own motion to its motion-aware layer norm (`MotionNorm` here, which reads the sa
 elapsed time); moving them forward by the predicted velocity as well is this detector's
 choice, and reaches the strategies that read the memory (ToC3D's history queries, SToRe3D's
 propagated queries).
+
+Lighter than StreamPETR, and so less temporal signal for the decoder to learn velocity from:
+`MotionNorm` is one linear map of the raw `[vx, vy, dt]` onto the embeddings' scale and shift,
+where StreamPETR's MLN is an MLP over a sine encoding of velocity, elapsed time and the relative
+ego pose that modulates the positional embedding as well; and no time embedding is added to the
+memory's or the current queries' positions (StreamPETR adds one of each entry's elapsed time).
+The decoder's iterative refinement then re-derives a propagated query's position from its
+refined centre, so after the first layer nothing marks where it came from.
 """
 
 from __future__ import annotations
