@@ -17,6 +17,8 @@ CENTER = slice(0, 3)
 LOG_SIZE = slice(3, 6)
 SIN, COS = 6, 7
 VELOCITY = slice(8, 10)
+# Decoded sizes stay within e^-20 (2e-9 m) and e^6 (403 m).
+MIN_LOG_SIZE, MAX_LOG_SIZE = -20.0, 6.0
 
 
 def inverse_sigmoid(x: Tensor, eps: float = 1e-5) -> Tensor:
@@ -48,8 +50,9 @@ def encode_boxes(boxes: Tensor) -> Tensor:
 def decode_boxes(encoded: Tensor) -> Tensor:
     """The regression layout `[..., 10]` back to boxes `[..., 9]`."""
     yaw = torch.atan2(encoded[..., SIN], encoded[..., COS]).unsqueeze(-1)
-    # Sizes are clamped so an untrained head cannot emit overflowing boxes.
-    size = encoded[..., LOG_SIZE].clamp(max=6.0).exp()
+    # Sizes are clamped so that an untrained head can emit neither overflowing boxes nor ones
+    # of size 0 (below about e^-103 a float32 exp is 0, which no box file accepts).
+    size = encoded[..., LOG_SIZE].clamp(min=MIN_LOG_SIZE, max=MAX_LOG_SIZE).exp()
     return torch.cat([encoded[..., CENTER], size, yaw, encoded[..., VELOCITY]], -1)
 
 
