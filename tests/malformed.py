@@ -66,6 +66,18 @@ def one_error_line(err: str) -> str:
     return lines[0]
 
 
+def usage_error(capsys, *args: str) -> str:
+    """The one error line of a command line argparse refuses (status 2), run in-process."""
+    import pytest
+
+    from sparsekit.cli import main
+
+    with pytest.raises(SystemExit) as stop:
+        main(list(args))
+    assert stop.value.code == 2
+    return one_error_line(capsys.readouterr().err)
+
+
 def refused(cli, *args: str) -> str:
     """The one error line of a command that must exit with 2."""
     code, _, err = cli(*args)

@@ -14,7 +14,15 @@ import json
 from pathlib import Path
 
 import pytest
-from malformed import BENCH, MICRO, RECORD, grid_file, one_error_line, refused, train_micro
+from malformed import (
+    BENCH,
+    MICRO,
+    RECORD,
+    grid_file,
+    refused,
+    train_micro,
+    usage_error,
+)
 
 
 def contents(folder: Path) -> dict[str, bytes | None]:
@@ -115,16 +123,6 @@ def test_a_merge_refuses_a_folder_where_it_writes_a_table_before_writing(cli, tm
 
 
 # --- option values that start with '-' ------------------------------------------------------
-
-
-def usage_error(capsys, *args: str) -> str:
-    """The one error line of a command line argparse refuses (status 2)."""
-    from sparsekit.cli import main
-
-    with pytest.raises(SystemExit) as stop:
-        main(list(args))
-    assert stop.value.code == 2
-    return one_error_line(capsys.readouterr().err)
 
 
 @pytest.mark.parametrize(

@@ -19,18 +19,8 @@ from malformed import (
     one_error_line,
     recipe,
     train_micro,
+    usage_error,
 )
-
-
-def usage_error(capsys, *args: str) -> str:
-    """Run a command line argparse refuses; returns its one error line (status 2)."""
-    from sparsekit.cli import main
-
-    with pytest.raises(SystemExit) as stop:
-        main(list(args))
-    assert stop.value.code == 2
-    return one_error_line(capsys.readouterr().err)
-
 
 # --- the command line itself ----------------------------------------------------------------
 
