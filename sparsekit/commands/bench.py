@@ -45,8 +45,6 @@ def run(args: argparse.Namespace) -> int:
 
     check_options(args)
     check_device(args.device)
-    if args.threads:
-        torch.set_num_threads(args.threads)
     recipes = [load_recipe(p, args.overrides) for p in args.recipes]
     for line in detector_differences(recipes):
         print(f"warning: {line}", file=sys.stderr)
@@ -59,6 +57,7 @@ def run(args: argparse.Namespace) -> int:
         checkpoint=args.checkpoint,
         device=args.device,
         progress=True,  # on stderr: --json's lines on stdout stay clean
+        threads=args.threads,  # set while measuring, restored after
     )
     if args.json:
         for row in rows:
