@@ -54,11 +54,13 @@ def run(args: argparse.Namespace) -> int:
             key="--scale",
         )
     sample = record_sample(recipe, checkpoint, args.sample)
-    remove_stale_temps(args.out)  # what an earlier viz killed mid-write left beside its pictures
     try:
         paths = write_figures(sample, args.out, score=args.score, scale=args.scale)
     except OSError as err:
         raise UserError(f"cannot write the pictures ({err})", file=str(args.out)) from None
     for path in paths:
+        # What an earlier viz killed mid-write left of this picture; only its own temporary
+        # files, as --out may be a run folder whose training is writing a checkpoint.
+        remove_stale_temps(args.out, path.name)
         print(f"wrote {path}")
     return 0

@@ -1,7 +1,9 @@
 """The bird's-eye view: query reference points per stage, boxes, the ego, relevant agents.
 
 matplotlib's Agg canvas, no pyplot (no global figure state). The ego frame is drawn with its
-+x (forward) pointing up and +y (left) to the left, as a driver sees the road ahead.
++x (forward) pointing up and +y (left) to the left, as a driver sees the road ahead: the plot's
+coordinates are the ego's (y, x), with the horizontal axis reversed, so that every tick reads
+the ego-frame coordinate in metres.
 """
 
 from __future__ import annotations
@@ -64,8 +66,8 @@ def _rgb(color: tuple[int, int, int]) -> tuple[float, float, float]:
 
 
 def _plot(xy: np.ndarray) -> np.ndarray:
-    """Ego (x, y) `[..., 2]` to plot coordinates: right = -y, up = +x."""
-    return np.stack([-xy[..., 1], xy[..., 0]], -1)
+    """Ego (x, y) `[..., 2]` to plot coordinates (y, x); the y axis runs right to left."""
+    return np.stack([xy[..., 1], xy[..., 0]], -1)
 
 
 def _draw_boxes(
@@ -83,14 +85,14 @@ def _draw_boxes(
 
 def _draw_panel(ax, panel: BevPanel, scene: BevScene) -> None:
     e = scene.extent
-    ax.set_xlim(-e, e)
+    ax.set_xlim(e, -e)  # +y (left) on the left
     ax.set_ylim(-e, e)
     ax.set_aspect("equal")
     ax.set_facecolor("#f4f4f4")
     ax.set_title(panel.title, fontsize=9)
     ax.tick_params(labelsize=7)
-    ax.set_xlabel("left  <-  y (m)  ->  right", fontsize=7)
-    ax.set_ylabel("x (m), forward", fontsize=7)
+    ax.set_xlabel("y (m), positive to the left", fontsize=7)
+    ax.set_ylabel("x (m), positive forward", fontsize=7)
     relevant = np.asarray(scene.relevant, dtype=bool)
     gt = np.asarray(scene.gt).reshape(-1, 9)
     _draw_boxes(ax, gt[~relevant], "black", "none", 0.8)
@@ -138,6 +140,25 @@ def legend_handles(cats: list[int]) -> list:
     return handles
 
 
+def bev_figure(
+    panels: list[BevPanel], scene: BevScene, title: str, panel_inches: float = 4.5, dpi: int = 100
+) -> Figure:
+    """The BEV figure, one panel per stage side by side, `1.25 * panel_inches` tall."""
+    n = max(1, len(panels))
+    fig = Figure(figsize=(n * panel_inches, 1.25 * panel_inches), dpi=dpi)
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(1, n, squeeze=False)[0]
+    for ax, panel in zip(axes, panels, strict=False):
+        _draw_panel(ax, panel, scene)
+    # Wrapped at the figure's edges: one panel is narrower than a run's name and sample.
+    fig.suptitle(title, fontsize=10, wrap=True)
+    present = sorted({int(c) for p in panels for c in np.unique(p.cats)})
+    fig.legend(handles=legend_handles(present), loc="lower center", ncol=min(8, 4 * n), fontsize=7,
+               frameon=False)  # fmt: skip
+    fig.subplots_adjust(left=0.12 / n, right=1 - 0.02 / n, top=0.78, bottom=0.14, wspace=0.25)
+    return fig
+
+
 def write_bev(
     path: Path,
     panels: list[BevPanel],
@@ -146,24 +167,14 @@ def write_bev(
     panel_inches: float = 4.5,
     dpi: int = 100,
 ) -> tuple[int, int]:
-    """Write the BEV figure, one panel per stage side by side; returns its (height, width) px.
+    """Write `bev_figure` to `path`; returns its (height, width) px.
 
     The size is fixed by `panel_inches` and `dpi` (no tight bounding box), so it is known
     before drawing: `(round(1.25 * panel_inches * dpi), round(len(panels) * panel_inches * dpi))`.
     """
     n = max(1, len(panels))
-    fig = Figure(figsize=(n * panel_inches, 1.25 * panel_inches), dpi=dpi)
-    FigureCanvasAgg(fig)
-    axes = fig.subplots(1, n, squeeze=False)[0]
-    for ax, panel in zip(axes, panels, strict=False):
-        _draw_panel(ax, panel, scene)
-    fig.suptitle(title, fontsize=10)
-    present = sorted({int(c) for p in panels for c in np.unique(p.cats)})
-    fig.legend(handles=legend_handles(present), loc="lower center", ncol=min(8, 4 * n), fontsize=7,
-               frameon=False)  # fmt: skip
-    fig.subplots_adjust(left=0.12 / n, right=1 - 0.02 / n, top=0.78, bottom=0.14, wspace=0.25)
-    atomic_save_figure(fig, path, dpi=dpi)
+    atomic_save_figure(bev_figure(panels, scene, title, panel_inches, dpi), path, dpi=dpi)
     return round(1.25 * panel_inches * dpi), round(n * panel_inches * dpi)
 
 
-__all__ = ["BevPanel", "BevScene", "legend_handles", "write_bev"]
+__all__ = ["BevPanel", "BevScene", "bev_figure", "legend_handles", "write_bev"]

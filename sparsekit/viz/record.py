@@ -44,6 +44,8 @@ class SiteRecord:
         ref: for query streams, every query's latest known reference point `[R, total, 3]`
             (active ones where this block anchors them, others where they were set aside);
             None for tokens.
+        after: original positions of the stream once the block has run `[R, M]` (a merge
+            buffer puts its merged items back there); None until the site's `exit`.
     """
 
     kind: SiteKind
@@ -51,6 +53,7 @@ class SiteRecord:
     index: np.ndarray
     total: int
     ref: np.ndarray | None = None
+    after: np.ndarray | None = None
 
     @property
     def name(self) -> str:
@@ -84,7 +87,8 @@ class PassRecord:
         sites = self.of_kind(kind)
         if not sites:
             return np.zeros((0, 0, 0), dtype=np.int8)
-        return categories([s.index for s in sites], sites[0].total)
+        after = [s.index if s.after is None else s.after for s in sites]
+        return categories([s.index for s in sites], sites[0].total, after)
 
     def stage_starts(self, kind: SiteKind) -> list[int]:
         """Positions (into `of_kind(kind)`) of the sites where a new active set begins."""
@@ -111,6 +115,14 @@ class PassRecord:
             self._known_ref[ctx.kind] = known
             ref = _numpy(known)
         self.sites.append(SiteRecord(ctx.kind, ctx.layer, _numpy(after.index), after.total, ref))
+
+    def add_exit(self, ctx: SiteContext, stream: Stream) -> None:
+        """Note the stream that leaves the block at site `ctx` (after the buffer's
+        `after_block`)."""
+        for site in reversed(self.sites):
+            if (site.kind, site.layer) == (ctx.kind, ctx.layer):
+                site.after = _numpy(stream.index)
+                return
 
     def add_final(self, ctx: SiteContext, stream: Stream) -> None:
         """Note the complete stream of a kind after `finish`."""
@@ -167,7 +179,10 @@ class RecordingStrategy(Strategy):
         return out
 
     def exit(self, stream: Stream, ctx: SiteContext, state: SparsityState) -> Stream:
-        return self.inner.exit(stream, ctx, state)
+        out = self.inner.exit(stream, ctx, state)
+        if self._record is not None:
+            self._record.add_exit(ctx, out)
+        return out
 
     def finish(self, stream: Stream, ctx: SiteContext, state: SparsityState) -> Stream:
         out = self.inner.finish(stream, ctx, state)

@@ -4,8 +4,10 @@ A strategy never says "this token is stored"; what the pictures need follows fro
 original positions each site's block processed. Over successive sites `0 .. S-1` of one kind,
 an item at site `s` is
 
-- **kept** if the block at `s` processes it and every earlier block did too;
-- **reactivated** if the block at `s` processes it but some earlier block did not;
+- **kept** if the block at `s` processes it and no earlier site set it aside;
+- **reactivated** if the block at `s` processes it but an earlier site set it aside (it was
+  missing from that site's stream once its block had run: stored, not merged, since a merge
+  buffer puts its merged items back after every block, as ToC3D does);
 - **stored** if the block at `s` does not process it but a later block does;
 - **dropped** if neither the block at `s` nor any later block processes it;
 - **merged** if the block at `s` does not process it but processes representatives (positions
@@ -45,27 +47,44 @@ def presence(active: Sequence[np.ndarray], total: int) -> np.ndarray:
     return out
 
 
-def categories(active: Sequence[np.ndarray], total: int) -> np.ndarray:
+def categories(
+    active: Sequence[np.ndarray], total: int, after: Sequence[np.ndarray] | None = None
+) -> np.ndarray:
     """The category of every original item at every site: `[S, R, total]` int8 (`KEPT`, ...).
 
     Args:
         active: per site, original positions of the active items `[R, N_s]`.
         total: items in the dense layout.
+        after: per site, original positions of the stream once its block has run `[R, M_s]`
+            (a merge buffer has put its merged items back by then, unless the next block
+            works on the same merge); None: unknown, and every item missing from a site's
+            active set counts as set aside there.
     """
     present = presence(active, total)
     if present.shape[0] == 0:
         return present.astype(np.int8)
-    merging = np.stack([(np.asarray(i) >= total).any(axis=1) for i in active])  # [S, R]
-    absent = ~present
-    # absent_before[s]: absent at some site < s; present_after[s]: present at some site > s.
+    merging = _merging(active, total)  # [S, R]
+    # Set aside: left out once a block has run, and not folded into a representative still
+    # in the stream (the merge goes on into the next block, which unmerges it).
+    if after is None:
+        set_aside = ~present
+    else:
+        set_aside = ~presence(after, total) & ~_merging(after, total)[..., None]
+    # absent_before[s]: left out of the stream after some site < s; present_after[s]:
+    # present at some site > s.
     absent_before = np.zeros_like(present)
-    absent_before[1:] = np.logical_or.accumulate(absent, axis=0)[:-1]
+    absent_before[1:] = np.logical_or.accumulate(set_aside, axis=0)[:-1]
     present_after = np.zeros_like(present)
     present_after[:-1] = np.logical_or.accumulate(present[::-1], axis=0)[::-1][1:]
     active_cat = np.where(absent_before, REACTIVATED, KEPT)
     inactive_cat = np.where(present_after, STORED, DROPPED)
     inactive_cat = np.where(merging[..., None], MERGED, inactive_cat)
     return np.where(present, active_cat, inactive_cat).astype(np.int8)
+
+
+def _merging(index: Sequence[np.ndarray], total: int) -> np.ndarray:
+    """`[S, R]`: whether each site's row holds representatives (positions past `total`)."""
+    return np.stack([(np.asarray(i) >= total).any(axis=1) for i in index])
 
 
 def stage_starts(active: Sequence[np.ndarray], total: int) -> list[int]:
