@@ -22,7 +22,13 @@ from sparsekit.model.config import DetectorConfig
 from sparsekit.model.decoder import Decoder, LayerOutput, MemoryKeys, PointEmbedding
 from sparsekit.model.deformable import Cameras
 from sparsekit.model.fpn import SimpleFeaturePyramid
-from sparsekit.model.losses import Targets, denoise_loss, denoise_queries, set_loss
+from sparsekit.model.losses import (
+    Targets,
+    denoise_loss,
+    denoise_queries,
+    mean_box_count,
+    set_loss,
+)
 from sparsekit.model.memory import MemoryState, MotionNorm, QueryMemory
 from sparsekit.model.postprocess import submission_boxes, top_boxes
 from sparsekit.model.proposals import (
@@ -389,7 +395,7 @@ class Detector(nn.Module):
         """
         masks = self.target_masks(batch)
         gt = self.targets(batch, masks)
-        num_gt = max(1.0, float(sum(len(t.labels) for t in gt)))
+        num_gt = mean_box_count(gt)  # averaged over the processes of a distributed run
         cfg = self.cfg.loss
         terms: dict[str, Tensor] = {}
         for i, layer in enumerate(out.layers[:-1]):

@@ -8,6 +8,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
+import torch.distributed as dist
 import torch.nn.functional as F
 from scipy.optimize import linear_sum_assignment
 from torch import Tensor
@@ -89,13 +90,29 @@ def _weighted_l1(pred: Tensor, target: Tensor, cfg: LossConfig) -> Tensor:
     return ((pred - torch.where(known, target, 0.0)).abs() * weights).sum()
 
 
+def mean_box_count(targets: list[Targets]) -> float:
+    """The normaliser of the set losses: this process's target boxes, averaged over the
+    processes of a distributed run, at least 1 (DETR's and mmdet's heads do the same). DDP
+    averages the processes' gradients, so each process dividing by the mean count makes that
+    average the gradient of the whole batch's loss over all its boxes, however they fall
+    between the processes; each dividing by its own count would weigh a box in a sparse
+    sample more than one in a crowded sample elsewhere."""
+    count = float(sum(len(t.labels) for t in targets))
+    if dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1:
+        device = targets[0].boxes.device if targets else torch.device("cpu")
+        total = torch.tensor([count], dtype=torch.float64, device=device)
+        dist.all_reduce(total)
+        count = float(total.item()) / dist.get_world_size()
+    return max(1.0, count)
+
+
 def set_loss(
     logits: Tensor, boxes: Tensor, targets: list[Targets], cfg: LossConfig, num_gt: float
 ) -> tuple[dict[str, Tensor], list[tuple[Tensor, Tensor]]]:
     """Weighted focal and L1 losses of one decoder layer's predictions `[B, N, K]`, `[B, N, 10]`.
 
-    Both are normalised by `num_gt`, the number of targets in the batch (at least 1), as
-    mmdet normalises by the number of positives.
+    Both are normalised by `num_gt`, the number of targets in the batch (at least 1;
+    `mean_box_count`, averaged over processes), as mmdet normalises by the number of positives.
 
     Returns:
         `{"cls", "l1"}` and, per sample, the matching (prediction indices, target indices).
@@ -202,6 +219,7 @@ __all__ = [
     "denoise_queries",
     "focal_cost",
     "hungarian_match",
+    "mean_box_count",
     "set_loss",
     "sigmoid_focal_loss",
 ]

@@ -70,3 +70,40 @@ def test_a_denoising_target_without_velocity_is_regressed_on_its_other_coordinat
     boxes[0, 0, 8] = 7.0  # any velocity: the target has none
     losses = denoise_loss(torch.zeros(1, 1, 10), boxes, torch.tensor([[2]]), target, cfg)
     assert math.isclose(float(losses["dn_l1"]), 0.25 * 2.0 * 1.0, rel_tol=1e-6)
+
+
+def _count_in_process(rank: int, init: str, counts: list[int], out: str) -> None:
+    import torch.distributed as dist
+
+    from sparsekit.model.losses import mean_box_count
+
+    dist.init_process_group("gloo", init_method=init, rank=rank, world_size=len(counts))
+    try:
+        targets = [
+            Targets(torch.zeros(counts[rank], dtype=torch.long), torch.zeros(counts[rank], 10))
+        ]
+        with open(f"{out}.{rank}", "w") as f:
+            f.write(repr(mean_box_count(targets)))
+    finally:
+        dist.destroy_process_group()
+
+
+def test_the_box_count_is_the_mean_over_the_processes_of_a_distributed_run(tmp_path) -> None:
+    """Processes holding 1 and 6 boxes both divide by 3.5: DDP's average of their gradients
+    is then the gradient of the 7 boxes' loss over 7 (DETR's `num_boxes`), where dividing by
+    1 and 6 would weigh the lone box six times the others."""
+    import torch.multiprocessing as mp
+
+    out = str(tmp_path / "count")
+    init = f"file://{tmp_path / 'store'}"
+    mp.spawn(_count_in_process, args=(init, [1, 6], out), nprocs=2, join=True)
+    assert [float((tmp_path / f"count.{r}").read_text()) for r in (0, 1)] == [3.5, 3.5]
+
+
+def test_alone_the_box_count_is_this_batchs_and_at_least_one() -> None:
+    from sparsekit.model.losses import mean_box_count
+
+    empty = Targets(torch.zeros(0, dtype=torch.long), torch.zeros(0, 10))
+    three = Targets(torch.zeros(3, dtype=torch.long), torch.zeros(3, 10))
+    assert mean_box_count([three, empty, three]) == 6.0
+    assert mean_box_count([empty]) == 1.0
