@@ -139,6 +139,7 @@ def merge(folders: list[Path], out: Path) -> int:
     with ExitStack() as held:
         if out.is_dir():  # before its results are read: a grid running there appends to them
             held.enter_context(hold_folder(out, "a grid or merge"))
+        had = (out / RESULTS).is_file() and out.resolve() not in {f.resolve() for f in folders}
         records = merged(folders, out)
         out.mkdir(parents=True, exist_ok=True)
         held.enter_context(hold_folder(out, "a grid or merge"))
@@ -146,7 +147,8 @@ def merge(folders: list[Path], out: Path) -> int:
         write_results(out / RESULTS, records)
         grid = next((str(r["grid"]) for r in records if r.get("grid")), out.name)
         print(
-            f"merged {len(records)} runs from {len(folders)} folders into {out / RESULTS}",
+            f"merged {len(records)} runs from {len(folders)} folders"
+            f"{' and the runs it held' if had else ''} into {out / RESULTS}",
             file=sys.stderr,
         )
         publish(records, out, grid)
