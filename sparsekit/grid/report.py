@@ -47,6 +47,7 @@ def run_values(record: dict[str, Any]) -> dict[str, float]:
         out["latency_ms"] = float(bench["latency_ms"]["total"])
         out["fps"] = 1000.0 / out["latency_ms"] if out["latency_ms"] > 0 else 0.0
         out["speedup"] = float(bench["speedup"])
+        out["dense_latency_ms"] = float(bench["dense_latency_ms"]["total"])
         out["gflops"] = float(bench["gflops"]["total"])
     return out
 

@@ -154,3 +154,38 @@ def test_runs_not_timed_leave_speed_cells_to_the_timed_seeds():
     line = table4(summarize(records)).splitlines()[3]
     assert line.endswith("| 500.0 | 2.00 | 1.50x |")
     assert "1 runs not timed (bench.seeds)." in markdown_report(records, "abl")
+
+
+def test_the_frontier_puts_each_run_at_the_mean_dense_latency_over_its_speed_up():
+    """Each run is timed beside dense in a bench call of its own. Seed 0 of a row ran at
+    750 ms beside a dense of 1,500 (2x), seed 1 at 125 ms beside 500 (4x), dense's own call at
+    1,000: raw latencies would mix the calls' loads; the common axis is the mean dense latency
+    (1,000 ms) over each speed-up."""
+    from sparsekit.grid.frontier import dense_latency, latencies
+    from sparsekit.grid.report import summarize
+
+    rows = summarize(
+        [
+            record("dense", 0, latency=1000.0, speedup=1.0, reference=True),
+            record(
+                "r",
+                0,
+                strategy={"name": "random", "tkr": 0.5},
+                row_index=1,
+                latency=750.0,
+                speedup=2.0,
+            ),
+            record(
+                "r",
+                1,
+                strategy={"name": "random", "tkr": 0.5},
+                row_index=1,
+                latency=125.0,
+                speedup=4.0,
+            ),
+        ]
+    )
+    reference = dense_latency(rows)
+    assert reference == (1000.0 + 1500.0 + 500.0) / 3
+    assert latencies(rows[1], reference) == [500.0, 250.0]
+    assert latencies(rows[0], reference) == [1000.0]
