@@ -29,6 +29,7 @@ from sparsekit.classes import DETECTION_CLASSES
 from sparsekit.data.cameras import CAMERA_NAMES
 from sparsekit.data.config import MAX_METRES, DataConfig
 from sparsekit.data.nuscenes_format import CATEGORY_TO_CLASS, VAL_PREFIX, VISIBILITY_LEVELS
+from sparsekit.data.nuscenes_splits import MINI_SCENES, MINI_VAL, VAL_SCENES
 from sparsekit.data.poses import invert, quaternion_matrix, transform
 from sparsekit.data.scene import ATTRIBUTES, FUTURE_STEPS, SceneRecord
 from sparsekit.errors import RecipeKeyError, UserError, not_utf8
@@ -55,11 +56,6 @@ MIN_GROUND_COS = 1e-6
 MAX_TIMESTAMP = 2**53  # microseconds (about the year 2255)
 # The smallest size float32 holds as a normal number: below it a box's size is 0 in the batch.
 MIN_METRES = float(np.finfo(np.float32).tiny)
-# v1.0-mini's scenes and the two the devkit's split (utils/splits.py) holds out as mini_val.
-MINI_SCENES = frozenset(
-    f"scene-{n:04d}" for n in (61, 103, 553, 655, 757, 796, 916, 1077, 1094, 1100)
-)
-MINI_VAL = ("scene-0103", "scene-0916")
 
 
 def _is_text(v: Any) -> bool:
@@ -916,24 +912,20 @@ def read_nuscenes(
     ]
 
 
-def devkit_val_scenes(names: list[str]) -> list[str]:
-    """nuScenes' official validation scenes among `names`, from nuscenes-devkit's
-    `create_splits_scenes` where the devkit is installed (it is not a dependency); else []."""
-    try:
-        from nuscenes.utils.splits import create_splits_scenes  # type: ignore[import-not-found]
-    except ImportError:
-        return []
-    present, splits = set(names), create_splits_scenes()
-    return [n for n in splits.get("val", []) if n in present] or [
-        n for n in splits.get("mini_val", []) if n in present
-    ]
+def official_val_scenes(names: list[str]) -> list[str]:
+    """nuScenes' official validation scenes among `names`, in the split's order: on v1.0-mini
+    the devkit's `mini_val` (two of its ten scenes; two others of them are in `val`), else its
+    `val` (`nuscenes_splits.VAL_SCENES`)."""
+    present = set(names)
+    if present == MINI_SCENES:
+        return list(MINI_VAL)
+    return [n for n in VAL_SCENES if n in present]
 
 
 def split_scene_names(names: list[str], cfg: DataConfig, split: str) -> list[str]:
     """Scene names of a split: the configured lists, the synthetic export's own split,
-    nuScenes' official val scenes (from nuscenes-devkit when installed, or v1.0-mini's
-    mini_val), or else the last 20% (by name, with a warning) for validation; training takes
-    the rest."""
+    nuScenes' official val scenes among them (v1.0-mini's mini_val on the mini), or else the
+    last 20% (by name, with a warning) for validation; training takes the rest."""
     listed = [
         n.strip() for n in (cfg.train_split if split == "train" else cfg.val_split).split(",")
     ]
@@ -942,17 +934,14 @@ def split_scene_names(names: list[str], cfg: DataConfig, split: str) -> list[str
         return listed
     val = [n for n in names if n.startswith(VAL_PREFIX)]
     if not val and not cfg.val_split:
-        val = devkit_val_scenes(names)
-    if not val and not cfg.val_split and set(names) == MINI_SCENES:
-        val = [n for n in names if n in MINI_VAL]
-    elif not val and not cfg.val_split:
+        val = official_val_scenes(names)
+    if not val and not cfg.val_split:
         ordered = sorted(names)
         val = ordered[len(ordered) - max(1, len(ordered) // 5) :]
         warnings.warn(
             f"{cfg.nuscenes_root}: data.val_split is empty: validating on the last {len(val)} "
-            f"of {len(ordered)} scenes by name, not nuScenes' official split (taken from "
-            "nuscenes-devkit when it is installed); to compare with published numbers set "
-            "data.val_split, e.g. to the devkit's create_splits_scenes()['val']",
+            f"of {len(ordered)} scenes by name: none of them is in nuScenes' official val "
+            "split; set data.val_split to the scenes to validate on",
             UserWarning,
             stacklevel=2,
         )

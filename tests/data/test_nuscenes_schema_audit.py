@@ -361,23 +361,17 @@ def test_real_v1_0_mini_splits_into_the_devkits_mini_train_and_mini_val(tiny_con
 
 
 def test_other_real_scene_sets_hold_out_their_last_fifth_by_name_with_a_warning(tiny_config):
-    names = [f"scene-{n:04d}" for n in range(1, 11)]
-    with pytest.warns(UserWarning, match="not nuScenes' official split"):
-        assert split_scene_names(names, tiny_config, "val") == ["scene-0009", "scene-0010"]
+    # Scenes 1, 2 and 4-11 are all in the devkit's train split: none is an official val scene.
+    names = [f"scene-{n:04d}" for n in (1, 2, 4, 5, 6, 7, 8, 9, 10, 11)]
+    with pytest.warns(UserWarning, match="none of them is in nuScenes' official val split"):
+        assert split_scene_names(names, tiny_config, "val") == ["scene-0010", "scene-0011"]
 
 
-def test_an_installed_devkit_gives_the_official_val_scenes(tiny_config, monkeypatch):
-    import sys
-    import types
-
-    splits = types.ModuleType("nuscenes.utils.splits")
-    splits.create_splits_scenes = lambda: {"train": ["scene-0001"], "val": ["scene-0003"]}
-    for name, module in (
-        ("nuscenes", types.ModuleType("nuscenes")),
-        ("nuscenes.utils", types.ModuleType("nuscenes.utils")),
-        ("nuscenes.utils.splits", splits),
-    ):
-        monkeypatch.setitem(sys.modules, name, module)
+def test_the_official_val_scenes_among_them_validate_without_the_devkit(tiny_config):
+    """Before, without nuscenes-devkit installed (it is not a dependency), v1.0-trainval
+    validated on its last fifth of scenes by name. Scene 3 is in the devkit's `val`; 1, 2
+    and 4-10 are in its `train`. (v1.0-mini keeps its own `mini_val`, above, though two of
+    its `mini_train` scenes, 553 and 796, are in `val`.)"""
     names = [f"scene-{n:04d}" for n in range(1, 11)]
     assert split_scene_names(names, tiny_config, "val") == ["scene-0003"]
     assert split_scene_names(names, tiny_config, "train") == [n for n in names if n != "scene-0003"]
