@@ -116,8 +116,15 @@ def all_finite(tensor: Tensor) -> bool:
         return bool(torch.isfinite(tensor.float()).all())
 
 
+# Prefixes a backbone's keys carry in the detectors' checkpoints: DDP's, mmdet3d's (StreamPETR:
+# `img_backbone.`), detectron2's ViTDet (`backbone.net.`, the EVA-02 detection weights) and
+# timm-style detectors' (`backbone.`).
+_PREFIXES = ("module.", "img_backbone.", "backbone.net.", "backbone.")
+
+
 def _timm_name(key: str) -> str:
-    key = key.removeprefix("module.").removeprefix("backbone.")
+    for prefix in _PREFIXES:
+        key = key.removeprefix(prefix)
     for old, new in _EVA_RENAMES:
         key = key.replace(old, new)
     return key
@@ -249,6 +256,14 @@ def load_eva02(
         put("pos_embed", table, "pos_embed")
     for i in range(len(model.blocks)):
         _load_block(f"blocks.{i}.", take, cat, put, target, path)
+    if not loaded:  # every tensor left as initialised, with nothing but a warning to say so
+        first = ", ".join(sorted(source)[:3]) or "none"
+        raise UserError(
+            f"no tensor fits this ViT (its keys begin {first}); give an EVA-02 checkpoint in "
+            "timm's layout (patch_embed.proj.weight, pos_embed, blocks.N.attn.qkv.weight, ...), "
+            f"bare or under one of the prefixes {', '.join(_PREFIXES)}",
+            file=str(path),
+        )
     model.load_state_dict(loaded, strict=False)
     report.missing = sorted(set(target) - set(loaded))
     report.unexpected = sorted(set(source) - used)

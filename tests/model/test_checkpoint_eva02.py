@@ -261,3 +261,24 @@ def test_a_backbone_init_that_does_not_fit_is_one_line_exit_2(cli, tmp_path):
     assert not list(cache.rglob("annotations.npz"))
     code, _, err = cli(*args, f"train.backbone_init={tmp_path / 'none.safetensors'}")
     assert code == 2 and "none.safetensors: checkpoint file not found" in err
+
+
+@pytest.mark.parametrize("prefix", ["backbone.net.", "img_backbone.", "module.backbone."])
+def test_a_detectors_backbone_prefix_is_read_through(tmp_path, prefix):
+    """detectron2's ViTDet keeps the EVA-02 detection weights under `backbone.net.`, StreamPETR
+    (mmdet3d) its backbone under `img_backbone.`; before, those loaded no tensor at all, with
+    only warnings to say so."""
+    sd = {prefix + k: v for k, v in timm_eva02().items()}
+    sd["pts_bbox_head.cls_branches.0.weight"] = torch.zeros(10, DIM)  # the detector's own head
+    path = tmp_path / "detector.pth"
+    torch.save({"state_dict": sd}, path)
+    report = load_eva02(SparseViT(config()), path)
+    assert report.missing == []
+    assert report.unexpected == sorted([*CLASSIFIER, "pts_bbox_head.cls_branches.0.weight"])
+
+
+def test_a_checkpoint_of_which_no_tensor_fits_is_a_user_error(tmp_path):
+    path = tmp_path / "other.pth"
+    torch.save({"encoder.layer.0.weight": torch.zeros(4, 4), "head.bias": torch.zeros(4)}, path)
+    with pytest.raises(UserError, match=r"no tensor fits this ViT \(its keys begin encoder"):
+        load_eva02(SparseViT(config()), path)
