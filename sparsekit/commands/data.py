@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 
 from sparsekit.commands.check import add_set_option
-from sparsekit.commands.writable import check_writable
+from sparsekit.commands.writable import check_writable, refused_writes_in_one_line
 from sparsekit.recipe import load_recipe
 from sparsekit.train.config import PROCESS_MAX
 
@@ -74,6 +74,7 @@ def check_export_out(out: Path | None, version: str) -> None:
         )
 
 
+@refused_writes_in_one_line()
 def run(args: argparse.Namespace) -> int:
     """Prepare or export; mistakes surface as UserError to the CLI."""
     from sparsekit.data.loader import load_split

@@ -11,6 +11,7 @@ import argparse
 from pathlib import Path
 
 from sparsekit.commands.check import add_set_option
+from sparsekit.commands.writable import refused_writes_in_one_line
 from sparsekit.errors import UserError
 
 DEMO = Path(__file__).resolve().parents[2] / "recipes" / "grids" / "demo.toml"
@@ -22,6 +23,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     add_set_option(parser)
 
 
+@refused_writes_in_one_line()
 def run(args: argparse.Namespace) -> int:
     from sparsekit.commands.grid import publish
     from sparsekit.grid.expand import load_grid

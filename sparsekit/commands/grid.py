@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from sparsekit.commands.check import add_set_option
-from sparsekit.commands.writable import check_writable
+from sparsekit.commands.writable import check_writable, refused_writes_in_one_line
 from sparsekit.errors import UserError
 from sparsekit.train.config import PROCESS_MAX
 
@@ -35,6 +35,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     add_set_option(parser)
 
 
+@refused_writes_in_one_line()
 def run(args: argparse.Namespace) -> int:
     from sparsekit.grid.expand import check_shard, load_grid, parse_shard
 

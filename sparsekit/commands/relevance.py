@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from sparsekit.commands.check import add_set_option
-from sparsekit.commands.writable import check_writable
+from sparsekit.commands.writable import check_writable, refused_writes_in_one_line
 from sparsekit.progress import progress_bar
 from sparsekit.recipe import atomic_write_text, load_recipe
 from sparsekit.recipe.schema import atomic_target
@@ -42,6 +42,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     add_set_option(parser)
 
 
+@refused_writes_in_one_line()
 def run(args: argparse.Namespace) -> int:
     from sparsekit.data.config import MAX_METRES
     from sparsekit.data.loader import load_split

@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 from sparsekit.commands.check import add_set_option
-from sparsekit.commands.writable import check_writable
+from sparsekit.commands.writable import check_writable, refused_writes_in_one_line
 from sparsekit.errors import UserError, check_out_folder, check_out_paths
 from sparsekit.recipe import load_recipe
 from sparsekit.recipe.load import recipe_files
@@ -27,6 +27,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     add_set_option(parser)
 
 
+@refused_writes_in_one_line()
 def run(args: argparse.Namespace) -> int:
     from sparsekit.train.loop import train
 

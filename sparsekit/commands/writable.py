@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 from sparsekit.errors import UserError
@@ -25,3 +27,19 @@ def check_writable(path: Path, what: str = "--out a folder") -> None:
             "you can write",
             file=str(path),
         ) from None
+
+
+@contextmanager
+def refused_writes_in_one_line() -> Iterator[None]:
+    """Around a command's work: a write the disk refuses midway (full, made read-only) is the
+    one line of `recipe.schema.refused_write`, not a traceback; atomic writes keep the file
+    that was there."""
+    from sparsekit.recipe.schema import refused_write
+
+    try:
+        yield
+    except OSError as err:
+        error = refused_write(err)
+        if error is None:
+            raise
+        raise error from None

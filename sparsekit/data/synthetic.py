@@ -12,7 +12,9 @@ import multiprocessing
 import os
 import threading
 import time
+from collections.abc import Iterator
 from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 from typing import Any
 
@@ -224,6 +226,33 @@ def _end_with_parent(parent: int) -> None:
     threading.Thread(target=watch, name="end-with-parent", daemon=True).start()
 
 
+def generate_in_workers(jobs: list[tuple[DataConfig, str, int]], workers: int) -> Iterator[None]:
+    """Generate and cache the scenes `jobs` name in up to `workers` processes, yielding once
+    per scene done; raises `BrokenProcessPool` where one of them ends abruptly."""
+    # spawn, not fork: a forked child can deadlock in torch's thread pool.
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(
+        min(workers, len(jobs)),
+        mp_context=ctx,
+        initializer=_end_with_parent,
+        initargs=(os.getpid(),),
+    ) as pool:
+        for _ in pool.map(_cached_scene_args, jobs):
+            yield
+
+
+def worker_died(cfg: DataConfig, split: str, folder: Path, count: int) -> UserError:
+    """The error of a scene-generation process that ended abruptly (SIGKILL, the out-of-memory
+    killer): the scenes it did not finish have no annotations, so a rerun makes only those."""
+    done = sum((folder / f"scene-{i:04d}" / "annotations.npz").exists() for i in range(count))
+    return UserError(
+        f"a process generating the {split} scenes ended abruptly (killed, or out of memory); "
+        f"{done} of {count} scenes are cached whole and a rerun generates only the others: run "
+        "the command again, or first `sparsekit data prepare RECIPE --workers 1` (one process)",
+        file=str(folder.parent),
+    )
+
+
 def synthetic_split(cfg: DataConfig, split: str, workers: int = 0) -> list[SceneRecord]:
     """All scenes of a split (`train_scenes` or `val_scenes` of them), generating missing ones.
 
@@ -253,16 +282,11 @@ def synthetic_split(cfg: DataConfig, split: str, workers: int = 0) -> list[Scene
         ) as bar:
             # A spawned worker costs seconds to start (it imports torch): only for many scenes.
             if len(missing) >= 8 and workers > 1:
-                # spawn, not fork: a forked child can deadlock in torch's thread pool.
-                ctx = multiprocessing.get_context("spawn")
-                with ProcessPoolExecutor(
-                    min(workers, len(missing)),
-                    mp_context=ctx,
-                    initializer=_end_with_parent,
-                    initargs=(os.getpid(),),
-                ) as pool:
-                    for _ in pool.map(_cached_scene_args, jobs):
+                try:
+                    for _ in generate_in_workers(jobs, workers):
                         bar.update(1)
+                except BrokenProcessPool:
+                    raise worker_died(cfg, split, folder, count) from None
             else:
                 for job in jobs:
                     _cached_scene_args(job)

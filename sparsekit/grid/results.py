@@ -14,6 +14,7 @@ from typing import Any
 
 from sparsekit.errors import UserError
 from sparsekit.recipe import atomic_write_text
+from sparsekit.recipe.schema import WRITE_REFUSED
 from sparsekit.strict_json import finite_number, fits_a_float
 
 RESULTS = "results.jsonl"
@@ -47,14 +48,23 @@ def append_result(path: Path, record: dict[str, Any]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     cut_torn_tail(path)
     line = (json.dumps(record, sort_keys=True, default=float) + "\n").encode()
-    fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
     try:
-        written = os.write(fd, line)
-        if written != len(line):
-            raise OSError(f"{path}: short write ({written} of {len(line)} bytes)")
-        os.fsync(fd)
-    finally:
-        os.close(fd)
+        fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        try:
+            written = os.write(fd, line)
+            if written != len(line):  # a disk that filled up mid-line refuses the rest
+                os.write(fd, line[written:])  # raises ENOSPC then, rather than short again
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+    except OSError as err:  # a torn line is cut by the next append, and the run done again
+        if err.errno not in WRITE_REFUSED:
+            raise
+        raise UserError(
+            f"cannot be written ({err.strerror}); the runs finished before are kept in it: free "
+            "some space (or make the folder writable) and continue with --resume",
+            file=str(path),
+        ) from None
 
 
 def read_results(path: Path) -> list[dict[str, Any]]:

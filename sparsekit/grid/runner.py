@@ -113,7 +113,11 @@ def run_grid(
         nproc = options.nproc or grid.spec.launch.nproc_per_node
         check_run_paths(out, pending, bool(pending) and grid.pretrain_checkpoint is None, nproc)
         finished = len(runs) - len(pending)
-        if finished and options.progress:  # what --resume found, before anything runs
+        # Where only trainings were under way (a kill before the first run finished), as
+        # where runs finished: say it resumes, before anything runs (each training then says
+        # the step it continues from).
+        started = any((out / folder / LAST).is_file() for folder in started_folders(pending))
+        if (finished or started) and options.progress:
             todo = ", ".join(r.id for r in pending) or "nothing"
             print(
                 f"resuming grid {grid.name}: {finished} of {len(runs)} runs finished in {results}; "
@@ -150,6 +154,12 @@ def run_grid(
         if then is not None:
             then(records)
         return records
+
+
+def started_folders(pending: list[Run]) -> list[str]:
+    """The folders, relative to OUT, where an earlier attempt may have begun the trainings of
+    the `pending` runs: the pre-training's and theirs."""
+    return [PRETRAIN_DIR, *(f"{RUNS_DIR}/{run.id}" for run in pending)]
 
 
 def of_this_grid(records: list[dict[str, Any]], grid: Grid, path: Path) -> list[dict[str, Any]]:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import os
 import re
 import tempfile
@@ -300,21 +302,51 @@ def new_file_mode() -> int:
     return 0o666 & ~umask
 
 
+# The errors of a write that the disk or the folder refuses: full, over quota, made read-only,
+# its permissions taken away, a file larger than the file system holds.
+WRITE_REFUSED = frozenset(
+    {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM, errno.EFBIG}
+)
+
+
+def refused_write(err: OSError, path: Path | None = None) -> UserError | None:
+    """The one line for a write to `path` (or to the `target` an atomic write marked `err`
+    with) that the disk refused (`WRITE_REFUSED`); None for any other OSError."""
+    target = path if path is not None else getattr(err, "target", None)
+    if err.errno not in WRITE_REFUSED or target is None:
+        return None
+    return UserError(
+        f"cannot be written ({err.strerror or type(err).__name__}); the file there, if any, is "
+        "as it was: free some space (or make the folder writable) and run the command again",
+        file=str(target),
+    )
+
+
 @contextmanager
 def atomic_target(path: Path) -> Iterator[Path]:
     """A temporary path beside `path` to write to; renamed over `path` when the block ends, so
     readers see the old or the new file, never a half. Named `.NAME.XXXXXXXX.tmp`, which
     `train.checkpoint.remove_stale_temps` sweeps after a kill; the file gets the umask's
-    permissions, not mkstemp's 0600."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    permissions, not mkstemp's 0600. An OSError of a write the disk refuses (full, read-only)
+    is raised marked with `target = path`, which `refused_write` names."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    except OSError as err:
+        if err.errno in WRITE_REFUSED:
+            err.target = path  # type: ignore[attr-defined]
+        raise
     os.close(fd)
     try:
         yield Path(tmp)
         os.chmod(tmp, new_file_mode())
         os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
+    except BaseException as err:
+        # A folder made read-only meanwhile keeps it: the sweep after a kill takes it then.
+        with contextlib.suppress(OSError):
+            Path(tmp).unlink(missing_ok=True)
+        if isinstance(err, OSError) and err.errno in WRITE_REFUSED:
+            err.target = path  # type: ignore[attr-defined]
         raise
 
 
@@ -336,6 +368,7 @@ def atomic_save_figure(fig: Figure, path: Path, dpi: int) -> None:
 __all__ = [
     "Recipe",
     "SECTIONS",
+    "WRITE_REFUSED",
     "atomic_save_figure",
     "atomic_target",
     "atomic_write_text",
@@ -343,4 +376,5 @@ __all__ = [
     "load_recipe",
     "new_file_mode",
     "recipe_from_table",
+    "refused_write",
 ]

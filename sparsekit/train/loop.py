@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 import time
 from collections.abc import Callable, Collection, Iterator
 from contextlib import ExitStack
@@ -19,6 +20,7 @@ from sparsekit.errors import UserError, not_utf8
 from sparsekit.model.detector import Detector
 from sparsekit.progress import progress_bar
 from sparsekit.recipe import Recipe, atomic_write_text
+from sparsekit.recipe.schema import WRITE_REFUSED
 from sparsekit.train.build import build_detector, load_backbone, load_weights, read_checkpoint
 from sparsekit.train.checkpoint import (
     remove_stale_temps,
@@ -195,8 +197,30 @@ class Trainer:
         not finite (every rank checks, so all of them stop alike)."""
         if not self.weights_finite():
             raise self.weights_diverged()
-        if self.world.main:
-            save_checkpoint(self.out / name, self.state())
+        self.write_checkpoint(name, self.state())
+
+    def write_checkpoint(self, name: str, payload: dict[str, Any]) -> None:
+        """Write `payload` as the checkpoint `name` (on the main process); a disk that refuses
+        it (full, read-only) is one line saying which checkpoint is kept."""
+        if not self.world.main:
+            return
+        try:
+            save_checkpoint(self.out / name, payload)
+        except OSError as err:
+            if err.errno not in WRITE_REFUSED:
+                raise
+            raise self.write_refused(self.out / name, err) from None
+
+    def write_refused(self, path: Path, err: OSError) -> UserError:
+        """The error of a file of the run that the disk would not take (`WRITE_REFUSED`), after
+        the step it was written at: what is kept, and how to go on once there is room."""
+        again = "continue with --resume" if (self.out / LAST).is_file() else "run it again"
+        reason = err.strerror or type(err).__name__
+        return UserError(
+            f"cannot be written ({reason}) after step {self.position.step}; {self.kept()}; "
+            f"free some space (or make the folder writable) and {again}",
+            file=str(path),
+        )
 
     def weights_finite(self) -> bool:
         """Whether every trainable weight is a finite number (one pass over them: checked where
@@ -239,9 +263,16 @@ class Trainer:
         )
 
     def log(self, record: dict[str, Any]) -> None:
-        if self.world.main:
-            with open(self.out / "metrics.jsonl", "a", encoding="utf-8") as f:
+        if not self.world.main:
+            return
+        path = self.out / "metrics.jsonl"
+        try:
+            with open(path, "a", encoding="utf-8") as f:
                 f.write(json.dumps(record) + "\n")
+        except OSError as err:  # a line torn by a full disk is trimmed by the resume
+            if err.errno not in WRITE_REFUSED:
+                raise
+            raise self.write_refused(path, err) from None
 
     def kept(self) -> str:
         """Where a diverged run's last good weights are (checkpoints are saved only after a
@@ -341,11 +372,9 @@ class Trainer:
                 self.save()
         bar.close()
         self.save()
-        if self.world.main:
-            save_checkpoint(
-                self.out / "final.pt",
-                {"model": self.model.state_dict(), "recipe": self.recipe.to_toml()},
-            )
+        self.write_checkpoint(
+            "final.pt", {"model": self.model.state_dict(), "recipe": self.recipe.to_toml()}
+        )
         return self.out / "final.pt"
 
     def trim_log(self) -> None:
@@ -405,6 +434,12 @@ def train(recipe: Recipe, out: Path, resume: bool = False) -> Path:
         if resume:
             trainer.resume(out / LAST)
             trainer.trim_log()
+            if world.main:  # a resume and a fresh start look alike otherwise, piped
+                print(
+                    f"resuming {recipe.name} at step {trainer.position.step} of "
+                    f"{recipe.train.steps} from {out / LAST}",
+                    file=sys.stderr,
+                )
             if world.main and trainer.position.step < recipe.train.steps:
                 # A final.pt that a train.max_minutes stop wrote holds weights this run moves on
                 # from: a kill before the new one would leave it reading as the run's result
