@@ -129,6 +129,8 @@ def interrupted(args: argparse.Namespace) -> str:
     """The line a Ctrl-C prints: what it left and how to go on (checkpoints are written
     atomically, so the last one is whole)."""
     out = getattr(args, "out", None)
+    if args.command == "demo" and out:  # it resumes whatever its folder holds
+        return f"interrupted; the same command continues where it stopped (--out {out})"
     if args.command not in RESUMABLE or not out or getattr(args, "merge", None):
         return "interrupted"
     if args.command == "train" and not (out / "last.pt").is_file():

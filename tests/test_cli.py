@@ -139,3 +139,18 @@ def test_warnings_print_as_one_line_without_source():
     )
     assert proc.returncode == 0, proc.stderr
     assert proc.stderr == "warning: gt.json: 3 of 9 boxes not evaluated\n"
+
+
+def test_an_interrupted_demo_says_that_its_command_continues(cli, monkeypatch, tmp_path):
+    """The demo resumes whatever its folder holds; before, a Ctrl-C said only "interrupted"."""
+    import sparsekit.commands.demo
+
+    def interrupt(args):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(sparsekit.commands.demo, "run", interrupt)
+    code, _, err = cli("demo", "--out", str(tmp_path / "d"))
+    assert (code, err.strip()) == (
+        130,
+        f"interrupted; the same command continues where it stopped (--out {tmp_path / 'd'})",
+    )
