@@ -17,6 +17,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from long_work import sets, weights
 from malformed import MICRO
 
 from sparsekit.cli import main
@@ -31,17 +32,6 @@ STREAMS = ROOT / "tests" / "train" / "micro.toml"
 
 class Killed(BaseException):
     """A kill, as far as the code under test can tell: nothing after it runs."""
-
-
-def sets(cache: Path, *extra: str) -> list[str]:
-    out = ["--set", f"data.cache_dir={cache}", "--set", "train.threads=1"]
-    for item in extra:
-        out += ["--set", item]
-    return out
-
-
-def weights(path: Path) -> dict[str, torch.Tensor]:
-    return torch.load(path, weights_only=True)["model"]
 
 
 def same_weights(a: Path, b: Path) -> bool:

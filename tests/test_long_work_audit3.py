@@ -20,6 +20,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from long_work import sets, weights
 from malformed import MICRO, one_error_line
 
 from sparsekit.cli import main
@@ -29,17 +30,6 @@ from sparsekit.errors import UserError
 
 ROOT = Path(__file__).resolve().parents[1]
 FULL = "No space left on device"
-
-
-def sets(cache: Path, *extra: str) -> list[str]:
-    out = ["--set", f"data.cache_dir={cache}", "--set", "train.threads=1"]
-    for item in extra:
-        out += ["--set", item]
-    return out
-
-
-def weights(path: Path) -> dict[str, torch.Tensor]:
-    return torch.load(path, weights_only=True)["model"]
 
 
 def killed_at_step(argv: list[str], n: int) -> int:

@@ -14,9 +14,9 @@ import cv2
 import numpy as np
 import pytest
 import torch
+from viz_builders import micro_run as build_micro_run
 
 from sparsekit.data.cameras import CAMERA_NAMES, nuscenes_rig
-from sparsekit.recipe import load_recipe
 from sparsekit.sparsity import (
     ComposedStrategy,
     DetectorSpec,
@@ -32,7 +32,6 @@ from sparsekit.sparsity import (
     StreamPolicy,
     TopKRouter,
 )
-from sparsekit.train.build import build_detector
 from sparsekit.viz.bev import BevPanel, BevScene, bev_figure, write_bev
 from sparsekit.viz.cameras import HEADER, camera_page, view_layout
 from sparsekit.viz.capture import open_run, record_sample
@@ -176,59 +175,10 @@ def test_the_page_puts_each_view_in_its_layout_cell():
             assert (page[y : y + 8, x : x + 10] == 10 * (v + 1)).all()
 
 
-# SToRe3D on a detector small enough that one validation frame takes about a second: tokens
-# thinned before block 1 and reactivated before block 3 (as in test_viz_command).
-MICRO = """
-base = "{base}"
-name = "viz-audit2"
-
-[strategy]
-name = "store3d"
-tkr = 0.5
-
-[model]
-image_size = [64, 192]
-fpn_dim = 32
-
-[model.vit]
-dim = 32
-depth = 4
-heads = 2
-window = 4
-global_layers = [1, 3]
-pos_grid = [4, 12]
-
-[model.decoder]
-dim = 32
-layers = 3
-heads = 2
-ffn_dim = 64
-num_init_queries = 20
-image_queries = 10
-num_propagated = 10
-
-[data]
-train_scenes = 1
-val_scenes = 1
-frames_per_scene = 1
-cache_dir = "{cache}"
-"""
-
-
 @pytest.fixture(scope="module")
 def micro_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A run folder as `sparsekit train` leaves it: the resolved recipe and `final.pt`."""
-    root = tmp_path_factory.mktemp("audit2")
-    source = root / "source.toml"
-    base = Path(__file__).resolve().parents[2] / "recipes" / "base" / "tiny.toml"
-    source.write_text(MICRO.format(base=base, cache=root / "cache"), encoding="utf-8")
-    recipe = load_recipe(source)
-    run = root / "run"
-    run.mkdir()
-    recipe.write(run / "recipe.toml")
-    torch.manual_seed(0)
-    torch.save(build_detector(recipe).state_dict(), run / "final.pt")
-    return run
+    return build_micro_run(tmp_path_factory.mktemp("audit2"), "viz-audit2", frames=1)
 
 
 def test_viz_into_a_run_folder_leaves_the_trainings_temporary_files_alone(cli, micro_run):

@@ -7,66 +7,17 @@ from pathlib import Path
 import cv2
 import pytest
 import torch
+from viz_builders import micro_run
 
-from sparsekit.recipe import load_recipe
-from sparsekit.train.build import build_detector
 from sparsekit.viz.capture import open_run
 
 ROOT = Path(__file__).resolve().parents[2]
-
-# SToRe3D on a detector small enough that two validation frames take seconds: tokens thinned
-# before block 1 and reactivated before block 3, queries thinned before decoder layer 1 and
-# reactivated before layer 2.
-RECIPE = """
-base = "{base}"
-name = "viz-micro"
-
-[strategy]
-name = "store3d"
-tkr = 0.5
-
-[model]
-image_size = [64, 192]
-fpn_dim = 32
-
-[model.vit]
-dim = 32
-depth = 4
-heads = 2
-window = 4
-global_layers = [1, 3]
-pos_grid = [4, 12]
-
-[model.decoder]
-dim = 32
-layers = 3
-heads = 2
-ffn_dim = 64
-num_init_queries = 20
-image_queries = 10
-num_propagated = 10
-
-[data]
-train_scenes = 1
-val_scenes = 1
-frames_per_scene = 2
-cache_dir = "{cache}"
-"""
 
 
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A run folder as `sparsekit train` leaves it: the resolved recipe and `final.pt`."""
-    root = tmp_path_factory.mktemp("viz")
-    source = root / "source.toml"
-    base = ROOT / "recipes" / "base" / "tiny.toml"
-    source.write_text(RECIPE.format(base=base, cache=root / "cache"), encoding="utf-8")
-    recipe = load_recipe(source)
-    run = root / "run"
-    run.mkdir()
-    recipe.write(run / "recipe.toml")
-    torch.save(build_detector(recipe).state_dict(), run / "final.pt")
-    return run
+    return micro_run(tmp_path_factory.mktemp("viz"))
 
 
 @pytest.fixture(scope="module")
