@@ -60,7 +60,8 @@ class DetectionConfig:
     min_recall: float = 0.1
     min_precision: float = 0.1
     max_boxes_per_sample: int = MAX_BOXES_PER_SAMPLE
-    mean_ap_weight: float = 5.0
+    # An int as in the devkit's detection_cvpr_2019.json, so that `cfg` serialises it as 5.
+    mean_ap_weight: float = 5
     yaw_period: Mapping[str, float] = field(default_factory=lambda: {"barrier": np.pi})
 
     def __post_init__(self) -> None:
