@@ -91,14 +91,12 @@ def write_frontier(records: list[dict[str, Any]], path: Path) -> Path | None:
                     linestyle="none",
                     label=f"{r.row} (dense)",
                 )
-        ax.set_xlabel(
-            f"batch-1 latency on the benchmark preset (ms): dense's {reference:.0f} / speed-up"
-        )
+        ax.set_xlabel(f"batch-1 latency (ms): dense's {reference:.0f} / speed-up")
         ax.set_ylabel(metric)
         ax.grid(True, alpha=0.3)
     if axes[0].get_legend_handles_labels()[0]:
         axes[0].legend(fontsize=8)
-    fig.suptitle("Latency-accuracy frontier (labels: TKR)")
+    fig.suptitle("Latency-accuracy frontier on the benchmark preset (labels: TKR)")
     fig.tight_layout()
     try:
         atomic_save_figure(fig, path, dpi=120)
