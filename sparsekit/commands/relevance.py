@@ -4,7 +4,8 @@ Writes `labels.json` (per sample token, one flag per ground-truth box in order),
 `distances.npy` (every agent's corridor distance), `cdf.png` (their CDF with the margin
 marked) and `summary.json` (the margin in use, the paper's 10th-percentile choice, and the
 relevant agents per frame: mean and max), written last: a folder without it holds a run
-interrupted before its end (the others may be of that run or an earlier one).
+interrupted before its end (the others may be of that run or an earlier one). `EPILOG`
+(the command's `--help`) describes each file's layout.
 """
 
 from __future__ import annotations
@@ -25,8 +26,30 @@ from sparsekit.train.checkpoint import remove_stale_temps
 # The files written into --out, summary.json last.
 FILES = ("labels.json", "distances.npy", "cdf.png", "summary.json")
 
+# Where `--margin` came from, as summary.json's "margin_source" says.
+GIVEN, DEFAULT = "--margin", "default (the paper's d_min on nuScenes)"
+
+EPILOG = """\
+writes into --out:
+  labels.json    {sample token: [relevant, ...]}: one flag per ground-truth box of the
+                 sample, in the order of the recipe's data (a sample's boxes as sparsekit
+                 loads them: on nuScenes its annotations of the detection classes, in
+                 sample_annotation order); samples in scene and frame order.
+                 relevant = corridor distance <= the margin (SToRe3D eq. 2).
+  distances.npy  float64 (N,) each box's closest corridor distance to the ego in metres,
+                 in labels.json's order (sample by sample, box by box); NaN for a box
+                 without a corridor (no pose), which is never relevant.
+  cdf.png        the empirical CDF of the distances, the margin and the --percentile-th
+                 percentile marked.
+  summary.json   split, margin (m) and where it came from, the percentile of the
+                 distances (the paper's way to choose the margin: 10th, 1.2 m on
+                 nuScenes), agents, relevant agents per frame; written last: a folder
+                 without it holds a run stopped before its end."""
+
 
 def configure(parser: argparse.ArgumentParser) -> None:
+    parser.epilog = EPILOG
+    parser.formatter_class = argparse.RawDescriptionHelpFormatter
     parser.add_argument("recipe", metavar="RECIPE")
     parser.add_argument("--out", required=True, type=Path, help="output folder")
     parser.add_argument("--split", choices=("train", "val"), default="val")
@@ -37,7 +60,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "--percentile",
         type=float,
         default=10.0,
-        help="percentile that proposes d_min from the data (default 10)",
+        help="percentile of the distances that proposes d_min from the data, in [0, 100] "
+        "(default 10, the paper's); reported, the labels use --margin",
     )
     add_set_option(parser)
 
@@ -63,9 +87,9 @@ def run(args: argparse.Namespace) -> int:
             f"{MAX_METRES:,.0f}, e.g. {D_MIN}",
             key="--margin",
         )
-    if not 0 < args.percentile < 100:
+    if not 0 <= args.percentile <= 100:  # numpy's and `choose_margin`'s range
         raise UserError(
-            f"{args.percentile} is not a percentile; use one in (0, 100), e.g. 10",
+            f"{args.percentile} is not a percentile; use one in [0, 100], e.g. 10",
             key="--percentile",
         )
     recipe = load_recipe(args.recipe, args.overrides)
@@ -91,12 +115,21 @@ def run(args: argparse.Namespace) -> int:
     with atomic_target(args.out / "distances.npy") as tmp, open(tmp, "wb") as stream:
         np.save(stream, distances)
     proposed = choose_margin(distances, args.percentile) if np.isfinite(distances).any() else None
-    plot_distance_cdf(distances, args.out / "cdf.png", margin, args.percentile)
+    title = f"{args.split} split: {len(per_sample)} frames, {distances.size} agents"
+    plot_distance_cdf(distances, args.out / "cdf.png", margin, args.percentile, title=title)
     counts = relevant_per_frame(list(labels.values()))
     summary = {
         "split": args.split,
+        "units": "metres",
         "margin": margin,
+        "margin_source": DEFAULT if args.margin is None else GIVEN,
+        "rule": "relevant = corridor distance <= margin",
         "agents": int(distances.size),
+        "agents_without_distance": int(np.count_nonzero(~np.isfinite(distances))),
+        "relevant_agents": int(sum(int(np.sum(v)) for v in labels.values())),
+        "percentile": args.percentile,
+        # Of the finite distances (NaN: no corridor); null when there is none.
+        "percentile_distance": proposed,
         f"p{args.percentile:g}_distance": proposed,
         "relevant_per_frame": counts,
     }
@@ -105,8 +138,12 @@ def run(args: argparse.Namespace) -> int:
     print(
         f"{counts['frames']} frames, {distances.size} agents; relevant at d_min = {margin:.2f} m: "
         f"{counts['mean']:.2f} per frame (max {counts['max']}), {100 * counts['share']:.1f}% "
-        f"of agents; the {args.percentile:g}th percentile of distances is "
-        f"{proposed if proposed is None else round(proposed, 2)} m"
+        f"of agents; "
+        + (
+            "no finite distance to take a percentile of"
+            if proposed is None
+            else f"the {args.percentile:g}th percentile of distances is {proposed:.2f} m"
+        )
     )
     print(f"wrote {args.out}")
     return 0

@@ -90,10 +90,15 @@ def plot_distance_cdf(
     path: str | Path,
     margin: float | None = None,
     percentile: float = MARGIN_PERCENTILE,
+    title: str | None = None,
 ) -> Path:
-    """Write the CDF of corridor distances with the chosen margin marked; returns the path.
+    """Write the empirical CDF of corridor distances with the margin in use and the data's
+    `percentile`-th percentile (the paper's way of choosing it) marked; returns the path.
 
-    `margin` defaults to `choose_margin(distances, percentile)`.
+    The CDF is a step function over the agents with a distance (NaN ones, which have no
+    corridor, are left out, as `choose_margin` leaves them out); the legend gives the share
+    of those agents within each line. `margin` defaults to `choose_margin(distances,
+    percentile)`; `title` is drawn above the axes.
     """
     import matplotlib
 
@@ -102,19 +107,34 @@ def plot_distance_cdf(
 
     distances = np.asarray(distances, dtype=float)
     finite = np.sort(distances[np.isfinite(distances)])
-    margin = choose_margin(finite, percentile) if margin is None else margin
-    share = float(np.mean(finite <= margin)) if finite.size else 0.0
-    fig, ax = plt.subplots(figsize=(5, 3.5))
-    ax.plot(finite, np.arange(1, finite.size + 1) / max(finite.size, 1), lw=1.5)
-    ax.axvline(
-        margin, color="C3", ls="--", label=f"d_min = {margin:.2f} m ({100 * share:.1f}% of agents)"
-    )
+    proposed = choose_margin(finite, percentile) if finite.size else None
+    margin = proposed if margin is None else margin
+    fig, ax = plt.subplots(figsize=(5.5, 3.8))
+    # F(d) = share of agents with distance <= d: a step up at each distance, held after it.
+    xs = np.concatenate([[0.0], finite]) if finite.size else np.zeros(1)
+    ys = np.arange(xs.size) / max(finite.size, 1)
+    ax.step(xs, ys, where="post", lw=1.5, label=f"empirical CDF ({finite.size} agents)")
+
+    def share(d: float) -> str:
+        return f"{100 * float(np.mean(finite <= d)):.1f}%" if finite.size else "no agents"
+
+    if margin is not None:
+        ax.axvline(margin, color="C3", ls="--", label=f"d_min = {margin:.2f} m ({share(margin)})")
+    if proposed is not None:
+        ax.axvline(
+            proposed,
+            color="C2",
+            ls=":",
+            label=f"{percentile:g}th percentile = {proposed:.2f} m ({share(proposed)})",
+        )
     ax.set_xlabel("closest corridor distance d_C (m)")
-    ax.set_ylabel("fraction of agents")
+    ax.set_ylabel("fraction of agents with d_C <= d")
     ax.set_xlim(left=0)
     ax.set_ylim(0, 1)
     ax.grid(alpha=0.3)
-    ax.legend(loc="lower right")
+    ax.legend(loc="lower right", fontsize="small")
+    if title:
+        ax.set_title(title, fontsize="medium")
     fig.tight_layout()
     # Imported here: the recipe schema imports the evaluation's configuration.
     from sparsekit.recipe.schema import atomic_save_figure
