@@ -29,12 +29,14 @@ from sparsekit.recipe.load import (
     deep_merge,
     file_state,
     flatten,
+    parse_override,
     read_toml,
     resolve_chain,
     toml_value,
 )
 from sparsekit.recipe.schema import recipe_from_table, setter_of
 from sparsekit.recipe.validate import build, to_table
+from sparsekit.sparsity.strategy import StrategyConfig
 from sparsekit.train.build import check_builds
 
 # `--shard I/N`: ASCII digits only (`int` also takes "1_0", " 1" and other scripts' digits).
@@ -51,7 +53,8 @@ class Run:
         seed: the recipe seed of this run.
         recipe: the fine-tuning recipe (`train.init` is the pre-trained checkpoint).
         bench: the row's bench recipe; `dense_bench` the dense one timed beside it.
-        overrides: the row's own changes as `key=value` (for `--list` and the tables).
+        overrides: the row's own keys as `key=value`, valued as this run trains (`--set`
+            applied), for `--list` and results.jsonl.
         strategy: the run's resolved `[strategy]` table.
         reference: whether this is the grid's reference row.
         note: the row's note.
@@ -112,6 +115,8 @@ def load_grid(
     """
     path = Path(path)
     file = str(path)
+    for text in overrides:  # a malformed one is the command line's, not the first recipe's
+        parse_override(text)
     spec = build(GridSpec, read_toml(path), file=file)
     check_spec(spec, file)
     check_grid_owned(spec, file, overrides)
@@ -154,7 +159,7 @@ def expand(spec: GridSpec, here: Path, file: str, overrides: list[str], init: Pa
             for seed in spec.seeds
         ]
         strategy = to_table(recipes[0].strategy)  # seeds do not change a strategy
-        bench = row_bench(spec, row, here, file, key, strategy["name"])
+        bench = row_bench(spec, row, here, file, key, strategy["name"], overrides)
         with named_in_grid(f"(row {row.name!r})", file, key):
             check_builds(recipes[0])
         with named_in_grid(f"(row {row.name!r}, its bench recipe)", file, key):
@@ -169,7 +174,7 @@ def expand(spec: GridSpec, here: Path, file: str, overrides: list[str], init: Pa
                     recipe=recipe,
                     bench=bench,
                     dense_bench=dense_bench,
-                    overrides=tuple(row_overrides(row)),
+                    overrides=tuple(row_overrides(row, to_table(recipe))),
                     strategy=strategy,
                     reference=False,
                     note=row.note,
@@ -195,7 +200,7 @@ def check_distinct_rows(runs: list[Run], file: str) -> None:
     for run in runs:
         if run.seed != runs[0].seed:
             continue
-        first = seen.setdefault(anonymous(run.recipe), run)
+        first = seen.setdefault(computed(run.recipe), run)
         if first is not run:
             raise UserError(
                 f"rows {first.row!r} and {run.row!r} resolve to the same settings (the same "
@@ -209,6 +214,15 @@ def check_distinct_rows(runs: list[Run], file: str) -> None:
 def anonymous(recipe: Recipe) -> str:
     """The resolved recipe without its name: what it computes, not what it is called."""
     return dataclasses.replace(recipe, name="").to_toml()
+
+
+def computed(recipe: Recipe) -> str:
+    """`anonymous`, and the dense strategy's table as its name alone: dense takes the keys
+    every thinning strategy shares (`tkr`, sites, warm-up) and ignores them
+    (`plugins/dense.py`), so two dense rows that differ only there train the same run."""
+    if recipe.strategy.name == "dense":
+        recipe = dataclasses.replace(recipe, strategy=StrategyConfig(name="dense"))
+    return anonymous(recipe)
 
 
 def row_recipe(
@@ -271,13 +285,24 @@ def _blamed(
     return UserError(message, file=file, key=".".join(p for p in (key, err.key) if p))
 
 
-def row_bench(spec: GridSpec, row: RowSpec, here: Path, file: str, key: str, trains: str) -> Recipe:
+def row_bench(
+    spec: GridSpec,
+    row: RowSpec,
+    here: Path,
+    file: str,
+    key: str,
+    trains: str,
+    overrides: list[str] | tuple[str, ...] = (),
+) -> Recipe:
     """The row's bench recipe: its `bench_recipe` or the grid's, with the row's own strategy
-    keys over it (not the resolved tiny table: token sites differ between presets). It must
-    time the strategy the row trains."""
+    keys over it (not the resolved tiny table: token sites differ between presets), then the
+    `strategy.*` entries of the row's `set` and of `--set`, in that order, as over its training
+    recipe (else `--set strategy.tkr=0.3` trained at 0.3 and timed at the row's own ratio).
+    It must time the strategy the row trains."""
     source = row.bench_recipe or spec.bench.recipe
     where = f"{key}.bench_recipe" if row.bench_recipe else key
-    bench = load_bench(here, source, row.strategy, spec, file, where)
+    later = [t for t in [*row.set, *overrides] if parse_override(t)[0][0] == "strategy"]
+    bench = load_bench(here, source, row.strategy, spec, file, where, later)
     if bench.strategy.name != trains:
         raise UserError(
             f"(row {row.name!r}) the bench recipe times {bench.strategy.name!r} but the row "
@@ -289,12 +314,20 @@ def row_bench(spec: GridSpec, row: RowSpec, here: Path, file: str, key: str, tra
 
 
 def load_bench(
-    here: Path, recipe: str, strategy: dict[str, Any], spec: GridSpec, file: str, key: str
+    here: Path,
+    recipe: str,
+    strategy: dict[str, Any],
+    spec: GridSpec,
+    file: str,
+    key: str,
+    later: list[str] | tuple[str, ...] = (),
 ) -> Recipe:
-    """A bench recipe: the file with the bench `set` and a row's strategy keys over it."""
+    """A bench recipe: the file with the bench `set`, a row's strategy keys and then the
+    `later` overrides (the row's and the command line's `strategy.*` ones) over it."""
     source = _existing(here, recipe, file, key if key.endswith("recipe") else "bench.recipe")
     with named_in_grid(f"(bench recipe {source.name})", file, key):
         data = merge_strategy(apply_overrides(resolve_chain(source), spec.bench.set), strategy)
+        data = apply_overrides(data, list(later))
         return recipe_from_table(data, file=str(source))
 
 
@@ -339,12 +372,35 @@ def merge_strategy(data: dict[str, Any], strategy: dict[str, Any]) -> dict[str, 
     return {**data, "strategy": deep_merge(current, strategy) if same else dict(strategy)}
 
 
-def row_overrides(row: RowSpec) -> list[str]:
-    """The row's own changes, spelt like `--set` (what `--list` and the tables show)."""
+def row_overrides(row: RowSpec, resolved: dict[str, Any] | None = None) -> list[str]:
+    """The row's own changes, spelt like `--set` (what `--list` and the tables show): each key
+    the row writes once, in the order it first writes it. With `resolved` (the run's recipe
+    as a table) each shows the value the run trains with, so that a key a later layer
+    replaces (the row's `set` over its `finetune`, `--set` over both) does not show the
+    row's stale value."""
     items = [f"recipe={toml_value(row.recipe)}"] if row.recipe else []
-    items += [f"strategy.{k}={toml_value(v)}" for k, v in flatten(row.strategy).items()]
-    items += [f"train.{k}={toml_value(v)}" for k, v in flatten(row.finetune).items()]
-    return [*items, *row.set]
+    written: dict[str, Any] = {f"strategy.{k}": v for k, v in flatten(row.strategy).items()}
+    written.update((f"train.{k}", v) for k, v in flatten(row.finetune).items())
+    for text in row.set:
+        keys, value = parse_override(text)
+        target = ".".join(keys)
+        for k, v in flatten(value).items() if isinstance(value, dict) else [("", value)]:
+            written[f"{target}.{k}" if k else target] = v
+    for key, value in written.items():
+        if resolved is not None:
+            value = _lookup(resolved, key, value)
+        items.append(f"{key}={toml_value(value)}")
+    return items
+
+
+def _lookup(table: dict[str, Any], key: str, default: Any) -> Any:
+    """The value at dotted `key` in a nested table, else `default`."""
+    node: Any = table
+    for part in key.split("."):
+        if not isinstance(node, dict) or part not in node:
+            return default
+        node = node[part]
+    return node
 
 
 def config_sha(recipe: Recipe, bench: Recipe, dense: Recipe, timing: BenchSpec) -> str:
