@@ -14,16 +14,15 @@ import cv2
 import numpy as np
 import pytest
 import torch
+from viz_builders import SPEC, FirstFeature
 from viz_builders import micro_run as build_micro_run
 
 from sparsekit.data.cameras import CAMERA_NAMES, nuscenes_rig
 from sparsekit.sparsity import (
     ComposedStrategy,
-    DetectorSpec,
     ExplicitSchedule,
     KeepSchedule,
     MergeBuffer,
-    Scores,
     SiteContext,
     SparsityState,
     StoreBuffer,
@@ -41,18 +40,6 @@ from sparsekit.viz.record import RecordingStrategy
 from sparsekit.viz.stages import DROPPED, KEPT, MERGED, REACTIVATED, STORED, categories
 
 K, S, R, D, M = KEPT, STORED, REACTIVATED, DROPPED, MERGED
-
-SPEC = DetectorSpec(
-    backbone_layers=2, backbone_dim=1, global_layers=(1,), window=2, grid=(2, 2), views=1,
-    decoder_layers=3, decoder_dim=1, num_queries=4,
-)  # fmt: skip
-
-
-class FirstFeature:
-    """Scores each item by its first feature, so the test knows which ones are kept."""
-
-    def __call__(self, stream: Stream, ctx: SiteContext, state: SparsityState) -> Scores:
-        return Scores(score=stream.x[..., 0])
 
 
 def half_at_layer_1(buffer) -> ComposedStrategy:

@@ -6,13 +6,12 @@ from dataclasses import replace
 
 import numpy as np
 import torch
+from viz_builders import SPEC, FirstFeature
 
 from sparsekit.sparsity import (
     ComposedStrategy,
-    DetectorSpec,
     ExplicitSchedule,
     KeepSchedule,
-    Scores,
     SiteContext,
     SparsityState,
     StoreBuffer,
@@ -23,18 +22,6 @@ from sparsekit.sparsity import (
 )
 from sparsekit.viz.record import RecordingStrategy
 from sparsekit.viz.stages import KEPT, REACTIVATED, STORED
-
-SPEC = DetectorSpec(
-    backbone_layers=2, backbone_dim=1, global_layers=(1,), window=2, grid=(2, 2), views=1,
-    decoder_layers=3, decoder_dim=1, num_queries=4,
-)  # fmt: skip
-
-
-class FirstFeature:
-    """Scores each item by its first feature, so the test knows which ones are kept."""
-
-    def __call__(self, stream: Stream, ctx: SiteContext, state: SparsityState) -> Scores:
-        return Scores(score=stream.x[..., 0])
 
 
 def store_half_at_layer_1() -> ComposedStrategy:

@@ -8,7 +8,22 @@ from pathlib import Path
 import torch
 
 from sparsekit.recipe import load_recipe
+from sparsekit.sparsity import DetectorSpec, Scores, SiteContext, SparsityState, Stream
 from sparsekit.train.build import build_detector
+
+# A detector spec small enough to follow every item: 2 blocks, 2 x 2 tokens, 4 queries.
+SPEC = DetectorSpec(
+    backbone_layers=2, backbone_dim=1, global_layers=(1,), window=2, grid=(2, 2), views=1,
+    decoder_layers=3, decoder_dim=1, num_queries=4,
+)  # fmt: skip
+
+
+class FirstFeature:
+    """Scores each item by its first feature, so the test knows which ones are kept."""
+
+    def __call__(self, stream: Stream, ctx: SiteContext, state: SparsityState) -> Scores:
+        return Scores(score=stream.x[..., 0])
+
 
 BASE = Path(__file__).resolve().parents[2] / "recipes" / "base" / "tiny.toml"
 
