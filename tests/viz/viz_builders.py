@@ -1,5 +1,6 @@
-"""Run folders for the viz tests: a store3d detector small enough that a validation frame
-takes well under a second, its weights fresh (seeded), as `sparsekit train` would leave them."""
+"""Builders of the viz tests: a spec and a scorer small enough to follow every item, and run
+folders of a store3d detector small enough that a validation frame takes well under a second,
+its weights fresh (seeded), as `sparsekit train` would leave them."""
 
 from __future__ import annotations
 
