@@ -11,6 +11,7 @@ from sparsekit.errors import UserError
 from sparsekit.recipe import load_recipe
 from sparsekit.train.build import check_builds
 from sparsekit.train.config import CHECKPOINT_KEYS
+from sparsekit.train.loop import warmup_outlasts_training
 
 
 def add_set_option(parser: argparse.ArgumentParser) -> None:
@@ -53,6 +54,8 @@ def run(args: argparse.Namespace) -> int:
                     key=f"train.{key}",
                 )
                 warnings.warn(missing.line(), stacklevel=1)
+        if (short := warmup_outlasts_training(recipe)) is not None:
+            warnings.warn(short, stacklevel=1)
         if len(args.recipes) > 1:
             print(f"# {path}")
         print(recipe.to_toml())

@@ -7,6 +7,7 @@ import json
 import math
 import sys
 import time
+import warnings
 from collections.abc import Callable, Collection, Iterator
 from contextlib import ExitStack
 from dataclasses import dataclass
@@ -405,6 +406,25 @@ def _logged_step(line: str) -> float:
     return step if isinstance(step, int) else math.inf
 
 
+def warmup_outlasts_training(recipe: Recipe) -> str | None:
+    """A warning where the strategy's linear warm-up of its keep ratios is longer than the
+    training: the run never reaches its target ratios and is scored (and timed) at ratios it
+    did not train at (e.g. a grid's `--set train.steps=100` under rows warming up over 150)."""
+    strategy = recipe.strategy
+    steps = getattr(strategy, "warmup_steps", 0)
+    if strategy.name == "dense" or getattr(strategy, "warmup", None) != "linear":
+        return None
+    if steps <= recipe.train.steps:
+        return None
+    return UserError(
+        f"{steps} steps of linear warm-up outlast train.steps {recipe.train.steps}: the run "
+        f"ends at {recipe.train.steps / steps:.0%} of the way to its target keep ratios; "
+        "shorten strategy.warmup_steps or lengthen training",
+        file=recipe.source,
+        key="strategy.warmup_steps",
+    ).line()
+
+
 def train(recipe: Recipe, out: Path, resume: bool = False) -> Path:
     """Train a recipe into `out` (resuming from `out/last.pt` with `resume`, which refuses a
     recipe that is not the run's: `same_run.check_same_run`); returns the final checkpoint's
@@ -424,6 +444,8 @@ def train(recipe: Recipe, out: Path, resume: bool = False) -> Path:
             check_same_run(out, recipe)
         if recipe.train.threads:
             torch.set_num_threads(recipe.train.threads)
+        if world.main and (short := warmup_outlasts_training(recipe)) is not None:
+            warnings.warn(short, stacklevel=1)
         # The model, its checkpoint, then the data, before the run folder: a recipe they refuse
         # leaves none behind.
         trainer = Trainer(recipe, out, lambda: train_batches(recipe, world.rank, world.size), world)
