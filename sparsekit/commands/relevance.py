@@ -73,6 +73,7 @@ def run(args: argparse.Namespace) -> int:
     from sparsekit.errors import UserError, check_out_folder, check_out_paths
     from sparsekit.eval.relevance import (
         D_MIN,
+        check_percentile,
         choose_margin,
         plot_distance_cdf,
         relevant_per_frame,
@@ -87,11 +88,7 @@ def run(args: argparse.Namespace) -> int:
             f"{MAX_METRES:,.0f}, e.g. {D_MIN}",
             key="--margin",
         )
-    if not 0 <= args.percentile <= 100:  # numpy's and `choose_margin`'s range
-        raise UserError(
-            f"{args.percentile} is not a percentile; use one in [0, 100], e.g. 10",
-            key="--percentile",
-        )
+    check_percentile(args.percentile, key="--percentile")  # before any work
     recipe = load_recipe(args.recipe, args.overrides)
     check_out_folder(args.out)
     check_writable(args.out)

@@ -70,14 +70,19 @@ def relevant_within(distance: np.ndarray, margin: float = D_MIN) -> np.ndarray:
     return np.nan_to_num(distance, nan=np.inf) <= margin
 
 
+def check_percentile(percentile: float, key: str = "percentile") -> None:
+    """`percentile` is one numpy takes, in [0, 100] (NaN is not); else a `UserError` at `key`."""
+    if not 0 <= percentile <= 100:
+        raise UserError(
+            f"{percentile} is not a percentile; use one in [0, 100], e.g. {MARGIN_PERCENTILE:g}",
+            key=key,
+        )
+
+
 def choose_margin(distances: np.ndarray, percentile: float = MARGIN_PERCENTILE) -> float:
     """The margin `d_min`: the given percentile of corridor distances over a dataset (NaN
     ignored), so that about that share of agents is labelled relevant."""
-    if not 0 <= percentile <= 100:
-        raise UserError(
-            f"percentile {percentile}; give a percentile in [0, 100], e.g. {MARGIN_PERCENTILE:g}",
-            key="percentile",
-        )
+    check_percentile(percentile)
     distances = np.asarray(distances, dtype=float)
     finite = distances[np.isfinite(distances)]
     if finite.size == 0:
