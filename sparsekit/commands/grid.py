@@ -140,8 +140,7 @@ def merge(folders: list[Path], out: Path) -> int:
     with ExitStack() as held:
         if out.is_dir():  # before its results are read: a grid running there appends to them
             held.enter_context(hold_folder(out, "a grid or merge"))
-        had = (out / RESULTS).is_file() and out.resolve() not in {f.resolve() for f in folders}
-        records = merged(folders, out)
+        records, had = merged(folders, out)
         out.mkdir(parents=True, exist_ok=True)
         held.enter_context(hold_folder(out, "a grid or merge"))
         remove_stale_temps(out)  # of an earlier merge killed while writing there
@@ -156,8 +155,9 @@ def merge(folders: list[Path], out: Path) -> int:
     return 0
 
 
-def merged(folders: list[Path], out: Path) -> list[dict[str, Any]]:
-    """The records of the shard outputs `folders` and of OUT's own results, one per run."""
+def merged(folders: list[Path], out: Path) -> tuple[list[dict[str, Any]], bool]:
+    """The records of the shard outputs `folders` and of OUT's own results, one per run, and
+    whether OUT held results of its own (not one of the `folders`) that are among them."""
     from sparsekit.grid.results import RESULTS, merge_results, read_results
 
     sources = []
@@ -170,9 +170,10 @@ def merged(folders: list[Path], out: Path) -> list[dict[str, Any]]:
             )
         sources.append((str(folder), read_results(path)))
     own = out / RESULTS
-    if own.is_file() and out.resolve() not in {f.resolve() for f in folders}:
+    had = own.is_file() and out.resolve() not in {f.resolve() for f in folders}
+    if had:
         sources.append((str(out), read_results(own)))
-    return merge_results(sources)
+    return merge_results(sources), had
 
 
 def publish(records: list[dict[str, Any]], out: Path, title: str) -> None:
