@@ -9,7 +9,7 @@ import sys
 import time
 import warnings
 from collections.abc import Callable, Collection, Iterator
-from contextlib import ExitStack
+from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -205,23 +205,26 @@ class Trainer:
         it (full, read-only) is one line saying which checkpoint is kept."""
         if not self.world.main:
             return
-        try:
+        with self.writing(self.out / name):
             save_checkpoint(self.out / name, payload)
+
+    @contextmanager
+    def writing(self, path: Path) -> Iterator[None]:
+        """Around a write of the run's file `path`: an OSError of a disk that would not take it
+        (`WRITE_REFUSED`: full, read-only) becomes one line, after the step it was written at,
+        saying what is kept and how to go on once there is room; any other is raised as it is."""
+        try:
+            yield
         except OSError as err:
             if err.errno not in WRITE_REFUSED:
                 raise
-            raise self.write_refused(self.out / name, err) from None
-
-    def write_refused(self, path: Path, err: OSError) -> UserError:
-        """The error of a file of the run that the disk would not take (`WRITE_REFUSED`), after
-        the step it was written at: what is kept, and how to go on once there is room."""
-        again = "continue with --resume" if (self.out / LAST).is_file() else "run it again"
-        reason = err.strerror or type(err).__name__
-        return UserError(
-            f"cannot be written ({reason}) after step {self.position.step}; {self.kept()}; "
-            f"free some space (or make the folder writable) and {again}",
-            file=str(path),
-        )
+            again = "continue with --resume" if (self.out / LAST).is_file() else "run it again"
+            reason = err.strerror or type(err).__name__
+            raise UserError(
+                f"cannot be written ({reason}) after step {self.position.step}; {self.kept()}; "
+                f"free some space (or make the folder writable) and {again}",
+                file=str(path),
+            ) from None
 
     def weights_finite(self) -> bool:
         """Whether every trainable weight is a finite number (one pass over them: checked where
@@ -267,13 +270,9 @@ class Trainer:
         if not self.world.main:
             return
         path = self.out / "metrics.jsonl"
-        try:
-            with open(path, "a", encoding="utf-8") as f:
-                f.write(json.dumps(record) + "\n")
-        except OSError as err:  # a line torn by a full disk is trimmed by the resume
-            if err.errno not in WRITE_REFUSED:
-                raise
-            raise self.write_refused(path, err) from None
+        # A line torn by a full disk is trimmed by the resume.
+        with self.writing(path), open(path, "a", encoding="utf-8") as f:
+            f.write(json.dumps(record) + "\n")
 
     def kept(self) -> str:
         """Where a diverged run's last good weights are (checkpoints are saved only after a
