@@ -552,26 +552,15 @@ def _category(t: Tables, instance_token: str, referrer: str) -> str:
 
 def _rack(t: Tables, ann: dict[str, Any]) -> dict[str, list[float]]:
     """A `static_object.bicycle_rack` annotation as the ground-truth file's `bike_racks` entry
-    (global translation, size [w, l, h], rotation [w, x, y, z], as the table holds them)."""
-    key = f"sample_annotation {ann['token']}"
-    out = {}
-    for field, n in (("translation", 3), ("size", 3), ("rotation", 4)):
-        value = np.asarray(ann.get(field), dtype=np.float64)
-        if value.shape != (n,) or not np.isfinite(value).all():
-            raise UserError(
-                f"got {ann.get(field)!r}; a bicycle rack's {field} is {n} finite numbers",
-                file=t.path("sample_annotation"),
-                key=f"{key}.{field}",
-            )
-        out[field] = value.tolist()
-    if min(out["size"]) <= 0 or not any(out["rotation"]):
+    (global translation, size [w, l, h], rotation [w, x, y, z], as the table holds them; their
+    shapes, finiteness and a non-zero quaternion are `check_records`'s)."""
+    if min(ann["size"]) <= 0:  # the box file refuses it
         raise UserError(
-            f"got size {out['size']} and rotation {out['rotation']}; a bicycle rack needs a "
-            "positive size and a non-zero quaternion [w, x, y, z]",
+            f"got size {ann['size']}; a bicycle rack needs a positive size [w, l, h]",
             file=t.path("sample_annotation"),
-            key=key,
+            key=f"sample_annotation {ann['token']}",
         )
-    return out
+    return {k: [float(v) for v in ann[k]] for k in ("translation", "size", "rotation")}
 
 
 def scene_samples(t: Tables, scene: dict[str, Any]) -> list[dict[str, Any]]:
