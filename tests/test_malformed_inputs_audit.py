@@ -240,6 +240,18 @@ def link_back(rows: list) -> None:
             "sample_annotation",
             ".num_lidar_pts: got 'x'; expected a count",
         ),
+        # The devkit's evaluation reads both counts of every annotation: read as 0, a missing
+        # count had dropped the box from training and evaluation without a word.
+        (
+            spoil_first("sample_annotation", lambda r: r[0].pop("num_lidar_pts")),
+            "sample_annotation",
+            ".num_lidar_pts: missing",
+        ),
+        (
+            spoil_first("sample_annotation", lambda r: r[-1].pop("num_radar_pts")),
+            "sample_annotation",
+            ".num_radar_pts: missing",
+        ),
         (
             spoil_first("sample", lambda r: r[0].__setitem__("timestamp", "noon")),
             "sample",

@@ -145,6 +145,10 @@ FIELDS: dict[str, dict[str, str]] = {
         "translation": "metres",
         "size": "metres",
         "rotation": "quaternion",
+        # The devkit's detection evaluation adds the two counts of every box (a KeyError there
+        # without them), and drops the boxes whose sum is zero.
+        "num_lidar_pts": "count",
+        "num_radar_pts": "count",
     },
     "sample_data": {
         "sample_token": "text",
@@ -160,8 +164,6 @@ OPTIONAL: dict[str, dict[str, str]] = {
     "sample": {"ego_future": "future"},
     "sample_annotation": {
         "velocity": "velocity",
-        "num_lidar_pts": "count",
-        "num_radar_pts": "count",
         "prev": "text",
         "next": "text",
         "attribute_tokens": "texts",
@@ -778,9 +780,7 @@ def read_scene(
             rows["boxes"].append(box)
             rows["labels"].append(label)
             rows["attributes"].append(next((a for a in attrs if a in ATTRIBUTES), ""))
-            rows["num_pts"].append(
-                int(ann.get("num_lidar_pts", 0)) + int(ann.get("num_radar_pts", 0))
-            )
+            rows["num_pts"].append(int(ann["num_lidar_pts"]) + int(ann["num_radar_pts"]))
             vis = str(ann.get("visibility_token", ""))
             rows["visibility"].append(int(vis) if vis.isdigit() else 0)
             rows["instance"].append(instance_ids[ann["instance_token"]])
