@@ -157,3 +157,17 @@ class DataConfig:
                 "path, or [data] cache_dir",
                 key="$SPARSEKIT_CACHE",
             ) from None
+
+
+def check_version_name(version: str, *, file: str) -> None:
+    """`data.nuscenes_version` names one folder inside `nuscenes_root`, as the devkit joins it:
+    an absolute path replaced the root (`/etc` read /etc), and `..` or `a/b` put the table folder
+    elsewhere, with the images then looked for beside it. `file` is what the version came from
+    (a recipe, or the reader's table folder)."""
+    if version in ("", ".", "..") or "/" in version or os.sep in version:
+        raise UserError(
+            f"{version!r} is not a table folder name; give the name of the folder inside "
+            "data.nuscenes_root that holds the tables, e.g. v1.0-mini or v1.0-trainval",
+            file=file,
+            key="data.nuscenes_version",
+        )

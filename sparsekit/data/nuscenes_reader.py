@@ -27,7 +27,7 @@ from PIL import Image, UnidentifiedImageError
 
 from sparsekit.classes import DETECTION_CLASSES
 from sparsekit.data.cameras import CAMERA_NAMES
-from sparsekit.data.config import MAX_METRES, DataConfig
+from sparsekit.data.config import MAX_METRES, DataConfig, check_version_name
 from sparsekit.data.nuscenes_format import CATEGORY_TO_CLASS, VAL_PREFIX, VISIBILITY_LEVELS
 from sparsekit.data.nuscenes_splits import MINI_SCENES, MINI_VAL, VAL_SCENES
 from sparsekit.data.poses import invert, quaternion_matrix, transform
@@ -204,8 +204,10 @@ def check_records(rows: list[Any], table: str, file: str) -> None:
 
 def check_table_folder(root: Path, version: str) -> Path:
     """`root/version`, the folder of a dataset version's tables; a UserError if there is none
-    (what `sparsekit check` looks at without reading the tables)."""
+    (what `sparsekit check` looks at without reading the tables). A version that is not one
+    folder name is refused here too, for callers that do not come through a recipe."""
     root = Path(root).expanduser()
+    check_version_name(version, file=str(root))
     folder = root / version
     if not folder.is_dir():
         raise UserError(

@@ -18,7 +18,7 @@ import tomli_w
 
 from sparsekit import registry
 from sparsekit.data.cameras import CAMERA_NAMES
-from sparsekit.data.config import DataConfig
+from sparsekit.data.config import DataConfig, check_version_name
 from sparsekit.errors import UserError
 from sparsekit.model.config import PRESETS, DetectorConfig
 from sparsekit.recipe.load import (
@@ -177,19 +177,6 @@ def check_consistency(model: DetectorConfig, data: DataConfig, *, file: str) -> 
             f"{list(model.image_size)}; set both to the same size",
             file=file,
             key="data.image_height/image_width",
-        )
-
-
-def check_version_name(version: str, *, file: str) -> None:
-    """`data.nuscenes_version` names one folder inside `nuscenes_root`, as the devkit joins it:
-    an absolute path replaced the root (`/etc` read /etc), and `..` or `a/b` put the table folder
-    elsewhere, with the images then looked for beside it."""
-    if version in ("", ".", "..") or "/" in version or os.sep in version:
-        raise UserError(
-            f"{version!r} is not a table folder name; give the name of the folder inside "
-            "data.nuscenes_root that holds the tables, e.g. v1.0-mini or v1.0-trainval",
-            file=file,
-            key="data.nuscenes_version",
         )
 
 

@@ -73,6 +73,16 @@ def test_a_version_folder_the_recipe_does_not_name_says_which_one_is_there(expor
     )
 
 
+@pytest.mark.parametrize("version", ["/etc", "..", "v1.0-mini/x", ""])
+def test_the_reader_refuses_a_version_that_is_not_one_folder_name(exported, version):
+    """Recipes refused these already; a caller of the reader itself had read `/etc` as the
+    table folder (a path joined onto the root replaces it)."""
+    with pytest.raises(UserError) as err:
+        read_nuscenes(exported, version)
+    assert err.value.file == str(exported) and err.value.key == "data.nuscenes_version"
+    assert f"{version!r} is not a table folder name" in err.value.message
+
+
 def test_a_relative_root_that_is_not_there_says_where_it_was_looked_for(tmp_path, monkeypatch):
     """A relative nuscenes_root is read from the working directory (base and init are relative
     to the recipe): before, the error did not say so."""
