@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from long_work import micro_cache
 from malformed import MICRO, one_error_line
 
 from sparsekit.data.nuscenes_format import INCOMPLETE
@@ -37,12 +38,8 @@ def tree(root: Path) -> dict[str, bytes]:
 
 @pytest.fixture(scope="module")
 def cache(tmp_path_factory) -> Path:
-    """The micro recipe's scenes (one train and one val scene of two frames), generated once."""
-    from sparsekit.cli import main
-
-    folder = tmp_path_factory.mktemp("long-work-cache")
-    assert main(["data", "prepare", str(MICRO), "--set", f"data.cache_dir={folder}"]) == 0
-    return folder
+    """The micro recipe's scenes, generated once."""
+    return micro_cache(tmp_path_factory, "long-work-cache")
 
 
 @pytest.fixture(scope="module")

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from long_work import sets, weights
+from long_work import micro_cache, sets, weights
 from malformed import MICRO, one_error_line
 
 from sparsekit.cli import main
@@ -61,9 +61,7 @@ def killed_at_step(argv: list[str], n: int) -> int:
 
 @pytest.fixture(scope="module")
 def cache(tmp_path_factory) -> Path:
-    folder = tmp_path_factory.mktemp("audit3-cache")
-    assert main(["data", "prepare", str(MICRO), "--set", f"data.cache_dir={folder}"]) == 0
-    return folder
+    return micro_cache(tmp_path_factory, "audit3-cache")
 
 
 @pytest.fixture(scope="module")
