@@ -1,0 +1,363 @@
+"""A tenth audit of the nuScenes devkit's detection evaluation: rules no earlier audit pinned
+by hand, and crowded scenes against a restatement of its algorithm.
+
+Rules, each read from nuscenes-devkit (python-sdk/nuscenes/eval/...) and worked out by hand:
+- `common/utils.py` center_distance: the norm of the difference of `translation[:2]`; height
+  takes no part in matching or in the translation error.
+- `detection/algo.py` accumulate: the TP errors are aligned to the 101 recall points through
+  the interpolated confidence (`np.interp(conf[::-1], match_conf[::-1], cummean[::-1])`), so a
+  false positive between two matches makes the error a line in confidence, not a step in
+  recall; precision is interpolated as is (no monotone envelope), and at a recall reached
+  by several predictions the last of them counts (np.interp's rule for repeated abscissae).
+- `common/utils.py` quaternion_yaw: the heading is that of the rotated x axis in the ground
+  plane, so roll and pitch of a box do not count as orientation error.
+- `common/loaders.py` filter_eval_boxes: `ego_dist < class_range[name]`, each class with its
+  own range (50 m vehicles, 40 m pedestrians and cycles, 30 m cones and barriers), on both
+  files.
+
+The restatement (`devkit_summary`) is written from the devkit's source, box by box and in
+its order of operations (no sparsekit code computes an expectation), and compared to the last
+bit on scenes of a few square metres: ground truth on a 0.5 m grid and predictions on a
+0.25 m grid (many equal distances, many predictions per object), scores on four levels
+(many ties), several classes at once, barriers and cones among them.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import numpy as np
+import pytest
+from eval_builders import box, files
+
+from sparsekit.classes import DETECTION_CLASSES
+from sparsekit.eval.detection import evaluate
+from sparsekit.eval.filters import SkippedBoxesWarning
+
+RANGES = {
+    "car": 50,
+    "truck": 50,
+    "bus": 50,
+    "trailer": 50,
+    "construction_vehicle": 50,
+    "pedestrian": 40,
+    "motorcycle": 40,
+    "bicycle": 40,
+    "traffic_cone": 30,
+    "barrier": 30,
+}
+TP = ("trans_err", "scale_err", "orient_err", "vel_err", "attr_err")
+
+
+def quiet(gt, pred):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", SkippedBoxesWarning)
+        return evaluate(gt, pred)
+
+
+def hamilton(a, b):
+    w1, x1, y1, z1 = a
+    w2, x2, y2, z2 = b
+    return [
+        w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+        w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+        w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+        w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+    ]
+
+
+# --- center_distance: the ground plane only ----------------------------------------------
+
+
+def test_matching_and_the_translation_error_ignore_the_height():
+    # 0.3 m off in the plane, 10 m above: a match at every threshold, error 0.3 (a 3-D
+    # distance, 10.004 m, would match nothing).
+    gt = box("s0", 5, 0) | {"translation": [5.0, 0.0, 1.0]}
+    pred = box("s0", 5.3, 0, score=0.7) | {"translation": [5.3, 0.0, 11.0]}
+    m = evaluate(*files([gt], [pred]))
+    assert all(v == pytest.approx(1.0, abs=1e-12) for v in m["label_aps"]["car"].values())
+    assert m["label_tp_errors"]["car"]["trans_err"] == pytest.approx(0.3, abs=1e-12)
+
+
+# --- accumulate: precision and TP errors between matches -----------------------------------
+
+
+def test_a_false_positive_between_two_matches_makes_the_tp_error_linear_in_confidence():
+    # Cars at x = 0 and 20. Ranked: a match 0.2 m off (0.9), a false positive (0.8), a match
+    # 1.0 m off (0.6). At 2 m: recall 1/2, 1/2, 1 and precision 1, 1/2, 2/3.
+    # Grid: up to point 49 precision 1 and confidence 0.9; point 50 (recall 0.5, reached by
+    # the first two) takes the later: precision 1/2, confidence 0.8; then lines to 2/3 and 0.6
+    # at point 100. AP: 39 x 0.9 + 0.4 + sum over j = 1..50 of (0.4 + j / 300) = 59.75, / 81.
+    # Errors: cumulative means 0.2, 0.6 at confidences 0.9, 0.6, so err(c) = 0.6 - 4/3 (c -
+    # 0.6): 0.2 up to point 49, 1/3 at 50, 1/3 + 8/15 (r - 1/2) above: 7.8 + 1/3 + 50/3 + 6.8
+    # = 31.6 over 90 points. (A step in recall, 0.2 then 0.6, would give 38 / 90.)
+    gts = [box("s0", 0, 0), box("s0", 20, 0)]
+    preds = [
+        box("s0", 0.2, 0, score=0.9),
+        box("s0", 40, 0, score=0.8),
+        box("s0", 21, 0, score=0.6),
+    ]
+    m = evaluate(*files(gts, preds))
+    assert m["label_aps"]["car"]["2.0"] == pytest.approx(59.75 / 81, abs=1e-12)
+    assert m["label_tp_errors"]["car"]["trans_err"] == pytest.approx(31.6 / 90, abs=1e-12)
+    # At 0.5 m the third misses too: recall 1/2 three times, precision 1, 1/2, 1/3; point 50
+    # takes the last (1/3), not the best (1): AP (39 x 0.9 + 1/3 - 0.1) / 81.
+    assert m["label_aps"]["car"]["0.5"] == pytest.approx((35.1 + 1 / 3 - 0.1) / 81, abs=1e-12)
+
+
+# --- quaternion_yaw: the heading of the rotated x axis ------------------------------------
+
+
+def test_roll_and_pitch_are_not_orientation_error():
+    # Yaw 0.3 composed with a roll of 0.7 (pedestrian), or with a pitch of 0.4 and then that
+    # roll (car): the x axis still points at 0.3 in the plane, so the error against yaw 0 is
+    # 0.3. The full angle of the relative rotation would be 0.76 and 0.80; 2 atan2(z, w),
+    # right for the first, gives 0.15 for the second.
+    yaw = [math.cos(0.15), 0.0, 0.0, math.sin(0.15)]
+    roll = [math.cos(0.35), math.sin(0.35), 0.0, 0.0]
+    pitch = [math.cos(0.2), 0.0, math.sin(0.2), 0.0]
+    gts = [box("s0", 5, 0), box("s0", 0, 5, "pedestrian")]
+    preds = [
+        box("s0", 5, 0, score=0.9) | {"rotation": hamilton(hamilton(yaw, pitch), roll)},
+        box("s0", 0, 5, "pedestrian", score=0.9) | {"rotation": hamilton(yaw, roll)},
+    ]
+    m = evaluate(*files(gts, preds))
+    assert m["label_tp_errors"]["car"]["orient_err"] == pytest.approx(0.3, abs=1e-12)
+    assert m["label_tp_errors"]["pedestrian"]["orient_err"] == pytest.approx(0.3, abs=1e-12)
+
+
+# --- filter_eval_boxes: each class its own range --------------------------------------------
+
+
+@pytest.mark.parametrize("name", DETECTION_CLASSES)
+def test_each_class_keeps_boxes_just_inside_its_range_and_drops_those_at_it(name):
+    r = RANGES[name]
+    inside = float(np.nextafter(r, 0))  # sqrt(x * x) == x: the ego distance is x itself
+    gts = [box("s0", 0, inside, name), box("s0", r, 0, name)]
+    preds = [b | {"detection_score": 0.5} for b in gts]
+    m = quiet(*files(gts, preds))
+    assert (m["num_gt"], m["num_pred"]) == (1, 1)
+    assert m["mean_dist_aps"][name] == pytest.approx(1.0, abs=1e-12)
+
+
+# --- the devkit, restated, on crowded scenes --------------------------------------------------
+
+
+def devkit_yaw(q):
+    # pyquaternion: normalised unless |1 - q.q| < 1e-14; rotation_matrix = (Q Qbar^T)[1:, 1:].
+    q = np.array(q, dtype=float)
+    ss = np.dot(q, q)
+    if not abs(1.0 - ss) < 1e-14:
+        q = q / math.sqrt(ss)
+    w, x, y, z = q
+    big_q = np.array([[w, -x, -y, -z], [x, w, -z, y], [y, z, w, -x], [z, -y, x, w]])
+    bar = np.array([[w, -x, -y, -z], [x, w, z, -y], [y, -z, w, x], [z, y, -x, w]])
+    rot = np.dot(big_q, bar.conj().transpose())[1:][:, 1:]
+    v = np.dot(rot, np.array([1, 0, 0]))
+    return np.arctan2(v[1], v[0])
+
+
+def devkit_cummean(x):
+    if sum(np.isnan(x)) == len(x):
+        return np.ones(len(x))
+    total = np.nancumsum(x.astype(float))
+    count = np.cumsum(~np.isnan(x))
+    return np.divide(total, count, out=np.zeros_like(total), where=count != 0)
+
+
+def devkit_curves(gt, pred_all, name, th):
+    """accumulate(): the 101-point precision, confidence and TP error curves of one class."""
+    npos = sum(b["detection_name"] == name for boxes in gt.values() for b in boxes)
+    nothing = {"precision": np.zeros(101), "confidence": np.zeros(101)}
+    nothing |= {m: np.ones(101) for m in TP}
+    if npos == 0:
+        return nothing
+    mine = [b for b in pred_all if b["detection_name"] == name]
+    confs = [b["detection_score"] for b in mine]
+    order = [i for (_, i) in sorted((v, i) for (i, v) in enumerate(confs))][::-1]
+    taken, tp, fp, conf = set(), [], [], []
+    errors = {m: [] for m in TP} | {"conf": []}
+    for i in order:
+        p = mine[i]
+        token = p["sample_token"]
+        best, best_j = np.inf, None
+        for j, g in enumerate(gt[token]):
+            if g["detection_name"] == name and (token, j) not in taken:
+                d = np.linalg.norm(np.array(p["translation"][:2]) - np.array(g["translation"][:2]))
+                if d < best:
+                    best, best_j = d, j
+        if best < th:
+            taken.add((token, best_j))
+            tp.append(1)
+            fp.append(0)
+            conf.append(p["detection_score"])
+            g = gt[token][best_j]
+            errors["trans_err"].append(
+                np.linalg.norm(np.array(p["translation"][:2]) - np.array(g["translation"][:2]))
+            )
+            errors["vel_err"].append(
+                np.linalg.norm(np.array(p["velocity"]) - np.array(g["velocity"]))
+            )
+            sg, sp = np.array(g["size"]), np.array(p["size"])
+            inter = np.prod(np.minimum(sg, sp))
+            errors["scale_err"].append(1 - inter / (np.prod(sg) + np.prod(sp) - inter))
+            period = np.pi if name == "barrier" else 2 * np.pi
+            diff = (devkit_yaw(g["rotation"]) - devkit_yaw(p["rotation"]) + period / 2) % period
+            diff = diff - period / 2
+            if diff > np.pi:
+                diff = diff - 2 * np.pi
+            errors["orient_err"].append(abs(diff))
+            acc = (
+                np.nan
+                if g["attribute_name"] == ""
+                else float(g["attribute_name"] == p["attribute_name"])
+            )
+            errors["attr_err"].append(1 - acc)
+            errors["conf"].append(p["detection_score"])
+        else:
+            tp.append(0)
+            fp.append(1)
+            conf.append(p["detection_score"])
+    if not errors["trans_err"]:
+        return nothing
+    tp_c, fp_c = np.cumsum(tp).astype(float), np.cumsum(fp).astype(float)
+    grid = np.linspace(0, 1, 101)
+    rec = tp_c / float(npos)
+    out = {
+        "precision": np.interp(grid, rec, tp_c / (fp_c + tp_c), right=0),
+        "confidence": np.interp(grid, rec, np.array(conf), right=0),
+    }
+    for m in TP:
+        mean = devkit_cummean(np.array(errors[m]))
+        out[m] = np.interp(out["confidence"][::-1], errors["conf"][::-1], mean[::-1])[::-1]
+    return out
+
+
+def devkit_summary(gt_file, pred_file):
+    """NuScenesEval.evaluate() and DetectionMetrics for boxes all within range, no racks."""
+    gt = gt_file["results"]
+    pred_all = [b for boxes in pred_file["results"].values() for b in boxes]
+    label_aps, label_tp = {}, {}
+    for name in DETECTION_CLASSES:
+        label_aps[name] = {}
+        for th in (0.5, 1.0, 2.0, 4.0):
+            prec = np.copy(devkit_curves(gt, pred_all, name, th)["precision"])[11:] - 0.1
+            prec[prec < 0] = 0
+            label_aps[name][str(th)] = float(np.mean(prec)) / 0.9
+        md = devkit_curves(gt, pred_all, name, 2.0)
+        nonzero = np.nonzero(md["confidence"])[0]
+        last = nonzero[-1] if len(nonzero) else 0
+        label_tp[name] = {}
+        for m in TP:
+            if (name == "traffic_cone" and m in ("attr_err", "vel_err", "orient_err")) or (
+                name == "barrier" and m in ("attr_err", "vel_err")
+            ):
+                label_tp[name][m] = np.nan
+            elif last < 11:
+                label_tp[name][m] = 1.0
+            else:
+                label_tp[name][m] = float(np.mean(md[m][11 : last + 1]))
+    mean_dist = {c: np.mean(list(v.values())) for c, v in label_aps.items()}
+    mean_ap = float(np.mean(list(mean_dist.values())))
+    tp_errors = {m: float(np.nanmean([label_tp[c][m] for c in DETECTION_CLASSES])) for m in TP}
+    scores = [max(0.0, 1.0 - tp_errors[m]) for m in TP]
+    nds = float(5 * mean_ap + np.sum(scores)) / float(5 + len(scores))
+    return {
+        "label_aps": label_aps,
+        "label_tp_errors": label_tp,
+        "mean_ap": mean_ap,
+        "tp_errors": tp_errors,
+        "nd_score": nds,
+    }
+
+
+def crowded_case(seed):
+    rng = np.random.default_rng(seed)
+    tokens = [f"c{seed}_{i}" for i in range(int(rng.integers(1, 4)))]
+    names = list(rng.choice(DETECTION_CLASSES, size=int(rng.integers(1, 5)), replace=False))
+    attrs = ["", "vehicle.moving", "vehicle.parked", "pedestrian.standing"]
+    gt_res, pred_res = {}, {}
+
+    def rotation():
+        a = float(rng.uniform(-math.pi, math.pi))
+        s = 1.0 if rng.random() < 0.8 else float(rng.uniform(0.5, 2))
+        return [s * math.cos(a / 2), 0.0, 0.0, s * math.sin(a / 2)]
+
+    for token in tokens:
+        gts = []
+        for _ in range(int(rng.integers(0, 25))):
+            vel = [float(v) for v in rng.normal(0, 2, 2)] if rng.random() < 0.85 else [math.nan] * 2
+            gts.append(
+                {
+                    "sample_token": token,
+                    "translation": [
+                        0.5 * float(rng.integers(0, 6)),
+                        0.5 * float(rng.integers(0, 6)),
+                        1.0,
+                    ],
+                    "size": [float(v) for v in np.round(rng.uniform(0.4, 4, 3), 1)],
+                    "rotation": rotation(),
+                    "velocity": vel,
+                    "detection_name": str(rng.choice(names)),
+                    "attribute_name": str(rng.choice(attrs)),
+                }
+            )
+        preds = []
+        for _ in range(int(rng.integers(0, 100))):
+            level = rng.random() < 0.75
+            preds.append(
+                {
+                    "sample_token": token,
+                    "translation": [
+                        0.25 * float(rng.integers(-2, 13)),
+                        0.25 * float(rng.integers(-2, 13)),
+                        float(rng.normal(1, 2)),
+                    ],
+                    "size": [float(v) for v in rng.uniform(0.4, 4, 3)],
+                    "rotation": rotation(),
+                    "velocity": [float(v) for v in rng.normal(0, 2, 2)],
+                    "detection_name": str(rng.choice(names)),
+                    "detection_score": float(rng.integers(0, 4)) / 3
+                    if level
+                    else float(rng.random()),
+                    "attribute_name": str(rng.choice(attrs)),
+                }
+            )
+        gt_res[token], pred_res[token] = gts, preds
+    order = list(tokens)
+    rng.shuffle(order)
+    poses = {t: {"translation": [0.0, 0.0, 0.0], "rotation": [1.0, 0.0, 0.0, 0.0]} for t in tokens}
+    gt = {"meta": {}, "results": gt_res, "ego_poses": poses}
+    return gt, {"meta": {}, "results": {t: pred_res[t] for t in order}}
+
+
+def same(a, b):
+    if isinstance(b, dict):
+        return list(a) == list(b) and all(same(a[k], b[k]) for k in b)
+    if isinstance(b, float) and math.isnan(b):
+        return isinstance(a, float) and math.isnan(a)
+    return a == b
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_crowded_scenes_give_the_devkits_numbers_to_the_last_bit(seed):
+    gt, pred = crowded_case(seed)
+    ref = devkit_summary(gt, pred)
+    ours = evaluate(gt, pred)
+    for key, value in ref.items():
+        assert same(ours[key], value), key
+
+
+def test_the_crowded_scenes_exercise_ties_barriers_and_cones():
+    # Guards the test above against a generator that stops making the cases it is for.
+    tied = measured = 0
+    for seed in range(12):
+        gt, pred = crowded_case(seed)
+        ref = devkit_summary(gt, pred)
+        scores = [b["detection_score"] for bs in pred["results"].values() for b in bs]
+        tied += len(set(scores)) < len(scores)
+        measured += sum(
+            0 < ref["label_tp_errors"][c]["trans_err"] < 1 for c in ("barrier", "traffic_cone")
+        )
+    assert tied == 12 and measured >= 4
