@@ -39,7 +39,7 @@ from sparsekit.model.deformable import (
     sampling_maps,
 )
 from sparsekit.model.proposals import FOCAL_PRIOR_LOGIT
-from sparsekit.sparsity import SiteContext, SparsityState, Strategy, Stream
+from sparsekit.sparsity import AttentionTaps, SiteContext, SparsityState, Strategy, Stream
 
 
 def sine_embedding_3d(points: Tensor, feats: int, temperature: float = 10000.0) -> Tensor:
@@ -107,6 +107,7 @@ class DecoderLayer(nn.Module):
         maps: FeatureTable | list[Tensor],
         cams: Cameras,
         attn_mask: Tensor | None = None,
+        record: list[AttentionTaps] | None = None,
     ) -> tuple[Tensor, Tensor]:
         """Updated queries `[B, Q, D]` and their cross-attention context `[B, Q, D]`.
 
@@ -115,6 +116,7 @@ class DecoderLayer(nn.Module):
                 (`deformable.sampling_maps`).
             attn_mask: optional `[Q, Q + M]` boolean, True where attention is forbidden
                 (denoising groups).
+            record: if given, the cross-attention appends where it sampled.
         """
         q = x + pos
         k, v = q, x
@@ -129,7 +131,7 @@ class DecoderLayer(nn.Module):
             q, k, v, key_padding_mask=pad, attn_mask=attn_mask, need_weights=False
         )[0]
         x = self.norms[0](x + self.dropout(attn))
-        context = self.cross_attn(x + pos, ref, maps, cams)
+        context = self.cross_attn(x + pos, ref, maps, cams, record)
         x = self.norms[1](x + self.dropout(context))
         x = self.norms[2](x + self.dropout(self.ffn(x)))
         return x, context
@@ -263,6 +265,7 @@ class Decoder(nn.Module):
         outputs: list[LayerOutput] = []
         extra_out: list[LayerOutput] = []
         ex = extra
+        taps: list[AttentionTaps] | None = None
         for i, layer in enumerate(self.layers):
             ctx = site(i, stream)
             stream = strategy.enter(stream, ctx, state)
@@ -272,7 +275,9 @@ class Decoder(nn.Module):
                 mask = _joint_mask(x.shape[1], ex.x.shape[1], memory, extra_mask).to(x.device)
                 x = torch.cat([x, ex.x], 1)
                 ref = torch.cat([ref, ex.fields["ref"]], 1)
-            out, context = layer(x, self.position_of(ref), ref, memory, maps, cams, mask)
+            if strategy.wants_attention and self.training:
+                taps = []
+            out, context = layer(x, self.position_of(ref), ref, memory, maps, cams, mask, taps)
             logits, boxes = self.predict(i, out, ref)
             new_ref = boxes[..., CENTER].detach()
             n = stream.count
@@ -291,6 +296,8 @@ class Decoder(nn.Module):
             }
             stream = replace(stream, x=out[:, :n], fields=fields)
             outputs.append(LayerOutput(logits[:, :n], boxes[:, :n], stream.index))
+            if taps:
+                ctx = replace(ctx, attention=taps[0].rows(n))
             stream = strategy.exit(stream, ctx, state)
         stream = strategy.finish(stream, ctx, state)
         return outputs, stream, extra_out

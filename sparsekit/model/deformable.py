@@ -34,6 +34,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from sparsekit.sparsity.site import AttentionTaps
+
 # Points closer to the image plane than this (metres) count as behind the camera.
 MIN_DEPTH = 0.1
 
@@ -278,13 +280,19 @@ class MultiViewDeformableAttention(nn.Module):
         self.register_buffer("logit_order", order.permute(3, 1, 0, 2).flatten(), persistent=False)
 
     def forward(
-        self, query: Tensor, ref: Tensor, maps: FeatureTable | list[Tensor], cams: Cameras
+        self,
+        query: Tensor,
+        ref: Tensor,
+        maps: FeatureTable | list[Tensor],
+        cams: Cameras,
+        record: list[AttentionTaps] | None = None,
     ) -> Tensor:
         """Context `[B, Q, D]` for queries `[B, Q, D]` (with position) at metric refs `[B, Q, 3]`.
 
         Args:
             maps: the feature maps of every level and view (`sampling_maps`, built once per
                 frame with this layer's `heads`).
+            record: if given, the call appends where it sampled (`AttentionTaps`).
         """
         b, q, _ = query.shape
         v, lv, p, nh, sv = self.views, self.levels, self.points, self.heads, self.view_slots
@@ -307,6 +315,12 @@ class MultiViewDeformableAttention(nn.Module):
         logits = logits.masked_fill(~ok.view(-1, 1), torch.finfo(logits.dtype).min)
         logits = logits.view(b, q, k, nh, lv).permute(0, 1, 3, 4, 2)  # [B, Q, heads, L, K]
         weights = logits.reshape(b, q, nh, lv * k).softmax(-1).view(b, q, nh, lv, k)
+        if record is not None:
+            # A query no camera sees spreads its weights over samples off every map: none.
+            weight = weights.detach().sum(3).mean(2) * ok.view(b, q, k)
+            record.append(
+                AttentionTaps(slot.reshape(b, q, k), slot_grid.detach().reshape(b, q, k, 2), weight)
+            )
         if isinstance(maps, FeatureTable):
             item = torch.arange(b, device=slot.device).view(b, 1, 1, 1) * v
             out = weighted_sample(

@@ -12,12 +12,13 @@ from sparsekit.sparsity.schedules import (
     Warmup,
     mean_keep_ratio,
 )
-from sparsekit.sparsity.site import DetectorSpec, SiteContext, SparsityState
+from sparsekit.sparsity.site import AttentionTaps, DetectorSpec, SiteContext, SparsityState
 from sparsekit.sparsity.strategy import ComposedStrategy, Strategy, StrategyConfig, StreamPolicy
 from sparsekit.sparsity.stream import KEY_POLICY, Routing, Scores, Stream
 
 __all__ = [
     "KEY_POLICY",
+    "AttentionTaps",
     "Buffer",
     "ComposedStrategy",
     "DetectorSpec",

@@ -51,6 +51,30 @@ class DetectorSpec:
 
 
 @dataclass
+class AttentionTaps:
+    """Where a decoder layer's deformable cross-attention read the images, query by query.
+
+    Each active query takes S samples (its sampling points, in the views that see them); a
+    sample's weight is its attention weight summed over pyramid levels and averaged over
+    heads, so a query's weights sum to 1 (to 0 when no camera sees it). Detached.
+
+    Attributes:
+        view: `[B, Q, S]` (int64) the camera of each sample.
+        uv: `[B, Q, S, 2]` its position in that camera's image, normalised to [-1, 1] (x
+            right, y down; `grid_sample`'s convention with `align_corners=False`).
+        weight: `[B, Q, S]` its attention weight.
+    """
+
+    view: Tensor
+    uv: Tensor
+    weight: Tensor
+
+    def rows(self, count: int) -> AttentionTaps:
+        """The taps of the first `count` queries of each row."""
+        return AttentionTaps(self.view[:, :count], self.uv[:, :count], self.weight[:, :count])
+
+
+@dataclass
 class SiteContext:
     """Everything a site hands a strategy besides the stream itself.
 
@@ -69,7 +93,9 @@ class SiteContext:
             that makes some queries from the backbone's output (image-lifted ones) leaves their
             slots out (`index` gives each query's position in the decoder's layout).
         memory: the detector's temporal memory (propagated queries of previous frames), if any.
-        attention: the last layer's attention weights or sampling maps when the model exposes them.
+        attention: at decoder sites, in `exit`, where the layer's cross-attention sampled the
+            images (`AttentionTaps` of the active queries), when the strategy asks for it
+            (`Strategy.wants_attention`) in a training pass; None otherwise.
     """
 
     kind: SiteKind
@@ -81,7 +107,7 @@ class SiteContext:
     batch: dict[str, Any] | None = None
     queries: Stream | None = None
     memory: Any = None
-    attention: Tensor | None = None
+    attention: AttentionTaps | None = None
 
     @property
     def name(self) -> str:

@@ -50,6 +50,9 @@ class Strategy(nn.Module):
     # training batch and hands its `image_outputs` (backbone features, centre-head
     # predictions) to `losses` as `targets["teacher"]`.
     wants_teacher: bool = False
+    # True where the strategy reads where the decoder's cross-attention looked: in training
+    # passes each decoder site's `exit` then gets it as `ctx.attention` (`AttentionTaps`).
+    wants_attention: bool = False
 
     def __init__(self, config: StrategyConfig, spec: DetectorSpec) -> None:
         super().__init__()

@@ -189,6 +189,38 @@ def test_attention_weights_are_laid_out_heads_views_levels_points() -> None:
     assert torch.allclose(by_mosaic[0, 0], expected, atol=1e-5)
 
 
+def test_recorded_taps_carry_each_samples_view_position_and_weight() -> None:
+    """With each head's weight on one (view, level, point), a query's taps put half its weight
+    (heads average) on each of the two samples, where those points project; a query behind
+    the cameras has no weight anywhere."""
+    torch.manual_seed(3)
+    heads, views, levels, points, c = 2, 3, 2, 2, 8
+    attn = MultiViewDeformableAttention(c, c, heads, views, levels, points, view_slots=2)
+    cams = forward_camera(views=views, h=32, w=64)
+    with torch.no_grad():
+        attn.offsets.bias.copy_(torch.tensor([0.0, 0.0, 0.0, 0.0, 1.3, -0.4]))
+        bias = torch.full((heads, views, levels, points), -1e4)
+        bias[0, 1, 1, 1] = bias[1, 0, 0, 0] = 0.0
+        attn.weights.bias.copy_(bias.flatten())
+    features = [torch.randn(views, c, 8, 16), torch.randn(views, c, 4, 8)]
+    ref = torch.tensor([[[12.0, 0.5, 0.3], [-20.0, 0.0, 0.0]]])
+    record: list = []
+    with torch.no_grad():
+        attn(torch.zeros(1, 2, c), ref, sampling_maps(features, views, heads), cams, record)
+    (taps,) = record
+    assert taps.view.shape == taps.weight.shape == (1, 2, points * 2)
+    assert torch.equal(taps.weight[0, 1], torch.zeros(points * 2))
+    carried = {(int(v), tuple(uv.tolist())): float(w)
+               for v, uv, w in zip(taps.view[0, 0], taps.uv[0, 0], taps.weight[0, 0], strict=True)
+               if w > 1e-6}  # fmt: skip
+    expected = {}
+    for view, point in ((1, 1), (0, 0)):
+        grid, _ = project_points(ref[:, :1] + attn.offsets.bias.view(points, 3)[point], cams)
+        expected[(view, tuple(grid[0, view, 0].tolist()))] = 0.5
+    assert carried.keys() == expected.keys()
+    assert all(abs(carried[k] - 0.5) < 1e-6 for k in expected)
+
+
 def test_queries_seen_by_no_camera_get_no_image_context() -> None:
     torch.manual_seed(0)
     attn = MultiViewDeformableAttention(16, 8, 2, 1, 1, 4, offset_scale=0.5)
@@ -282,6 +314,40 @@ def test_stored_queries_come_back_complete_with_their_last_prediction() -> None:
     assert final.count == 16
     assert torch.equal(final.index[0], torch.arange(16))
     assert state.fractions == {"decoder.0": 1.0, "decoder.1": 0.5, "decoder.2": 1.0}
+
+
+class TapsReader(ComposedStrategy):
+    """Thins the queries to half at layer 1 and keeps what each decoder site's exit gets."""
+
+    def __init__(self, wants: bool) -> None:
+        super().__init__(StrategyConfig(), spec())
+        self.wants_attention = wants
+        self.policies["decoder"] = StreamPolicy(
+            None, TopKRouter(), StoreBuffer(),
+            KeepSchedule(ExplicitSchedule({1: 0.5}), reactivate_at=2),
+        )  # fmt: skip
+        self.seen: list = []
+
+    def exit(self, stream: Stream, ctx: SiteContext, state: SparsityState) -> Stream:
+        self.seen.append((stream.count, ctx.attention))
+        return super().exit(stream, ctx, state)
+
+
+def test_the_decoder_hands_its_taps_to_exit_in_training_when_asked() -> None:
+    decoder = tiny_decoder()
+    asks, ignores = TapsReader(wants=True), TapsReader(wants=False)
+    run(decoder.train(), asks)
+    run(decoder.train(), ignores)
+    assert [n for n, _ in asks.seen] == [16, 8, 16]
+    for n, taps in asks.seen:
+        assert taps.weight.shape == (1, n, decoder.cfg.points * 2)
+        total = taps.weight.sum(-1)  # 1 for a query some camera sees, 0 for one none sees
+        assert bool((((total - 1).abs() < 1e-5) | (total == 0)).all())
+        assert int((total > 0).sum()) > n // 2
+    assert all(taps is None for _, taps in ignores.seen)
+    asks.seen.clear()
+    run(decoder.eval(), asks)
+    assert all(taps is None for _, taps in asks.seen)
 
 
 def test_denoising_queries_never_leak_into_the_matching_queries() -> None:
