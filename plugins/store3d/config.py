@@ -87,6 +87,11 @@ class SToRe3DConfig(SparseConfig):
             queries of each prediction and on every relevant query (`targets.relevance_loss`
             says why); `all` on every query.
         lambda_rel: weight of the query relevance loss (Gaussian focal).
+        lambda_tok: weight of the token relevance loss: the KL divergence from the decoder's
+            cross-attention of the top-K relevant queries (on the tokens their sampling points
+            fall in) to the backbone sites' token relevance. 0, the default, trains the token
+            scorers through routing alone, which scored better on the tiny preset (README,
+            "Measured accuracy").
         top_queries: K, the relevant queries whose attention defines token relevance (and
             whose negatives `rel_loss_on = "top"` supervises); 0 takes the queries' target
             keep count `floor(tkr * Q)`.
@@ -110,6 +115,7 @@ class SToRe3DConfig(SparseConfig):
     warmup_steps: int = 1000
     rel_loss_on: Literal["top", "all"] = "top"
     lambda_rel: float = 1.0
+    lambda_tok: float = 0.0
     top_queries: int = 0
     tau: float = 1.0
     head_hidden: int = 0
@@ -139,7 +145,7 @@ class SToRe3DConfig(SparseConfig):
                 f"warmup_steps: {self.warmup_steps} with warmup = 'linear' never warms up; use a "
                 "positive number of steps, or warmup = 'flat'"
             )
-        for key in ("lambda_rel", "d_min", "attn_sigma"):
+        for key in ("lambda_rel", "lambda_tok", "d_min", "attn_sigma"):
             if getattr(self, key) < 0:
                 raise ValueError(f"{key}: {getattr(self, key)} is negative; use 0 or more")
         for key in ("tau", "attn_dim", "ego_dim"):

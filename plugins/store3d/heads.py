@@ -206,7 +206,8 @@ class TokenRelevance(nn.Module):
         keys = self.k_proj(tokens.detach())  # [B * V, N, d]
         logits = torch.bmm(q, keys.transpose(1, 2))  # [B * V, K, N]: all views at once
         if cams is not None and self.sigma > 0:
-            q_geo, k_geo = prior_features(ref, pos, cams, grid, self.sigma)
+            # Detached like the queries: the anchors' positions are the detector's to learn.
+            q_geo, k_geo = prior_features(ref.detach(), pos, cams, grid, self.sigma)
             # In place: the content matmul's output is not needed for its backward.
             logits = logits.baddbmm_(q_geo, k_geo.transpose(1, 2))
         r = mean_attention(logits, b)  # [B * V, N]

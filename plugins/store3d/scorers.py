@@ -3,7 +3,8 @@
 Queries are scored from themselves and their deformable cross-attention context (and the ego
 embedding for `plan`); tokens from the attention that the top-K relevant queries give them.
 Both remember their query relevance logits in the pass's `SparsityState`, where
-`Strategy.losses` finds them for the relevance loss.
+`Strategy.losses` finds them for the relevance loss; the token scorer also remembers its log
+token relevance, for the loss that teaches it the decoder's attention.
 """
 
 from __future__ import annotations
@@ -23,19 +24,22 @@ from .heads import (
     batch_cameras,
     ego_motion,
 )
-from .targets import RelevancePrediction
+from .targets import RelevancePrediction, TokenPrediction
 
 PREDICTIONS = "store3d.relevance"  # list[RelevancePrediction] of this pass
+TOKEN_PREDICTIONS = "store3d.tokens"  # list[TokenPrediction] of this pass
 TOP_QUERIES = "store3d.top"  # the pass's top-K relevant queries for token relevance
 EGO = "store3d.ego"  # the pass's ego embedding e_t
 
 
 @dataclass
 class TopQueries:
-    """The K most relevant queries entering the decoder: content `[B, K, D]`, refs `[B, K, 3]`."""
+    """The K most relevant queries entering the decoder: content `[B, K, D]`, refs `[B, K, 3]`,
+    and their positions `[B, K]` in the decoder's dense query layout."""
 
     x: Tensor
     ref: Tensor
+    index: Tensor
 
 
 def remember(state: SparsityState, logits: Tensor, index: Tensor) -> None:
@@ -151,7 +155,9 @@ class TokenScorer(nn.Module):
             remember(state, logits, q.index)
             top = torch.topk(logits.detach(), min(self.top, q.count), dim=1).indices  # [B, K]
             state.stash[TOP_QUERIES] = TopQueries(
-                x=gather_rows(q.x, top), ref=gather_rows(q.fields["ref"], top)
+                x=gather_rows(q.x, top),
+                ref=gather_rows(q.fields["ref"], top),
+                index=torch.gather(q.index, 1, top),
             )
         return state.stash[TOP_QUERIES]
 
@@ -161,7 +167,18 @@ class TokenScorer(nn.Module):
         log_r = self.relevance[str(ctx.layer)](
             stream.x, stream.fields["pos"], top.x, top.ref, cams, ctx.spec.grid
         )  # [B * V, N]
+        state.stash.setdefault(TOKEN_PREDICTIONS, []).append(TokenPrediction(log_r, stream.index))
         return Scores(score=log_r)
 
 
-__all__ = ["EgoTerm", "QueryScorer", "TokenScorer", "TopQueries", "query_context", "remember"]
+__all__ = [
+    "PREDICTIONS",
+    "TOKEN_PREDICTIONS",
+    "TOP_QUERIES",
+    "EgoTerm",
+    "QueryScorer",
+    "TokenScorer",
+    "TopQueries",
+    "query_context",
+    "remember",
+]

@@ -5,13 +5,20 @@ the attention of the top-K relevant queries; queries are thinned at decoder site
 their relevance head over `[q || c (|| e_t)]`. Gumbel top-k routes both in training (plain
 top-k at inference); stored items return before the final layer of their stream. The query
 heads are supervised by a Gaussian focal relevance loss; the token scores only through
-routing, i.e. through the detection loss.
+routing, i.e. through the detection loss (with `lambda_tok > 0` also towards what the paper's
+token relevance is, the decoder's cross-attention of the top-K relevant queries).
 
 Where this differs from the paper, and why:
 - Tokens are routed before the decoder runs, so the attention `A_{j->i}` that token
   relevance averages cannot be the decoder's own cross-attention: each backbone site has a
   light query-token attention of its own (`heads.TokenRelevance`), with a prior around each
-  query's reference point projected into the cameras, trained only through routing.
+  query's reference point projected into the cameras, trained through routing. With
+  `lambda_tok > 0` it also learns to predict the decoder's own attention: the same K queries'
+  deformable cross-attention weights, put on the tokens their sampling points fall in
+  (`targets.decoder_token_attention`), are its target (a KL divergence). That is the paper's
+  `A_{j->i}` more literally, but on the tiny preset it cost NDS (barriers and traffic cones
+  most) where routing alone keeps what the detector needs: README, "Measured accuracy"; so
+  the default is 0.
 - The backbone's query head scores the queries that exist before the backbone (anchors and
   propagated ones; image-lifted queries are made from its output), with a zero context `c`:
   the anchors' relevance is the same in every frame, so what adapts to the frame is the
@@ -44,16 +51,34 @@ from sparsekit.sparsity import (
     DetectorSpec,
     DropBuffer,
     GumbelTopKRouter,
+    SiteContext,
     SparsityState,
     StoreBuffer,
+    Stream,
     StreamPolicy,
 )
 from sparsekit.sparsity.plan import plan_schedule
 from sparsekit.sparsity.schedules import keep_count
 
 from .config import SToRe3DConfig
-from .scorers import PREDICTIONS, EgoTerm, QueryScorer, TokenScorer
-from .targets import matched_relevance, plan_gt_relevance, relevance_loss
+from .scorers import (
+    PREDICTIONS,
+    TOKEN_PREDICTIONS,
+    TOP_QUERIES,
+    EgoTerm,
+    QueryScorer,
+    TokenScorer,
+    TopQueries,
+)
+from .targets import (
+    decoder_token_attention,
+    matched_relevance,
+    plan_gt_relevance,
+    relevance_loss,
+    token_relevance_loss,
+)
+
+TAPS = "store3d.taps"  # per decoder layer: (dense query positions, AttentionTaps)
 
 
 class SToRe3DStrategy(ComposedStrategy):
@@ -94,14 +119,26 @@ class SToRe3DStrategy(ComposedStrategy):
                 buffer=StoreBuffer() if store else DropBuffer(),
                 schedule=schedule,
             )
+        # The token scorers learn the decoder's attention: it hands it over in training.
+        self.wants_attention = "backbone" in self.policies and config.lambda_tok > 0
+
+    def exit(self, stream: Stream, ctx: SiteContext, state: SparsityState) -> Stream:
+        if ctx.attention is not None:
+            state.stash.setdefault(TAPS, []).append((stream.index, ctx.attention))
+        return super().exit(stream, ctx, state)
 
     def losses(self, state: SparsityState, targets: dict[str, Any]) -> dict[str, Tensor]:
-        """The relevance loss `lambda_rel * L_rel` over every query relevance prediction.
+        """The relevance loss `lambda_rel * L_rel` over every query relevance prediction, and
+        the token relevance loss `lambda_tok * KL` over every token relevance prediction.
 
-        Needs the detector's final matching (`targets["matches"]`); without it (e.g. the
-        conformance kit's synthetic passes) there is no relevance loss to compute.
+        The query loss needs the detector's final matching (`targets["matches"]`); without it
+        (e.g. the conformance kit's synthetic passes) there is no relevance loss to compute.
+        The token loss needs the decoder's attention (`wants_attention`, training passes).
         """
         losses = dict(state.losses)
+        token = self.token_loss(state)
+        if token is not None:
+            losses["token_relevance"] = self.config.lambda_tok * token
         predictions = state.stash.get(PREDICTIONS, [])
         if not predictions or "matches" not in targets:
             return losses
@@ -112,6 +149,18 @@ class SToRe3DStrategy(ComposedStrategy):
         top = self.top if self.config.rel_loss_on == "top" else None
         losses["relevance"] = self.config.lambda_rel * relevance_loss(predictions, target, top)
         return losses
+
+    def token_loss(self, state: SparsityState) -> Tensor | None:
+        """KL from the top-K queries' decoder attention to the token scorers' (None: no data)."""
+        taps, predictions = state.stash.get(TAPS), state.stash.get(TOKEN_PREDICTIONS)
+        top: TopQueries | None = state.stash.get(TOP_QUERIES)
+        if not taps or not predictions or top is None:
+            return None
+        rows, cols = self.spec.grid
+        target = decoder_token_attention(
+            taps, top.index, self.spec.num_queries, self.spec.views, self.spec.grid
+        )
+        return token_relevance_loss(predictions, target, self.spec.views, rows * cols)
 
 
 __all__ = ["SToRe3DStrategy"]

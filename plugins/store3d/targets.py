@@ -1,4 +1,8 @@
-"""Relevance targets for SToRe3D's query heads, and the relevance loss over a pass's predictions.
+"""Relevance targets for SToRe3D's heads, and the relevance losses over a pass's predictions.
+
+Query heads: binary relevance, by one of the two definitions below. Token scorers: the
+attention that the top-K relevant queries gave each token in the decoder's cross-attention
+(`decoder_token_attention`), which the light attention of the backbone sites learns to predict.
 
 `det`: a query is relevant when the detector's Hungarian matching assigns it a ground-truth
 box. `plan`: when the box it is matched to is planning-relevant, i.e. the agent's future
@@ -21,6 +25,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from sparsekit.sparsity import AttentionTaps
 from sparsekit.sparsity.losses import gaussian_focal_loss
 
 Matches = Sequence[tuple[Tensor, Tensor]]
@@ -37,6 +42,106 @@ class RelevancePrediction:
 
     logits: Tensor
     index: Tensor
+
+
+@dataclass
+class TokenPrediction:
+    """Log token relevance of one backbone site, for the token relevance loss after the pass.
+
+    Attributes:
+        log_r: `[B * V, N]` log relevance of the active tokens, normalised over each sample's
+            active tokens of all views (`heads.mean_attention`).
+        index: `[B * V, N]` their positions in their image's token grid.
+    """
+
+    log_r: Tensor
+    index: Tensor
+
+
+def decoder_token_attention(
+    taps: Sequence[tuple[Tensor, AttentionTaps]],
+    top: Tensor,
+    num_queries: int,
+    views: int,
+    grid: tuple[int, int],
+) -> Tensor:
+    """`r_i = 1/K sum_j A_{j->i}` from the decoder: the top-K queries' cross-attention on tokens.
+
+    A sample's weight goes to the token (stride-16 cell of its camera's token grid) that its
+    sampling point falls in; each query's distribution is averaged over the decoder layers
+    that processed it, then over the K queries.
+
+    Args:
+        taps: per decoder layer, the dense positions `[B, Qa]` of its active queries and their
+            taps (`SiteContext.attention`).
+        top: `[B, K]` dense positions of the top-K relevant queries.
+        num_queries: Q, the dense query layout.
+        views: V.
+        grid: the token grid (rows, cols) of one image.
+
+    Returns:
+        `[B, V * N]` (N = rows x cols), summing to 1 over each sample (to 0 where no top query
+        was seen by any camera).
+    """
+    rows, cols = grid
+    b, k = top.shape
+    target = torch.zeros(b, views * rows * cols, device=top.device)
+    seen = torch.zeros(b, k, device=top.device)
+    per_query = []
+    for index, tap in taps:
+        # Where each top query sits in this layer's stream (-1: the layer did not process it).
+        at = torch.full((b, num_queries), -1, dtype=torch.long, device=top.device)
+        at.scatter_(1, index, torch.arange(index.shape[1], device=top.device).expand_as(index))
+        pos = torch.gather(at, 1, top)  # [B, K]
+        present = pos >= 0
+        pos = pos.clamp(min=0).unsqueeze(-1)
+        s = tap.view.shape[-1]
+        view = torch.gather(tap.view, 1, pos.expand(-1, -1, s))
+        uv = torch.gather(tap.uv, 1, pos.unsqueeze(-1).expand(-1, -1, s, 2))
+        weight = torch.gather(tap.weight, 1, pos.expand(-1, -1, s)) * present.unsqueeze(-1)
+        col = ((uv[..., 0] + 1) / 2 * cols).floor().long().clamp(0, cols - 1)
+        row = ((uv[..., 1] + 1) / 2 * rows).floor().long().clamp(0, rows - 1)
+        cell = (view * rows + row) * cols + col  # [B, K, S]
+        per_query.append((cell, weight))
+        seen = seen + present.float()
+    for cell, weight in per_query:
+        # Each query's layers count alike: its mean over the layers that processed it.
+        share = weight / seen.clamp(min=1).unsqueeze(-1)
+        target.scatter_add_(1, cell.flatten(1), share.flatten(1).float())
+    mass = target.sum(1, keepdim=True)
+    return torch.where(mass > 0, target / mass.clamp(min=1e-30), target)
+
+
+def token_relevance_loss(
+    predictions: Sequence[TokenPrediction], target: Tensor, views: int, tokens: int
+) -> Tensor | None:
+    """Mean KL divergence from the decoder's token attention to each site's token relevance.
+
+    At a site that holds a subset of the tokens, the target is renormalised over that subset
+    (the relevance there is a distribution over it). Samples whose target puts no mass on the
+    site's tokens add nothing; None when no sample of any site has mass.
+
+    Args:
+        predictions: the token scorers' log relevance per site.
+        target: `[B, V * N]` (`decoder_token_attention`), detached.
+        views: V.
+        tokens: N, tokens of one image's grid.
+    """
+    terms = []
+    b = target.shape[0]
+    offset = torch.arange(views, device=target.device).view(1, views, 1) * tokens
+    for pred in predictions:
+        log_r = pred.log_r.view(b, -1)  # [B, V * Na]: a sample's views side by side
+        flat = (pred.index.view(b, views, -1) + offset).flatten(1)
+        t = torch.gather(target.to(log_r.device), 1, flat)
+        mass = t.sum(1, keepdim=True)
+        valid = mass.squeeze(1) > 0
+        if not bool(valid.any()):
+            continue
+        t = t[valid] / mass[valid]
+        kl = (torch.xlogy(t, t) - t * log_r[valid]).sum(1)
+        terms.append(kl.mean())
+    return torch.stack(terms).mean() if terms else None
 
 
 def matched_relevance(
@@ -126,8 +231,11 @@ def relevance_loss(
 
 __all__ = [
     "RelevancePrediction",
+    "TokenPrediction",
     "corridor_relevance",
+    "decoder_token_attention",
     "matched_relevance",
     "plan_gt_relevance",
     "relevance_loss",
+    "token_relevance_loss",
 ]

@@ -8,13 +8,16 @@ import torch
 from sparsekit_plugins.store3d import SToRe3DConfig, SToRe3DStrategy
 from sparsekit_plugins.store3d.targets import (
     RelevancePrediction,
+    TokenPrediction,
     corridor_relevance,
+    decoder_token_attention,
     matched_relevance,
     plan_gt_relevance,
     relevance_loss,
+    token_relevance_loss,
 )
 
-from sparsekit.sparsity import SiteContext, SparsityState, Stream
+from sparsekit.sparsity import AttentionTaps, SiteContext, SparsityState, Stream
 from sparsekit.sparsity.losses import gaussian_focal_loss
 from sparsekit.testing.conformance import SPEC, run_pass
 
@@ -130,3 +133,70 @@ def test_without_matches_there_is_no_relevance_loss():
         state,
     )
     assert "relevance" not in s.losses(state, {"batch": {}})
+
+
+def cell_uv(row: int, col: int, grid: tuple[int, int]) -> list[float]:
+    """The normalised image position of a token cell's centre."""
+    rows, cols = grid
+    return [(col + 0.5) / cols * 2 - 1, (row + 0.5) / rows * 2 - 1]
+
+
+def two_layer_taps() -> list[tuple[torch.Tensor, AttentionTaps]]:
+    """Two decoder layers over a 4-query layout, two views of 2 x 3 tokens, two samples each.
+
+    Layer 0 processes queries 0, 2, 3: query 2 puts 0.75 on view 1's cell (1, 2) and 0.25 on
+    view 0's cell (0, 0); query 3 is seen by no camera. Layer 1 processes queries 2 and 0
+    (in that order): query 2 puts all its weight on view 0's cell (0, 1).
+    """
+    g = (2, 3)
+    first = AttentionTaps(
+        view=torch.tensor([[[0, 0], [1, 0], [0, 0]]]),
+        uv=torch.tensor([[[cell_uv(0, 0, g)] * 2,
+                          [cell_uv(1, 2, g), cell_uv(0, 0, g)],
+                          [[3.0, 3.0]] * 2]]),
+        weight=torch.tensor([[[0.5, 0.5], [0.75, 0.25], [0.0, 0.0]]]),
+    )  # fmt: skip
+    second = AttentionTaps(
+        view=torch.tensor([[[0, 0], [1, 1]]]),
+        uv=torch.tensor([[[cell_uv(0, 1, g)] * 2, [cell_uv(1, 1, g)] * 2]]),
+        weight=torch.tensor([[[0.5, 0.5], [0.5, 0.5]]]),
+    )
+    return [(torch.tensor([[0, 2, 3]]), first), (torch.tensor([[2, 0]]), second)]
+
+
+def test_decoder_token_attention_averages_the_top_queries_over_their_layers():
+    target = decoder_token_attention(
+        two_layer_taps(), torch.tensor([[2, 3]]), num_queries=4, views=2, grid=(2, 3)
+    )
+    # Query 2 (two layers): (0.75 at view 1 cell 5, 0.25 at view 0 cell 0) and 1.0 at view 0
+    # cell 1, halved; query 3 was seen by no camera; query 0 is not a top query.
+    expected = torch.zeros(1, 12)
+    expected[0, 6 + 5], expected[0, 0], expected[0, 1] = 0.375, 0.125, 0.5
+    assert torch.allclose(target, expected)
+
+
+def test_decoder_token_attention_of_unseen_top_queries_is_zero():
+    target = decoder_token_attention(
+        two_layer_taps(), torch.tensor([[3]]), num_queries=4, views=2, grid=(2, 3)
+    )
+    assert torch.equal(target, torch.zeros(1, 12))
+
+
+def test_token_relevance_loss_is_the_kl_divergence_on_each_sites_tokens():
+    target = decoder_token_attention(
+        two_layer_taps(), torch.tensor([[2, 3]]), num_queries=4, views=2, grid=(2, 3)
+    )
+    # Rows are views: view 0 keeps tokens 0 and 1, view 1 tokens 5 and 4 (mass 0.125, 0.5,
+    # 0.375, 0: all of it), each predicted at 1/4.
+    flat = TokenPrediction(torch.full((2, 2), math.log(0.25)), torch.tensor([[0, 1], [5, 4]]))
+    # Tokens 2 (view 0) and 3 (view 1) carry no target mass: that site adds nothing.
+    empty = TokenPrediction(torch.zeros(2, 1), torch.tensor([[2], [3]]))
+    expected = sum(t * math.log(t / 0.25) for t in (0.125, 0.5, 0.375))
+    loss = token_relevance_loss([flat, empty], target, views=2, tokens=6)
+    assert loss is not None and abs(float(loss) - expected) < 1e-6
+    assert token_relevance_loss([empty], target, views=2, tokens=6) is None
+    # On a subset the target is renormalised over it: a prediction equal to it costs nothing.
+    part = TokenPrediction(
+        torch.log(torch.tensor([[0.125 / 0.5], [0.375 / 0.5]])), torch.tensor([[0], [5]])
+    )
+    assert abs(float(token_relevance_loss([part], target, views=2, tokens=6))) < 1e-6
