@@ -8,6 +8,7 @@ readers ignore and the next append cuts away.
 from __future__ import annotations
 
 import json
+import math
 import os
 from pathlib import Path
 from typing import Any
@@ -129,6 +130,11 @@ BENCH_NUMBERS = (
     "speedup",
     "gflops.total",
 )
+# Those a table or the frontier divides by (a latency, a speed-up); the others may be 0.
+POSITIVE_BENCH_NUMBERS = ("latency_ms.total", "dense_latency_ms.total", "speedup")
+# The metrics a run record holds: each a fraction, NaN where a run has no data for it.
+METRICS = ("mAP", "NDS", "mAP_RA", "NDS_RA", "mAP_RM", "NDS_RM", "mkr", "token_recall",
+           "query_keep")  # fmt: skip
 
 
 def _field(record: dict[str, Any], path: str) -> tuple[str, bool, Any]:
@@ -188,6 +194,12 @@ def check_record(record: Any, where: str, file: str) -> None:
                 "null where a run has none)",
                 file=file,
             )
+        if key in METRICS and value is not None and not (0 <= value <= 1 or math.isnan(value)):
+            raise UserError(
+                f"{where}: metrics.{key} is {value!r}; a run record has a fraction in [0, 1] "
+                "there (NaN or null where a run has none)",
+                file=file,
+            )
     if not record.get("bench"):
         return
     for key in BENCH_NUMBERS:
@@ -205,6 +217,20 @@ def check_record(record: Any, where: str, file: str) -> None:
                 "(or bench null for an untimed run)",
                 file=file,
             )
+        positive = key in POSITIVE_BENCH_NUMBERS
+        if value < 0 or (positive and value == 0):
+            valid = "a number > 0" if positive else "a number >= 0"
+            raise UserError(
+                f"{where}: bench.{key} is {value!r}; a timed run record has {valid} there",
+                file=file,
+            )
+
+
+def finished_records(path: Path) -> list[dict[str, Any]]:
+    """The records of a grid's own results file, one per run: a run whose line is there twice
+    (two results files joined by hand) is tabulated once, as `--merge` keeps it, not as two
+    seeds."""
+    return merge_results([(str(path), read_results(path))])
 
 
 def finished_ids(records: list[dict[str, Any]]) -> set[str]:
@@ -241,6 +267,14 @@ def merge_results(sources: list[tuple[str, list[dict[str, Any]]]]) -> list[dict[
                 chosen[run] = (name, record)
                 continue
             other_name, other = chosen[run]
+            if other.get("config_sha") != record.get("config_sha") and other_name == name:
+                raise UserError(
+                    f"run {run!r} is there twice, of two configurations (config "
+                    f"{other.get('config_sha')} and {record.get('config_sha')}); keep the line of "
+                    "the configuration the grid runs, and remove the other",
+                    file=name,
+                    key=run,
+                )
             if other.get("config_sha") != record.get("config_sha"):
                 raise UserError(
                     f"run {run!r} differs between {other_name} and {name} (config "

@@ -24,15 +24,19 @@ from typing import Any
 
 from sparsekit.errors import UserError, check_out_folder, check_out_paths
 from sparsekit.grid.expand import Grid, Run, anonymous, shard_runs
-from sparsekit.grid.results import RESULTS, append_result, cut_torn_tail, read_results
+from sparsekit.grid.results import (
+    METRICS,
+    RESULTS,
+    append_result,
+    cut_torn_tail,
+    finished_records,
+)
 from sparsekit.grid.spec import PRETRAIN_DIR, BenchSpec
 from sparsekit.progress import progress_bar
 from sparsekit.recipe import Recipe, atomic_write_text
 from sparsekit.train.config import CHECKPOINT_KEYS, EVAL_FILES, RUN_FILES
 from sparsekit.train.lock import hold_folder
 
-METRICS = ("mAP", "NDS", "mAP_RA", "NDS_RA", "mAP_RM", "NDS_RM", "mkr", "token_recall",
-           "query_keep")  # fmt: skip
 RUNS_DIR = "runs"
 LAST, FINAL = "last.pt", "final.pt"
 # What a grid (or a merge) writes into OUT: its results and the tables made of them.
@@ -105,7 +109,7 @@ def run_grid(
         check_out(out, options.resume)
         results = out / RESULTS
         # Everything already in `out` is checked before anything there is written.
-        done = {r["run"]: r for r in read_results(results)}
+        done = {r["run"]: r for r in finished_records(results)}
         runs = shard_runs(grid.runs, options.shard)
         check_same_grid(grid.name, done, results)
         check_finished_match(runs, done, results)
@@ -150,7 +154,7 @@ def run_grid(
             bar.update(1)
             bar.write(summary_line(record))
         bar.close()
-        records = of_this_grid(read_results(results), grid, results)
+        records = of_this_grid(finished_records(results), grid, results)
         if then is not None:
             then(records)
         return records

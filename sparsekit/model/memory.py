@@ -216,10 +216,28 @@ class QueryMemory:
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore what `state_dict` returned."""
-        self._slots = dict(state["slots"]) if state["slots"] is not None else None
-        self._scenes = list(state["scenes"])
-        self._frames = list(state.get("frames", []))
+        """Restore what `state_dict` returned; raises ValueError for contents this memory
+        cannot have held (another width or size, a slot missing, values not finite)."""
+        slots = dict(state["slots"]) if state["slots"] is not None else None
+        scenes, frames = list(state["scenes"]), list(state.get("frames", []))
+        if slots is not None:
+            x = slots.get("x")
+            b = x.shape[0] if isinstance(x, Tensor) and x.dim() else 0
+            empty = self._empty(b, torch.device("cpu"))
+            if set(slots) != set(empty):
+                raise ValueError(f"memory slots {sorted(slots)}; expected {sorted(empty)}")
+            for name, want in empty.items():
+                got = slots[name]
+                if not isinstance(got, Tensor) or got.shape != want.shape:
+                    shape = list(got.shape) if isinstance(got, Tensor) else type(got).__name__
+                    raise ValueError(f"memory slot {name!r} is {shape}, not {list(want.shape)}")
+                if not got.is_floating_point():
+                    raise ValueError(f"memory slot {name!r} is {got.dtype}, not floating-point")
+                if not torch.isfinite(got).all():
+                    raise ValueError(f"memory slot {name!r} holds values that are not finite")
+            if len(scenes) != b or len(frames) not in (0, b):
+                raise ValueError(f"memory of {len(scenes)} scenes for {b} batch slots")
+        self._slots, self._scenes, self._frames = slots, scenes, frames
 
     def _empty(self, b: int, device: torch.device) -> dict[str, Tensor]:
         m = self.size

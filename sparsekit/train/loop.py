@@ -85,6 +85,21 @@ class Position:
     batch: int = 0
 
 
+def check_position(position: Position, steps: int, path: Path) -> None:
+    """A checkpoint's position is one a run of `steps` steps reaches: counts >= 0, and at most
+    `steps` steps done (train.steps is the same as the run's: `check_same_run`)."""
+    for key, value in vars(position).items():
+        most = steps if key == "step" else math.inf
+        if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= most:
+            bound = f"a step from 0 to train.steps {steps}" if key == "step" else "a count >= 0"
+            raise UserError(
+                f"{value!r} is not {bound}; resume only a run folder written by `sparsekit "
+                "train` with this recipe, or give a new --out",
+                file=str(path),
+                key=f"position.{key}",
+            )
+
+
 class Trainer:
     """One training run of a recipe into a run folder.
 
@@ -178,8 +193,15 @@ class Trainer:
         except UserError as err:  # another architecture; the detector does not know the file
             raise UserError(err.message, file=str(path)) from None
         check_same_checkpoint_run(path, data.get("recipe"), self.recipe)
+        base_lrs = list(self.scheduler.base_lrs)  # the recipe's rates, as the run had them
         try:
             self.optimizer.load_state_dict(data["optimizer"])
+            if any(
+                isinstance(v, torch.Tensor) and v.is_floating_point() and v.isnan().any()
+                for state in self.optimizer.state.values()
+                for v in state.values()
+            ):  # every update from it would be NaN, which training would blame on train.lr
+                raise ValueError("the optimizer state holds NaN")
             self.scheduler.load_state_dict(data["scheduler"])
             self.position = Position(**data["position"])
             restore_rng_state(data["rng"])
@@ -192,6 +214,19 @@ class Trainer:
                 "folder written by `sparsekit train` with this recipe, or give a new --out",
                 file=str(path),
             ) from None
+        check_position(self.position, self.recipe.train.steps, path)
+        schedule = self.scheduler
+        if schedule.base_lrs != base_lrs or schedule.last_epoch != self.position.step:
+            # The schedule steps once a step from this recipe's rates: anything else is no state
+            # of this run, and its next rate a wrong one (or a traceback).
+            raise UserError(
+                f"holds a schedule at step {schedule.last_epoch!r} from rates "
+                f"{schedule.base_lrs!r}, where this run is at step {self.position.step} from "
+                f"{base_lrs}; resume only a run folder written by `sparsekit train` with this "
+                "recipe, or give a new --out",
+                file=str(path),
+                key="scheduler",
+            )
 
     def save(self, name: str = LAST) -> None:
         """Write the checkpoint `name`; raises `TrainingDiverged` instead where the weights are

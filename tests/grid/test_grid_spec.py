@@ -223,7 +223,8 @@ def test_list_of_a_shard_with_out_marks_finished_runs(tmp_path, cli):
     from sparsekit.grid.results import append_result
 
     path = write_grid(tmp_path, HEADER.replace("[0]", "[0, 1]") + ROWS)
-    append_result(tmp_path / "out" / "results.jsonl", record("random-0.5", 1))
+    sha = next(r.config_sha for r in load_grid(path).runs if r.id == "random-0.5-s1")
+    append_result(tmp_path / "out" / "results.jsonl", record("random-0.5", 1, sha=sha))
     code, out, _ = cli(
         "grid", str(path), "--list", "--shard", "1/2", "--out", str(tmp_path / "out")
     )
