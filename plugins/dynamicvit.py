@@ -102,7 +102,7 @@ from sparsekit.sparsity import (
     Warmup,
 )
 from sparsekit.sparsity.plan import SparseConfig, StreamPlan, check_ratio_count
-from sparsekit.sparsity.routers import gumbel_noise
+from sparsekit.sparsity.routers import check_tau, gumbel_noise
 from sparsekit.sparsity.scorers import KEEP, LocalGlobalScorer, predictor_sites
 
 
@@ -142,8 +142,7 @@ class DynamicViTConfig(SparseConfig):
             raise ValueError(
                 "rho: given together with tokens.ratios; set one of them (rho makes rho^k)"
             )
-        if self.tau <= 0:
-            raise ValueError(f"tau: {self.tau!r} is not positive; use e.g. 1.0")
+        check_tau(self.tau)
         if self.ratio_weight < 0:
             raise ValueError(f"ratio_weight: {self.ratio_weight!r} is negative; use e.g. 2.0")
         if not 0 <= self.distill_weight < math.inf:

@@ -35,6 +35,7 @@ from typing import Literal
 from sparsekit.data.config import MAX_METRES
 from sparsekit.model.vit import SIZE_MAX, check_sizes
 from sparsekit.sparsity.plan import SparseConfig, StreamPlan
+from sparsekit.sparsity.routers import check_tau
 from sparsekit.sparsity.site import SiteKind
 
 # The attention prior's spread in tokens: its features carry 1 / sigma^2, which below this
@@ -148,7 +149,8 @@ class SToRe3DConfig(SparseConfig):
         for key in ("lambda_rel", "lambda_tok", "d_min", "attn_sigma"):
             if getattr(self, key) < 0:
                 raise ValueError(f"{key}: {getattr(self, key)} is negative; use 0 or more")
-        for key in ("tau", "attn_dim", "ego_dim"):
+        check_tau(self.tau)
+        for key in ("attn_dim", "ego_dim"):
             if getattr(self, key) <= 0:
                 raise ValueError(f"{key}: {getattr(self, key)} is not positive; use e.g. 1")
         for key in ("top_queries", "head_hidden"):

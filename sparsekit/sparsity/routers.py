@@ -50,6 +50,18 @@ def gumbel_noise(like: Tensor, generator: torch.Generator | None) -> Tensor:
     return (-torch.log(-torch.log(uniform.clamp(1e-10, 1.0 - 1e-7)))).to(like.dtype)
 
 
+# Gumbel temperatures a recipe may set: below, `scores / tau` overflows (a softmax of infinities
+# is NaN, DynamicViT's relaxation); above, the relaxation is flat and passes no gradient.
+TAU_RANGE = (1e-3, 1e3)
+
+
+def check_tau(tau: float) -> None:
+    """Refuse a Gumbel temperature outside `TAU_RANGE` (ValueError naming the `tau` key)."""
+    lo, hi = TAU_RANGE
+    if not lo <= tau <= hi:
+        raise ValueError(f"tau: {tau!r} is outside [{lo:g}, {hi:g}]; use e.g. 1.0")
+
+
 class GumbelTopKRouter(TopKRouter):
     """Top-k on Gumbel-perturbed scores in training, with a straight-through keep mask.
 

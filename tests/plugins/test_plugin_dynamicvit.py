@@ -57,6 +57,7 @@ def test_queries_pass_through_untouched():
         ({"rho": 1.5}, "rho"),
         ({"rho": 0.7, "tokens": StreamPlan(ratios=[0.7, 0.5, 0.3])}, "rho"),
         ({"tau": 0.0}, "tau"),
+        ({"tau": 1e-320}, "tau"),
         ({"ratio_weight": -1.0}, "ratio_weight"),
         ({"train_mode": "drop"}, "train_mode"),
     ],
