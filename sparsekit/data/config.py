@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -135,6 +136,15 @@ class DataConfig:
                     ) from None
         if self.source == "nuscenes" and not self.nuscenes_root:
             raise ValueError("nuscenes_root: empty; name the folder that holds samples/ and v1.0-*")
+        if self.source == "synthetic" and self.nuscenes_root:
+            # Not an error: a nuScenes recipe run on the synthetic world (`--set
+            # data.source=synthetic`) keeps its root. But a recipe that names a dataset and
+            # forgot `source` would train on the synthetic world without a word.
+            warnings.warn(
+                f"data.nuscenes_root is {self.nuscenes_root!r} but data.source is 'synthetic': "
+                "the nuScenes keys are unused; set data.source = 'nuscenes' to read that dataset",
+                stacklevel=2,
+            )
         try:
             self.augment.validate()
         except ValueError as err:  # built from a recipe, [data.augment] was checked already

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import pytest
@@ -11,7 +12,15 @@ from sparsekit.data.synthetic import split_folder
 
 
 def test_defaults_validate():
-    DataConfig().validate()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        DataConfig().validate()
+        DataConfig(source="nuscenes", nuscenes_root="/data/nuscenes").validate()
+
+
+def test_a_dataset_root_on_the_synthetic_source_is_named_in_a_warning():
+    with pytest.warns(UserWarning, match=r"data.nuscenes_root is '/data/nuscenes' but data.source"):
+        DataConfig(nuscenes_root="/data/nuscenes").validate()
 
 
 @pytest.mark.parametrize(
