@@ -1,5 +1,5 @@
 """A tenth audit of the nuScenes devkit's detection evaluation: rules no earlier audit pinned
-by hand, and crowded scenes against a restatement of its algorithm.
+by hand, and crowded scenes against the ninth audit's restatement of its algorithm.
 
 Rules, each read from nuscenes-devkit (python-sdk/nuscenes/eval/...) and worked out by hand:
 - `common/utils.py` center_distance: the norm of the difference of `translation[:2]`; height
@@ -15,9 +15,9 @@ Rules, each read from nuscenes-devkit (python-sdk/nuscenes/eval/...) and worked 
   own range (50 m vehicles, 40 m pedestrians and cycles, 30 m cones and barriers), on both
   files.
 
-The restatement (`devkit_summary`) is written from the devkit's source, box by box and in
-its order of operations (no sparsekit code computes an expectation), and compared to the last
-bit on scenes of a few square metres: ground truth on a 0.5 m grid and predictions on a
+The ninth audit's restatement (`evaluate_ref`, written from the devkit's source, box by box
+and in its order of operations; no sparsekit code computes an expectation) is compared to the
+last bit on scenes of a few square metres: ground truth on a 0.5 m grid and predictions on a
 0.25 m grid (many equal distances, many predictions per object), scores on four levels
 (many ties), several classes at once, barriers and cones among them.
 """
@@ -30,6 +30,7 @@ import warnings
 import numpy as np
 import pytest
 from eval_builders import box, files
+from test_devkit_fidelity_audit9 import SUMMARY_KEYS, differences, run_both
 
 from sparsekit.classes import DETECTION_CLASSES
 from sparsekit.eval.detection import evaluate
@@ -141,135 +142,7 @@ def test_each_class_keeps_boxes_just_inside_its_range_and_drops_those_at_it(name
     assert m["mean_dist_aps"][name] == pytest.approx(1.0, abs=1e-12)
 
 
-# --- the devkit, restated, on crowded scenes --------------------------------------------------
-
-
-def devkit_yaw(q):
-    # pyquaternion: normalised unless |1 - q.q| < 1e-14; rotation_matrix = (Q Qbar^T)[1:, 1:].
-    q = np.array(q, dtype=float)
-    ss = np.dot(q, q)
-    if not abs(1.0 - ss) < 1e-14:
-        q = q / math.sqrt(ss)
-    w, x, y, z = q
-    big_q = np.array([[w, -x, -y, -z], [x, w, -z, y], [y, z, w, -x], [z, -y, x, w]])
-    bar = np.array([[w, -x, -y, -z], [x, w, z, -y], [y, -z, w, x], [z, y, -x, w]])
-    rot = np.dot(big_q, bar.conj().transpose())[1:][:, 1:]
-    v = np.dot(rot, np.array([1, 0, 0]))
-    return np.arctan2(v[1], v[0])
-
-
-def devkit_cummean(x):
-    if sum(np.isnan(x)) == len(x):
-        return np.ones(len(x))
-    total = np.nancumsum(x.astype(float))
-    count = np.cumsum(~np.isnan(x))
-    return np.divide(total, count, out=np.zeros_like(total), where=count != 0)
-
-
-def devkit_curves(gt, pred_all, name, th):
-    """accumulate(): the 101-point precision, confidence and TP error curves of one class."""
-    npos = sum(b["detection_name"] == name for boxes in gt.values() for b in boxes)
-    nothing = {"precision": np.zeros(101), "confidence": np.zeros(101)}
-    nothing |= {m: np.ones(101) for m in TP}
-    if npos == 0:
-        return nothing
-    mine = [b for b in pred_all if b["detection_name"] == name]
-    confs = [b["detection_score"] for b in mine]
-    order = [i for (_, i) in sorted((v, i) for (i, v) in enumerate(confs))][::-1]
-    taken, tp, fp, conf = set(), [], [], []
-    errors = {m: [] for m in TP} | {"conf": []}
-    for i in order:
-        p = mine[i]
-        token = p["sample_token"]
-        best, best_j = np.inf, None
-        for j, g in enumerate(gt[token]):
-            if g["detection_name"] == name and (token, j) not in taken:
-                d = np.linalg.norm(np.array(p["translation"][:2]) - np.array(g["translation"][:2]))
-                if d < best:
-                    best, best_j = d, j
-        if best < th:
-            taken.add((token, best_j))
-            tp.append(1)
-            fp.append(0)
-            conf.append(p["detection_score"])
-            g = gt[token][best_j]
-            errors["trans_err"].append(
-                np.linalg.norm(np.array(p["translation"][:2]) - np.array(g["translation"][:2]))
-            )
-            errors["vel_err"].append(
-                np.linalg.norm(np.array(p["velocity"]) - np.array(g["velocity"]))
-            )
-            sg, sp = np.array(g["size"]), np.array(p["size"])
-            inter = np.prod(np.minimum(sg, sp))
-            errors["scale_err"].append(1 - inter / (np.prod(sg) + np.prod(sp) - inter))
-            period = np.pi if name == "barrier" else 2 * np.pi
-            diff = (devkit_yaw(g["rotation"]) - devkit_yaw(p["rotation"]) + period / 2) % period
-            diff = diff - period / 2
-            if diff > np.pi:
-                diff = diff - 2 * np.pi
-            errors["orient_err"].append(abs(diff))
-            acc = (
-                np.nan
-                if g["attribute_name"] == ""
-                else float(g["attribute_name"] == p["attribute_name"])
-            )
-            errors["attr_err"].append(1 - acc)
-            errors["conf"].append(p["detection_score"])
-        else:
-            tp.append(0)
-            fp.append(1)
-            conf.append(p["detection_score"])
-    if not errors["trans_err"]:
-        return nothing
-    tp_c, fp_c = np.cumsum(tp).astype(float), np.cumsum(fp).astype(float)
-    grid = np.linspace(0, 1, 101)
-    rec = tp_c / float(npos)
-    out = {
-        "precision": np.interp(grid, rec, tp_c / (fp_c + tp_c), right=0),
-        "confidence": np.interp(grid, rec, np.array(conf), right=0),
-    }
-    for m in TP:
-        mean = devkit_cummean(np.array(errors[m]))
-        out[m] = np.interp(out["confidence"][::-1], errors["conf"][::-1], mean[::-1])[::-1]
-    return out
-
-
-def devkit_summary(gt_file, pred_file):
-    """NuScenesEval.evaluate() and DetectionMetrics for boxes all within range, no racks."""
-    gt = gt_file["results"]
-    pred_all = [b for boxes in pred_file["results"].values() for b in boxes]
-    label_aps, label_tp = {}, {}
-    for name in DETECTION_CLASSES:
-        label_aps[name] = {}
-        for th in (0.5, 1.0, 2.0, 4.0):
-            prec = np.copy(devkit_curves(gt, pred_all, name, th)["precision"])[11:] - 0.1
-            prec[prec < 0] = 0
-            label_aps[name][str(th)] = float(np.mean(prec)) / 0.9
-        md = devkit_curves(gt, pred_all, name, 2.0)
-        nonzero = np.nonzero(md["confidence"])[0]
-        last = nonzero[-1] if len(nonzero) else 0
-        label_tp[name] = {}
-        for m in TP:
-            if (name == "traffic_cone" and m in ("attr_err", "vel_err", "orient_err")) or (
-                name == "barrier" and m in ("attr_err", "vel_err")
-            ):
-                label_tp[name][m] = np.nan
-            elif last < 11:
-                label_tp[name][m] = 1.0
-            else:
-                label_tp[name][m] = float(np.mean(md[m][11 : last + 1]))
-    mean_dist = {c: np.mean(list(v.values())) for c, v in label_aps.items()}
-    mean_ap = float(np.mean(list(mean_dist.values())))
-    tp_errors = {m: float(np.nanmean([label_tp[c][m] for c in DETECTION_CLASSES])) for m in TP}
-    scores = [max(0.0, 1.0 - tp_errors[m]) for m in TP]
-    nds = float(5 * mean_ap + np.sum(scores)) / float(5 + len(scores))
-    return {
-        "label_aps": label_aps,
-        "label_tp_errors": label_tp,
-        "mean_ap": mean_ap,
-        "tp_errors": tp_errors,
-        "nd_score": nds,
-    }
+# --- crowded scenes, against the devkit restated (audit 9) --------------------------------
 
 
 def crowded_case(seed):
@@ -332,21 +205,12 @@ def crowded_case(seed):
     return gt, {"meta": {}, "results": {t: pred_res[t] for t in order}}
 
 
-def same(a, b):
-    if isinstance(b, dict):
-        return list(a) == list(b) and all(same(a[k], b[k]) for k in b)
-    if isinstance(b, float) and math.isnan(b):
-        return isinstance(a, float) and math.isnan(a)
-    return a == b
-
-
 @pytest.mark.parametrize("seed", range(12))
 def test_crowded_scenes_give_the_devkits_numbers_to_the_last_bit(seed):
     gt, pred = crowded_case(seed)
-    ref = devkit_summary(gt, pred)
-    ours = evaluate(gt, pred)
-    for key, value in ref.items():
-        assert same(ours[key], value), key
+    ours, ref = run_both(gt, pred)
+    assert ref is not None and ours is not None
+    assert [d for k in SUMMARY_KEYS for d in differences(ours[k], ref[k], k)] == []
 
 
 def test_the_crowded_scenes_exercise_ties_barriers_and_cones():
@@ -354,7 +218,7 @@ def test_the_crowded_scenes_exercise_ties_barriers_and_cones():
     tied = measured = 0
     for seed in range(12):
         gt, pred = crowded_case(seed)
-        ref = devkit_summary(gt, pred)
+        _, ref = run_both(gt, pred)
         scores = [b["detection_score"] for bs in pred["results"].values() for b in bs]
         tied += len(set(scores)) < len(scores)
         measured += sum(
