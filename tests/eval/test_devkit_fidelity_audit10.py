@@ -30,24 +30,12 @@ import warnings
 import numpy as np
 import pytest
 from eval_builders import box, files
-from test_devkit_fidelity_audit9 import SUMMARY_KEYS, differences, run_both
+from test_devkit_fidelity_audit9 import RANGE, SUMMARY_KEYS, differences, run_both
 
 from sparsekit.classes import DETECTION_CLASSES
 from sparsekit.eval.detection import evaluate
 from sparsekit.eval.filters import SkippedBoxesWarning
 
-RANGES = {
-    "car": 50,
-    "truck": 50,
-    "bus": 50,
-    "trailer": 50,
-    "construction_vehicle": 50,
-    "pedestrian": 40,
-    "motorcycle": 40,
-    "bicycle": 40,
-    "traffic_cone": 30,
-    "barrier": 30,
-}
 TP = ("trans_err", "scale_err", "orient_err", "vel_err", "attr_err")
 
 
@@ -133,7 +121,7 @@ def test_roll_and_pitch_are_not_orientation_error():
 
 @pytest.mark.parametrize("name", DETECTION_CLASSES)
 def test_each_class_keeps_boxes_just_inside_its_range_and_drops_those_at_it(name):
-    r = RANGES[name]
+    r = RANGE[name]
     inside = float(np.nextafter(r, 0))  # sqrt(x * x) == x: the ego distance is x itself
     gts = [box("s0", 0, inside, name), box("s0", r, 0, name)]
     preds = [b | {"detection_score": 0.5} for b in gts]
