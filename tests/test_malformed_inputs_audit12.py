@@ -325,3 +325,15 @@ def test_a_run_listed_twice_with_two_configurations_is_refused(cli, tmp_path):
         "runs, and remove the other"
     )
     assert contents(out) == before
+
+
+def test_a_negative_denoising_noise_is_refused(cli, tmp_path):
+    """Before: accepted (the noise is symmetric, so it trained as its absolute value)."""
+    line = refused(
+        cli, "train", str(MICRO), "--out", str(tmp_path / "o"), "--set", "model.decoder.dn_noise=-1"
+    )
+    assert line == (
+        f"error: {MICRO} (--set model.decoder.dn_noise=-1): model.decoder.dn_noise: -1.0 is "
+        "negative; give the noise as a fraction of the box size, 0 or more, e.g. 1.0"
+    )
+    assert not (tmp_path / "o").exists()

@@ -106,6 +106,11 @@ class DecoderConfig:
             raise ValueError(f"dim: {self.dim} is odd; the 3D sine embedding needs an even width")
         if not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"dropout: {self.dropout} is outside [0, 1)")
+        if self.dn_noise < 0:  # the noise is symmetric: a negative scale hides a sign slip
+            raise ValueError(
+                f"dn_noise: {self.dn_noise} is negative; give the noise as a fraction of the "
+                "box size, 0 or more, e.g. 1.0"
+            )
         if abs(self.offset_scale) > MAX_METRES:
             # The ring is a float32 bias: beyond float32 it is infinite, and any ring far
             # beyond the map samples nothing (the first step's gradients were NaN).
