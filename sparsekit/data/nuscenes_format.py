@@ -5,7 +5,8 @@ devkit and `nuscenes_reader` can read: JSON tables under `<root>/<version>/` and
 under `<root>/samples/CAM_*/`. Field meanings follow the devkit's schema
 (docs/schema_nuscenes.md). Fields beyond the schema ride along where the schema cannot say
 what the world knows (the devkit ignores fields it does not know): in sample_annotation,
-`velocity` (global, m/s), which nuScenes derives from neighbouring annotations instead, and
+`velocity` (global, m/s, the world's instantaneous one), which nuScenes derives from
+neighbouring annotations instead (so the devkit and `nuscenes_reader` ignore it), and
 `future`, the agent's [x, y, yaw] now and at the next ten keyframes in the ego frame of its
 sample, null where its annotations give them (it is simulated beyond the annotated range and
 the scene's last keyframe); in sample, `ego_future` likewise for the ego after the scene's

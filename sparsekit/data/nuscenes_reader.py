@@ -4,9 +4,10 @@ Keyframes only. Annotations are global in nuScenes; they come out in the ego fra
 sample (the LIDAR_TOP keyframe's ego pose, or the first camera's where there is no lidar).
 Each camera's extrinsics map that ego frame to the camera at the camera's own capture time,
 so the small ego motion between the lidar sweep and each exposure is compensated. Sizes are
-read from nuScenes' [w, l, h]; velocities from the record if it has one, otherwise as the
-devkit's `box_velocity` derives them (centre difference of the neighbouring annotations, at
-most 1.5 s apart, 3 s for a centred one, times taken as it takes them). A heading and a
+read from nuScenes' [w, l, h]; velocities as the devkit's `box_velocity` derives them (centre
+difference of the neighbouring annotations, at most 1.5 s apart, 3 s for a centred one, times
+taken as it takes them), which is what its evaluation scores against: a synthetic export's
+`velocity` field (the world's instantaneous velocity) is checked but not read. A heading and a
 velocity come out as the ego-frame ones that `sparsekit.eval.export` writes back as the
 annotation's global heading and [vx, vy] (`ground_from_global`), so that the ground truth
 written from the boxes is the devkit's `load_gt`'s under a tilted ego pose too.
@@ -455,8 +456,6 @@ def _velocity(t: Tables, ann: dict[str, Any]) -> np.ndarray:
     gap their difference, whose rounding decides a gap of exactly 1.5 s (3 s); the neighbours'
     samples are looked up in the whole table, as an instance's chain may leave its scene.
     """
-    if "velocity" in ann:
-        return np.asarray(ann["velocity"], dtype=np.float64)
     prev = t.by_token["sample_annotation"].get(ann.get("prev", ""))
     nxt = t.by_token["sample_annotation"].get(ann.get("next", ""))
     first, last = prev or ann, nxt or ann

@@ -56,7 +56,8 @@ def test_round_trip_preserves_boxes_calibration_poses_and_timestamps(exported, t
             for k in range(len(a.boxes[f])):
                 j = int(np.argmin(np.abs(b.boxes[f][:, :2] - a.boxes[f][k, :2]).sum(axis=1)))
                 got, want = b.boxes[f][j], a.boxes[f][k]
-                np.testing.assert_allclose(np.delete(got, 6), np.delete(want, 6), atol=1e-4)
+                # Velocities are the devkit's derived ones (the next tests), not the world's.
+                np.testing.assert_allclose(got[:6], want[:6], atol=1e-4)
                 assert abs(wrap_angle(got[6] - want[6])) < 1e-5
                 assert b.labels[f][j] == a.labels[f][k]
                 assert b.attributes[f][j] == a.attributes[f][k]
@@ -252,14 +253,17 @@ def test_camera_extrinsics_compensate_ego_motion_between_exposures(exported, tmp
     np.testing.assert_allclose(after.extrinsics[0, v] @ point_ego, expect, atol=1e-9)
 
 
-def test_velocity_is_derived_like_the_devkit_when_not_stored(exported, tmp_path):
+def test_velocity_is_derived_like_the_devkit_whatever_the_export_stored(exported, tmp_path):
+    """The devkit scores against `box_velocity`, not the export's `velocity` field: before,
+    the reader read the field (the world's instantaneous velocity), so `sparsekit eval` on an
+    export and the devkit on it disagreed in mAVE."""
     root = copy_of(exported, tmp_path)
 
-    def drop(rows):
+    def spoil(rows):
         for r in rows:
-            r.pop("velocity")
+            r["velocity"] = [40.0, -40.0, 0.0]
 
-    edit_table(root, "sample_annotation", drop)
+    edit_table(root, "sample_annotation", spoil)
     scene = read_nuscenes(root, "v1.0-mini")[0]
 
     def global_xy(f):

@@ -486,7 +486,7 @@ def test_an_annotation_the_evaluation_skips_may_carry_two_attributes(real_like, 
 
 def test_a_world_under_a_tilted_ego_round_trips_through_the_export(tiny_train, tmp_path):
     """A scene whose ego pose pitches and rolls (one read from real nuScenes, re-exported)
-    reads back with its boxes' headings and velocities. Before, the export wrote the heading
+    reads back with its boxes' headings. Before, the export wrote the heading
     ego yaw + box yaw and the reader took the ego-frame rotation cut to the ground: these 2 to
     4 degrees of tilt brought headings back up to 1.9 mrad off."""
     scene = tiny_train[0]
@@ -507,7 +507,7 @@ def test_a_world_under_a_tilted_ego_round_trips_through_the_export(tiny_train, t
         got = back.boxes[f][[int(np.abs(xy - w[:2]).sum(axis=1).argmin()) for w in want]]
         np.testing.assert_allclose(got[:, :6], want[:, :6], atol=1e-4)
         np.testing.assert_allclose(wrap(got[:, 6] - want[:, 6]), 0.0, atol=1e-6)
-        np.testing.assert_allclose(got[:, 7:], want[:, 7:], atol=1e-5)
+        # Velocities come back as the devkit derives them: the load_gt test above checks them.
 
 
 # --- the submission against load_prediction -----------------------------------------------
