@@ -95,18 +95,13 @@ def listing(grid: Any, shard: tuple[int, int] | None, out: Path | None) -> str:
     """The runs a grid (shard) expands to: id, row, seed, the row's overrides; with `out`,
     whether each is finished there."""
     from sparsekit.grid.expand import shard_runs
-    from sparsekit.grid.results import RESULTS, finished_ids, finished_records
-    from sparsekit.grid.runner import check_finished_match, check_same_grid
+    from sparsekit.grid.results import RESULTS
+    from sparsekit.grid.runner import finished_runs
 
     runs = shard_runs(grid.runs, shard)
-    done = None
-    if out:
-        # A line of another grid, or of a run since changed, is no finished run of this one:
-        # refused as --resume refuses it, rather than listed as done.
-        records = {r["run"]: r for r in finished_records(out / RESULTS)}
-        check_same_grid(grid.name, records, out / RESULTS)
-        check_finished_match(runs, records, out / RESULTS)
-        done = finished_ids(list(records.values()))
+    # A line of another grid, or of a run since changed, is no finished run of this one:
+    # refused as --resume refuses it, rather than listed as done.
+    done = set(finished_runs(grid.name, runs, out / RESULTS)) if out else None
     if grid.pretrain_checkpoint is not None:
         source = f"pre-trained checkpoint {grid.pretrain_checkpoint}"
     else:

@@ -233,11 +233,6 @@ def finished_records(path: Path) -> list[dict[str, Any]]:
     return merge_results([(str(path), read_results(path))])
 
 
-def finished_ids(records: list[dict[str, Any]]) -> set[str]:
-    """The run ids present in `records`."""
-    return {r["run"] for r in records}
-
-
 def merge_results(sources: list[tuple[str, list[dict[str, Any]]]]) -> list[dict[str, Any]]:
     """Records of several outputs, one per run id, in grid order.
 

@@ -109,10 +109,8 @@ def run_grid(
         check_out(out, options.resume)
         results = out / RESULTS
         # Everything already in `out` is checked before anything there is written.
-        done = {r["run"]: r for r in finished_records(results)}
         runs = shard_runs(grid.runs, options.shard)
-        check_same_grid(grid.name, done, results)
-        check_finished_match(runs, done, results)
+        done = finished_runs(grid.name, runs, results)
         pending = [r for r in runs if r.id not in done]
         nproc = options.nproc or grid.spec.launch.nproc_per_node
         check_run_paths(out, pending, bool(pending) and grid.pretrain_checkpoint is None, nproc)
@@ -192,6 +190,15 @@ def remove_stale_temps_of_grid(out: Path) -> None:
     runs = sorted((out / RUNS_DIR).iterdir()) if (out / RUNS_DIR).is_dir() else []
     for folder in [out, out / PRETRAIN_DIR, *runs, *(run / "eval" for run in runs)]:
         remove_stale_temps(folder)
+
+
+def finished_runs(name: str, runs: list[Run], path: Path) -> dict[str, dict[str, Any]]:
+    """The finished runs in a grid's results file `path`, by id, once checked to be runs of
+    grid `name` as `runs` configures them (`check_same_grid`, `check_finished_match`)."""
+    done = {r["run"]: r for r in finished_records(path)}
+    check_same_grid(name, done, path)
+    check_finished_match(runs, done, path)
+    return done
 
 
 def check_same_grid(name: str, done: dict[str, dict[str, Any]], path: Path) -> None:
