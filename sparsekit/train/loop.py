@@ -85,6 +85,12 @@ class Position:
     batch: int = 0
 
 
+# What every refusal of a checkpoint's training state tells the user to do instead.
+RESUME_ONLY = (
+    "resume only a run folder written by `sparsekit train` with this recipe, or give a new --out"
+)
+
+
 def check_position(position: Position, steps: int, path: Path) -> None:
     """A checkpoint's position is one a run of `steps` steps reaches: counts >= 0, and at most
     `steps` steps done (train.steps is the same as the run's: `check_same_run`)."""
@@ -93,8 +99,7 @@ def check_position(position: Position, steps: int, path: Path) -> None:
         if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= most:
             bound = f"a step from 0 to train.steps {steps}" if key == "step" else "a count >= 0"
             raise UserError(
-                f"{value!r} is not {bound}; resume only a run folder written by `sparsekit "
-                "train` with this recipe, or give a new --out",
+                f"{value!r} is not {bound}; {RESUME_ONLY}",
                 file=str(path),
                 key=f"position.{key}",
             )
@@ -210,8 +215,7 @@ class Trainer:
         except (KeyError, TypeError, ValueError, RuntimeError, IndexError) as err:
             raise UserError(
                 f"holds a training state this run cannot continue ({type(err).__name__}: "
-                f"{str(err).splitlines()[0] if str(err) else 'no detail'}); resume only a run "
-                "folder written by `sparsekit train` with this recipe, or give a new --out",
+                f"{str(err).splitlines()[0] if str(err) else 'no detail'}); {RESUME_ONLY}",
                 file=str(path),
             ) from None
         check_position(self.position, self.recipe.train.steps, path)
@@ -222,8 +226,7 @@ class Trainer:
             raise UserError(
                 f"holds a schedule at step {schedule.last_epoch!r} from rates "
                 f"{schedule.base_lrs!r}, where this run is at step {self.position.step} from "
-                f"{base_lrs}; resume only a run folder written by `sparsekit train` with this "
-                "recipe, or give a new --out",
+                f"{base_lrs}; {RESUME_ONLY}",
                 file=str(path),
                 key="scheduler",
             )
