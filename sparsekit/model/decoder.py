@@ -265,7 +265,7 @@ class Decoder(nn.Module):
         outputs: list[LayerOutput] = []
         extra_out: list[LayerOutput] = []
         ex = extra
-        taps: list[AttentionTaps] | None = None
+        record = strategy.wants_attention and self.training
         for i, layer in enumerate(self.layers):
             ctx = site(i, stream)
             stream = strategy.enter(stream, ctx, state)
@@ -275,8 +275,7 @@ class Decoder(nn.Module):
                 mask = _joint_mask(x.shape[1], ex.x.shape[1], memory, extra_mask).to(x.device)
                 x = torch.cat([x, ex.x], 1)
                 ref = torch.cat([ref, ex.fields["ref"]], 1)
-            if strategy.wants_attention and self.training:
-                taps = []
+            taps: list[AttentionTaps] | None = [] if record else None
             out, context = layer(x, self.position_of(ref), ref, memory, maps, cams, mask, taps)
             logits, boxes = self.predict(i, out, ref)
             new_ref = boxes[..., CENTER].detach()
