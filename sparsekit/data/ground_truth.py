@@ -8,11 +8,13 @@ metrics` and `sparsekit relevance` all see the same ground truth as the batches.
 from __future__ import annotations
 
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
+from sparsekit.data.nuscenes_format import timestamp_us
+from sparsekit.data.nuscenes_reader import box_velocity, ground_from_global
 from sparsekit.data.scene import SceneRecord
 
 
@@ -55,9 +57,48 @@ class SampleTruth:
         return sample_corridors(self.boxes, self.future, self.ego_future)
 
 
+def with_devkit_velocities(scene: SceneRecord) -> SceneRecord:
+    """The scene with its boxes' velocities as the devkit's evaluation has them: a scene of the
+    world's instantaneous velocities (`world_velocity`) gets what `box_velocity` derives from
+    its export (`sparsekit data export`), any other comes back as it is.
+
+    As the export writes the scene: an instance's annotations are linked in frame order over
+    the keyframes that annotate it, each centre is `ego_pose @ [x, y, z, 1]` and each time the
+    keyframe's timestamp in whole microseconds; as the nuScenes reader reads the velocity back,
+    it is the global one derived from those (NaN for a lone annotation or one whose neighbours
+    are too far apart in time) taken into the ego frame by `ground_from_global`. So
+    `sparsekit eval` of a synthetic recipe scores velocities as the devkit scores its export.
+    """
+    if not scene.world_velocity:
+        return scene
+    centres: dict[tuple[int, int], np.ndarray] = {}  # (frame, row) -> global centre
+    at: dict[int, list[tuple[int, int]]] = {}  # instance -> its (frame, row)s in frame order
+    for f, frame_boxes in enumerate(scene.boxes):
+        for k, box in enumerate(frame_boxes):
+            centres[f, k] = scene.ego_pose[f] @ np.array([*box[:3], 1.0], dtype=np.float64)
+            at.setdefault(int(scene.instance[f][k]), []).append((f, k))
+    times = [timestamp_us(t) for t in scene.timestamps]
+    boxes = [b.copy() for b in scene.boxes]
+    for chain in at.values():
+        for i, (f, k) in enumerate(chain):
+            first, last = chain[max(i - 1, 0)], chain[min(i + 1, len(chain) - 1)]
+            vel = np.full(3, np.nan)
+            if first != last:
+                vel = box_velocity(
+                    centres[first][:3],
+                    centres[last][:3],
+                    times[first[0]],
+                    times[last[0]],
+                    centred=0 < i < len(chain) - 1,
+                )
+            boxes[f][k, 7:9] = ground_from_global(scene.ego_pose[f]) @ vel[:2]
+    return replace(scene, boxes=boxes, world_velocity=False)
+
+
 def samples(scenes: list[SceneRecord]) -> Iterator[SampleTruth]:
-    """Every keyframe's ground truth, scene by scene, in frame order."""
-    for scene in scenes:
+    """Every keyframe's ground truth, scene by scene, in frame order (velocities as the
+    devkit's, `with_devkit_velocities`)."""
+    for scene in map(with_devkit_velocities, scenes):
         for f in range(len(scene)):
             yield SampleTruth(
                 scene.sample_tokens[f],

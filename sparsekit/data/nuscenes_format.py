@@ -112,7 +112,8 @@ def _tok(*parts: object) -> str:
     return hashlib.md5("/".join(map(str, parts)).encode()).hexdigest()
 
 
-def _us(seconds: float) -> int:
+def timestamp_us(seconds: float) -> int:
+    """A time in seconds as the tables' integer microseconds."""
     return int(round(seconds * 1e6))
 
 
@@ -196,7 +197,7 @@ def _scene_tables(scene: SceneRecord, t: dict[str, list[dict]], root: Path) -> N
         }
     )
     samples = [
-        {"token": tok, "timestamp": _us(ts), "scene_token": scene.token}
+        {"token": tok, "timestamp": timestamp_us(ts), "scene_token": scene.token}
         for tok, ts in zip(scene.sample_tokens, scene.timestamps, strict=True)
     ]
     n = len(samples)
@@ -238,15 +239,13 @@ def _scene_tables(scene: SceneRecord, t: dict[str, list[dict]], root: Path) -> N
     category_of: dict[int, str] = {}
     per_channel: dict[str, list[dict]] = {ch: [] for ch in (*scene.camera_names, LIDAR)}
     for f, sample_token in enumerate(scene.sample_tokens):
-        ego = scene.ego_pose[f]
-        name = f"samples/{LIDAR}/{scene.name}__{LIDAR}__{_us(scene.timestamps[f])}.pcd.bin"
+        ego, us = scene.ego_pose[f], timestamp_us(scene.timestamps[f])
+        name = f"samples/{LIDAR}/{scene.name}__{LIDAR}__{us}.pcd.bin"
         atomic_write_bytes(root / name, b"")
-        per_channel[LIDAR].append(
-            _sample_data(sample_token, LIDAR, lidar_calib, name, "pcd", _us(scene.timestamps[f]))
-        )
+        per_channel[LIDAR].append(_sample_data(sample_token, LIDAR, lidar_calib, name, "pcd", us))
         for v, cam in enumerate(scene.camera_names):
             src = Path(scene.image_paths[f][v])
-            name = f"samples/{cam}/{scene.name}__{cam}__{_us(scene.timestamps[f])}{src.suffix}"
+            name = f"samples/{cam}/{scene.name}__{cam}__{us}{src.suffix}"
             # Atomically: a kill mid-copy leaves no truncated image for the tables to name.
             atomic_write_bytes(root / name, src.read_bytes())
             per_channel[cam].append(
@@ -256,14 +255,14 @@ def _scene_tables(scene: SceneRecord, t: dict[str, list[dict]], root: Path) -> N
                     calib_tokens[v],
                     name,
                     src.suffix.lstrip("."),
-                    _us(scene.timestamps[f]),
+                    us,
                 )
             )
         for channel in per_channel:
             t["ego_pose"].append(
                 {
                     "token": per_channel[channel][-1]["ego_pose_token"],
-                    "timestamp": _us(scene.timestamps[f]),
+                    "timestamp": us,
                     "translation": ego[:3, 3].tolist(),
                     "rotation": matrix_quaternion(ego[:3, :3]).tolist(),
                 }

@@ -450,25 +450,36 @@ def _box(
 
 
 def _velocity(t: Tables, ann: dict[str, Any]) -> np.ndarray:
-    """Global velocity [vx, vy, vz] of an annotation (NaN when it cannot be derived).
-
-    As the devkit's `box_velocity`: each neighbour's sample time is `1e-6 * timestamp` and the
-    gap their difference, whose rounding decides a gap of exactly 1.5 s (3 s); the neighbours'
-    samples are looked up in the whole table, as an instance's chain may leave its scene.
-    """
+    """Global velocity [vx, vy, vz] of an annotation (NaN when it cannot be derived), by
+    `box_velocity`; the neighbours' samples are looked up in the whole table, as an instance's
+    chain may leave its scene."""
     prev = t.by_token["sample_annotation"].get(ann.get("prev", ""))
     nxt = t.by_token["sample_annotation"].get(ann.get("next", ""))
     first, last = prev or ann, nxt or ann
     if first is last:
         return np.full(3, np.nan)
     samples = t.by_token["sample"]
-    dt = (
-        1e-6 * samples[last["sample_token"]]["timestamp"]
-        - 1e-6 * samples[first["sample_token"]]["timestamp"]
+    return box_velocity(
+        np.asarray(first["translation"]),
+        np.asarray(last["translation"]),
+        samples[first["sample_token"]]["timestamp"],
+        samples[last["sample_token"]]["timestamp"],
+        centred=bool(prev and nxt),
     )
-    diff = np.asarray(last["translation"]) - np.asarray(first["translation"])
-    limit = 2 * MAX_VELOCITY_GAP if prev and nxt else MAX_VELOCITY_GAP
-    return diff / dt if 0 < dt <= limit else np.full(3, np.nan)
+
+
+def box_velocity(
+    first: np.ndarray, last: np.ndarray, first_us: int, last_us: int, *, centred: bool
+) -> np.ndarray:
+    """The devkit's `box_velocity` of an annotation from the global centres `[3]` of its chain's
+    first and last annotation of the three (previous, itself, next) and their samples'
+    timestamps (microseconds): NaN when they are more than 1.5 s apart (3 s for a centred
+    one, both neighbours there) or not apart at all. Times are `1e-6 * timestamp` and the gap
+    their difference, as the devkit takes them: its rounding decides a gap of exactly 1.5 s.
+    """
+    dt = 1e-6 * last_us - 1e-6 * first_us
+    limit = 2 * MAX_VELOCITY_GAP if centred else MAX_VELOCITY_GAP
+    return (last - first) / dt if 0 < dt <= limit else np.full(3, np.nan)
 
 
 def _intrinsic(t: Tables, cs: dict[str, Any]) -> np.ndarray:

@@ -55,6 +55,11 @@ class SceneRecord:
             `{"translation", "size", "rotation"}` in the global frame as the table has it: the
             devkit evaluates no bicycle or motorcycle whose centre lies inside one. None where
             the source has none (the synthetic world).
+        world_velocity: the boxes' velocities are the world's instantaneous ones (the
+            synthetic world), where nuScenes' ground truth is the devkit's `box_velocity`,
+            derived from each instance's neighbouring annotations; the evaluation derives that
+            from these boxes (`sparsekit.data.ground_truth.with_devkit_velocities`). False
+            where they already are the devkit's (the nuScenes reader).
     """
 
     name: str
@@ -77,6 +82,7 @@ class SceneRecord:
     instance_tokens: list[list[str]] | None = None
     annotation_tokens: list[list[str]] | None = None
     bike_racks: list[list[dict[str, list[float]]]] | None = None
+    world_velocity: bool = False
 
     def __len__(self) -> int:
         return len(self.sample_tokens)

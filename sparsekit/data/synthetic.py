@@ -15,6 +15,7 @@ import time
 from collections.abc import Iterator
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -161,6 +162,7 @@ def generate_scene(cfg: DataConfig, split: str, index: int, folder: Path) -> Sce
         instance=[a["instance"] for a in per_frame],
         future=[a["future"] for a in per_frame],
         ego_future=np.stack([a["ego_future"] for a in per_frame]),
+        world_velocity=True,
     )
 
 
@@ -168,12 +170,11 @@ def cached_scene(cfg: DataConfig, split: str, index: int) -> SceneRecord:
     """Scene `index` of `split`, from the cache if there, else generated and cached."""
     folder = split_folder(cfg, split) / f"scene-{index:04d}"
     path = folder / "annotations.npz"
-    if path.exists():
-        return load_scene(path)
-    remove_stale_scene_temps(folder)
-    record = generate_scene(cfg, split, index, folder)
-    atomic_save_npz(path, save_scene(record, folder))
-    return load_scene(path)
+    if not path.exists():
+        remove_stale_scene_temps(folder)
+        record = generate_scene(cfg, split, index, folder)
+        atomic_save_npz(path, save_scene(record, folder))
+    return replace(load_scene(path), world_velocity=True)
 
 
 STALE_SCENE_TEMP_AGE_S = 600.0

@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from sparsekit.data.ground_truth import bike_racks
+from sparsekit.data.ground_truth import bike_racks, with_devkit_velocities
 from sparsekit.data.loader import load_split, val_loader
 from sparsekit.eval.export import gt_boxes, write_gt, write_submission
 from sparsekit.eval.nuscenes_r import evaluate_all
@@ -73,7 +73,9 @@ def evaluate(recipe: Recipe, checkpoint: Path, out: Path, progress: bool = True)
     recall = TokenRecall()
     generator = torch.Generator().manual_seed(recipe.seed)
     start = time.monotonic()
-    scenes = load_split(recipe.data, "val")
+    # The ground truth's velocities as the devkit scores them (the synthetic world's are
+    # instantaneous ones): the detector reads no box at inference.
+    scenes = [with_devkit_velocities(s) for s in load_split(recipe.data, "val")]
     loader = val_loader(recipe.data, scenes=scenes)
     with torch.inference_mode():
         # Piped, an evaluation under a minute prints no bar: stderr keeps to warnings and errors.
