@@ -18,6 +18,7 @@ the steps those cannot give come from a synthetic export's `future` and `ego_fut
 
 from __future__ import annotations
 
+import functools
 import math
 import warnings
 from pathlib import Path
@@ -923,6 +924,19 @@ def official_val_scenes(names: list[str]) -> list[str]:
     return [n for n in VAL_SCENES if n in present]
 
 
+@functools.cache
+def _warn_fallback_split(root: str, val: int, scenes: int) -> None:
+    """Say once per process (not for the train split and again for the val split) that a
+    dataset's validation scenes are a guess."""
+    warnings.warn(
+        f"{root}: data.val_split is empty: validating on the last {val} of {scenes} scenes by "
+        "name: none of them is in nuScenes' official val split; set data.val_split to the "
+        "scenes to validate on",
+        UserWarning,
+        stacklevel=3,
+    )
+
+
 def split_scene_names(names: list[str], cfg: DataConfig, split: str) -> list[str]:
     """Scene names of a split: the configured lists, the synthetic export's own split,
     nuScenes' official val scenes among them (v1.0-mini's mini_val on the mini), or else the
@@ -939,13 +953,7 @@ def split_scene_names(names: list[str], cfg: DataConfig, split: str) -> list[str
     if not val and not cfg.val_split:
         ordered = sorted(names)
         val = ordered[len(ordered) - max(1, len(ordered) // 5) :]
-        warnings.warn(
-            f"{cfg.nuscenes_root}: data.val_split is empty: validating on the last {len(val)} "
-            f"of {len(ordered)} scenes by name: none of them is in nuScenes' official val "
-            "split; set data.val_split to the scenes to validate on",
-            UserWarning,
-            stacklevel=2,
-        )
+        _warn_fallback_split(str(cfg.nuscenes_root), len(val), len(ordered))
     other = [n for n in cfg.val_split.split(",") if n.strip()] or val
     return val if split == "val" else [n for n in names if n not in set(other)]
 

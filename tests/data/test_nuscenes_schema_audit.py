@@ -4,6 +4,7 @@ the devkit reads when it loads, indexes and evaluates a dataset (nuscenes.py, ev
 from __future__ import annotations
 
 import json
+import warnings
 from collections.abc import Callable
 from datetime import UTC, datetime
 from pathlib import Path
@@ -14,7 +15,7 @@ import pytest
 
 from sparsekit.data.config import DataConfig
 from sparsekit.data.nuscenes_format import TABLES, export_nuscenes
-from sparsekit.data.nuscenes_reader import split_scene_names
+from sparsekit.data.nuscenes_reader import _warn_fallback_split, split_scene_names
 from sparsekit.data.scene import SceneRecord
 from sparsekit.data.synthetic import synthetic_split
 
@@ -363,8 +364,22 @@ def test_real_v1_0_mini_splits_into_the_devkits_mini_train_and_mini_val(tiny_con
 def test_other_real_scene_sets_hold_out_their_last_fifth_by_name_with_a_warning(tiny_config):
     # Scenes 1, 2 and 4-11 are all in the devkit's train split: none is an official val scene.
     names = [f"scene-{n:04d}" for n in (1, 2, 4, 5, 6, 7, 8, 9, 10, 11)]
+    _warn_fallback_split.cache_clear()
     with pytest.warns(UserWarning, match="none of them is in nuScenes' official val split"):
         assert split_scene_names(names, tiny_config, "val") == ["scene-0010", "scene-0011"]
+
+
+def test_the_guessed_split_is_told_once_not_for_each_split(tiny_config):
+    """A run reads the train split and the val split: before, each said the same."""
+    names = [f"scene-{n:04d}" for n in (1, 2, 4, 5, 6, 7, 8, 9, 10, 11)]
+    _warn_fallback_split.cache_clear()
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        split_scene_names(names, tiny_config, "train")
+        split_scene_names(names, tiny_config, "val")
+    assert [str(w.message).split(": ", 1)[1][:30] for w in seen] == [
+        "data.val_split is empty: valid"
+    ]
 
 
 def test_the_official_val_scenes_among_them_validate_without_the_devkit(tiny_config):
