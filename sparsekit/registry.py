@@ -7,13 +7,15 @@ declared in sparsekit's own `pyproject.toml` exactly as a third party declares i
 
 from __future__ import annotations
 
+import dataclasses
 import difflib
 import functools
 import importlib.metadata as md
+import inspect
 from dataclasses import dataclass
 
 from sparsekit.errors import PluginError
-from sparsekit.sparsity.strategy import Strategy
+from sparsekit.sparsity.strategy import Strategy, StrategyConfig
 
 GROUP = "sparsekit.strategies"
 
@@ -106,7 +108,33 @@ def _load(entry: PluginEntry) -> PluginInfo:
         return PluginInfo(
             entry, None, f"{entry.value} is not a sparsekit.sparsity.Strategy subclass"
         )
-    return PluginInfo(entry, obj, None)
+    problem = config_class_problem(obj)
+    return PluginInfo(entry, None if problem else obj, problem)
+
+
+def config_class_problem(strategy: type[Strategy]) -> str | None:
+    """What is wrong with a strategy's `config_class` (None: nothing): it must be a dataclass
+    subclass of `StrategyConfig`, and one decorated itself, or the keys it declares are none
+    of the recipe's (a subclass of a dataclass is one without the decorator, fields unchanged).
+    """
+    config = getattr(strategy, "config_class", None)
+    name = f"{strategy.__name__}.config_class {getattr(config, '__name__', repr(config))}"
+    if not (isinstance(config, type) and issubclass(config, StrategyConfig)):
+        return (
+            f"{name} is not a @dataclass subclass of sparsekit.sparsity.StrategyConfig "
+            "(SparseConfig, for the shared keys)"
+        )
+    fields = {f.name for f in dataclasses.fields(config)}
+    declared = [
+        key
+        for key, kind in inspect.get_annotations(config).items()
+        if "ClassVar" not in str(kind) and key not in fields
+    ]
+    if not dataclasses.is_dataclass(config) or declared:
+        verb = "is no recipe key" if len(declared) == 1 else "are no recipe keys"
+        keys = f", so {', '.join(declared)} {verb}" if declared else ""
+        return f"{name} is not decorated with @dataclass{keys}"
+    return None
 
 
 def describe() -> list[PluginInfo]:

@@ -18,6 +18,7 @@ from torch import Tensor, nn
 
 from sparsekit.sparsity import (
     KEY_POLICY,
+    AttentionTaps,
     DetectorSpec,
     Scores,
     SiteContext,
@@ -296,6 +297,24 @@ class ScoreWatch:
             handle.remove()
 
 
+TAP_SAMPLES = 8  # sampling points per query in the synthetic decoder's taps
+
+
+def synthetic_taps(stream: Stream, spec: DetectorSpec, seed: int) -> AttentionTaps:
+    """Where a synthetic decoder layer's cross-attention read, for the active queries of
+    `stream`: as the detector hands them to a `wants_attention` strategy's `exit` in training
+    (`TAP_SAMPLES` samples a query, each in a camera, at a position in [-1, 1], with weights
+    that sum to 1 over a query's samples; some queries seen by no camera, their weights 0)."""
+    g = torch.Generator().manual_seed(seed)
+    b, n = stream.x.shape[:2]
+    view = torch.randint(0, spec.views, (b, n, TAP_SAMPLES), generator=g)
+    uv = torch.rand(b, n, TAP_SAMPLES, 2, generator=g) * 2 - 1
+    weight = torch.rand(b, n, TAP_SAMPLES, generator=g)
+    weight = weight / weight.sum(-1, keepdim=True)
+    unseen = torch.rand(b, n, 1, generator=g) < 0.1
+    return AttentionTaps(view=view, uv=uv, weight=weight.masked_fill(unseen, 0.0))
+
+
 def run_pass(
     strategy: Strategy,
     *,
@@ -377,6 +396,8 @@ def run_pass(
                     processed += kept
                     represented += stood_in
                 stream = stream.with_x(block(stream.x))
+                if kind == "decoder" and training and strategy.wants_attention:
+                    ctx = replace(ctx, attention=synthetic_taps(stream, spec, seed + 3 + layer))
                 stream = strategy.exit(stream, ctx, state)
             assert ctx is not None
             result.outputs[kind] = strategy.finish(stream, ctx, state)
