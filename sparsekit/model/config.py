@@ -32,7 +32,13 @@ class DecoderConfig:
         image_queries: how many of the `num_init_queries` take their reference points from
             the images instead of their anchors: the best peaks of a per-token 2D centre head,
             lifted to 3D by its predicted depth (`proposals.py`; MV2D / Far3D style). 0 turns
-            the head off (StreamPETR's queries).
+            the head off (StreamPETR's queries) unless `aux_head` keeps it.
+        aux_head: train the 2D centre head as an auxiliary loss even where no query is
+            lifted from it (`image_queries = 0`): SToRe3D's `lambda_aux L_aux`, the 2D
+            classification and regression terms on image-space targets of StreamPETR's EVA-02
+            configs (its `img_roi_head`), here the centre head's heat map, depth and offset
+            (`proposals.py`, weight `loss.proposal_weight`). It runs in training only then, so
+            inference and its cost are the plain detector's.
         image_prior: add the centre head's class logits at an image query's peak (detached)
             to that query's class logits in every layer, so that it starts from the heat
             map's confidence and the decoder learns a correction (two-stage DETRs score their
@@ -62,6 +68,7 @@ class DecoderConfig:
     view_slots: int = 2
     num_init_queries: int = 644
     image_queries: int = 0
+    aux_head: bool = False
     image_prior: bool = False
     focal_depth: bool = False
     ray_channels: bool = False

@@ -80,7 +80,8 @@ class DetectorOutput:
         state: the pass's sparsity state (strategy losses, keep fractions, buffers).
         memory: the temporal memory as this frame read it.
         denoising: denoising queries and their predictions (training with `denoise` only).
-        proposals: the 2D centre head's predictions (with `decoder.image_queries` only).
+        proposals: the 2D centre head's predictions (with `decoder.image_queries`, or
+            `aux_head` in training).
         features: `[B * V, C, h, w]` the backbone's output in the dense layout (what the
             pyramid and the centre head read).
     """
@@ -102,7 +103,7 @@ class ImageOutputs:
 
     Attributes:
         features: `[B * V, C, h, w]` the backbone's output in the dense layout.
-        proposals: the centre head's predictions (with `decoder.image_queries` only).
+        proposals: the centre head's predictions (with `decoder.image_queries` or `aux_head`).
     """
 
     features: Tensor
@@ -147,7 +148,7 @@ class Detector(nn.Module):
             ProposalHead(
                 cfg.vit.dim, cfg.fpn_dim, self.num_classes, dec.focal_depth, dec.ray_channels
             )
-            if dec.image_queries > 0
+            if dec.image_queries > 0 or dec.aux_head
             else None
         )
         self.proposal_embed = nn.Linear(cfg.vit.dim, dec.dim) if dec.image_queries > 0 else None
@@ -235,9 +236,11 @@ class Detector(nn.Module):
         levels = self.fpn(features)
         cams = self.cameras(batch)
         proposals = None
-        if self.proposals is not None:
-            # From here on the first `image_queries` stand where the images show objects.
+        lifts = self.cfg.decoder.image_queries > 0
+        if self.proposals is not None and (lifts or self.training):
             proposals = self.proposals(features, self.cfg.views, self.cfg.vit.patch, cams)
+        if proposals is not None and lifts:
+            # From here on the first `image_queries` stand where the images show objects.
             queries = self.image_queries(queries, proposals, cams, features)
         dn = self._denoising(batch, generator) if self.training else None
         extra, extra_mask = dn[0] if dn is not None else (None, None)
@@ -258,7 +261,7 @@ class Detector(nn.Module):
         """The queries the backbone's sites hand a strategy: without the slots that the
         image-lifted queries take after the backbone (their dense positions stay in `index`,
         so what a strategy says of slot j is of the query the decoder then has at j)."""
-        n = self.cfg.decoder.image_queries if self.proposals is not None else 0
+        n = self.cfg.decoder.image_queries
         if not n:
             return queries
         b = queries.x.shape[0]

@@ -185,6 +185,36 @@ def test_without_image_lifted_queries_the_backbone_sees_every_query() -> None:
     assert all(ctx.queries is not None and ctx.queries.count == q for ctx in seen)
 
 
+def test_an_auxiliary_centre_head_trains_beside_anchored_queries_and_leaves_inference_alone():
+    """SToRe3D's `lambda_aux L_aux` (StreamPETR's 2D auxiliary head) without image-lifted
+    queries: the centre head's losses join training, every query keeps its anchor, and at
+    inference the head does not run, so the outputs are the plain detector's."""
+    cfg = small_config()
+    plain = replace(cfg, decoder=replace(cfg.decoder, image_queries=0, image_prior=False))
+    aux = replace(plain, decoder=replace(plain.decoder, aux_head=True))
+    torch.manual_seed(0)
+    with_aux = Detector(aux)
+    without = Detector(plain)
+    missing, unexpected = without.load_state_dict(with_aux.state_dict(), strict=False)
+    assert missing == [] and unexpected and all(k.startswith("proposals.") for k in unexpected)
+    batch = make_batch()
+    torch.manual_seed(5)  # dropout
+    out = with_aux.train()(batch, generator=torch.Generator().manual_seed(1))
+    losses = with_aux.losses(out, batch)
+    aux_terms = {"proposal.heat", "proposal.depth", "proposal.offset"}
+    assert aux_terms <= set(losses)
+    losses["loss"].backward()
+    assert with_aux.proposals.out.weight.grad.abs().sum() > 0
+    # No query is lifted from the head: the decoder's work is the plain detector's.
+    torch.manual_seed(5)
+    base = without.train()(batch, generator=torch.Generator().manual_seed(1))
+    assert torch.equal(out.boxes, base.boxes) and torch.equal(out.logits, base.logits)
+    assert set(without.losses(base, batch)) == set(losses) - aux_terms
+    with torch.no_grad():
+        a, b = with_aux.eval()(batch), without.eval()(batch)
+    assert a.proposals is None and torch.equal(a.boxes, b.boxes) and torch.equal(a.logits, b.logits)
+
+
 def test_the_next_frame_propagates_queries_and_a_new_scene_resets_them() -> None:
     torch.manual_seed(0)
     detector = Detector(small_config())
