@@ -14,6 +14,7 @@ from scipy.optimize import linear_sum_assignment
 from torch import Tensor
 
 from sparsekit.model.config import LossConfig
+from sparsekit.sparsity.routers import uniform
 
 # Matching compares boxes without velocity, as DETR3D's assigner does.
 MATCH_DIMS = 8
@@ -169,7 +170,7 @@ def denoise_queries(
         m = len(t.labels)
         if m == 0:
             continue
-        rand = torch.rand(groups, m, 3, generator=generator, device=device) * 2 - 1
+        rand = uniform((groups, m, 3), generator, device) * 2 - 1
         half = t.boxes[:, 3:6].exp() / 2  # half of (l, w, h); near enough as a noise scale
         centre = t.boxes[:, :3] + rand * half * noise  # [groups, m, 3]
         slots = (torch.arange(groups, device=device)[:, None] * most

@@ -44,10 +44,20 @@ class TopKRouter:
         return Routing(keep=kept, rest=rest)
 
 
+def uniform(
+    shape: tuple[int, ...] | torch.Size, generator: torch.Generator | None, device: torch.device
+) -> Tensor:
+    """Uniform samples in [0, 1) on `device`, drawn from `generator` on the generator's own
+    device: the run's generator is a CPU one (its state is what a checkpoint keeps), which
+    torch cannot draw CUDA tensors from, and a GPU run then draws the numbers a CPU run does."""
+    source = generator.device if generator is not None else device
+    return torch.rand(shape, generator=generator, device=source).to(device)
+
+
 def gumbel_noise(like: Tensor, generator: torch.Generator | None) -> Tensor:
     """Standard Gumbel samples shaped and typed like `like`, drawn from `generator`."""
-    uniform = torch.rand(like.shape, generator=generator, device=like.device)
-    return (-torch.log(-torch.log(uniform.clamp(1e-10, 1.0 - 1e-7)))).to(like.dtype)
+    u = uniform(like.shape, generator, like.device)
+    return (-torch.log(-torch.log(u.clamp(1e-10, 1.0 - 1e-7)))).to(like.dtype)
 
 
 # Gumbel temperatures a recipe may set: below, `scores / tau` overflows (a softmax of infinities
@@ -96,7 +106,7 @@ class RandomRouter(TopKRouter):
     """Keeps `keep` items of each row chosen uniformly at random (ignores the scores)."""
 
     def route(self, scores: Tensor, keep: int, stream: Stream, ctx: SiteContext) -> Routing:
-        noise = torch.rand(scores.shape, generator=ctx.generator, device=scores.device)
+        noise = uniform(scores.shape, ctx.generator, scores.device)
         kept, rest = top_k_split(noise, keep)
         return Routing(keep=kept, rest=rest)
 

@@ -72,3 +72,27 @@ def test_window_top_k_keeps_an_equal_count_in_every_window():
             assert set(best.tolist()) == set(r.keep[row][kept_windows == w].tolist())
     assert torch.equal(r.groups, window[r.rest])
     assert r.num_groups == 4
+
+
+def test_random_draws_come_from_the_generators_device_whatever_the_streams(monkeypatch):
+    """torch draws a CUDA tensor only from a CUDA generator, and the run's generator is a CPU
+    one (a checkpoint keeps its state): the routers' noise is drawn on the generator's device
+    and moved, so a GPU pass draws the numbers a CPU pass draws. Here torch is held to that
+    rule, and the stream's scores live on the meta device."""
+    from sparsekit.sparsity.routers import gumbel_noise, uniform
+
+    real = torch.rand
+
+    def strict_rand(*shape, generator=None, device=None, **kw):
+        on = torch.device(device or "cpu")
+        if generator is not None and on != generator.device:
+            raise RuntimeError(f"Expected a '{on.type}' device type for generator")
+        return real(*shape, generator=generator, device=device, **kw)
+
+    monkeypatch.setattr(torch, "rand", strict_rand)
+    meta = torch.empty(2, 5, device="meta")
+    assert gumbel_noise(meta, torch.Generator().manual_seed(0)).device.type == "meta"
+    drawn = uniform((2, 5), torch.Generator().manual_seed(3), torch.device("meta"))
+    assert drawn.device.type == "meta"
+    drawn = uniform((2, 5), torch.Generator().manual_seed(3), torch.device("cpu"))
+    assert torch.equal(drawn, real(2, 5, generator=torch.Generator().manual_seed(3)))
