@@ -27,6 +27,10 @@ Where this differs from the paper, and why:
   row of the token stream, which is rectangular), where the paper's `TopK(r_l, floor(rho_l N_l))`
   ranks the tokens of all views together: a view full of relevant objects keeps no more
   tokens than an empty one.
+- "Gumbel-softmax" top-k: the hard forward is the paper's (the top k of Gumbel-perturbed
+  scores, plain top-k at inference); the straight-through gradient is that of a sigmoid
+  around the midpoint of the k-th and (k+1)-th perturbed scores (`GumbelTopKRouter`), a
+  per-item relaxation of "kept among the k", where a softmax would relax "the one kept".
 - `buffer = "remove"` on queries is an early exit: a dropped query is processed no further
   and its last prediction stays in the output, as a dropped token's last features stay in
   the pyramid's dense layout (`DropBuffer`).
