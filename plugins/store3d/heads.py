@@ -94,7 +94,11 @@ class QueryRelevanceHead(nn.Module):
             if ego is None:
                 raise ValueError("the plan relevance head needs the ego embedding e_t")
             parts.append(ego.unsqueeze(1).expand(-1, q.shape[1], -1))
-        return self.mlp(torch.cat(parts, -1)).squeeze(-1)
+        # In float32 under a bfloat16 autocast too: its 8-bit mantissa tied a tenth of the
+        # logits (0.03 apart near the 1% prior), and the top-K relevant queries are a plain
+        # top-k of them. A two-layer MLP over the queries costs little either way.
+        with torch.autocast(q.device.type, enabled=False):
+            return self.mlp(torch.cat(parts, -1).float()).squeeze(-1)
 
 
 def prior_features(

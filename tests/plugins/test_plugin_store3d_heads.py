@@ -44,6 +44,19 @@ def test_query_head_reads_query_and_context():
     assert torch.allclose(logits, want)
 
 
+def test_query_head_scores_in_float32_under_a_bfloat16_autocast():
+    """The paper recipes train under bf16 autocast; there the head's logits came out bfloat16,
+    whose 8-bit mantissa tied near neighbours, and the top-K queries are a top-k of them."""
+    torch.manual_seed(0)
+    head = QueryRelevanceHead(dim=6, hidden=12)
+    q, c = torch.randn(1, 200, 6), torch.randn(1, 200, 6)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        logits = head(q, c)
+    assert logits.dtype == torch.float32
+    assert torch.equal(logits, head(q, c))  # what the float32 head gives outside autocast
+    assert len(set(logits.flatten().tolist())) == 200
+
+
 def test_plan_head_also_reads_the_ego_embedding():
     torch.manual_seed(0)
     head = QueryRelevanceHead(dim=6, hidden=12, ego_dim=4)
