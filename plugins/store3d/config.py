@@ -149,6 +149,14 @@ class SToRe3DConfig(SparseConfig):
         for key in ("lambda_rel", "lambda_tok", "d_min", "attn_sigma"):
             if getattr(self, key) < 0:
                 raise ValueError(f"{key}: {getattr(self, key)} is negative; use 0 or more")
+        if self.lambda_tok > 0 and not (self.prune in ("images", "both") and self.tokens.enabled):
+            # The loss trains the backbone sites' token scorers, which only thinned tokens have.
+            why = f"prune = {self.prune!r}" if self.tokens.enabled else "tokens.enabled = false"
+            raise ValueError(
+                f"lambda_tok: {self.lambda_tok:g} weighs the token relevance loss, but {why} "
+                "thins no tokens, so no token scorer learns from it; set lambda_tok = 0, or "
+                "thin the tokens (prune = 'images' or 'both', tokens.enabled = true)"
+            )
         check_tau(self.tau)
         for key in ("attn_dim", "ego_dim"):
             if getattr(self, key) <= 0:

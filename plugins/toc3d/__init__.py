@@ -165,6 +165,24 @@ class ToC3DConfig(SparseConfig):
         depth = spec.backbone_layers
         starts = sorted(set(self.tokens.layers)) or windowed_sites(predictor_sites(depth), spec)
         ratios = self.stage_ratios()
+        if len(ratios) != len(starts) and not self.tokens.ratios:
+            # The schedule's stage count: named by the key that makes the other count.
+            keep = f"schedule {self.schedule!r} keeps {len(ratios)} stage ratios {list(ratios)}"
+            advice = (
+                f"give tokens.ratios with one keep ratio per stage ({len(starts)} values, "
+                "non-increasing)"
+            )
+            if depth >= len(ratios):  # else the backbone has too few blocks for the schedule
+                advice += f", or tokens.layers with {len(ratios)} blocks"
+            if self.tokens.layers:
+                raise ValueError(
+                    f"tokens.layers: {self.tokens.layers} makes {len(starts)} stages, and "
+                    f"{keep}; {advice}"
+                )
+            raise ValueError(
+                f"schedule: {keep.removeprefix('schedule ')}, and the default sites of the "
+                f"{depth}-block backbone make {len(starts)} stages, at blocks {starts}; {advice}"
+            )
         if len(ratios) != len(starts):
             raise ValueError(
                 f"tokens.ratios: {len(ratios)} stage ratios for {len(starts)} stages at blocks "

@@ -11,7 +11,7 @@ from sparsekit.errors import UserError
 from sparsekit.recipe import load_recipe
 from sparsekit.train.build import check_builds
 from sparsekit.train.config import CHECKPOINT_KEYS
-from sparsekit.train.loop import warmup_outlasts_training
+from sparsekit.train.loop import missing_teacher, warmup_outlasts_training
 
 
 def add_set_option(parser: argparse.ArgumentParser) -> None:
@@ -34,7 +34,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     for path in args.recipes:
         recipe = load_recipe(path, args.overrides)
-        check_builds(recipe)
+        detector = check_builds(recipe)
+        # A warning: the recipe may be meant for eval or bench, which need no teacher.
+        missing = missing_teacher(recipe, detector.strategy.wants_teacher)
+        if missing is not None:
+            warnings.warn(f"{missing.line()} (before train refuses it)", stacklevel=1)
         if recipe.data.source == "nuscenes":
             # The folder only: reading every table of v1.0-trainval takes minutes. A warning:
             # the recipe is valid, and may be checked where its data is not (yet).

@@ -27,13 +27,21 @@ def configure(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from sparsekit.commands.grid import publish
     from sparsekit.grid.expand import load_grid
-    from sparsekit.grid.runner import GridOptions, run_grid
+    from sparsekit.grid.runner import GridOptions, holds_grid_output, run_grid
     from sparsekit.recipe.load import file_state
 
     if file_state(args.grid) == "not found":  # a folder or a FIFO: reading it names which
         raise UserError("demo grid not found; run from a sparsekit checkout", file=str(args.grid))
-    grid = load_grid(args.grid, args.overrides, out=args.out)
     resume = args.out.is_dir() and any(args.out.iterdir())
+    if resume and not holds_grid_output(args.out):
+        # The demo resumes what it finds, unasked: never a folder of other files (a training
+        # run's, a project's, the home folder), among which it would write its grid.
+        raise UserError(
+            "holds no earlier demo's output (grid.toml, results.jsonl, runs/ or pretrain/) to "
+            "continue; give a new (or empty) --out, or the folder of the demo to continue",
+            file=str(args.out),
+        )
+    grid = load_grid(args.grid, args.overrides, out=args.out)
     options = GridOptions(args.out, resume, None, None, progress=True)
     # The tables are written while OUT is held, as `sparsekit grid` writes them.
     run_grid(grid, options, then=lambda records: publish(records, args.out, grid.name))

@@ -160,10 +160,16 @@ def expand(spec: GridSpec, here: Path, file: str, overrides: list[str], init: Pa
         ]
         strategy = to_table(recipes[0].strategy)  # seeds do not change a strategy
         bench = row_bench(spec, row, here, file, key, strategy["name"], overrides)
-        with named_in_grid(f"(row {row.name!r})", file, key):
-            check_builds(recipes[0])
-        with named_in_grid(f"(row {row.name!r}, its bench recipe)", file, key):
-            check_builds(bench)
+        # What only the detector refuses is named where it is written, as the recipe check
+        # names a value: the command line's --set, the row's set, else the row.
+        for recipe, what in ((recipes[0], ""), (bench, ", its bench recipe")):
+            try:
+                check_builds(recipe)
+            except UserError as err:
+                sources = row_sources(spec, row, key, bench=bool(what))
+                raise _blamed(
+                    err, f"(row {row.name!r}{what})", file, key, overrides, sources
+                ) from None
         for seed, recipe in zip(spec.seeds, recipes, strict=True):
             runs.append(
                 Run(
@@ -245,6 +251,9 @@ def row_recipe(
     what = f"(row {row.name!r}, recipe {source.name})"
     with named_in_grid(what, file, key):
         data = apply_overrides(resolve_chain(source), spec.set)
+    later = [*row.set, *overrides]
+    check_set_reaches(data, row.strategy, f"row {row.name!r}", spec.set, later, file, "set")
+    with named_in_grid(what, file, key):
         data = merge_strategy(data, row.strategy)
         train = deep_merge(deep_merge(data.get("train", {}), spec.finetune), row.finetune)
         data["train"] = train
@@ -254,12 +263,74 @@ def row_recipe(
     try:
         return recipe_from_table(data, file=str(source))
     except UserError as err:
-        written = {
-            **{f"strategy.{k}": v for k, v in flatten(row.strategy).items()},
-            **{f"train.{k}": v for k, v in flatten({**spec.finetune, **row.finetune}).items()},
+        raise _blamed(err, what, file, key, overrides, row_sources(spec, row, key)) from None
+
+
+def check_set_reaches(
+    data: dict[str, Any],
+    strategy: dict[str, Any],
+    label: str,
+    texts: list[str],
+    later: list[str] | tuple[str, ...],
+    file: str,
+    key: str,
+) -> None:
+    """Refuse an entry of the grid's `key` (`set`, `bench.set`: `texts`, applied to `data`)
+    of a `[strategy]` key that a row's `strategy` naming another strategy drops: its table
+    replaces the recipe's (`merge_strategy`), so the value would reach the other rows and not
+    this one, without a word. A key the row's strategy or a `later` entry (the row's `set`,
+    `--set`) writes again is not dropped; a dense row is let through: dense takes the shared
+    keys and ignores them."""
+    current = data.get("strategy", {})
+    if not isinstance(current, dict):
+        return  # refused when the recipe is validated
+    name = strategy.get("name", current.get("name", "dense"))
+    if not strategy or name == current.get("name", "dense") or name == "dense":
+        return
+    written = set(flatten(strategy))
+    for text in texts:
+        try:
+            keys, value = parse_override(text)
+        except UserError:  # named with its row where the recipe is built
+            continue
+        if keys[0] != "strategy":
+            continue
+        target = ".".join(keys[1:])
+        items = (
+            {f"{target}.{k}" if target else k: v for k, v in flatten(value).items()}
+            if isinstance(value, dict)
+            else {target: value}
+        )
+        dropped = {
+            k: v
+            for k, v in items.items()
+            if k and k not in written and setter_of(f"strategy.{k}", later) is None
         }
-        sources = [(f"{key}.set", row.set, _never), ("set", spec.set, written.__contains__)]
-        raise _blamed(err, what, file, key, overrides, sources) from None
+        if dropped:
+            k, v = next(iter(dropped.items()))
+            raise UserError(
+                f"{text!r} does not reach {label}, whose strategy {name!r} replaces the "
+                f"[strategy] table it sets; write {k} = {toml_value(v)} in the row's strategy, "
+                f"or give --set strategy.{k}={toml_value(v)} for every run",
+                file=file,
+                key=key,
+            )
+
+
+def row_sources(
+    spec: GridSpec, row: RowSpec, key: str, bench: bool = False
+) -> list[tuple[str, list[str], Callable[[str], bool]]]:
+    """The `set` entries of the grid that reach a row's training (or, with `bench`, its bench)
+    recipe, latest applied first, each with whether a later table of the grid (the row's
+    `strategy`, the `finetune` tables) overrides a key it sets; `_blamed` takes them."""
+    written = {f"strategy.{k}": v for k, v in flatten(row.strategy).items()}
+    if bench:
+        return [
+            (f"{key}.set", row.set, _never),
+            ("bench.set", spec.bench.set, written.__contains__),
+        ]
+    written.update((f"train.{k}", v) for k, v in flatten({**spec.finetune, **row.finetune}).items())
+    return [(f"{key}.set", row.set, _never), ("set", spec.set, written.__contains__)]
 
 
 def _blamed(
@@ -302,7 +373,7 @@ def row_bench(
     source = row.bench_recipe or spec.bench.recipe
     where = f"{key}.bench_recipe" if row.bench_recipe else key
     later = [t for t in [*row.set, *overrides] if parse_override(t)[0][0] == "strategy"]
-    bench = load_bench(here, source, row.strategy, spec, file, where, later)
+    bench = load_bench(here, source, row.strategy, spec, file, where, later, row=row.name)
     if bench.strategy.name != trains:
         raise UserError(
             f"(row {row.name!r}) the bench recipe times {bench.strategy.name!r} but the row "
@@ -321,12 +392,19 @@ def load_bench(
     file: str,
     key: str,
     later: list[str] | tuple[str, ...] = (),
+    row: str = "",
 ) -> Recipe:
     """A bench recipe: the file with the bench `set`, a row's strategy keys and then the
-    `later` overrides (the row's and the command line's `strategy.*` ones) over it."""
+    `later` overrides (the row's and the command line's `strategy.*` ones) over it; `row`
+    names the row whose bench it is (none for the dense one)."""
     source = _existing(here, recipe, file, key if key.endswith("recipe") else "bench.recipe")
     with named_in_grid(f"(bench recipe {source.name})", file, key):
-        data = merge_strategy(apply_overrides(resolve_chain(source), spec.bench.set), strategy)
+        data = apply_overrides(resolve_chain(source), spec.bench.set)
+    if row:
+        label, texts = f"row {row!r}", spec.bench.set
+        check_set_reaches(data, strategy, label, texts, later, file, "bench.set")
+    with named_in_grid(f"(bench recipe {source.name})", file, key):
+        data = merge_strategy(data, strategy)
         data = apply_overrides(data, list(later))
         return recipe_from_table(data, file=str(source))
 

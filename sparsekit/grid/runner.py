@@ -75,6 +75,16 @@ def check_out(out: Path, resume: bool) -> None:
     check_out_paths(out, "a grid", files=TABLES)
 
 
+# What a grid writes into OUT first (its grid.toml copy, and that copy's temporary file where
+# a kill interrupted it), and later.
+GRID_OUTPUT = ("grid.toml", RESULTS, RUNS_DIR, PRETRAIN_DIR)
+
+
+def holds_grid_output(out: Path) -> bool:
+    """Whether the folder `out` holds any of what a grid writes there (`GRID_OUTPUT`)."""
+    return any((out / name).exists() for name in GRID_OUTPUT) or any(out.glob(".grid.toml.*.tmp"))
+
+
 def check_run_paths(out: Path, runs: list[Run], pretrain: bool, nproc: int) -> None:
     """Nothing in OUT stands where the pending `runs` (and the pre-training, if it is to be
     trained) write, before the first of them starts: a folder at a file's place, or a file at

@@ -50,6 +50,8 @@ class Recipe:
         data: the `[data]` table.
         train: the `[train]` table.
         source: the file the recipe was read from (not a TOML key).
+        overrides: the `--set` arguments `load_recipe` applied (not a TOML key); None for a
+            recipe built otherwise (a grid's run, which names its own sources).
     """
 
     name: str = ""
@@ -59,16 +61,26 @@ class Recipe:
     data: DataConfig = field(default_factory=DataConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     source: str = ""
+    overrides: tuple[str, ...] | None = None
 
     def to_toml(self) -> str:
         """The fully resolved recipe as TOML."""
         table = to_table(self)
         table.pop("source", None)
+        table.pop("overrides", None)
         return _inline_arrays(tomli_w.dumps(table))
 
     def write(self, path: Path) -> None:
         """Write the resolved recipe atomically to `path`."""
         atomic_write_text(path, self.to_toml())
+
+    def named_where_written(self, err: UserError) -> UserError:
+        """`err`, about a value of this recipe that only building the detector refuses (a
+        site beyond its layers), naming where the value is written, as `load_recipe` names
+        what it refuses: the `--set` that wrote its key, or the base file that holds it."""
+        if self.overrides is None or not self.source or err.file != self.source:
+            return err
+        return where_written(err, self.source, self.overrides) or err
 
     def resolve_path(self, value: str) -> Path:
         """A path written in the recipe, relative to the recipe's file."""
@@ -185,16 +197,29 @@ def check_sites(strategy: StrategyConfig, model: DetectorConfig, *, file: str) -
     so a recipe (or a grid row) with a site beyond them fails at validation, not when built."""
     if not isinstance(strategy, SparseConfig):
         return
-    for key, plan, depth, what in (
-        ("tokens", strategy.tokens, model.vit.depth, "backbone blocks"),
-        ("queries", strategy.queries, model.decoder.layers, "decoder layers"),
+    for key, kind, depth, what in (
+        ("tokens", "backbone", model.vit.depth, "backbone blocks"),
+        ("queries", "decoder", model.decoder.layers, "decoder layers"),
     ):
+        plan = getattr(strategy, key)
         if any(not 0 <= layer < depth for layer in plan.layers):
             raise UserError(
                 f"{plan.layers} has a layer beyond the detector's {depth} {what}; use 0 .. "
                 f"{depth - 1}",
                 file=file,
                 key=f"strategy.{key}.layers",
+            )
+        # Sites a strategy takes from a key of its own, e.g. store3d's `lkr_table` (which
+        # refuses tokens.layers beside it): named by that key, not by tokens.layers.
+        table = getattr(strategy, "lkr_table", "none")
+        taken = strategy.plan(kind).layers if kind == "backbone" and table != "none" else []
+        if any(not 0 <= layer < depth for layer in taken):
+            raise UserError(
+                f"{table!r} puts the token sites at {taken}, beyond the detector's {depth} "
+                f"{what}; use lkr_table = 'none' (the quadratic schedule at tkr), or a backbone "
+                f"of {max(taken) + 1} blocks or more",
+                file=file,
+                key="strategy.lkr_table",
             )
 
 
@@ -240,19 +265,31 @@ def load_recipe(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -
     file = str(path)
     data = apply_overrides(resolve_chain(Path(path)), list(overrides))
     try:
-        return recipe_from_table(data, file=file)
+        recipe = recipe_from_table(data, file=file)
     except UserError as err:
-        setter = setter_of(err.key, overrides)
-        if setter is not None:
-            # The bad value came from the command line, not the file: say which argument.
-            raise UserError(err.message, file=f"{file} (--set {setter})", key=err.key) from None
-        source = file_setting(Path(path), err.key) if err.key and err.file == file else None
-        if source is None or source == Path(path):
+        named = where_written(err, file, overrides)
+        if named is None:
             raise
-        # The bad value is written in a base, which the recipe given does not show.
-        raise UserError(
-            err.message, file=f"{source.resolve()} (base of {file})", key=err.key
-        ) from None
+        raise named from None
+    recipe.overrides = tuple(overrides)
+    return recipe
+
+
+def where_written(
+    err: UserError, file: str, overrides: list[str] | tuple[str, ...]
+) -> UserError | None:
+    """`err`, about the recipe `file` read with `overrides`, naming where its bad value is
+    written when that is not `file` itself: the last `--set` that wrote its key, or the base
+    file that holds it; None where `file` holds it (or no file does: a default)."""
+    setter = setter_of(err.key, overrides)
+    if setter is not None:
+        # The bad value came from the command line, not the file: say which argument.
+        return UserError(err.message, file=f"{file} (--set {setter})", key=err.key)
+    source = file_setting(Path(file), err.key) if err.key and err.file == file else None
+    if source is None or source == Path(file):
+        return None
+    # The bad value is written in a base, which the recipe given does not show.
+    return UserError(err.message, file=f"{source.resolve()} (base of {file})", key=err.key)
 
 
 def setter_of(key: str | None, overrides: list[str] | tuple[str, ...]) -> str | None:

@@ -110,9 +110,13 @@ def _type_name(tp: Any) -> str:
     )
 
 
+class _WrongType(UserError):
+    """A value of another type than its field's (not one of the right type out of range)."""
+
+
 def _convert(tp: Any, value: Any, *, file: str, path: str) -> Any:
     def wrong() -> UserError:
-        return UserError(f"got {_describe(value)}; expected {_type_name(tp)}", file=file, key=path)
+        return _WrongType(f"got {_describe(value)}; expected {_type_name(tp)}", file=file, key=path)
 
     origin = get_origin(tp)
     if origin in (typing.Union, types.UnionType):
@@ -120,8 +124,8 @@ def _convert(tp: Any, value: Any, *, file: str, path: str) -> Any:
         for option in options:
             try:
                 return _convert(option, value, file=file, path=path)
-            except UserError:
-                continue
+            except _WrongType:  # another option may take it; an option of the value's type
+                continue  # that refuses it (NaN for a number) says why, and is raised
         raise wrong()
     if origin is Literal:
         if value not in get_args(tp) or isinstance(value, bool) != any(

@@ -38,7 +38,9 @@ def build_detector(recipe: Recipe) -> Detector:
         strategy = cls(recipe.strategy, dense.spec)
     except ValueError as err:  # e.g. a site beyond the detector's layers
         key, _, message = str(err).partition(": ")
-        raise UserError(message or key, file=recipe.source, key=f"strategy.{key}") from None
+        refused = UserError(message or key, file=recipe.source, key=f"strategy.{key}")
+        # Named where the value is written (a base, a --set), as the recipe check names it.
+        raise recipe.named_where_written(refused) from None
     except Exception as err:  # a plugin that breaks on this detector: where, not a traceback
         name = recipe.strategy.name
         raise PluginError(
@@ -51,12 +53,13 @@ def build_detector(recipe: Recipe) -> Detector:
     return dense
 
 
-def check_builds(recipe: Recipe) -> None:
+def check_builds(recipe: Recipe) -> Detector:
     """Build the recipe's detector and strategy as training would, on the meta device (no
     weights allocated), so what only meeting the detector reveals (a site beyond its layers,
-    ratios not one per site) is refused before any work starts."""
+    ratios not one per site) is refused before any work starts; returns that (weightless)
+    detector."""
     with torch.device("meta"):
-        build_detector(recipe)
+        return build_detector(recipe)
 
 
 def spec_of(recipe: Recipe) -> DetectorSpec:

@@ -105,6 +105,20 @@ def check_position(position: Position, steps: int, path: Path) -> None:
             )
 
 
+def missing_teacher(recipe: Recipe, wants_teacher: bool) -> UserError | None:
+    """The refusal of a recipe whose strategy distils from a dense teacher (`wants_teacher`)
+    without the teacher's weights (`train.init` empty); None where training has them."""
+    if not wants_teacher or recipe.train.init:
+        return None
+    return UserError(
+        f"strategy {recipe.strategy.name!r} distils from a dense teacher, whose weights "
+        "train.init gives, but it is empty; set train.init to the dense checkpoint (e.g. "
+        "checkpoints/tiny-dense.pt), or set strategy.distill_weight = 0",
+        file=recipe.source or None,
+        key="train.init",
+    )
+
+
 class Trainer:
     """One training run of a recipe into a run folder.
 
@@ -158,14 +172,8 @@ class Trainer:
         without a strategy, with the weights of `train.init`, in inference mode (the stem's
         BatchNorm on its running statistics, as DynamicViT's teacher)."""
         init = self.recipe.train.init
-        if not init:
-            raise UserError(
-                f"strategy {self.recipe.strategy.name!r} distils from a dense teacher, whose "
-                "weights train.init gives, but it is empty; set train.init to the dense "
-                "checkpoint (e.g. checkpoints/tiny-dense.pt), or set strategy.distill_weight = 0",
-                file=self.recipe.source or None,
-                key="train.init",
-            )
+        if (missing := missing_teacher(self.recipe, wants_teacher=True)) is not None:
+            raise missing
         teacher = Detector(self.recipe.model)
         load_weights(teacher, self.recipe.resolve_path(init))
         teacher.eval().requires_grad_(False)
