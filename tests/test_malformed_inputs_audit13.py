@@ -306,11 +306,23 @@ def test_a_supplement_table_beyond_the_backbone_names_the_table(cli):
     line = refused(
         cli, "check", str(MICRO), *sets('strategy.name="store3d"', "strategy.tkr=0.5", table)
     )
-    assert line.startswith(
-        f"error: {MICRO} (--set {table}): strategy.lkr_table: 'vit-b' puts the token sites at "
-        "[5, 7, 9], beyond the detector's 2 backbone blocks; "
+    assert line == (
+        f"error: {MICRO} (--set {table}): strategy.lkr_table: 'vit-b' is the supplement's "
+        "schedule of the 12-block vit-b (token sites [5, 7, 9], 0-based), and this detector's "
+        "backbone has 2 blocks; use lkr_table = 'none' (the quadratic schedule at tkr), or a "
+        "12-block backbone"
     ), line
-    assert "lkr_table = 'none'" in line
+
+
+def test_a_supplement_table_of_another_vit_is_refused_though_its_sites_fit(cli):
+    """The vit-b table on a 24-block backbone: its sites 5, 7, 9 exist there, but thinning
+    before them and reactivating before block 23 is neither table's schedule. Before:
+    accepted."""
+    vit_l = ["model.vit.depth=24", "model.vit.global_layers=[2, 5, 8, 11, 14, 17, 20, 23]"]
+    store3d = ['strategy.name="store3d"', "strategy.tkr=0.5", 'strategy.lkr_table="vit-b"']
+    line = refused(cli, "check", str(MICRO), *sets(*vit_l, *store3d, 'strategy.warmup="flat"'))
+    assert "strategy.lkr_table: 'vit-b' is the supplement's schedule of the 12-block" in line
+    assert "backbone has 24 blocks" in line
 
 
 def test_a_supplement_table_on_its_backbone_still_passes(cli):

@@ -29,7 +29,7 @@ not for the other. So `vit-b` takes the half with LKR_6 ... LKR_12 (it prunes be
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal
 
 from sparsekit.data.config import MAX_METRES
@@ -52,6 +52,8 @@ LKR_TABLES: dict[str, tuple[tuple[int, ...], dict[float, tuple[float, ...]]]] = 
                             0.1: (0.33, 0.16, 0.10)}),
 }  # fmt: skip
 # The table's MKR column, per backbone and TKR (for checking the reading above).
+# The depth of the backbone each table is for: its sites and ratios are that ViT's.
+TABLE_DEPTH = {"vit-b": 12, "vit-l": 24}
 TABLE_MKR: dict[str, dict[float, float]] = {
     "vit-b": {0.5: 0.76, 0.3: 0.67, 0.1: 0.58},
     "vit-l": {0.5: 0.74, 0.3: 0.64, 0.1: 0.53},
@@ -194,8 +196,8 @@ class SToRe3DConfig(SparseConfig):
     def plan(self, kind: SiteKind) -> StreamPlan:
         """The plan of one stream kind; the supplement's table for tokens if `lkr_table` is set."""
         if kind == "backbone" and self.lkr_table != "none":
-            return table_plan(self.lkr_table, self.tkr)
+            return replace(table_plan(self.lkr_table, self.tkr), enabled=self.tokens.enabled)
         return super().plan(kind)
 
 
-__all__ = ["LKR_TABLES", "TABLE_MKR", "SToRe3DConfig", "table_plan"]
+__all__ = ["LKR_TABLES", "TABLE_DEPTH", "TABLE_MKR", "SToRe3DConfig", "table_plan"]

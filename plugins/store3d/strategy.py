@@ -64,7 +64,7 @@ from sparsekit.sparsity import (
 from sparsekit.sparsity.plan import plan_schedule
 from sparsekit.sparsity.schedules import keep_count
 
-from .config import SToRe3DConfig
+from .config import LKR_TABLES, TABLE_DEPTH, SToRe3DConfig
 from .scorers import (
     PREDICTIONS,
     TOKEN_PREDICTIONS,
@@ -93,6 +93,7 @@ class SToRe3DStrategy(ComposedStrategy):
     def __init__(self, config: SToRe3DConfig, spec: DetectorSpec) -> None:
         super().__init__(config, spec)
         self.config: SToRe3DConfig = config
+        check_table_depth(config, spec)
         q = spec.num_queries
         # K: by default as many queries as the decoder keeps at the target ratio.
         self.top = min(q, config.top_queries or keep_count(config.tkr, q))
@@ -167,4 +168,20 @@ class SToRe3DStrategy(ComposedStrategy):
         return token_relevance_loss(predictions, target, self.spec.views, rows * cols)
 
 
-__all__ = ["SToRe3DStrategy"]
+def check_table_depth(config: SToRe3DConfig, spec: DetectorSpec) -> None:
+    """Refuse the supplement's schedule of one ViT (`lkr_table`) on a backbone of another
+    depth: its sites and ratios are that ViT's, and elsewhere they are neither the table's
+    schedule nor the backbone's own (a ValueError naming `lkr_table`)."""
+    table = config.lkr_table
+    if table == "none" or spec.backbone_layers == TABLE_DEPTH[table]:
+        return
+    depth, sites = TABLE_DEPTH[table], list(LKR_TABLES[table][0])
+    raise ValueError(
+        f"lkr_table: {table!r} is the supplement's schedule of the {depth}-block {table} "
+        f"(token sites {sites}, 0-based), and this detector's backbone has "
+        f"{spec.backbone_layers} blocks; use lkr_table = 'none' (the quadratic schedule at "
+        f"tkr), or a {depth}-block backbone"
+    )
+
+
+__all__ = ["SToRe3DStrategy", "check_table_depth"]

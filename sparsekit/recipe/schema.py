@@ -197,29 +197,16 @@ def check_sites(strategy: StrategyConfig, model: DetectorConfig, *, file: str) -
     so a recipe (or a grid row) with a site beyond them fails at validation, not when built."""
     if not isinstance(strategy, SparseConfig):
         return
-    for key, kind, depth, what in (
-        ("tokens", "backbone", model.vit.depth, "backbone blocks"),
-        ("queries", "decoder", model.decoder.layers, "decoder layers"),
+    for key, plan, depth, what in (
+        ("tokens", strategy.tokens, model.vit.depth, "backbone blocks"),
+        ("queries", strategy.queries, model.decoder.layers, "decoder layers"),
     ):
-        plan = getattr(strategy, key)
         if any(not 0 <= layer < depth for layer in plan.layers):
             raise UserError(
                 f"{plan.layers} has a layer beyond the detector's {depth} {what}; use 0 .. "
                 f"{depth - 1}",
                 file=file,
                 key=f"strategy.{key}.layers",
-            )
-        # Sites a strategy takes from a key of its own, e.g. store3d's `lkr_table` (which
-        # refuses tokens.layers beside it): named by that key, not by tokens.layers.
-        table = getattr(strategy, "lkr_table", "none")
-        taken = strategy.plan(kind).layers if kind == "backbone" and table != "none" else []
-        if any(not 0 <= layer < depth for layer in taken):
-            raise UserError(
-                f"{table!r} puts the token sites at {taken}, beyond the detector's {depth} "
-                f"{what}; use lkr_table = 'none' (the quadratic schedule at tkr), or a backbone "
-                f"of {max(taken) + 1} blocks or more",
-                file=file,
-                key="strategy.lkr_table",
             )
 
 

@@ -122,6 +122,25 @@ def test_prune_objects_leaves_the_tokens_whole():
     assert counts["decoder.4"] < 50
 
 
+def test_the_supplement_table_leaves_tokens_whole_when_they_are_switched_off():
+    """`tokens.enabled = false` beside `lkr_table`: before, the table's plan said enabled and
+    the tokens were thinned all the same."""
+    from sparsekit.sparsity import StreamPlan
+
+    s = strategy(tkr=0.3, lkr_table="vit-b", tokens=StreamPlan(enabled=False))
+    assert not s.config.prunes("backbone") and "backbone" not in s.policies
+    counts = _counts(s)
+    assert all(counts[f"backbone.{i}"] == 24 for i in range(12))
+    assert counts["decoder.4"] < 50
+
+
+def test_a_supplement_table_is_for_the_backbone_depth_it_was_printed_for():
+    with pytest.raises(ValueError, match="lkr_table: 'vit-l' is the supplement's schedule of "
+                       "the 24-block vit-l .* backbone has 12 blocks"):  # fmt: skip
+        strategy(tkr=0.3, lkr_table="vit-l")
+    assert strategy(VITL, tkr=0.3, lkr_table="vit-l").config.lkr_table == "vit-l"
+
+
 def test_linear_warmup_starts_dense_and_flat_starts_at_the_target():
     linear = _counts(strategy(tkr=0.3, warmup="linear", warmup_steps=100), training=True, step=0)
     flat = _counts(strategy(tkr=0.3, warmup="flat"), training=True, step=0)
