@@ -356,12 +356,9 @@ def test_a_keyed_value_error_from_the_constructor_is_one_line_naming_the_key(tmp
     assert code == 0
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="sparsekit/train/build.py build_detector turns a ValueError without a 'KEY: ' "
-    "prefix into key 'strategy.<message>' and message '<message>': the line says it twice",
-)
 def test_a_keyless_value_error_from_the_constructor_names_the_strategy_table(tmp_path, site, cli):
+    """Before: `strategy.needs at least 100 backbone layers: needs at least 100 backbone
+    layers`, the text taken for a key."""
     site("deep_plugin", CONSTRUCTOR_PLUGIN, {"deep": "deep_plugin:DeepStrategy"})
     path = recipe(tmp_path, "deep")
     code, _, err = cli("check", str(path))
@@ -413,12 +410,8 @@ def test_a_config_class_that_is_no_dataclass_is_one_line(tmp_path, site, cli):
     assert "NotAConfig" in line and "dataclass" in line
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="recipe/validate.py build catches only ValueError from a config's validate(); "
-    "an AssertionError (or any other) escapes as a traceback",
-)
 def test_a_config_check_that_asserts_is_one_line(tmp_path, site, cli):
+    """Before: only a ValueError from `validate()` was one line; an assert was a traceback."""
     site("cfg2_plugin", CONFIG_MISTAKES, {"asserting": "cfg2_plugin:AssertingStrategy"})
     path = recipe(tmp_path, "asserting", "beta = 2.0\n")
     code, _, err = cli("check", str(path))
@@ -451,4 +444,58 @@ def test_a_config_subclass_without_its_dataclass_decorator_is_named(tmp_path, si
     assert one_line(err).endswith(
         "failed to load: LooseStrategy.config_class LooseConfig is not decorated with "
         "@dataclass, so alpha is no recipe key"
+    )
+
+
+BROKEN_CHECK = (
+    HEADER
+    + """
+
+@dataclass
+class BrokenConfig(SparseConfig):
+    name: str = "broken"
+    margin: float = 0.0
+
+    def validate(self):
+        super().validate()
+        if len(self.margin) > 3:  # a bug: a float has no length
+            raise ValueError("margin: too long")
+
+
+class BrokenStrategy(TokenNorm):
+    config_class = BrokenConfig
+
+
+@dataclass
+class ColonConfig(SparseConfig):
+    name: str = "colon"
+
+    def validate(self):
+        super().validate()
+        raise ValueError("this detector needs two things: a wider ViT and more queries")
+
+
+class ColonStrategy(TokenNorm):
+    config_class = ColonConfig
+"""
+)
+
+
+def test_a_check_that_breaks_or_speaks_in_sentences_is_still_one_line(tmp_path, site, cli):
+    """A `validate()` that raises something other than a check's error is one line naming
+    where it broke; a message whose text before `: ` is a sentence, not a key, is reported
+    against `strategy` whole."""
+    site("broken_plugin", BROKEN_CHECK, {"broken": "broken_plugin:BrokenStrategy",
+                                          "colon": "broken_plugin:ColonStrategy"})  # fmt: skip
+    path = recipe(tmp_path, "broken")
+    code, _, err = cli("check", str(path))
+    line = one_line(err)
+    assert code == 2 and line.startswith(
+        f"error: {path}: strategy: validate() failed: TypeError: object of type 'float' has "
+        "no len() (raised at "
+    )
+    path = recipe(tmp_path, "colon")
+    code, _, err = cli("check", str(path))
+    assert code == 2 and one_line(err) == (
+        f"error: {path}: strategy: this detector needs two things: a wider ViT and more queries"
     )

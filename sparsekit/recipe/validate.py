@@ -11,7 +11,7 @@ import types
 import typing
 from typing import Any, Literal, TypeVar, get_args, get_origin
 
-from sparsekit.errors import UserError
+from sparsekit.errors import UserError, describe_error
 
 T = TypeVar("T")
 
@@ -58,13 +58,27 @@ def build(cls: type[T], data: dict[str, Any], *, file: str, prefix: str = "") ->
     if callable(check):
         try:
             check()
-        except ValueError as err:
-            key, _, message = str(err).partition(": ")
-            if not message:
-                key, message = "", str(err)
+        except (ValueError, AssertionError) as err:  # an assert is a check too (a plugin's)
+            key, message = keyed_message(err)
             full = ".".join(p for p in (prefix, key) if p)
             raise UserError(message, file=file, key=full or None) from None
+        except Exception as err:  # a check that breaks (a plugin's): where, not a traceback
+            raise UserError(
+                f"validate() failed: {describe_error(err)}", file=file, key=prefix or None
+            ) from None
     return instance
+
+
+KEY_PATH = re.compile(r"[A-Za-z_][\w.]*")
+
+
+def keyed_message(err: BaseException) -> tuple[str, str]:
+    """A check's `"KEY: what is wrong"` as (KEY, what is wrong); ("", the text) where the text
+    before the first `: ` is no key path (a sentence that has a colon in it, or none)."""
+    key, _, message = str(err).partition(": ")
+    if message and KEY_PATH.fullmatch(key):
+        return key, message
+    return "", str(err)
 
 
 def toml_key(key: str) -> str:

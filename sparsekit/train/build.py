@@ -15,6 +15,7 @@ from sparsekit.model.checkpoint import all_finite, load_eva02
 from sparsekit.model.detector import Detector
 from sparsekit.recipe import Recipe
 from sparsekit.recipe.load import special_file
+from sparsekit.recipe.validate import keyed_message
 from sparsekit.sparsity import DetectorSpec
 
 log = logging.getLogger(__name__)
@@ -37,8 +38,9 @@ def build_detector(recipe: Recipe) -> Detector:
     try:
         strategy = cls(recipe.strategy, dense.spec)
     except ValueError as err:  # e.g. a site beyond the detector's layers
-        key, _, message = str(err).partition(": ")
-        refused = UserError(message or key, file=recipe.source, key=f"strategy.{key}")
+        key, message = keyed_message(err)
+        where = f"strategy.{key}" if key else "strategy"
+        refused = UserError(message, file=recipe.source, key=where)
         # Named where the value is written (a base, a --set), as the recipe check names it.
         raise recipe.named_where_written(refused) from None
     except Exception as err:  # a plugin that breaks on this detector: where, not a traceback
