@@ -8,11 +8,10 @@ import sys
 from dataclasses import asdict
 from pathlib import Path
 
-import torch
-
 from sparsekit.bench.measure import ROUNDS_MAX
 from sparsekit.commands.check import add_set_option
 from sparsekit.commands.writable import check_writable
+from sparsekit.device import check_device
 from sparsekit.errors import UserError, check_below_folder
 from sparsekit.recipe import Recipe, load_recipe
 from sparsekit.recipe.load import flatten
@@ -44,7 +43,7 @@ def run(args: argparse.Namespace) -> int:
     from sparsekit.train.checkpoint import remove_stale_temps
 
     check_options(args)
-    check_device(args.device)
+    check_device(args.device, key="--device")
     recipes = [load_recipe(p, args.overrides) for p in args.recipes]
     for line in detector_differences(recipes):
         print(f"warning: {line}", file=sys.stderr)
@@ -143,29 +142,6 @@ def check_plot(plot: Path, sweep: str | None) -> None:
         raise UserError("is a folder; give a file such as sweep.png", file=str(plot))
     check_below_folder(plot, "a --plot file")
     check_writable(plot.parent, "--plot a file in a folder")
-
-
-def check_device(name: str) -> None:
-    """A torch device this machine has."""
-    try:
-        device = torch.device(name)
-    except RuntimeError:
-        raise UserError(f"{name!r} is not a device; use cpu or cuda", key="--device") from None
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise UserError(f"{name!r}: this machine has no CUDA device; use cpu", key="--device")
-    if device.type not in ("cpu", "cuda"):
-        raise UserError(f"{name!r}: only cpu and cuda are supported", key="--device")
-    if device.type == "cpu" and device.index not in (None, 0):
-        # torch takes any index for the CPU and runs on the one CPU device all the same.
-        raise UserError(f"{name!r}: there is one CPU device; use cpu", key="--device")
-    if device.type == "cuda" and device.index is not None:
-        count = torch.cuda.device_count()
-        if device.index >= count:
-            raise UserError(
-                f"{name!r}: this machine has {count} CUDA device{'s' * (count != 1)}; use cuda "
-                f"or cuda:0 to cuda:{count - 1}",
-                key="--device",
-            )
 
 
 def print_table(rows: list[dict]) -> None:

@@ -134,6 +134,8 @@ class QueryMemory:
             self._slots = self._empty(b, device)
             self._scenes = list(batch["scene"])
             self._frames = [-1] * b
+        elif self._slots["x"].device != device:  # restored from a checkpoint (read on the CPU)
+            self._slots = {k: v.to(device) for k, v in self._slots.items()}
         frames = [int(f) for f in torch.as_tensor(batch["frame"]).tolist()]
         if len(self._frames) != b:  # a memory restored from before frames were kept
             self._frames = [f - 1 for f in frames]

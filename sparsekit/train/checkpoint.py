@@ -59,7 +59,7 @@ def rng_state() -> dict[str, Any]:
         tuple[str, np.ndarray, int, int, float], np.random.get_state(legacy=True)
     )
     version, internal, gauss_next = random.getstate()
-    return {
+    state: dict[str, Any] = {
         "torch": torch.get_rng_state(),
         "numpy": {
             "keys": torch.from_numpy(keys.astype(np.int64)),
@@ -73,6 +73,9 @@ def rng_state() -> dict[str, Any]:
             "gauss_next": gauss_next,
         },
     }
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        state["cuda"] = torch.cuda.get_rng_state_all()  # dropout on a GPU draws from these
+    return state
 
 
 def restore_rng_state(state: dict[str, Any]) -> None:
@@ -84,3 +87,6 @@ def restore_rng_state(state: dict[str, Any]) -> None:
     )
     p = state["python"]
     random.setstate((p["version"], tuple(p["internal"].tolist()), p["gauss_next"]))
+    if "cuda" in state and torch.cuda.is_available():  # a GPU run's, resumed on a GPU
+        for index, cuda in enumerate(state["cuda"][: torch.cuda.device_count()]):
+            torch.cuda.set_rng_state(cuda, index)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -12,6 +13,8 @@ CHECKPOINT_KEYS = ("init", "backbone_init")
 # The files `sparsekit train` writes into a run folder, and `sparsekit eval` into its --out.
 RUN_FILES = ("recipe.toml", "metrics.jsonl", "last.pt", "final.pt")
 EVAL_FILES = ("eval.json", "predictions.json", "gt.json")
+# What `train.device` may name; whether this machine has it is checked when a run starts.
+DEVICE_NAME = re.compile(r"cpu|cuda(:\d+)?")
 
 
 @dataclass
@@ -43,6 +46,9 @@ class TrainConfig:
         threads: torch intra-op threads of training and of `sparsekit eval` (0: torch's
             default).
         workers: DataLoader worker processes.
+        device: where training and `sparsekit eval` compute: `cpu`, `cuda` (under `torchrun`,
+            each process the GPU of its `LOCAL_RANK`) or `cuda:N`. Checked when a run
+            starts (`sparsekit check` passes a GPU recipe on a machine without one).
     """
 
     steps: int = 1000
@@ -61,8 +67,11 @@ class TrainConfig:
     max_minutes: float = 0.0
     threads: int = 0
     workers: int = 0
+    device: str = "cpu"
 
     def validate(self) -> None:
+        if not DEVICE_NAME.fullmatch(self.device):
+            raise ValueError(f"device: {self.device!r} is no device; use cpu, cuda or cuda:N")
         for key in ("steps", "batch_size", "log_every", "checkpoint_every"):
             if getattr(self, key) < 1:
                 raise ValueError(f"{key}: {getattr(self, key)} is below 1; use a positive integer")

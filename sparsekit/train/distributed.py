@@ -1,4 +1,4 @@
-"""One process or many: `torchrun` sets the environment, gloo carries it on CPUs."""
+"""One process or many: `torchrun` sets the environment, gloo carries it on CPUs, nccl on GPUs."""
 
 from __future__ import annotations
 
@@ -22,14 +22,16 @@ class World:
         return self.rank == 0
 
 
-def init_world() -> World:
-    """Join the process group `torchrun` describes (gloo on CPU, nccl on CUDA), or run alone."""
+def init_world(cuda: bool = False) -> World:
+    """Join the process group `torchrun` describes (gloo for CPU tensors, nccl for CUDA ones,
+    each process on the GPU of its `LOCAL_RANK`), or run alone."""
     size = int(os.environ.get("WORLD_SIZE", "1"))
     if size == 1:
         return World()
     if not dist.is_initialized():
-        backend = "nccl" if torch.cuda.is_available() else "gloo"
-        dist.init_process_group(backend)
+        if cuda and torch.cuda.is_available():
+            torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")))
+        dist.init_process_group("nccl" if cuda and torch.cuda.is_available() else "gloo")
     return World(rank=dist.get_rank(), size=dist.get_world_size())
 
 

@@ -12,6 +12,7 @@ import torch
 
 from sparsekit.data.ground_truth import bike_racks, with_devkit_velocities
 from sparsekit.data.loader import load_split, val_loader
+from sparsekit.device import process_device, to_device
 from sparsekit.eval.export import gt_boxes, write_gt, write_submission
 from sparsekit.eval.nuscenes_r import evaluate_all
 from sparsekit.eval.relevance import sample_relevance
@@ -62,9 +63,10 @@ def evaluate(recipe: Recipe, checkpoint: Path, out: Path, progress: bool = True)
     """
     if recipe.train.threads:  # as training does: `sparsekit eval` reads the same key
         torch.set_num_threads(recipe.train.threads)
+    device = process_device(recipe.train.device, key="train.device", file=recipe.source or None)
     model = build_detector(recipe)
     load_weights(model, checkpoint, trained=True)
-    model.eval()
+    model.eval().to(device)
     model.reset_memory()
     results: dict[str, list[dict]] = {}
     truth: dict[str, list[dict]] = {}
@@ -83,11 +85,13 @@ def evaluate(recipe: Recipe, checkpoint: Path, out: Path, progress: bool = True)
             iterable=loader, desc=f"eval {recipe.name}", unit="frame", enabled=progress
         )
         for batch in frames:
-            output = model(batch, generator=generator)
+            on_device = to_device(batch, device)  # the ground truth is read from `batch`
+            output = model(on_device, generator=generator)
             for kind, values in fractions.items():
                 values.append(output.state.mean_fraction(kind))
-            recall.add(output.state, object_tokens(model, batch))
-            for i, boxes in enumerate(model.predict(output, batch, recipe.model.max_boxes)):
+            recall.add(output.state, object_tokens(model, on_device))
+            predictions = model.predict(output, on_device, recipe.model.max_boxes)
+            for i, boxes in enumerate(predictions):
                 token = batch["sample_token"][i]
                 pose = batch["ego_pose"][i].numpy()
                 gt = batch["boxes"][i].numpy()

@@ -17,6 +17,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from sparsekit.device import process_device, to_device
 from sparsekit.errors import UserError, not_utf8
 from sparsekit.model.detector import Detector
 from sparsekit.progress import progress_bar
@@ -141,17 +142,23 @@ class Trainer:
     ) -> None:
         self.recipe, self.out, self.world = recipe, out, world
         cfg = recipe.train
+        self.device = process_device(cfg.device, key="train.device", file=recipe.source or None)
         self.model: Detector = build_detector(recipe)
         loaded: set[str] = set()
         if cfg.init:
             loaded = load_weights(self.model, recipe.resolve_path(cfg.init))
         elif cfg.backbone_init:
             loaded = load_backbone(self.model, recipe.resolve_path(cfg.backbone_init))
+        self.model.to(self.device)
         self.teacher = self.build_teacher() if self.model.strategy.wants_teacher else None
         self.net: nn.Module = self.model
         if world.size > 1:
             # Strategies skip scorers at some sites, so not every parameter gets a gradient.
-            self.net = nn.parallel.DistributedDataParallel(self.model, find_unused_parameters=True)
+            self.net = nn.parallel.DistributedDataParallel(
+                self.model,
+                device_ids=[self.device] if self.device.type == "cuda" else None,
+                find_unused_parameters=True,
+            )
         self.optimizer = torch.optim.AdamW(
             parameter_groups(self.model, cfg.weight_decay, cfg.lr, loaded, cfg.init_lr_scale),
             lr=cfg.lr,
@@ -176,7 +183,7 @@ class Trainer:
             raise missing
         teacher = Detector(self.recipe.model)
         load_weights(teacher, self.recipe.resolve_path(init))
-        teacher.eval().requires_grad_(False)
+        teacher.eval().requires_grad_(False).to(self.device)
         return teacher
 
     def state(self) -> dict[str, Any]:
@@ -332,8 +339,9 @@ class Trainer:
         step before left, are not finite."""
         cfg = self.recipe.train
         self.net.train()
+        batch = to_device(batch, self.device)
         try:
-            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
+            with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=cfg.bf16):
                 out = self.net(batch, step=self.position.step, generator=self.generator)
             teacher = None
             if self.teacher is not None:
@@ -476,7 +484,8 @@ def train(recipe: Recipe, out: Path, resume: bool = False) -> Path:
     path."""
     from sparsekit.train.data import train_batches
 
-    world = init_world()
+    # NCCL carries CUDA tensors, gloo CPU ones: the backend follows the recipe's device.
+    world = init_world(cuda=recipe.train.device.startswith("cuda"))
     with ExitStack() as held:
         held.callback(close_world, world)  # run last: after the folder is let go
         # One process at a time per run folder (`lock.hold_folder`): held before anything in it

@@ -30,6 +30,9 @@ RESUMABLE_KEYS = frozenset(
         # The same operations on more or fewer cores (reductions may round differently in the
         # last bits, as on another machine).
         "train.threads",
+        # The same run on a GPU or the CPU: the weights, the optimiser state and the
+        # generators' numbers (drawn on the CPU) carry over; kernels round differently.
+        "train.device",
         # Read only for the run's first weights: a resume takes every weight from last.pt. The
         # path moves with the run folder (a grid's OUT/pretrain/final.pt) or the checkout, as
         # grid resume allows. A checkpoint of other weight names would split the parameter
