@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import sys
+import sysconfig
 import traceback
 from pathlib import Path
 
@@ -43,9 +45,32 @@ def describe_error(err: BaseException, *, inside: str | None = None) -> str:
     """
     text = f"{type(err).__name__}: {err}"
     frames = traceback.extract_tb(err.__traceback__)
-    if frames and (inside is None or Path(frames[-1].filename).resolve() != Path(inside).resolve()):
-        text += f" (raised at {frames[-1].filename}:{frames[-1].lineno})"
+    # The innermost frame of the code that called into a library (torch's `__getattr__` of a
+    # module never initialised, a stdlib function handed the wrong type) is the one to look at.
+    own = [f for f in frames if not _in_library(f.filename)]
+    frame = (own or frames or [None])[-1]
+    if frame is not None and (
+        inside is None or Path(frame.filename).resolve() != Path(inside).resolve()
+    ):
+        text += f" (raised at {frame.filename}:{frame.lineno})"
     return text
+
+
+def _in_library(filename: str) -> bool:
+    """Whether a source file is the standard library's (not a package installed beside it) or
+    torch's, numpy's or scipy's."""
+    path = Path(filename).resolve()
+    stdlib = Path(sysconfig.get_paths()["stdlib"]).resolve()
+    if path.is_relative_to(stdlib):
+        parts = path.relative_to(stdlib).parts
+        if "site-packages" not in parts and "dist-packages" not in parts:
+            return True
+    for name in ("torch", "numpy", "scipy"):
+        module = sys.modules.get(name)
+        origin = getattr(module, "__file__", None) if module is not None else None
+        if origin and path.is_relative_to(Path(origin).resolve().parent):
+            return True
+    return False
 
 
 def not_utf8(err: UnicodeDecodeError) -> str:

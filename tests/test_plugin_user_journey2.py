@@ -499,3 +499,41 @@ def test_a_check_that_breaks_or_speaks_in_sentences_is_still_one_line(tmp_path, 
     assert code == 2 and one_line(err) == (
         f"error: {path}: strategy: this detector needs two things: a wider ViT and more queries"
     )
+
+
+FORGOT_SUPER = (
+    HEADER
+    + """
+
+class NoSuperScorer(torch.nn.Module):
+    def __init__(self):
+        self.proj = torch.nn.Linear(4, 1)  # before super().__init__(): torch refuses
+
+
+@dataclass
+class ForgetfulConfig(SparseConfig):
+    name: str = "forgetful"
+
+
+class ForgetfulStrategy(TokenNorm):
+    config_class = ForgetfulConfig
+
+    def __init__(self, config, spec):
+        super().__init__(config, spec)
+        self.extra = NoSuperScorer()
+"""
+)
+
+
+def test_a_plugin_error_that_torch_raises_names_the_plugins_line(tmp_path, site, cli):
+    """Before: `(raised at .../torch/nn/modules/module.py:NNNN)`, a line of torch's that says
+    nothing of which line of the plugin called it."""
+    path = site(
+        "forgetful_plugin", FORGOT_SUPER, {"forgetful": "forgetful_plugin:ForgetfulStrategy"}
+    )
+    line_no = next(
+        i for i, text in enumerate(path.read_text().splitlines(), 1) if "self.proj" in text
+    )
+    code, _, err = cli("check", str(recipe(tmp_path, "forgetful")))
+    assert code == 2
+    assert f"(raised at {path}:{line_no})" in one_line(err)

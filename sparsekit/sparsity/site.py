@@ -61,7 +61,8 @@ class AttentionTaps:
     Attributes:
         view: `[B, Q, S]` (int64) the camera of each sample.
         uv: `[B, Q, S, 2]` its position in that camera's image, normalised to [-1, 1] (x
-            right, y down; `grid_sample`'s convention with `align_corners=False`).
+            right, y down; `grid_sample`'s convention with `align_corners=False`); -2, off
+            the map, for a sample in a camera slot that does not see its point (weight 0).
         weight: `[B, Q, S]` its attention weight.
     """
 
