@@ -44,8 +44,17 @@ def process_device(name: str, *, key: str, file: str | None = None) -> torch.dev
     the GPU of the process's `LOCAL_RANK` (one GPU a process, as DistributedDataParallel
     wants), else the current one; `cpu` and `cuda:N` are themselves."""
     device = check_device(name, key=key, file=file)
+    processes = int(os.environ.get("WORLD_SIZE", "1"))
+    if device.type == "cuda" and device.index is not None and processes > 1:
+        raise UserError(
+            f"{name!r} puts all {processes} processes on one GPU; use cuda (each process the "
+            "GPU of its LOCAL_RANK)",
+            file=file,
+            key=key,
+        )
     if device.type == "cuda" and device.index is None:
-        local = int(os.environ.get("LOCAL_RANK", torch.cuda.current_device()))
+        rank = os.environ.get("LOCAL_RANK")
+        local = int(rank) if rank is not None else torch.cuda.current_device()
         device = check_device(f"cuda:{local}", key=key, file=file)
     return device
 

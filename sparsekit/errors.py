@@ -48,7 +48,7 @@ def describe_error(err: BaseException, *, inside: str | None = None) -> str:
     # The innermost frame of the code that called into a library (torch's `__getattr__` of a
     # module never initialised, a stdlib function handed the wrong type) is the one to look at.
     own = [f for f in frames if not _in_library(f.filename)]
-    frame = (own or frames or [None])[-1]
+    frame = (own or frames)[-1] if frames else None
     if frame is not None and (
         inside is None or Path(frame.filename).resolve() != Path(inside).resolve()
     ):

@@ -205,16 +205,20 @@ class TokenRelevance(nn.Module):
         """
         b, k = queries.shape[:2]
         bv = tokens.shape[0]
-        q = self.q_proj(queries.detach()) / math.sqrt(self.q_proj.out_features)  # [B, K, d]
-        q = q.unsqueeze(1).expand(b, bv // b, k, -1).reshape(bv, k, -1)  # [B * V, K, d]
-        keys = self.k_proj(tokens.detach())  # [B * V, N, d]
-        logits = torch.bmm(q, keys.transpose(1, 2))  # [B * V, K, N]: all views at once
-        if cams is not None and self.sigma > 0:
-            # Detached like the queries: the anchors' positions are the detector's to learn.
-            q_geo, k_geo = prior_features(ref.detach(), pos, cams, grid, self.sigma)
-            # In place: the content matmul's output is not needed for its backward.
-            logits = logits.baddbmm_(q_geo, k_geo.transpose(1, 2))
-        r = mean_attention(logits, b)  # [B * V, N]
+        # In float32 under a bfloat16 autocast too: projected in bfloat16, the prior's squared
+        # token coordinates were a few nats off near the peak (and on a GPU, whose autocast
+        # keeps `pow` in float32, the in-place sum below met two dtypes and raised).
+        with torch.autocast(tokens.device.type, enabled=False):
+            q = self.q_proj(queries.detach().float()) / math.sqrt(self.q_proj.out_features)
+            q = q.unsqueeze(1).expand(b, bv // b, k, -1).reshape(bv, k, -1)  # [B * V, K, d]
+            keys = self.k_proj(tokens.detach().float())  # [B * V, N, d]
+            logits = torch.bmm(q, keys.transpose(1, 2))  # [B * V, K, N]: all views at once
+            if cams is not None and self.sigma > 0:
+                # Detached like the queries: the anchors' positions are the detector's to learn.
+                q_geo, k_geo = prior_features(ref.detach(), pos, cams, grid, self.sigma)
+                # In place: the content matmul's output is not needed for its backward.
+                logits = logits.baddbmm_(q_geo, k_geo.transpose(1, 2))
+            r = mean_attention(logits, b)  # [B * V, N]
         # Scores are log-probabilities for Gumbel routing; the clamp keeps log finite where a
         # token got no attention at all (exp underflow).
         return torch.log(r.clamp(min=1e-30))

@@ -108,7 +108,9 @@ class HookClock:
 
 
 def _synchronize() -> None:
-    if torch.cuda.is_available():
+    """Wait for the GPU's queued work (that of the current device: `_measure` makes the one
+    it times current, so that `cuda:1` is not timed by waiting on `cuda:0`)."""
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
         torch.cuda.synchronize()
 
 
@@ -242,6 +244,8 @@ def _measure(
     dev: torch.device,
     progress: bool,
 ) -> list[dict[str, Any]]:
+    if dev.type == "cuda":
+        torch.cuda.set_device(dev)
     subjects = [build_subject(r, checkpoint, dev) for r in recipes]
     flops, buffers = [], []
     for s in subjects:

@@ -272,7 +272,7 @@ class Decoder(nn.Module):
             x, ref = stream.x, stream.fields["ref"]
             mask = None
             if ex is not None:
-                mask = _joint_mask(x.shape[1], ex.x.shape[1], memory, extra_mask).to(x.device)
+                mask = _joint_mask(x.shape[1], ex.x.shape[1], memory, extra_mask, x.device)
                 x = torch.cat([x, ex.x], 1)
                 ref = torch.cat([ref, ex.fields["ref"]], 1)
             taps: list[AttentionTaps] | None = [] if record else None
@@ -303,7 +303,11 @@ class Decoder(nn.Module):
 
 
 def _joint_mask(
-    active: int, extra: int, memory: MemoryKeys | None, extra_mask: Tensor | None
+    active: int,
+    extra: int,
+    memory: MemoryKeys | None,
+    extra_mask: Tensor | None,
+    device: torch.device | None = None,
 ) -> Tensor:
     """Attention mask `[A + E, A + E + M]` for active queries followed by extra ones.
 
@@ -311,7 +315,7 @@ def _joint_mask(
     the active queries, the memory, and each other as `extra_mask` allows.
     """
     m = 0 if memory is None else memory.x.shape[1]
-    mask = torch.zeros(active + extra, active + extra + m, dtype=torch.bool)
+    mask = torch.zeros(active + extra, active + extra + m, dtype=torch.bool, device=device)
     mask[:active, active : active + extra] = True
     if extra_mask is not None:
         mask[active:, active : active + extra] = extra_mask

@@ -69,12 +69,17 @@ def pixel_coordinates(
     Args:
         intrinsics: `[B, V, 3, 3]` pixel-from-camera; extrinsics: `[B, V, 4, 4]` camera-from-ego.
     """
-    rot = extrinsics[..., :3, :3]
-    trans = extrinsics[..., :3, 3]
-    cam = torch.einsum("bvij,bnj->bvni", rot, points) + trans.unsqueeze(2)
-    pix = torch.einsum("bvij,bvnj->bvni", intrinsics, cam)
-    depth = pix[..., 2]
-    return pix[..., :2] / depth.clamp(min=MIN_DEPTH).unsqueeze(-1), depth
+    # At least float32 under a bfloat16 autocast too: there the einsums came out in bfloat16,
+    # whose 8-bit mantissa put a mosaic's pixel coordinates (up to 6 x 101) 2-4 px apart, so
+    # training sampled up to 5 cells off where evaluation (float32) samples.
+    work = torch.promote_types(points.dtype, torch.float32)
+    with torch.autocast(points.device.type, enabled=False):
+        rot = extrinsics[..., :3, :3].to(work)
+        trans = extrinsics[..., :3, 3].to(work)
+        cam = torch.einsum("bvij,bnj->bvni", rot, points.to(work)) + trans.unsqueeze(2)
+        pix = torch.einsum("bvij,bvnj->bvni", intrinsics.to(work), cam)
+        depth = pix[..., 2]
+        return pix[..., :2] / depth.clamp(min=MIN_DEPTH).unsqueeze(-1), depth
 
 
 def project_points(points: Tensor, cams: Cameras) -> tuple[Tensor, Tensor]:

@@ -118,6 +118,9 @@ def set_loss(
     Returns:
         `{"cls", "l1"}` and, per sample, the matching (prediction indices, target indices).
     """
+    # The losses in float32 where a bfloat16 autocast made the predictions: its 8-bit
+    # mantissa put the focal loss 0.1% and its gradient 0.5% off.
+    logits, boxes = logits.float(), boxes.float()
     b, n, k = logits.shape
     cls_targets = torch.zeros_like(logits)
     matched_pred, matched_gt, matches = [], [], []
@@ -201,6 +204,7 @@ def denoise_loss(
         labels: `[B, E]` class id, `-1` for a negative (background) query, `-2` for padding.
         target_boxes: `[B, E, 10]` encoded ground truth of each query.
     """
+    logits, boxes = logits.float(), boxes.float()  # as `set_loss`
     real = labels > -2
     pos = labels >= 0
     num = pos.sum().clamp(min=1).float()

@@ -53,8 +53,9 @@ def remove_stale_temps(folder: Path, name: str | None = None, min_age_s: float =
     return stale
 
 
-def rng_state() -> dict[str, Any]:
-    """Every global random generator a training step may draw from, as plain tensors."""
+def rng_state(device: torch.device | None = None) -> dict[str, Any]:
+    """Every global random generator a training step may draw from, as plain tensors (with
+    those of a CUDA `device` the step runs on)."""
     _, keys, pos, has_gauss, cached = cast(
         tuple[str, np.ndarray, int, int, float], np.random.get_state(legacy=True)
     )
@@ -73,13 +74,16 @@ def rng_state() -> dict[str, Any]:
             "gauss_next": gauss_next,
         },
     }
-    if torch.cuda.is_available() and torch.cuda.is_initialized():
-        state["cuda"] = torch.cuda.get_rng_state_all()  # dropout on a GPU draws from these
+    if device is not None and device.type == "cuda":
+        # Dropout on the training GPU draws from its generator. Rank 0's is every rank's (each
+        # seeds alike), so the one state fits every process's own device on resume.
+        state["cuda"] = torch.cuda.get_rng_state(device)
     return state
 
 
-def restore_rng_state(state: dict[str, Any]) -> None:
-    """Undo `rng_state`, so a resumed run draws the numbers the uninterrupted one would."""
+def restore_rng_state(state: dict[str, Any], device: torch.device | None = None) -> None:
+    """Undo `rng_state`, so a resumed run draws the numbers the uninterrupted one would (on a
+    CUDA `device`, its generator too, where the run saved one)."""
     torch.set_rng_state(state["torch"])
     n = state["numpy"]
     np.random.set_state(
@@ -87,6 +91,5 @@ def restore_rng_state(state: dict[str, Any]) -> None:
     )
     p = state["python"]
     random.setstate((p["version"], tuple(p["internal"].tolist()), p["gauss_next"]))
-    if "cuda" in state and torch.cuda.is_available():  # a GPU run's, resumed on a GPU
-        for index, cuda in enumerate(state["cuda"][: torch.cuda.device_count()]):
-            torch.cuda.set_rng_state(cuda, index)
+    if "cuda" in state and device is not None and device.type == "cuda":
+        torch.cuda.set_rng_state(state["cuda"], device)  # a GPU run's, resumed on a GPU

@@ -193,7 +193,7 @@ class Trainer:
             "optimizer": self.optimizer.state_dict(),
             "scheduler": self.scheduler.state_dict(),
             "position": vars(self.position).copy(),
-            "rng": rng_state(),
+            "rng": rng_state(self.device),
             "generator": self.generator.get_state(),
             "memory": self.model.memory.state_dict(),
             "recipe": self.recipe.to_toml(),
@@ -224,7 +224,7 @@ class Trainer:
                 raise ValueError("the optimizer state holds NaN")
             self.scheduler.load_state_dict(data["scheduler"])
             self.position = Position(**data["position"])
-            restore_rng_state(data["rng"])
+            restore_rng_state(data["rng"], self.device)
             self.generator.set_state(data["generator"])
             self.model.memory.load_state_dict(data["memory"])
         except (KeyError, TypeError, ValueError, RuntimeError, IndexError) as err:

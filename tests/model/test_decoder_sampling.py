@@ -379,3 +379,17 @@ def test_denoising_queries_never_leak_into_the_matching_queries() -> None:
     )
     assert torch.allclose(moved_out[-1].logits[:, 3:], extra_out[-1].logits[:, 3:], atol=1e-5)
     assert not torch.allclose(moved_out[-1].logits[:, :3], extra_out[-1].logits[:, :3])
+
+
+def test_projection_is_float32_under_a_bfloat16_autocast():
+    """Before: bfloat16 pixel coordinates, 2-4 px apart across a mosaic of six views, so
+    training sampled features up to 5 cells off where evaluation (float32) sampled."""
+    from sparsekit.model.deformable import pixel_coordinates
+
+    cams = forward_camera(views=2, h=320, w=800, focal=400.0)
+    points = torch.tensor([[[30.0, 7.3, 0.4], [12.5, -3.1, 1.2], [55.0, 20.0, -0.5]]])
+    want = pixel_coordinates(points, cams.intrinsics, cams.extrinsics)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        got = pixel_coordinates(points, cams.intrinsics, cams.extrinsics)
+    assert got[0].dtype == torch.float32
+    assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1])

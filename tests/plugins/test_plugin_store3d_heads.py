@@ -179,6 +179,19 @@ def test_token_relevance_is_the_mean_attention_of_the_top_k_queries():
         assert len(state.stash["store3d.relevance"]) == 1
 
 
+def test_token_relevance_is_computed_in_float32_under_a_bfloat16_autocast():
+    """Before: its content logits came out bfloat16 and its geometric prior, projected in
+    bfloat16, a few nats off near the peak (and on a GPU the in-place sum of the two dtypes
+    raised). Now the scores are those of the float32 pass."""
+    torch.manual_seed(0)
+    scorer = TokenScorer([1], 8, 6, hidden=12, attn_dim=5, sigma=1.5, top=4, ego=EgoTerm(0))
+    stream, ctx = _token_setup(True)
+    want = scorer(stream, ctx, SparsityState()).score
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        got = scorer(stream, ctx, SparsityState()).score
+    assert got.dtype == torch.float32 and torch.equal(got, want)
+
+
 def test_token_relevance_sums_to_one_per_sample_across_views():
     torch.manual_seed(0)
     scorer = TokenScorer([1], 8, 6, hidden=12, attn_dim=5, sigma=1.5, top=4, ego=EgoTerm(0))

@@ -76,3 +76,15 @@ def test_a_gpu_recipe_on_a_machine_without_one_is_checked_and_then_refused_befor
                        "--out", str(tmp_path / "eval"), *gpu)  # fmt: skip
     assert code == 2 and not (tmp_path / "eval").exists()
     assert err.strip().endswith("train.device: 'cuda': this machine has no CUDA device; use cpu")
+
+
+def test_one_gpu_named_for_every_process_of_a_distributed_run_is_refused(monkeypatch):
+    """Under torchrun each process takes the GPU of its LOCAL_RANK; `cuda:N` would put them
+    all on one (NCCL refuses two ranks on one device)."""
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 2)
+    monkeypatch.setenv("WORLD_SIZE", "2")
+    with pytest.raises(UserError, match="'cuda:1' puts all 2 processes on one GPU; use cuda"):
+        process_device("cuda:1", key="train.device")
+    monkeypatch.setenv("LOCAL_RANK", "1")
+    assert process_device("cuda", key="train.device") == torch.device("cuda:1")
