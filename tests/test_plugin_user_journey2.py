@@ -8,18 +8,17 @@ entry points) in a folder put on `sys.path`, and the commands run in-process."""
 
 from __future__ import annotations
 
-import math
 import re
 import sys
 import textwrap
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
 import torch
+from detector_rig import batch_for, small_config
 
 from sparsekit import registry
-from sparsekit.model.config import DetectorConfig
 from sparsekit.model.detector import Detector
 from sparsekit.sparsity import (
     AttentionTaps,
@@ -225,51 +224,15 @@ class FocusStrategy(ComposedStrategy):
         return super().exit(stream, ctx, state)
 
 
-def small_detector() -> DetectorConfig:
-    """The tiny preset on two cameras at 64 x 192 with 40 queries."""
-    cfg = DetectorConfig.preset("tiny")
-    decoder = replace(cfg.decoder, num_init_queries=20, num_propagated=10, image_queries=10)
-    return replace(cfg, views=2, image_size=(64, 192), decoder=decoder)
-
-
-def one_frame(cfg: DetectorConfig) -> dict:
-    """One sample: a front and a back camera 1.5 m up, two cars ahead and behind."""
-    v, (h, w) = cfg.views, cfg.image_size
-    intrinsics = torch.tensor([[100.0, 0, w / 2], [0, 100.0, h / 2], [0, 0, 1]]).expand(1, v, 3, 3)
-    extrinsics = torch.zeros(1, v, 4, 4)
-    for i in range(v):
-        c, s = math.cos(2 * math.pi * i / v), math.sin(2 * math.pi * i / v)
-        rot = torch.tensor([[-s, c, 0.0], [0, 0, -1.0], [c, s, 0]])
-        extrinsics[0, i, :3, :3] = rot
-        extrinsics[0, i, :3, 3] = -rot @ torch.tensor([0.0, 0, 1.5])
-        extrinsics[0, i, 3, 3] = 1
-    boxes = torch.zeros(2, 9)
-    boxes[:, 0], boxes[:, 2], boxes[:, 3:6] = torch.tensor([12.0, -15.0]), 0.8, 2.0
-    return {
-        "images": torch.rand(1, v, 3, h, w, generator=torch.Generator().manual_seed(0)),
-        "intrinsics": intrinsics.clone(),
-        "extrinsics": extrinsics,
-        "ego_pose": torch.eye(4, dtype=torch.float64)[None],
-        "prev_ego_pose": torch.eye(4, dtype=torch.float64)[None],
-        "timestamp": torch.tensor([0.5], dtype=torch.float64),
-        "prev_timestamp": torch.tensor([0.0], dtype=torch.float64),
-        "scene": ["scene-0"],
-        "frame": torch.tensor([0]),
-        "sample_token": ["sample-0"],
-        "boxes": [boxes],
-        "labels": [torch.tensor([0, 0])],
-    }
-
-
 def test_the_detector_hands_each_decoder_exit_the_taps_of_its_active_queries_in_training():
-    cfg = small_detector()
+    cfg = small_config()
     torch.manual_seed(0)
     spec = Detector(cfg).spec
     config = FocusConfig(tkr=0.5)
     config.validate()
     strategy = FocusStrategy(config, spec)
     detector = Detector(cfg, strategy).train()
-    batch = one_frame(cfg)
+    batch = batch_for(cfg)
     out = detector(batch, step=0, generator=torch.Generator().manual_seed(0))
     decoder = [(layer, taps, n) for kind, layer, taps, n in strategy.seen if kind == "decoder"]
     assert [layer for layer, _, _ in decoder] == list(range(spec.layers("decoder")))
