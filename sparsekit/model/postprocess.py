@@ -74,18 +74,20 @@ def circle_nms(centres: Tensor, labels: Tensor, radius: float) -> Tensor:
         `[n]` bool, True for the boxes kept.
     """
     n = centres.shape[0]
-    keep = torch.ones(n, dtype=torch.bool, device=centres.device)
     if n < 2 or radius <= 0:
-        return keep
+        return torch.ones(n, dtype=torch.bool, device=centres.device)
     c = centres.double()
     close = (torch.cdist(c, c) <= radius) & (labels[:, None] == labels[None, :])
-    close = close.triu(1)  # [i, j]: an earlier box i within reach of a later box j
+    # The walk on the host: on a GPU each step's test would wait for the device (a few hundred
+    # a frame). [i, j]: an earlier box i within reach of a later box j.
+    close = close.triu(1).cpu()
+    keep = torch.ones(n, dtype=torch.bool)
     # Only a box with an earlier neighbour can fall; when the walk reaches it, whether each
     # earlier box was kept is already final.
     for j in close.any(0).nonzero().flatten().tolist():
         if bool((close[:j, j] & keep[:j]).any()):
             keep[j] = False
-    return keep
+    return keep.to(centres.device)
 
 
 def top_boxes(
