@@ -28,6 +28,7 @@ class PluginEntry:
     value: str
     distribution: str
     version: str
+    conflict: str = ""  # another distribution's entry point of the same name (then unusable)
 
     @property
     def module(self) -> str:
@@ -64,7 +65,8 @@ class PluginInfo:
 
 @functools.cache
 def discover() -> tuple[PluginEntry, ...]:
-    """Every entry point in the group, sorted by name; duplicates of one name are an error."""
+    """Every entry point in the group, sorted by name. Two of one name from different sources
+    are one entry that fails to load, naming both: the other strategies stay usable."""
     seen: dict[str, PluginEntry] = {}
     for dist in md.distributions():
         dist_name = dist.metadata["Name"] or "?"
@@ -79,12 +81,14 @@ def discover() -> tuple[PluginEntry, ...]:
                 entry.distribution,
                 entry.value,
             ):
-                raise PluginError(
-                    f"two plugins are named {ep.name!r}: {other.value} (from {other.distribution}) "
-                    f"and {entry.value} (from {entry.distribution}); rename one entry point",
-                    key=GROUP,
+                seen[ep.name] = dataclasses.replace(
+                    other,
+                    conflict=f"two plugins are named {ep.name!r}: {other.value} (from "
+                    f"{other.distribution}) and {entry.value} (from {entry.distribution}); "
+                    "rename one entry point",
                 )
-            seen[ep.name] = entry
+                continue
+            seen.setdefault(ep.name, entry)
     return tuple(seen[name] for name in sorted(seen))
 
 
@@ -95,6 +99,8 @@ def names() -> list[str]:
 
 @functools.cache
 def _load(entry: PluginEntry) -> PluginInfo:
+    if entry.conflict:
+        return PluginInfo(entry, None, entry.conflict)
     point = md.EntryPoint(entry.name, entry.value, GROUP)
     if point.pattern.match(entry.value) is None:  # load() would fail on None.group
         return PluginInfo(

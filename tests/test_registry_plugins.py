@@ -8,6 +8,8 @@ import pytest
 
 from sparsekit import registry
 
+MICRO = Path(__file__).resolve().parent / "grid" / "micro.toml"
+
 PLUGIN = '''
 """A third-party strategy: keeps the queries with the largest norm."""
 from dataclasses import dataclass
@@ -143,6 +145,8 @@ def test_a_plugin_that_exits_on_import_or_names_no_class_is_reported(
 
 
 def test_two_plugins_with_one_name_is_an_error_naming_both(tmp_path, cli_process):
+    """The clashing name fails to load, naming both sources; the other strategies stay usable
+    (before, every command that read the registry, `plugins` included, exited 2)."""
     site = install_fake_distribution(
         tmp_path / "site",
         "sparsekit-clash",
@@ -150,10 +154,18 @@ def test_two_plugins_with_one_name_is_an_error_naming_both(tmp_path, cli_process
         PLUGIN,
         {"random": "clash_plugin:NormStrategy"},
     )
+    both = (
+        "two plugins are named 'random': sparsekit_plugins.random:RandomStrategy (from "
+        "sparsekit) and clash_plugin:NormStrategy (from sparsekit-clash); rename one entry point"
+    )
     listed = cli_process("plugins", pythonpath=[site])
-    assert listed.returncode == 2
-    assert "sparsekit_plugins.random:RandomStrategy (from sparsekit)" in listed.stderr
-    assert "clash_plugin:NormStrategy (from sparsekit-clash)" in listed.stderr
+    assert listed.returncode == 0 and f"failed to load: {both}" in listed.stdout
+    assert "dense" in listed.stdout
+    swapped = tmp_path / "random.toml"
+    swapped.write_text(f'base = "{MICRO}"\n\n[strategy]\nname = "random"\n')
+    refused = cli_process("check", str(swapped), pythonpath=[site])
+    assert refused.returncode == 2 and both in refused.stderr
+    assert cli_process("check", str(MICRO), pythonpath=[site]).returncode == 0
 
 
 @pytest.mark.parametrize("name", ["dense", "random"])
