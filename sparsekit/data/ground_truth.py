@@ -78,6 +78,7 @@ def with_devkit_velocities(scene: SceneRecord) -> SceneRecord:
             centres[f, k] = scene.ego_pose[f] @ np.array([*box[:3], 1.0], dtype=np.float64)
             at.setdefault(int(scene.instance[f][k]), []).append((f, k))
     times = [timestamp_us(t) for t in scene.timestamps]
+    grounds = [ground_from_global(pose) for pose in scene.ego_pose]  # one per keyframe
     boxes = [b.copy() for b in scene.boxes]
     for chain in at.values():
         for i, (f, k) in enumerate(chain):
@@ -91,7 +92,7 @@ def with_devkit_velocities(scene: SceneRecord) -> SceneRecord:
                     times[last[0]],
                     centred=0 < i < len(chain) - 1,
                 )
-            boxes[f][k, 7:9] = ground_from_global(scene.ego_pose[f]) @ vel[:2]
+            boxes[f][k, 7:9] = grounds[f] @ vel[:2]
     return replace(scene, boxes=boxes, world_velocity=False)
 
 
