@@ -494,7 +494,12 @@ def config_sha(recipe: Recipe, bench: Recipe, dense: Recipe, timing: BenchSpec) 
             portable.to_toml(),
             bench.to_toml(),
             dense.to_toml(),
-            json.dumps([timing.repeats, timing.warmup, timing.threads]),
+            # The device only where it is not the CPU: the hashes of grids timed before it was
+            # a key stay as they were.
+            json.dumps(
+                [timing.repeats, timing.warmup, timing.threads]
+                + ([timing.device] if timing.device != "cpu" else [])
+            ),
         ]
     )
     return hashlib.sha256(text.encode()).hexdigest()[:16]

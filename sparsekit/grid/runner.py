@@ -22,6 +22,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+from sparsekit.device import check_device
 from sparsekit.errors import UserError, check_out_folder, check_out_paths
 from sparsekit.grid.expand import Grid, Run, anonymous, shard_runs
 from sparsekit.grid.results import (
@@ -123,6 +124,8 @@ def run_grid(
         done = finished_runs(grid.name, runs, results)
         pending = [r for r in runs if r.id not in done]
         nproc = options.nproc or grid.spec.launch.nproc_per_node
+        if any(timed(grid, r) for r in pending):  # a GPU this machine lacks: before any training
+            check_device(grid.spec.bench.device, key="bench.device", file=str(grid.path))
         check_run_paths(out, pending, bool(pending) and grid.pretrain_checkpoint is None, nproc)
         finished = len(runs) - len(pending)
         # Where only trainings were under way (a kill before the first run finished), as
@@ -358,8 +361,7 @@ def execute_run(
         warnings.simplefilter("ignore", SkippedBoxesWarning)
         summary = evaluate(recipe, folder / FINAL, folder / "eval", progress=progress)
     evaluated = time.monotonic()
-    timed = not grid.spec.bench.seeds or run.seed in grid.spec.bench.seeds
-    bench = bench_run(run, grid.spec.bench, progress) if timed else None
+    bench = bench_run(run, grid.spec.bench, progress) if timed(grid, run) else None
     done = time.monotonic()
     return {
         "run": run.id,
@@ -388,6 +390,11 @@ def execute_run(
     }
 
 
+def timed(grid: Grid, run: Run) -> bool:
+    """Whether the run is benched (`[bench] seeds`: only the runs of those seeds)."""
+    return not grid.spec.bench.seeds or run.seed in grid.spec.bench.seeds
+
+
 def bench_run(run: Run, spec: BenchSpec, progress: bool) -> dict[str, Any]:
     """Time the row's bench recipe interleaved with dense in one `measure` call (dense alone
     when the row is dense), so the speed-up compares numbers taken under the same noise."""
@@ -402,7 +409,13 @@ def bench_run(run: Run, spec: BenchSpec, progress: bool) -> dict[str, Any]:
         recipes = [run.dense_bench]
         if anonymous(run.bench) != anonymous(run.dense_bench):
             recipes.append(run.bench)
-        rows = measure(recipes, repeats=spec.repeats, warmup=spec.warmup, progress=progress)
+        rows = measure(
+            recipes,
+            repeats=spec.repeats,
+            warmup=spec.warmup,
+            device=spec.device,
+            progress=progress,
+        )
     finally:
         torch.set_num_threads(threads)
     dense, mine = rows[0], rows[-1]

@@ -12,7 +12,7 @@ from sparsekit.errors import UserError
 from sparsekit.recipe.load import flatten, parse_override
 from sparsekit.recipe.schema import SEED_MAX, check_label, check_seed
 from sparsekit.recipe.validate import build
-from sparsekit.train.config import CHECKPOINT_KEYS, PROCESS_MAX, TrainConfig
+from sparsekit.train.config import CHECKPOINT_KEYS, DEVICE_NAME, PROCESS_MAX, TrainConfig
 
 ROW_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
 # A run's folder is `ROW-sSEED`: the row's name leaves room for the longest seed within the 255
@@ -61,6 +61,9 @@ class BenchSpec:
             allocator still growing): with 1 round the demo's first (dense) row measured
             3926 ms against 1733 with 3, its later rows normally.
         threads: torch threads while timing (0: leave as is).
+        device: where timing runs, `cpu` or `cuda` (`cuda:N`); a grid on a GPU machine times
+            its rows there, as the paper does. The rows' training device is their recipes'
+            `train.device`.
         seeds: time only the runs of these seeds (empty: every run). Timing uses random
             weights, so it does not depend on the seed; timing one seed per row saves the
             bench time of the others (their speed cells then come from the timed seeds).
@@ -71,9 +74,12 @@ class BenchSpec:
     repeats: int = 5
     warmup: int = 3
     threads: int = 0
+    device: str = "cpu"
     seeds: list[int] = field(default_factory=list)
 
     def validate(self) -> None:
+        if not DEVICE_NAME.fullmatch(self.device):
+            raise ValueError(f"device: {self.device!r} is no device; use cpu, cuda or cuda:N")
         if self.repeats < 1:
             raise ValueError(f"repeats: {self.repeats} is below 1; use e.g. 5")
         for key in ("warmup", "threads"):

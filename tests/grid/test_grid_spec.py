@@ -113,6 +113,55 @@ def test_config_sha_ignores_machine_local_paths_but_not_the_row(tmp_path):
     assert load_grid(changed).runs[1].config_sha != a.runs[1].config_sha
 
 
+def test_config_sha_names_a_bench_device_other_than_the_cpu(tmp_path):
+    shas = {}
+    for device in ("", 'device = "cpu"\n', 'device = "cuda"\n'):
+        path = write_grid(tmp_path, HEADER + device + ROWS)
+        shas[device] = [r.config_sha for r in load_grid(path).runs]
+    # The CPU, written or not, keeps the hashes of grids from before the key (resumable).
+    assert shas[""] == shas['device = "cpu"\n']
+    assert all(a != b for a, b in zip(shas[""], shas['device = "cuda"\n'], strict=True))
+
+
+def test_a_bench_device_the_machine_lacks_is_refused_before_any_training(
+    tmp_path, cli, monkeypatch
+):
+    import torch
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    path = write_grid(tmp_path, HEADER + 'device = "cuda"\n' + ROWS)
+    code, _, err = cli("grid", str(path), "--out", str(tmp_path / "out"))
+    assert code == 2
+    assert err == f"error: {path}: bench.device: 'cuda': this machine has no CUDA device; use cpu\n"
+    assert not (tmp_path / "out").exists()
+    # Listing runs nothing, so a grid prepared for GPU machines lists anywhere.
+    assert cli("grid", str(path), "--list")[0] == 0
+
+
+def test_the_rows_are_timed_on_the_bench_device(tmp_path, monkeypatch):
+    import sparsekit.bench.measure as measure_module
+    from sparsekit.grid.runner import bench_run
+
+    seen = []
+
+    def measure(recipes, **kwargs):
+        seen.append(kwargs["device"])
+        row = {
+            "latency_ms": {"total": 2.0},
+            "gflops": {},
+            **dict.fromkeys(("mkr", "query_keep", "buffer_bytes", "peak_mem_bytes"), 0),
+            "repeats": 1,
+            "threads": 1,
+            "device": kwargs["device"],
+        }
+        return [row] * len(recipes)
+
+    monkeypatch.setattr(measure_module, "measure", measure)
+    grid = load_grid(write_grid(tmp_path, HEADER + 'device = "cuda:1"\n' + ROWS))
+    assert bench_run(grid.runs[1], grid.spec.bench, progress=False)["device"] == "cuda:1"
+    assert seen == ["cuda:1"]
+
+
 BAD = [
     ('[[rows]]\nnmae = "a"\n', "rows[0].nmae: unknown key; did you mean 'name'?"),
     (
@@ -172,6 +221,11 @@ BAD_TOP = [
     ("repeats = 1", "repeats = 10001", "bench.repeats: 10001 rounds are too many; use at most"),
     ("warmup = 0", "warmup = 99999999", "bench.warmup: 99999999 rounds are too many"),
     ("warmup = 0", "warmup = 0\nseeds = [5]", "bench.seeds: [5] not in seeds [0]"),
+    (
+        "warmup = 0",
+        'warmup = 0\ndevice = "gpu"',
+        "bench.device: 'gpu' is no device; use cpu, cuda or cuda:N",
+    ),
     (f'recipe = "{MICRO}"\nseeds', 'recipe = "missing.toml"\nseeds', "recipe: file 'missing"),
     (
         f'[pretrain]\nrecipe = "{MICRO}"',
