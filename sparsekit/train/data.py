@@ -46,6 +46,9 @@ def train_batches(
             collate_fn=loader.collate_fn,
             num_workers=cfg.workers,
             generator=seed,
+            # Page-locked batches copy to a GPU without a staging copy, and asynchronously
+            # (`device.to_device` moves them with non_blocking).
+            pin_memory=cfg.device.startswith("cuda"),
         )
         yield from rest
 

@@ -88,3 +88,22 @@ def test_one_gpu_named_for_every_process_of_a_distributed_run_is_refused(monkeyp
         process_device("cuda:1", key="train.device")
     monkeypatch.setenv("LOCAL_RANK", "1")
     assert process_device("cuda", key="train.device") == torch.device("cuda:1")
+
+
+def test_training_batches_are_page_locked_for_a_gpu_only(monkeypatch, tmp_path):
+    import sparsekit.train.data as data_module
+    from sparsekit.recipe import load_recipe
+
+    pinned = []
+
+    class Loader(data_module.DataLoader):
+        def __init__(self, *args, **kwargs):
+            pinned.append(kwargs["pin_memory"])
+            super().__init__(*args, **{**kwargs, "pin_memory": False})  # no GPU here to pin for
+
+    monkeypatch.setattr(data_module, "DataLoader", Loader)
+    cache = f'data.cache_dir="{tmp_path}"'
+    for device in ("cpu", "cuda"):
+        recipe = load_recipe(MICRO, [f'train.device="{device}"', cache])
+        next(iter(data_module.train_batches(recipe, 0, 1)(0, 0)))
+    assert pinned == [False, True]
