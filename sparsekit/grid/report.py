@@ -8,11 +8,13 @@ from __future__ import annotations
 
 import csv
 import io
+import math
 import statistics
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from sparsekit.grid.results import METRICS
 from sparsekit.recipe import atomic_write_text
 from sparsekit.recipe.load import flatten
 
@@ -28,7 +30,7 @@ class RowSummary:
     strategy: str
     tkr: float
     note: str
-    reference: bool
+    reference: bool | None  # None: the records predate the runner's `reference` flag
     switches: dict[str, Any]
     seeds: list[int] = field(default_factory=list)
     values: dict[str, list[float]] = field(default_factory=dict)
@@ -39,10 +41,13 @@ class RowSummary:
 
 
 def run_values(record: dict[str, Any]) -> dict[str, float]:
-    """The tabulated quantities of one run record (metrics, keep ratios, speed)."""
+    """The tabulated quantities of one run record (metrics, keep ratios, speed); a metric the
+    run has no data for (null, or NaN as the evaluation leaves it) is left out, as a missing one."""
     metrics = record.get("metrics", {})
     bench = record.get("bench") or {}
-    out = {k: float(v) for k, v in metrics.items() if isinstance(v, (int, float))}
+    out = {
+        k: float(v) for k, v in metrics.items() if isinstance(v, (int, float)) and math.isfinite(v)
+    }
     if bench:
         out["latency_ms"] = float(bench["latency_ms"]["total"])
         out["fps"] = 1000.0 / out["latency_ms"] if out["latency_ms"] > 0 else 0.0
@@ -64,7 +69,7 @@ def summarize(records: list[dict[str, Any]]) -> list[RowSummary]:
                 strategy=strategy.get("name", "dense"),
                 tkr=float(strategy.get("tkr", 1.0)),
                 note=record.get("note", ""),
-                reference=bool(record.get("reference", False)),
+                reference=record.get("reference"),
                 switches=flatten(strategy),
             )
         summary.seeds.append(record.get("seed", 0))
@@ -91,9 +96,13 @@ def relative_change(value: float | None, reference: float | None) -> str:
 
 
 def reference_row(rows: list[RowSummary]) -> RowSummary | None:
-    """The row relative changes refer to: the one marked, else the first dense one."""
-    candidates = [r for r in rows if r.reference] or [r for r in rows if r.strategy == "dense"]
-    return candidates[0] if candidates else None
+    """The row relative changes refer to: the one the runner marked. Records that predate the
+    mark fall back to the first dense row; marked records without a marked row among them (a
+    shard's own tables, without the reference's runs) have none: another dense row is not it."""
+    marked = [r for r in rows if r.reference]
+    if not marked and any(r.reference is None for r in rows):
+        marked = [r for r in rows if r.strategy == "dense"]
+    return marked[0] if marked else None
 
 
 def markdown_table(head: list[str], body: list[list[str]]) -> str:
@@ -159,10 +168,14 @@ def ablation_switches(rows: list[RowSummary]) -> dict[str, list[str]]:
 
 def table5(rows: list[RowSummary]) -> str:
     """The design ablation: one table per strategy whose rows differ in switches, with the
-    switches as columns and accuracy; empty when no strategy has such rows."""
+    switches as columns and accuracy, led by the reference row (the paper's "None" line, its
+    switches `—`) where that is of another strategy; empty when no strategy has such rows."""
     parts = []
+    ref = reference_row(rows)
     for strategy, keys in ablation_switches(rows).items():
         group = [r for r in rows if r.strategy == strategy]
+        if ref is not None and ref.strategy != strategy:
+            group = [ref, *group]
         head = ["row", "note", "TKR", *keys, "mAP", "NDS", "mAP_RA", "NDS_RA"]
         body = [
             [r.row, r.note, f"{r.tkr:g}", *(_cell(r.switches.get(k)) for k in keys)]
@@ -190,25 +203,53 @@ def markdown_report(records: list[dict[str, Any]], title: str) -> str:
         f"# {title}",
         "",
         f"{len(records)} runs, {len(rows)} rows, seeds {seeds}"
-        + ("; every number is mean ± std over seeds." if len(seeds) > 1 else "."),
-        f"Relative changes against `{ref.row}`." if ref else "No dense row: no relative changes.",
+        + (
+            "; every number is mean ± std over seeds (the sample standard deviation, n - 1; a "
+            "number alone is of one seed)."
+            if len(seeds) > 1
+            else "."
+        ),
+        f"Relative changes against `{ref.row}`."
+        if ref
+        else "No reference row among these runs (the grid's `reference`, else its first dense "
+        "row): no relative changes.",
     ]
     if bench:
-        repeats, threads = bench.get("repeats"), bench.get("threads")
         lines.append(
-            f"Speed on the benchmark preset: batch 1, median of {repeats} interleaved "
-            f"repeat{'s' * (repeats != 1)} with dense in the same process, {threads} "
-            f"thread{'s' * (threads != 1)}, device {bench.get('device')}"
+            f"Speed on the benchmark preset: batch 1, {_timing(bench)}; speed-up against the "
+            "dense timed in the same call"
             + (f"; {untimed} runs not timed (bench.seeds)." if untimed else ".")
         )
-    lines += ["", "## Accuracy and speed (Table 4)", "", table4(rows), ""]
-    ablation = table5(rows)
-    if ablation:
-        lines += ["## Design ablation (Table 5)", "", ablation, ""]
+    elif records:
+        lines.append("No run timed (bench.seeds): no speed figures.")
+    tables = [table4(rows), table5(rows)]
+    if any("—" in t for t in tables):
+        lines.append(
+            "—: no value (no run of the row timed, or with data for the metric; a switch the "
+            "row's strategy lacks)."
+        )
+    lines += ["", "## Accuracy and speed (Table 4)", "", tables[0], ""]
+    if tables[1]:
+        lines += ["## Design ablation (Table 5)", "", tables[1], ""]
     return "\n".join(lines)
 
 
+def _timing(bench: dict[str, Any]) -> str:
+    """How a run was timed, from what its bench record holds (older records lack some)."""
+    repeats, threads, device = (bench.get(k) for k in ("repeats", "threads", "device"))
+    text = "median of " + (f"{repeats} " if repeats is not None else "")
+    text += f"interleaved repeat{'s' * (repeats != 1)} with dense in the same process"
+    if threads is not None:
+        text += f", {threads} thread{'s' * (threads != 1)}"
+    return text + (f", device {device}" if device is not None else "")
+
+
 CSV_FIELDS = ("run", "row", "seed", "strategy", "tkr", "note")
+# Columns every results.csv has, where no run has a value for them too (none timed, a metric
+# null throughout), so that a script reading the file finds them.
+CSV_VALUES = (*METRICS, "latency_ms", "fps", "speedup", "dense_latency_ms", "gflops",
+              "latency_ms.backbone", "latency_ms.decoder", "seconds.train", "seconds.eval",
+              "seconds.bench", "seconds.total")  # fmt: skip
 
 
 def csv_rows(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -240,9 +281,12 @@ def csv_rows(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
 
 def csv_text(records: list[dict[str, Any]]) -> str:
-    """results.csv: one line per run, columns in first-seen order."""
+    """results.csv: one line per run; identity, the strategy keys (first-seen order), metrics,
+    speed and wall times, then any other value a record holds; empty cells where a run has none."""
     rows = csv_rows(records)
-    fields = list(dict.fromkeys(k for row in rows for k in row))
+    seen = list(dict.fromkeys(k for row in rows for k in row))
+    switches = [k for k in seen if k.startswith("strategy.")]
+    fields = list(dict.fromkeys([*CSV_FIELDS, *switches, *CSV_VALUES, *seen]))
     buffer = io.StringIO()
     writer = csv.DictWriter(buffer, fieldnames=fields, lineterminator="\n")
     writer.writeheader()

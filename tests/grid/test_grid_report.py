@@ -111,6 +111,21 @@ def test_table5_has_a_column_per_switch_that_differs_between_a_strategys_rows():
     ]
 
 
+def test_table5_is_led_by_the_reference_row_as_the_papers_none_line():
+    full = {"name": "store3d", "tkr": 0.1, "buffer": "store"}
+    v5 = {"name": "store3d", "tkr": 0.1, "buffer": "remove"}
+    records = [
+        record("dense", 0, row_index=0, reference=True, map_=0.30),
+        record("v5", 0, strategy=v5, row_index=1, map_=0.20),
+        record("full", 0, strategy=full, row_index=2, map_=0.25),
+    ]
+    assert table5(summarize(records)).splitlines()[4:] == [
+        "| dense |  | 1 | — | 0.3000 | 0.4000 | 0.1500 | 0.2000 |",
+        "| v5 |  | 0.1 | remove | 0.2000 | 0.4000 | 0.1000 | 0.2000 |",
+        "| full |  | 0.1 | store | 0.2500 | 0.4000 | 0.1250 | 0.2000 |",
+    ]
+
+
 def test_a_note_with_a_pipe_or_a_line_break_stays_in_its_cell():
     full = {"name": "store3d", "tkr": 0.1, "buffer": "store"}
     v5 = {"name": "store3d", "tkr": 0.1, "buffer": "remove"}
