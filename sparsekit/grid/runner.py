@@ -180,9 +180,12 @@ def started_folders(pending: list[Run]) -> list[str]:
 def of_this_grid(records: list[dict[str, Any]], grid: Grid, path: Path) -> list[dict[str, Any]]:
     """The records of runs the grid still has. A row or seed removed from the grid file since
     its runs finished would otherwise stay in the tables (a removed seed in a row's mean); its
-    lines stay in results.jsonl, and putting the row back tabulates them again."""
-    ids = {run.id for run in grid.runs}
-    stale = [r["run"] for r in records if r["run"] not in ids]
+    lines stay in results.jsonl, and putting the row back tabulates them again.
+
+    Where each row stands, which is the reference and its note are the grid file's as it is
+    now (rows reordered, or another reference named, since a run finished keep their runs)."""
+    runs = {run.id: run for run in grid.runs}
+    stale = [r["run"] for r in records if r["run"] not in runs]
     if stale:
         shown = ", ".join(stale[:5]) + (f" and {len(stale) - 5} more" if len(stale) > 5 else "")
         print(
@@ -191,7 +194,11 @@ def of_this_grid(records: list[dict[str, Any]], grid: Grid, path: Path) -> list[
             "tables, kept in results.jsonl",
             file=sys.stderr,
         )
-    return [r for r in records if r["run"] in ids]
+    return [
+        {**r, "row_index": run.row_index, "reference": run.reference, "note": run.note}
+        for r in records
+        if (run := runs.get(r["run"])) is not None
+    ]
 
 
 def remove_stale_temps_of_grid(out: Path) -> None:

@@ -163,7 +163,8 @@ class GridSpec:
         name: a label (defaults to the file's stem).
         seeds: each row runs once per seed (the recipe's `seed`).
         set: overrides of every run's recipe and of the pre-training recipe.
-        reference: the row relative changes and speed-ups refer to (default: the first dense).
+        reference: the row relative changes refer to (default: the first dense); speed-ups are
+            always against the dense timed in the same bench call.
         finetune: `[train]` keys of every row (steps, lr, warm-up).
         pretrain: the shared dense pre-training.
         bench: timing on the benchmark preset.

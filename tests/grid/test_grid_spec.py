@@ -375,3 +375,34 @@ def test_a_bad_value_is_blamed_on_the_set_that_wrote_it(tmp_path):
     with pytest.raises(UserError) as info:
         load_grid(write_grid(tmp_path, text))
     assert info.value.line().startswith(f"{tmp_path / 'grid.toml'}: rows[1].strategy.tkr: ")
+
+
+def test_finished_runs_are_tabulated_where_the_grid_file_now_puts_their_rows(tmp_path):
+    from grid_builders import record
+
+    from sparsekit.grid.runner import of_this_grid
+
+    # ROWS, its two rows swapped and the dense one noted.
+    rows = """
+[[rows]]
+name = "random-0.5"
+strategy = { name = "random", tkr = 0.5 }
+
+[[rows]]
+name = "dense"
+note = "now noted"
+strategy = { name = "dense" }
+"""
+    text = HEADER.replace('name = "t"', 'name = "t"\nreference = "dense"')
+    grid = load_grid(write_grid(tmp_path, text + rows))
+    # As the runs finished under the old file: dense first, no note, random-0.5 second.
+    old = [
+        record("dense", 0, row_index=0, reference=True),
+        record("random-0.5", 0, row_index=1, strategy={"name": "random", "tkr": 0.5}),
+    ]
+    now = of_this_grid(old, grid, tmp_path / "results.jsonl")
+    assert [(r["run"], r["row_index"], r["reference"], r["note"]) for r in now] == [
+        ("dense-s0", 1, True, "now noted"),
+        ("random-0.5-s0", 0, False, ""),
+    ]
+    assert old[0]["row_index"] == 0  # the records read are not changed in place
