@@ -219,6 +219,8 @@ def measure(
     (see the module docstring for the passes and rounds).
 
     Args:
+        device: `cpu`, `cuda` (the current GPU) or `cuda:N`, made the current GPU while
+            measuring; the previous one is current again when this returns.
         threads: torch's thread count while measuring (0: leave it as it is); the count in
             force is reported, and the previous one is back when this returns.
 
@@ -226,14 +228,18 @@ def measure(
     fraction over layers; `gflops` and `buffer_bytes` are of the counted pass. Every built-in
     router keeps a fixed count per site, so all passes keep the same fractions.
     """
+    dev = torch.device(device)
+    gpu = torch.cuda.current_device() if dev.type == "cuda" else None
     previous = torch.get_num_threads()
     if threads:
         torch.set_num_threads(threads)
     try:
-        return _measure(recipes, repeats, warmup, checkpoint, torch.device(device), progress)
+        return _measure(recipes, repeats, warmup, checkpoint, dev, progress)
     finally:
         if torch.get_num_threads() != previous:
             torch.set_num_threads(previous)
+        if gpu is not None:
+            torch.cuda.set_device(gpu)
 
 
 def _measure(
@@ -245,6 +251,9 @@ def _measure(
     progress: bool,
 ) -> list[dict[str, Any]]:
     if dev.type == "cuda":
+        # `cuda` is the current GPU; `set_device` refuses a device without an index.
+        index = torch.cuda.current_device() if dev.index is None else dev.index
+        dev = torch.device("cuda", index)
         torch.cuda.set_device(dev)
     subjects = [build_subject(r, checkpoint, dev) for r in recipes]
     flops, buffers = [], []

@@ -38,11 +38,20 @@ def sweep_recipes(recipe: Recipe, axis: str) -> list[Recipe]:
 
 def sensitivity_rows(rows: list[dict], axis: str) -> list[str]:
     """Delta t / delta items for backbone and decoder: the relative latency saved per relative
-    item removed, from 100% to 10%."""
+    item removed, from 100% to 10%. The items removed are those the rows' layers processed
+    (`mkr` or `query_keep`; the level where a row has no such figure), not the levels: a level
+    keeps `floor(level * items)`, at least one (10% of 48 tokens keeps 4, 8.3%)."""
     lines = []
     full, low = rows[0]["latency_ms"], rows[-1]["latency_ms"]
-    removed = LEVELS[0] - LEVELS[-1]
+    key = "mkr" if axis == "tokens" else "query_keep"
+    removed = rows[0].get(key, LEVELS[0]) - rows[-1].get(key, LEVELS[-1])
     for part in ("backbone", "decoder", "total"):
+        if removed <= 0:
+            lines.append(
+                f"sensitivity of {part} latency to {axis}: undefined (the "
+                f"{int(100 * LEVELS[-1])}% level keeps every item of this detector)"
+            )
+            continue
         sens = (full[part] - low[part]) / full[part] / removed if full[part] else 0.0
         lines.append(f"sensitivity of {part} latency to {axis}: {100 * sens:.0f}%")
     return lines

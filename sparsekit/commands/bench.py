@@ -48,6 +48,13 @@ def run(args: argparse.Namespace) -> int:
     for line in detector_differences(recipes):
         print(f"warning: {line}", file=sys.stderr)
     if args.sweep:
+        if recipes[0].strategy.name != "dense":
+            print(
+                f"warning: {recipes[0].source or recipes[0].name}: --sweep thins the {args.sweep} "
+                f"of this recipe's detector at random; its strategy "
+                f"{recipes[0].strategy.name!r} is not used",
+                file=sys.stderr,
+            )
         recipes = sweep_recipes(recipes[0], args.sweep)
     rows = measure(
         recipes,
@@ -64,15 +71,17 @@ def run(args: argparse.Namespace) -> int:
     else:
         print_table(rows)
     if args.sweep:
-        for line in sensitivity_rows(rows, args.sweep):
-            print(line)
+        # With --json, stdout holds the JSON lines alone: what is said beside them goes to stderr.
+        # The plot first: a plot that cannot be written is then the one line a failure prints.
+        said = sys.stderr if args.json else sys.stdout
         plot = sweep_plot(args)
         remove_stale_temps(plot.parent, name=plot.name)  # of a sweep killed while drawing it
         try:
             write_sweep_plot(rows, args.sweep, plot)
         except OSError as err:
             raise UserError(f"cannot write the plot ({err})", file=str(plot)) from None
-        print(f"plot: {plot}")
+        for line in [*sensitivity_rows(rows, args.sweep), f"plot: {plot}"]:
+            print(line, file=said)
     return 0
 
 
@@ -142,6 +151,23 @@ def check_plot(plot: Path, sweep: str | None) -> None:
         raise UserError("is a folder; give a file such as sweep.png", file=str(plot))
     check_below_folder(plot, "a --plot file")
     check_writable(plot.parent, "--plot a file in a folder")
+    check_plot_format(plot)
+
+
+def check_plot_format(plot: Path) -> None:
+    """`.pgf` is written by running LaTeX (`pgf.texsystem`, xelatex by default): without it,
+    the sweep would find out only once it had been timed, in a traceback."""
+    import shutil
+
+    from matplotlib import rcParams
+
+    tex = rcParams["pgf.texsystem"]
+    if plot.suffix.lower() == ".pgf" and shutil.which(tex) is None:
+        raise UserError(
+            f"{str(plot)!r}: a .pgf figure needs {tex}, which this machine lacks; install it or "
+            "end the file in .png, .pdf or .svg",
+            key="--plot",
+        )
 
 
 def print_table(rows: list[dict]) -> None:
@@ -150,8 +176,10 @@ def print_table(rows: list[dict]) -> None:
     its site hooks: scoring, routing, buffers) as a share of the first recipe's latency."""
     base = rows[0]["latency_ms"]["total"]
     base_flops = rows[0]["gflops"]["total"]
+    # As wide as the longest name: cut to 28, a sweep's `...-tokens-100%` read `...-tokens-10`.
+    width = max(28, *(len(r["name"]) for r in rows))
     head = (
-        f"{'recipe':<28} {'strategy':<10} {'tkr':>5} {'mkr':>5} {'qkeep':>5} "
+        f"{'recipe':<{width}} {'strategy':<10} {'tkr':>5} {'mkr':>5} {'qkeep':>5} "
         f"{'backbone':>9} {'decoder':>8} {'total ms':>9} {'speed-up':>8} {'GFLOPs':>8} "
         f"{'FLOP x':>7} {'wall/FLOP':>9} {'hooks %':>7} {'buffer MB':>9} {'peak MB':>8}"
     )
@@ -160,7 +188,7 @@ def print_table(rows: list[dict]) -> None:
         lat = r["latency_ms"]
         speed, flop_speed = base / lat["total"], base_flops / r["gflops"]["total"]
         print(
-            f"{r['name'][:28]:<28} {r['strategy']:<10} {r['tkr']:>5.2f} {r['mkr']:>5.2f} "
+            f"{r['name']:<{width}} {r['strategy']:<10} {r['tkr']:>5.2f} {r['mkr']:>5.2f} "
             f"{r['query_keep']:>5.2f} {lat['backbone']:>9.1f} {lat['decoder']:>8.1f} "
             f"{lat['total']:>9.1f} {speed:>7.2f}x {r['gflops']['total']:>8.1f} "
             f"{flop_speed:>6.2f}x {speed / flop_speed:>9.2f} {lat['strategy'] / base:>7.1%} "
