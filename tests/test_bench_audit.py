@@ -287,13 +287,14 @@ def test_a_checkpoint_that_does_not_fit_one_recipe_names_that_recipe(cli, tmp_pa
 
 def test_token_sweep_rows_sensitivities_and_plot(cli, tmp_path: Path) -> None:
     plot = tmp_path / "sweep.png"
-    code, out, _ = cli(
+    code, out, err = cli(
         "bench", str(MICRO), "--sweep", "tokens", "--repeats", "1", "--warmup", "0", "--json",
         "--plot", str(plot),
     )  # fmt: skip
     assert code == 0
-    lines = out.splitlines()
-    rows = [json.loads(line) for line in lines[:3]]
+    # stdout holds the JSON lines alone; the sensitivities and the plot's path go to stderr.
+    rows = [json.loads(line) for line in out.splitlines()]
+    said = [line for line in err.splitlines() if line.startswith(("sensitivity", "plot:"))]
     assert [r["name"] for r in rows] == [f"micro-tokens-{p}%" for p in (100, 50, 10)]
     # Thinned before block 0, dropped: floor(level * 48) of 48 tokens in both blocks.
     assert [r["mkr"] for r in rows] == [1.0, 0.5, round(4 / 48, 4)]
@@ -301,10 +302,10 @@ def test_token_sweep_rows_sensitivities_and_plot(cli, tmp_path: Path) -> None:
     backbone = [r["gflops"]["backbone"] for r in rows]
     assert backbone[0] > backbone[1] > backbone[2]
     assert [r["gflops"]["decoder"] for r in rows] == [rows[0]["gflops"]["decoder"]] * 3
-    assert [line.split(":")[0] for line in lines[3:6]] == [
+    assert [line.split(":")[0] for line in said[:3]] == [
         f"sensitivity of {part} latency to tokens" for part in ("backbone", "decoder", "total")
     ]
-    assert lines[6] == f"plot: {plot}"
+    assert said[3:] == [f"plot: {plot}"]
     assert plot.read_bytes().startswith(b"\x89PNG")
 
 
