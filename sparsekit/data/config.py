@@ -69,7 +69,8 @@ class DataConfig:
         train_split: scene names for training in a nuScenes dataset ("" = every scene not in
             val_split); a comma-separated list.
         val_split: scene names for validation in a nuScenes dataset ("" = a synthetic export's
-            val scenes, v1.0-mini's mini_val, or else the last 20% by name).
+            val scenes, else the devkit's official `val` scenes (v1.0-mini's `mini_val` on the
+            mini), or else the last 20% by name); comma-separated, blanks around names ignored.
         order: training sample order: "stream" (each batch slot walks consecutive frames of a
             scene, for temporal training) or "shuffle" (independent frames).
         clip_frames: with order "stream", cut every scene into clips of this many consecutive

@@ -251,7 +251,12 @@ class Tables:
     def _load(self, name: str) -> list[dict[str, Any]]:
         path = self.folder / f"{name}.json"
         if not path.exists():
-            raise UserError("missing nuScenes table", file=str(path), key=name)
+            raise UserError(
+                "missing nuScenes table; a dataset version's folder holds a JSON file per "
+                f"table, and the reader needs {', '.join(f'{n}.json' for n in REQUIRED)}",
+                file=str(path),
+                key=name,
+            )
         try:
             text = path.read_text(encoding="utf-8")
         except UnicodeDecodeError as err:
@@ -937,24 +942,28 @@ def _warn_fallback_split(root: str, val: int, scenes: int) -> None:
     )
 
 
+def _listed_scenes(setting: str) -> list[str]:
+    """The scene names of a split setting (`data.train_split`, `data.val_split`): comma-separated,
+    each stripped of surrounding blanks; a setting of blanks and commas lists none."""
+    return [n.strip() for n in setting.split(",") if n.strip()]
+
+
 def split_scene_names(names: list[str], cfg: DataConfig, split: str) -> list[str]:
     """Scene names of a split: the configured lists, the synthetic export's own split,
     nuScenes' official val scenes among them (v1.0-mini's mini_val on the mini), or else the
     last 20% (by name, with a warning) for validation; training takes the rest."""
-    listed = [
-        n.strip() for n in (cfg.train_split if split == "train" else cfg.val_split).split(",")
-    ]
-    listed = [n for n in listed if n]
+    configured = _listed_scenes(cfg.val_split)
+    listed = _listed_scenes(cfg.train_split) if split == "train" else configured
     if listed:
         return listed
     val = [n for n in names if n.startswith(VAL_PREFIX)]
-    if not val and not cfg.val_split:
+    if not val and not configured:
         val = official_val_scenes(names)
-    if not val and not cfg.val_split:
+    if not val and not configured:
         ordered = sorted(names)
         val = ordered[len(ordered) - max(1, len(ordered) // 5) :]
         _warn_fallback_split(str(cfg.nuscenes_root), len(val), len(ordered))
-    other = [n for n in cfg.val_split.split(",") if n.strip()] or val
+    other = configured or val
     return val if split == "val" else [n for n in names if n not in set(other)]
 
 
@@ -971,7 +980,7 @@ def nuscenes_split(cfg: DataConfig, split: str) -> list[SceneRecord]:
     for side in (split, other):
         # Both lists: a misspelt name in the other one would silently move its scene here.
         setting = f"data.{side}_split"
-        listed = [n.strip() for n in getattr(cfg, f"{side}_split").split(",") if n.strip()]
+        listed = _listed_scenes(getattr(cfg, f"{side}_split"))
         unknown = [n for n in listed if n not in known]
         if unknown:
             raise RecipeKeyError(
