@@ -4,6 +4,7 @@ reactivates, like SToRe3D's Figure 1."""
 from __future__ import annotations
 
 import argparse
+import re
 from pathlib import Path
 
 from sparsekit.commands.writable import check_writable
@@ -12,13 +13,45 @@ from sparsekit.errors import UserError, check_out_folder
 # An upscaled view wider than this is a mistake (a page holds six of them, in memory at once).
 MAX_VIEW_WIDTH = 4096
 
+# The pictures' names (`sparsekit.viz.figures`): a backbone stage's page, or the BEV.
+PAGE = re.compile(r"^tokens_stage\d+_backbone\.\d+\.png$")
+BEV = "bev.png"
+
+
+def check_picture_paths(out: Path) -> None:
+    """No folder stands where a picture goes: refused before any work, as the pictures are
+    written one by one and a folder met midway would leave some of them written."""
+    if not out.is_dir():
+        return
+    for path in sorted(out.iterdir()):
+        if (PAGE.match(path.name) or path.name == BEV) and path.is_dir():
+            raise UserError(
+                "is a folder where viz writes a picture; move it away, or give a new --out",
+                file=str(path),
+            )
+
+
+def remove_earlier_pages(out: Path, written: list[Path]) -> list[Path]:
+    """Delete the stage pages of an earlier viz in `out` that this one did not write (a run
+    with other stages): left beside the new ones, they would read as this sample's."""
+    keep = {p.name for p in written}
+    stale = [p for p in sorted(out.iterdir()) if PAGE.match(p.name) and p.name not in keep]
+    for path in stale:
+        path.unlink(missing_ok=True)
+    return stale
+
 
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("run_dir", metavar="RUN_DIR", type=Path, help="a `sparsekit train` folder")
     parser.add_argument(
         "--sample", required=True, type=int, help="position in the validation split (0-based)"
     )
-    parser.add_argument("--out", required=True, type=Path, help="folder for the PNGs")
+    parser.add_argument(
+        "--out",
+        required=True,
+        type=Path,
+        help="folder for the PNGs (an earlier viz's pages there are replaced)",
+    )
     parser.add_argument(
         "--score", type=float, default=0.3, help="draw predicted boxes at or above this score"
     )
@@ -45,6 +78,7 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"{args.score} is not a score; use one in [0, 1], e.g. 0.3", key="--score")
     check_out_folder(args.out)
     check_writable(args.out)
+    check_picture_paths(args.out)
     recipe, checkpoint = open_run(args.run_dir)
     width = recipe.model.image_size[1]
     if args.scale * width > MAX_VIEW_WIDTH:
@@ -63,4 +97,6 @@ def run(args: argparse.Namespace) -> int:
         # files, as --out may be a run folder whose training is writing a checkpoint.
         remove_stale_temps(args.out, path.name)
         print(f"wrote {path}")
+    for path in remove_earlier_pages(args.out, paths):
+        print(f"removed {path} (an earlier viz's page)")
     return 0

@@ -109,7 +109,10 @@ def camera_page(
         for c, v in enumerate(row):
             y, x = HEADER + r * (h + GAP), c * (w + GAP)
             page[y : y + h, x : x + w] = views[v]
-    cv2.putText(page, title, (6, 18), _FONT, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+    # Narrowed to the page where it is wider (small views, --scale 1): cut, it would lose the
+    # stage and its shares, which come last.
+    size = min(0.5, 0.5 * (width - 12) / max(1, cv2.getTextSize(title, _FONT, 0.5, 1)[0][0]))
+    cv2.putText(page, title, (6, 18), _FONT, size, (0, 0, 0), 1, cv2.LINE_AA)
     _legend(page, 6, 40, cats)
     return page
 
