@@ -700,6 +700,26 @@ def test_a_checkpoint_of_another_configuration_of_the_strategy_is_refused(cli, t
     assert "use the recipe it was trained with" in line and not out.exists()
 
 
+def test_another_detectors_dense_checkpoint_under_a_learned_strategy_is_one_error_line(
+    tmp_path, cli
+):
+    """Before, the warning that it holds no strategy weights came first: two lines, the one
+    that matters second."""
+    wide = micro_weights(tmp_path, "wide", "model.vit.dim=64")
+    import warnings
+
+    sets = [a for s in STORE3D for a in ("--set", s)]
+    with warnings.catch_warnings(record=True) as said:
+        warnings.simplefilter("always")
+        code, _, err = cli(
+            "eval", str(MICRO), *sets, "--checkpoint", str(wide), "--out", str(tmp_path / "e")
+        )
+    assert [str(w.message) for w in said] == []
+    line = one_error_line(err)
+    assert code == 2 and line.startswith(f"error: {wide}: ")
+    assert "differs from the model's" in line
+
+
 def test_a_dense_checkpoint_under_a_learned_strategy_is_a_warning(tmp_path):
     from sparsekit.recipe import load_recipe
     from sparsekit.train.build import build_detector, load_weights

@@ -181,8 +181,9 @@ def load_weights(detector: Detector, path: Path, *, trained: bool = False) -> se
     """
     state = read_checkpoint(path)["model"]
     own = detector.state_dict()
-    if trained:
-        check_strategy_weights(detector, set(state), set(own), path)
+    # The strategy's own mismatch first (its message names the recipe to use); its warning last,
+    # once the detector's keys fit: another architecture's checkpoint is then one error line.
+    untrained = trained and strategy_weights_absent(detector, set(state), set(own), path)
     for key, value in state.items():
         if key in own and tuple(own[key].shape) != tuple(value.shape):
             raise UserError(
@@ -210,16 +211,25 @@ def load_weights(detector: Detector, path: Path, *, trained: bool = False) -> se
             file=str(path),
             key=first,
         )
+    if untrained:
+        name = getattr(detector.strategy.config, "name", type(detector.strategy).__name__)
+        count = sum(1 for k in own if k.startswith("strategy."))
+        warnings.warn(
+            f"{path}: no weights for the {name!r} strategy's {count} tensors (a checkpoint "
+            "of a dense run, or of another strategy); its scorers run untrained",
+            stacklevel=2,
+        )
     fresh = [k for k in result.missing_keys if k.startswith("strategy.")]
     if fresh:
         log.info("%s: %d strategy parameters start fresh", path, len(fresh))
     return set(state) & set(own)
 
 
-def check_strategy_weights(detector: Detector, saved: set[str], own: set[str], path: Path) -> None:
-    """A checkpoint used as trained holds every strategy weight of the recipe's strategy, or
-    none of them (a warning: a dense run's checkpoint, or another strategy's, under a learned
-    strategy); some but not all is another configuration of the strategy, an error."""
+def strategy_weights_absent(detector: Detector, saved: set[str], own: set[str], path: Path) -> bool:
+    """Whether a checkpoint used as trained holds none of the recipe's strategy weights (a
+    dense run's checkpoint, or another strategy's, under a learned strategy: `load_weights`
+    warns). It holds all of them, or none: some but not all is another configuration of the
+    strategy, an error."""
     name = getattr(detector.strategy.config, "name", type(detector.strategy).__name__)
     mine = sorted(k for k in own if k.startswith("strategy."))
     lacking = [k for k in mine if k not in saved]
@@ -231,9 +241,4 @@ def check_strategy_weights(detector: Detector, saved: set[str], own: set[str], p
             file=str(path),
             key=lacking[0],
         )
-    if lacking:
-        warnings.warn(
-            f"{path}: no weights for the {name!r} strategy's {len(mine)} tensors (a checkpoint "
-            "of a dense run, or of another strategy); its scorers run untrained",
-            stacklevel=2,
-        )
+    return bool(lacking)
