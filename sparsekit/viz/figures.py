@@ -67,8 +67,11 @@ def write_figures(
     batch = sample.batch
     gt = batch["boxes"][0].numpy()
     relevant = sample_relevance(gt, batch["future"][0].numpy(), batch["ego_future"][0].numpy())
+    strategy = sample.recipe.strategy
+    # A dense run's tkr is a value it never applies (every item is kept): not shown.
+    kept = "" if strategy.name == "dense" else f", tkr {strategy.tkr:g}"
     heading = (
-        f"{sample.recipe.name} ({sample.recipe.strategy.name}, tkr {sample.recipe.strategy.tkr:g})"
+        f"{sample.recipe.name} ({strategy.name}{kept})"
         f" - sample {sample.index}: {batch['scene'][0]} frame {int(batch['frame'][0])}"
     )
     paths = write_token_pages(sample, out, gt, relevant, heading, scale)
@@ -159,7 +162,7 @@ def write_query_bev(
         ego_size=EGO_SIZE,
     )  # fmt: skip
     title = (
-        f"{heading}\n{len(pred)} predictions with score >= {score:g}, "
+        f"{heading}\n{len(pred)} prediction{'s' * (len(pred) != 1)} with score >= {score:g}, "
         f"{int(relevant.sum())} of {len(gt)} agents relevant"
     )
     write_bev(path, panels, scene, title)

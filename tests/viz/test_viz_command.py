@@ -98,3 +98,29 @@ def test_last_pt_is_used_when_there_is_no_final_pt(run_dir, tmp_path):
     (tmp_path / "recipe.toml").write_text((run_dir / "recipe.toml").read_text())
     (tmp_path / "last.pt").write_bytes((run_dir / "final.pt").read_bytes())
     assert open_run(tmp_path)[1] == tmp_path / "last.pt"
+
+
+def test_a_dense_runs_titles_name_no_keep_ratio_and_count_predictions_in_words(
+    tmp_path, cli, monkeypatch
+):
+    import sparsekit.viz.figures as figures
+    from sparsekit.recipe import load_recipe
+    from sparsekit.train.build import build_detector
+
+    run = micro_run(tmp_path, name="viz-dense")
+    recipe = load_recipe(tmp_path / "source.toml", ['strategy.name="dense"'])
+    recipe.write(run / "recipe.toml")
+    torch.save(build_detector(recipe).state_dict(), run / "final.pt")
+    titles = []
+    real = figures.write_bev
+
+    def write_bev(path, panels, scene, title):
+        titles.append(title)
+        return real(path, panels, scene, title)
+
+    monkeypatch.setattr(figures, "write_bev", write_bev)
+    code, _, _ = cli("viz", str(run), "--sample", "0", "--out", str(tmp_path / "v"), "--score", "1")
+    assert code == 0
+    heading, counts = titles[0].split("\n")
+    assert heading.startswith("viz-dense (dense) - sample 0: ")
+    assert counts.startswith("0 predictions with score >= 1, ")
