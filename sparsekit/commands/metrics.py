@@ -52,7 +52,7 @@ def run(args: argparse.Namespace) -> int:
     radius = RelevantArea().radius if args.ra_radius is None else args.ra_radius
     if not 0 < radius < math.inf:
         raise UserError(
-            f"{radius} is not a radius; use a positive number of metres, e.g. 20",
+            f"{radius} is not a radius; use a positive, finite number of metres, e.g. 20",
             key="--ra-radius",
         )
     if args.ra_radius is not None and not args.nuscenes_r:

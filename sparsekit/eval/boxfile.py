@@ -349,7 +349,9 @@ def _read_boxes(name: str, results: Mapping[str, Any], predictions: bool) -> Box
         "must be a count of points (an integer >= 0) or -1 for unknown",
     )
     ego = _optional_column(flat, "ego_translation", 3, fail)
-    flags = [b.get("relevant") for b in flat]
+    # Relevance is the ground truth's (nuScenes-R labels); a prediction's own key is never
+    # read, as the devkit reads no key it does not know.
+    flags = [None if predictions else b.get("relevant") for b in flat]
     relevant = np.full(len(flat), -1, dtype=np.int8)
     if flags.count(None) < len(flags):
         for i, v in enumerate(flags):

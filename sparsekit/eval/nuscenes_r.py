@@ -1,9 +1,10 @@
 """nuScenes-R: the detection metrics restricted to a relevant area (RA) or to relevant motion (RM).
 
 RA (`mAP_RA`, `NDS_RA`): the standard metrics over the boxes, ground truth and predictions
-alike, whose centre lies within `RelevantArea.radius` of the ego in the ground plane (the
-devkit's `ego_dist`, which for a level ego is the distance in the ego frame; the area needs
-ego positions, see `filters`). The default radius,
+alike, whose centre is closer than `RelevantArea.radius` to the ego in the ground plane (the
+devkit's `ego_dist`, which for a level ego is the distance in the ego frame; a box at exactly
+the radius is outside, as at the class ranges' `ego_dist < range`; the area needs ego
+positions, see `filters`). The default radius,
 20 m, is about how far the ego travels in the 5-s relevance horizon at nuScenes' urban speeds
 (~4 m/s), so RA approximates the region where relevant agents live without using the future.
 Boxes are cut before matching, so a prediction inside the area whose object is just outside
@@ -49,7 +50,7 @@ from sparsekit.eval.filters import EvalPair, ego_distance
 
 @dataclass(frozen=True)
 class RelevantArea:
-    """The fixed area of the RA metrics: a disc of `radius` metres around the ego (BEV)."""
+    """The fixed area of the RA metrics: the open disc of `radius` metres around the ego (BEV)."""
 
     radius: float = 20.0
 
