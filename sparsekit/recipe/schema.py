@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import hashlib
 import os
 import re
 import tempfile
@@ -333,16 +334,32 @@ def refused_write(err: OSError, path: Path | None = None) -> UserError | None:
     )
 
 
+# A file name may have 255 bytes, and the temporary one adds 14 (`.`, `.XXXXXXXX.tmp`): a target
+# name longer than this is shortened in it, with a hash of the whole name to tell targets apart.
+TEMP_STEM_MAX = 200
+
+
+def temp_stem(name: str) -> str:
+    """What the temporary files of the target `name` are named after (`atomic_target`)."""
+    if len(name.encode()) <= TEMP_STEM_MAX:
+        return name
+    digest = hashlib.sha1(name.encode()).hexdigest()[:8]
+    return name.encode()[: TEMP_STEM_MAX - 9].decode(errors="ignore") + "~" + digest
+
+
 @contextmanager
 def atomic_target(path: Path) -> Iterator[Path]:
     """A temporary path beside `path` to write to; renamed over `path` when the block ends, so
-    readers see the old or the new file, never a half. Named `.NAME.XXXXXXXX.tmp`, which
-    `train.checkpoint.remove_stale_temps` sweeps after a kill; the file gets the umask's
-    permissions, not mkstemp's 0600. An OSError of a write the disk refuses (full, read-only)
-    is raised marked with `target = path`, which `refused_write` names."""
+    readers see the old or the new file, never a half. Named `.NAME.XXXXXXXX.tmp` (a long NAME
+    shortened: `temp_stem`), which `train.checkpoint.remove_stale_temps` sweeps after a kill;
+    the file gets the umask's permissions, not mkstemp's 0600. An OSError of a write the disk
+    refuses (full, read-only) is raised marked with `target = path`, which `refused_write`
+    names."""
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+        fd, tmp = tempfile.mkstemp(
+            dir=path.parent, prefix=f".{temp_stem(path.name)}.", suffix=".tmp"
+        )
     except OSError as err:
         if err.errno in WRITE_REFUSED:
             err.target = path  # type: ignore[attr-defined]

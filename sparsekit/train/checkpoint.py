@@ -11,7 +11,7 @@ from typing import Any, cast
 import numpy as np
 import torch
 
-from sparsekit.recipe.schema import atomic_target
+from sparsekit.recipe.schema import atomic_target, temp_stem
 
 
 def save_checkpoint(path: Path, payload: dict[str, Any]) -> None:
@@ -37,7 +37,9 @@ def remove_stale_temps(folder: Path, name: str | None = None, min_age_s: float =
     if not folder.is_dir():
         return []
     pattern = (
-        STALE_TEMP if name is None else re.compile(rf"^\.{re.escape(name)}\.[a-z0-9_]{{8}}\.tmp$")
+        STALE_TEMP
+        if name is None
+        else re.compile(rf"^\.{re.escape(temp_stem(name))}\.[a-z0-9_]{{8}}\.tmp$")
     )
     now = time.time()
     stale = []

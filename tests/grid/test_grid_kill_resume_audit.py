@@ -198,3 +198,24 @@ def test_atomic_writes_give_files_the_umask_s_permissions_not_mkstemp_s(tmp_path
         os.umask(old)
     modes = {p.name: stat.S_IMODE(p.stat().st_mode) for p in tmp_path.iterdir()}
     assert modes == {"a.toml": 0o644, "b.pt": 0o644, "c.txt": 0o644}
+
+
+def test_an_atomic_write_of_the_longest_name_a_folder_takes_is_swept_as_its_own(tmp_path):
+    """A file name may have 255 bytes; the temporary one had added 14 to it, so a name of 242
+    or more failed to write ('File name too long'). Two such names sharing their first 200
+    characters keep their temporary files apart."""
+    from sparsekit.recipe import atomic_write_text
+    from sparsekit.recipe.schema import atomic_target
+
+    long_a, long_b = "a" * 250 + ".png", "a" * 250 + ".svg"
+    atomic_write_text(tmp_path / long_a, "x")
+    assert (tmp_path / long_a).read_text() == "x"
+    with atomic_target(tmp_path / long_a) as tmp_a, atomic_target(tmp_path / long_b) as tmp_b:
+        tmp_a.write_text("a")
+        tmp_b.write_text("b")
+        assert len(tmp_a.name) <= 255 and tmp_a.name != tmp_b.name
+        # As a kill leaves them: only the target named loses its temporary file.
+        assert remove_stale_temps(tmp_path, name=long_b) == [tmp_b]
+        assert tmp_a.exists()
+        tmp_b.write_text("b")  # for the rename at the block's end
+    assert (tmp_path / long_a).read_text() == "a" and (tmp_path / long_b).read_text() == "b"
