@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 from pathlib import Path
 
 from sparsekit.commands.check import add_set_option
@@ -35,7 +36,8 @@ def run(args: argparse.Namespace) -> int:
     check_out(args.out, args.resume)
     check_not_overwritten(Path(args.recipe), args.out, args.resume)
     final = train(recipe, args.out, resume=args.resume)
-    print(f"trained {recipe.name} (strategy {recipe.strategy.name}): {final}")
+    if os.environ.get("RANK", "0") == "0":  # under torchrun, once for the run
+        print(f"trained {recipe.name} (strategy {recipe.strategy.name}): {final}")
     return 0
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 import torch.distributed as dist
@@ -41,10 +42,45 @@ def close_world(world: World) -> None:
         dist.destroy_process_group()
 
 
-def all_mean(value: torch.Tensor, world: World) -> torch.Tensor:
-    """The mean of a scalar over all processes (itself when alone)."""
+def any_rank(flag: bool, world: World, device: torch.device) -> bool:
+    """Whether `flag` holds on some process (itself when alone): a decision every process must
+    take alike, such as a stop on a clock each of them reads for itself."""
     if world.size == 1:
-        return value
-    out = value.detach().clone()
-    dist.all_reduce(out)
-    return out / world.size
+        return flag
+    out = torch.tensor(float(flag), device=device)
+    dist.all_reduce(out, op=dist.ReduceOp.MAX)
+    return bool(out)
+
+
+def mean_over_ranks(values: dict[str, float], world: World) -> dict[str, float]:
+    """Each value's mean over the processes that have it (a term a process's batch did not make
+    is left out of its mean), in the order the main process has them; `values` when alone."""
+    if world.size == 1:
+        return values
+    every: list[dict[str, float]] = [{} for _ in range(world.size)]
+    dist.all_gather_object(every, values)
+    keys = dict.fromkeys(k for one in every for k in one)
+    return {
+        k: sum(one[k] for one in every if k in one) / sum(k in one for one in every) for k in keys
+    }
+
+
+def gather_on_main(value: Any, world: World) -> list[Any] | None:
+    """Every process's `value`, in rank order, on the main process (its tensors on the CPU);
+    None on the others, `[value]` when alone. Every process must call it."""
+    if world.size == 1:
+        return [value]
+    every: list[Any] | None = [None] * world.size if world.main else None
+    dist.gather_object(_on_cpu(value), every, dst=0)
+    return every
+
+
+def _on_cpu(value: Any) -> Any:
+    """`value` with every tensor in it (through dicts, lists and tuples) on the CPU."""
+    if isinstance(value, torch.Tensor):
+        return value.cpu()
+    if isinstance(value, dict):
+        return {k: _on_cpu(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return type(value)(_on_cpu(v) for v in value)
+    return value

@@ -30,7 +30,14 @@ from sparsekit.train.checkpoint import (
     rng_state,
     save_checkpoint,
 )
-from sparsekit.train.distributed import World, all_mean, close_world, init_world
+from sparsekit.train.distributed import (
+    World,
+    any_rank,
+    close_world,
+    gather_on_main,
+    init_world,
+    mean_over_ranks,
+)
 from sparsekit.train.lock import hold_folder
 from sparsekit.train.same_run import check_same_checkpoint_run, check_same_run
 
@@ -187,15 +194,22 @@ class Trainer:
         return teacher
 
     def state(self) -> dict[str, Any]:
-        """Everything a resume needs to continue exactly where this run is."""
+        """Everything a resume needs to continue exactly where this run is (every process
+        calls it: under torchrun, `ranks` holds each process's own random generators and
+        memory, which differ from the main process's)."""
+        own = {
+            "rng": rng_state(self.device),
+            "generator": self.generator.get_state(),
+            "memory": self.model.memory.state_dict(),
+        }
+        ranks = gather_on_main(own, self.world) if self.world.size > 1 else None
         return {
             "model": self.model.state_dict(),
             "optimizer": self.optimizer.state_dict(),
             "scheduler": self.scheduler.state_dict(),
             "position": vars(self.position).copy(),
-            "rng": rng_state(self.device),
-            "generator": self.generator.get_state(),
-            "memory": self.model.memory.state_dict(),
+            **own,
+            **({"ranks": ranks} if ranks is not None else {}),
             "recipe": self.recipe.to_toml(),
         }
 
@@ -224,9 +238,15 @@ class Trainer:
                 raise ValueError("the optimizer state holds NaN")
             self.scheduler.load_state_dict(data["scheduler"])
             self.position = Position(**data["position"])
-            restore_rng_state(data["rng"], self.device)
-            self.generator.set_state(data["generator"])
-            self.model.memory.load_state_dict(data["memory"])
+            # This process's own generators and memory, where the run had as many processes
+            # (else the main process's: the data is sharded anew anyway).
+            ranks = data.get("ranks")
+            own = data
+            if isinstance(ranks, list) and len(ranks) == self.world.size > 1:
+                own = ranks[self.world.rank]
+            restore_rng_state(own["rng"], self.device)
+            self.generator.set_state(own["generator"])
+            self.model.memory.load_state_dict(own["memory"])
         except (KeyError, TypeError, ValueError, RuntimeError, IndexError) as err:
             raise UserError(
                 f"holds a training state this run cannot continue ({type(err).__name__}: "
@@ -296,14 +316,13 @@ class Trainer:
             key="weights",
         )
 
-    def loss_diverged(self, losses: dict[str, torch.Tensor]) -> TrainingDiverged:
-        """The error for a loss that is not finite, naming the first term that is not. At step
-        0 no update has been made yet, so no learning rate is to blame: a loss weight so large
-        that the weighted term overflows float32 (`model.loss.cls_weight = 1e300`) is."""
-        bad = next(
-            (k for k, v in losses.items() if k != "loss" and not torch.isfinite(v).all()), None
-        )
-        term = f" (its term {bad} is {losses[bad].item()})" if bad is not None else ""
+    def loss_diverged(self, losses: dict[str, float]) -> TrainingDiverged:
+        """The error for a loss (the mean over the processes) that is not finite, naming the
+        first term that is not. At step 0 no update has been made yet, so no learning rate is
+        to blame: a loss weight so large that the weighted term overflows float32
+        (`model.loss.cls_weight = 1e300`) is."""
+        bad = next((k for k, v in losses.items() if k != "loss" and not math.isfinite(v)), None)
+        term = f" (its term {bad} is {losses[bad]})" if bad is not None else ""
         why, remedy = "", "lower train.lr or enable train.grad_clip"
         if self.position.step == 0:
             why = ", before any update (so not from train.lr)"
@@ -313,7 +332,7 @@ class Trainer:
                 "values in the data that are not finite"
             )
         return TrainingDiverged(
-            f"loss is {losses['loss'].item()} at step {self.position.step}{term}{why}; "
+            f"loss is {losses['loss']} at step {self.position.step}{term}{why}; "
             f"{self.kept()}; {remedy}",
             file=str(self.out),
             key="loss",
@@ -354,21 +373,22 @@ class Trainer:
             if not self.weights_finite():
                 raise self.weights_diverged() from None
             raise
-        loss = losses["loss"]
-        if not torch.isfinite(all_mean(loss, self.world)):
-            raise self.loss_diverged(losses)
+        record = {k: float(v.detach()) for k, v in losses.items()}
+        record["keep_tokens"] = out.state.mean_fraction("backbone")
+        record["keep_queries"] = out.state.mean_fraction("decoder")
+        # The mean over the processes: what is logged, and a NaN on one process stops them all.
+        record = mean_over_ranks(record, self.world)
+        if not math.isfinite(record["loss"]):
+            raise self.loss_diverged(record)
         self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
+        losses["loss"].backward()
         # The norm before clipping, logged either way (max_norm inf only measures it).
         limit = cfg.grad_clip if cfg.grad_clip > 0 else math.inf
         grad_norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), limit)
         self.update_lr = self.scheduler.get_last_lr()[0]
         self.optimizer.step()
         self.scheduler.step()
-        record = {k: float(v.detach()) for k, v in losses.items()}
-        record["grad_norm"] = float(grad_norm)
-        record["keep_tokens"] = out.state.mean_fraction("backbone")
-        record["keep_queries"] = out.state.mean_fraction("decoder")
+        record["grad_norm"] = float(grad_norm)  # of the gradients DDP averaged: every process's
         return record
 
     def stream(self) -> Iterator[dict[str, Any]]:
@@ -420,7 +440,8 @@ class Trainer:
                     }
                 )
             out_of_time = bool(cfg.max_minutes) and time.monotonic() - start > 60 * cfg.max_minutes
-            if out_of_time:
+            # Each process reads its own clock: one out of time stops them all at this step.
+            if cfg.max_minutes and any_rank(out_of_time, self.world, self.device):
                 break
             if self.position.step % cfg.checkpoint_every == 0:
                 self.save()
