@@ -1,5 +1,5 @@
-"""Shared fixtures: running the `sparsekit` command line in-process and as a real process, and
-torch's thread count restored after every test."""
+"""Shared fixtures: running the `sparsekit` command line in-process and as a real process,
+torch's thread count restored after every test, and a random-routing micro recipe."""
 
 from __future__ import annotations
 
@@ -59,3 +59,15 @@ def cli_process():
         )
 
     return run
+
+
+@pytest.fixture
+def random_recipe(tmp_path: Path) -> Path:
+    """The grid tests' micro recipe with random routing to half the tokens before block 1."""
+    micro = ROOT / "tests" / "grid" / "micro.toml"
+    path = tmp_path / "random.toml"
+    path.write_text(
+        f'base = "{micro.as_posix()}"\nname = "micro-random"\n\n'
+        '[strategy]\nname = "random"\ntkr = 0.5\n\n[strategy.tokens]\nlayers = [1]\n'
+    )
+    return path

@@ -25,17 +25,6 @@ from sparsekit.recipe import load_recipe
 MICRO = Path(__file__).resolve().parent / "grid" / "micro.toml"
 
 
-@pytest.fixture
-def random_recipe(tmp_path: Path) -> Path:
-    """Random routing to half the tokens before block 1."""
-    path = tmp_path / "random.toml"
-    path.write_text(
-        f'base = "{MICRO.as_posix()}"\nname = "micro-random"\n\n'
-        '[strategy]\nname = "random"\ntkr = 0.5\n\n[strategy.tokens]\nlayers = [1]\n'
-    )
-    return path
-
-
 # --- the device -------------------------------------------------------------------------------
 
 

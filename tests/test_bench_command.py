@@ -18,16 +18,6 @@ from sparsekit.sparsity.strategy import Strategy, StrategyConfig
 MICRO = Path(__file__).resolve().parent / "grid" / "micro.toml"
 
 
-@pytest.fixture
-def random_recipe(tmp_path: Path) -> Path:
-    path = tmp_path / "random.toml"
-    path.write_text(
-        f'base = "{MICRO.as_posix()}"\nname = "micro-random"\n\n'
-        '[strategy]\nname = "random"\ntkr = 0.5\n\n[strategy.tokens]\nlayers = [1]\n'
-    )
-    return path
-
-
 def test_bench_json_rows_in_the_order_given(cli, random_recipe: Path, monkeypatch) -> None:
     monkeypatch.setattr(sys.stderr, "isatty", lambda: True, raising=False)  # a terminal
     code, out, err = cli(

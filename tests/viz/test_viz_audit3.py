@@ -19,11 +19,8 @@ import cv2
 import numpy as np
 import pytest
 import torch
-import viz_builders
 from viz_builders import micro_run as build_micro_run
 
-from sparsekit.recipe import load_recipe
-from sparsekit.train.build import build_detector
 from sparsekit.viz import capture, figures
 from sparsekit.viz.bev import BevPanel, BevScene, bev_figure
 from sparsekit.viz.cameras import camera_page, camera_view
@@ -48,17 +45,7 @@ def micro_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def strategy_run(root: Path, strategy: str) -> Path:
     """`root/run`: the micro run's recipe under another strategy, fresh weights (seed 0)."""
-    text = viz_builders.RECIPE.format(
-        base=viz_builders.BASE, cache=root / "cache", name=f"viz-{strategy}", frames=1
-    ).replace('name = "store3d"', f'name = "{strategy}"')
-    (root / "source.toml").write_text(text, encoding="utf-8")
-    recipe = load_recipe(root / "source.toml")
-    run = root / "run"
-    run.mkdir()
-    recipe.write(run / "recipe.toml")
-    torch.manual_seed(0)
-    torch.save(build_detector(recipe).state_dict(), run / "final.pt")
-    return run
+    return build_micro_run(root, f"viz-{strategy}", frames=1, strategy=strategy)
 
 
 # --- token cells, pixel by pixel --------------------------------------------------------------

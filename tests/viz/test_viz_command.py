@@ -104,13 +104,8 @@ def test_a_dense_runs_titles_name_no_keep_ratio_and_count_predictions_in_words(
     tmp_path, cli, monkeypatch
 ):
     import sparsekit.viz.figures as figures
-    from sparsekit.recipe import load_recipe
-    from sparsekit.train.build import build_detector
 
-    run = micro_run(tmp_path, name="viz-dense")
-    recipe = load_recipe(tmp_path / "source.toml", ['strategy.name="dense"'])
-    recipe.write(run / "recipe.toml")
-    torch.save(build_detector(recipe).state_dict(), run / "final.pt")
+    run = micro_run(tmp_path, name="viz-dense", strategy="dense")
     titles = []
     real = figures.write_bev
 

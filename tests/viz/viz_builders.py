@@ -67,10 +67,14 @@ cache_dir = "{cache}"
 """
 
 
-def micro_run(root: Path, name: str = "viz-micro", frames: int = 2) -> Path:
-    """`root/run`: the resolved recipe and a `final.pt` of fresh weights (seed 0)."""
+def micro_run(
+    root: Path, name: str = "viz-micro", frames: int = 2, strategy: str = "store3d"
+) -> Path:
+    """`root/run`: the resolved recipe (under `strategy`) and a `final.pt` of fresh weights
+    (seed 0)."""
     source = root / "source.toml"
     text = RECIPE.format(base=BASE, cache=root / "cache", name=name, frames=frames)
+    text = text.replace('name = "store3d"', f'name = "{strategy}"')
     source.write_text(text, encoding="utf-8")
     recipe = load_recipe(source)
     run = root / "run"
