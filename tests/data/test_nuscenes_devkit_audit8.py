@@ -42,6 +42,7 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
+from nuscenes_reference import rotation_of
 from scipy.spatial.transform import Rotation
 
 from sparsekit.classes import DETECTION_CLASSES
@@ -93,18 +94,6 @@ CLASS_RANGE = dict.fromkeys(["car", "truck", "bus", "trailer", "construction_veh
 CLASS_RANGE |= dict.fromkeys(["pedestrian", "motorcycle", "bicycle"], 40)
 CLASS_RANGE |= dict.fromkeys(["traffic_cone", "barrier"], 30)
 META_KEYS = ("use_camera", "use_lidar", "use_radar", "use_map", "use_external")
-
-
-def rotation_of(q: list[float]) -> np.ndarray:
-    """The rotation matrix of a w-first quaternion (normalised), as pyquaternion's."""
-    w, x, y, z = np.asarray(q, dtype=float) / math.sqrt(sum(float(v) ** 2 for v in q))
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
 
 
 def quaternion_yaw(q: list[float]) -> float:

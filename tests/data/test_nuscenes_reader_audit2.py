@@ -24,7 +24,6 @@ eval/common/loaders.py); no sparsekit code computes an expectation:
 from __future__ import annotations
 
 import json
-import math
 import random
 import shutil
 from pathlib import Path
@@ -33,6 +32,7 @@ from typing import Any
 import numpy as np
 import pytest
 from malformed import TINY, one_error_line
+from nuscenes_reference import rotation_of
 
 from sparsekit.data.config import DataConfig
 from sparsekit.data.nuscenes_reader import (
@@ -70,18 +70,6 @@ def load(root: Path, table: str) -> list[dict[str, Any]]:
 
 def save(root: Path, table: str, rows: list[dict[str, Any]]) -> None:
     (root / VERSION / f"{table}.json").write_text(json.dumps(rows))
-
-
-def rotation_of(q: list[float]) -> np.ndarray:
-    """The rotation matrix of a w-first quaternion (normalised), as pyquaternion's."""
-    w, x, y, z = np.asarray(q, dtype=float) / math.sqrt(sum(float(v) ** 2 for v in q))
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
 
 
 def channels(root: Path) -> dict[str, str]:
