@@ -9,10 +9,12 @@ are renamed to timm's first (as timm's own `checkpoint_filter_fn` does).
 What changes on the way: separate q/k/v projections are packed into `qkv` (EVA-02 has no key
 bias; it loads as zero), SwiGLU's gate and value layers into `fc1`, layer-scale vectors are
 folded into the layers they scale, the absolute position table loses its class token and is
-resized bicubically to the model's `pos_grid`, and a patch kernel of another size is resampled
-so that it responds to a resized patch as the original did to the original (FlexiViT's
-pseudo-inverse resize). Classification parts (`cls_token`, `norm`, `fc_norm`, `head`) have no
-place in a backbone and are reported as unexpected.
+resized to the model's `pos_grid` as timm resizes it (bicubic, antialiased), and a patch kernel of
+another size is resampled so that it responds to a resized patch as the original did to the
+original (FlexiViT's pseudo-inverse resize, with timm's bicubic antialiased resize). RoPE's
+frequency tables (`rope.*`) are computed, not loaded: they are skipped, as timm skips them.
+Classification parts (`cls_token`, `norm`, `fc_norm`, `head`) have no place in a backbone and are
+reported as unexpected.
 """
 
 from __future__ import annotations
@@ -35,6 +37,7 @@ log = logging.getLogger(__name__)
 # BAAI's EVA-02 names -> timm's (the renames of timm's eva.py checkpoint filter).
 _EVA_RENAMES = (
     ("mlp.ffn_ln.", "mlp.norm."),
+    ("mlp.w12.", "mlp.fc1."),  # SwiGLU packed (no sub-LN), as timm's GluMlp
     ("mlp.w1.", "mlp.fc1_g."),
     ("mlp.w2.", "mlp.fc1_x."),
     ("mlp.w3.", "mlp.fc2."),
@@ -130,13 +133,16 @@ def _timm_name(key: str) -> str:
     return key
 
 
-def resize_patch_kernel(weight: Tensor, size: int) -> Tensor:
-    """Kernel `[C, c, p, p]` -> `[C, c, size, size]` whose response to a bilinearly resized patch
-    equals the original's to the original patch (FlexiViT, Beyer et al. 2023)."""
+def resize_patch_kernel(
+    weight: Tensor, size: int, mode: str = "bilinear", antialias: bool = False
+) -> Tensor:
+    """Kernel `[C, c, p, p]` -> `[C, c, size, size]` whose response to a patch resized by `mode`
+    (`F.interpolate`'s; timm's checkpoint filter: bicubic, antialiased) equals the original's to
+    the original patch (FlexiViT, Beyer et al. 2023)."""
     old = weight.shape[-1]
     basis = torch.eye(old * old, dtype=torch.float64).view(-1, 1, old, old)
     # resize(x) = A x for flattened patches: A is [size^2, old^2].
-    a = F.interpolate(basis, size=(size, size), mode="bilinear", align_corners=False)
+    a = F.interpolate(basis, size=(size, size), mode=mode, antialias=antialias)
     a = a.view(old * old, size * size).T
     flat = weight.to(torch.float64).reshape(-1, old * old).T  # [old^2, C * c]
     new = torch.linalg.pinv(a.T) @ flat  # solves A^T w_new = w_old
@@ -148,7 +154,9 @@ def resize_position_table(
 ) -> tuple[Tensor, tuple[int, int]]:
     """timm's `pos_embed` `[1, prefix + n, C]` -> `[1, rows * cols, C]` for `grid`, and the
     checkpoint's grid: `from_grid` if given, else `grid` when the count fits it, else square.
-    A class token (prefix 1) is dropped."""
+    A class token (prefix 1) is dropped; the grid is resized as timm's `resample_abs_pos_embed`
+    resizes it (bicubic, antialiased; torch's antialiased bicubic differs from the
+    plain one even when enlarging)."""
     n = table.shape[1]
     if from_grid is None and n - grid[0] * grid[1] in (0, 1):
         from_grid = grid
@@ -162,7 +170,7 @@ def resize_position_table(
         raise ValueError(f"pos_embed of {n} entries is not a {from_grid} grid plus a class token")
     patches = table[:, prefix:].reshape(1, *from_grid, -1).permute(0, 3, 1, 2)
     if tuple(from_grid) != tuple(grid):
-        patches = F.interpolate(patches.float(), size=grid, mode="bicubic", align_corners=False)
+        patches = F.interpolate(patches.float(), size=grid, mode="bicubic", antialias=True)
     return patches.flatten(2).transpose(1, 2).to(table.dtype), (from_grid[0], from_grid[1])
 
 
@@ -241,7 +249,7 @@ def load_eva02(
             )
         if w.shape[-1] != model.config.patch:
             report.resized.append(f"patch_embed.proj.weight {w.shape[-1]} -> {model.config.patch}")
-            w = resize_patch_kernel(w, model.config.patch)
+            w = resize_patch_kernel(w, model.config.patch, mode="bicubic", antialias=True)
         put("patch_embed.proj.weight", w, "patch_embed.proj.weight")
         put("patch_embed.proj.bias", take("patch_embed.proj.bias"), "patch_embed.proj.bias")
     if (table := take("pos_embed")) is not None:
@@ -266,7 +274,9 @@ def load_eva02(
         )
     model.load_state_dict(loaded, strict=False)
     report.missing = sorted(set(target) - set(loaded))
-    report.unexpected = sorted(set(source) - used)
+    # RoPE's tables (EVA-02's `rope.freqs_cos`, ViTDet's `rope_win.*`, `blocks.N.attn.rope.*`) are
+    # buffers computed from the grid, as ours are: skipped, as timm's filter skips them.
+    report.unexpected = sorted(k for k in set(source) - used if "rope" not in k)
     log.info("loaded %s: %d tensors; resized: %s", path, len(loaded), report.resized or "none")
     if report.missing:
         log.warning("%s: missing (left as initialised): %s", path, ", ".join(report.missing))

@@ -53,7 +53,10 @@ class ViTConfig:
         mlp: "gelu" (two layers) or "swiglu" (EVA-02: SiLU-gated, hidden `mlp_ratio * dim`).
         mlp_ratio: hidden width of the MLP over `dim` (EVA-02 uses 4 * 2 / 3 with SwiGLU).
         mlp_norm: EVA-02's sub-LN inside the MLP, before its output layer.
-        attn_norm: EVA-02-L's sub-LN on the attention output, before its projection.
+        attn_norm: a sub-LN on the attention output, before its projection (EVA-CLIP's
+            `inner_attn_ln`, timm's `scale_attn_inner`). EVA-02's MIM-pretrained B and L
+            (timm's `eva02_*_patch14_*`) and its detection backbones have none: their sub-LN
+            is the MLP's (`mlp_norm`), so no preset sets it.
         drop_path: stochastic depth of the last block (linear from 0 over depth).
         window: window side, in tokens, of the windowed blocks.
         global_layers: 0-based indices of the blocks with global attention.
@@ -178,7 +181,6 @@ PRESETS: dict[str, ViTConfig] = {
         mlp="swiglu",
         mlp_ratio=4 * 2 / 3,
         mlp_norm=True,
-        attn_norm=True,
         drop_path=0.3,
         window=16,
         global_layers=tuple(range(2, 24, 3)),
