@@ -69,6 +69,12 @@ def assert_dense_layout(result: PassResult, what: str) -> None:
     """Every kind came back complete, in order, bit-exactly as it went in (identity blocks)."""
     for kind, original in result.inputs.items():
         out = result.outputs[kind]
+        for part, got, want in (("x", out.x, original.x), ("index", out.index, original.index)):
+            assert (got.dtype, got.device) == (want.dtype, want.device), (
+                f"{kind} stream's {part} is {got.dtype} on {got.device} after finish ({what}); "
+                f"it went in as {want.dtype} on {want.device}: the layers after the last site "
+                "expect the stream as they handed it"
+            )
         assert out.count == original.total, (
             f"{kind} stream has {out.count} items after finish ({what}); expected all "
             f"{original.total}"
@@ -321,14 +327,27 @@ def check_gradients_reach_scorers(cls: type[Strategy], tkr: float) -> None:
 
 
 def check_batch_rows_independent(cls: type[Strategy], tkr: float) -> None:
-    """Batches of several samples run, every sample and view gets its full layout back, and
-    at inference no sample's result depends on another's inputs."""
-    result = run_pass(build_strategy(cls, tkr), training=False, identity=False, batch=3)
-    assert result.outputs["backbone"].x.shape[0] == 3 * SPEC.views
-    assert result.outputs["decoder"].x.shape[0] == 3
-    for kind in KINDS:
-        problem = index_problem(result.outputs[kind].index, result.totals[kind])
-        assert problem is None, f"{kind} items after finish with batch 3: {problem}"
+    """Batches of one sample (one row of queries) and of several run, every sample and view
+    gets its full layout back, and at inference no sample's result depends on another's
+    inputs."""
+    for size in (1, 3):
+        try:
+            result = run_pass(build_strategy(cls, tkr), training=False, identity=False, batch=size)
+        except Exception as err:
+            raise AssertionError(
+                f"inference with batch {size} ({size * SPEC.views} token rows, {size} query "
+                f"rows): {describe_error(err, inside=__file__)}; keep the batch dimension "
+                "(`squeeze(-1)`, not `squeeze()`) and size nothing by a fixed batch"
+            ) from err
+        for kind in KINDS:
+            rows = size * (SPEC.views if kind == "backbone" else 1)
+            out = result.outputs[kind]
+            assert out.x.dim() == 3 and out.x.shape[0] == rows, (
+                f"{kind} output with batch {size} has shape {tuple(out.x.shape)}; expected "
+                f"{rows} rows of [N, C]"
+            )
+            problem = index_problem(out.index, result.totals[kind])
+            assert problem is None, f"{kind} items after finish with batch {size}: {problem}"
     # At inference only: in training a batch norm in a scorer mixes samples by design.
     other = run_pass(
         build_strategy(cls, tkr), training=False, identity=False, batch=3, perturb_first=True
@@ -346,7 +365,8 @@ def check_batch_rows_independent(cls: type[Strategy], tkr: float) -> None:
 
 def check_no_nan(cls: type[Strategy], tkr: float) -> None:
     """Scores, outputs and auxiliary losses are free of NaN (and outputs and losses finite),
-    in training and at inference."""
+    in training and at inference; each loss is a floating-point scalar, and `losses` hands on
+    every loss the pass's state collected (the scorers' `Scores.losses`)."""
     for training in (False, True):
         result = run_pass(build_strategy(cls, tkr), training=training, identity=False)
         assert not result.nan_scores, (
@@ -356,7 +376,28 @@ def check_no_nan(cls: type[Strategy], tkr: float) -> None:
         for kind, out in result.outputs.items():
             assert torch.isfinite(out.x).all(), f"{kind} output has NaN/inf (training={training})"
         for name, value in result.losses.items():
+            assert isinstance(value, Tensor) and value.dim() == 0, (
+                f"loss {name} is {describe_value(value)} (training={training}): the trainer "
+                "adds the losses up and back-propagates their sum; reduce it to a scalar "
+                "(`.mean()`, `.sum()`)"
+            )
+            assert value.is_floating_point(), (
+                f"loss {name} is {value.dtype} (training={training}); a loss is a float tensor"
+            )
             assert torch.isfinite(value).all(), f"loss {name} is not finite (training={training})"
+        dropped = sorted(set(result.state.losses) - set(result.losses))
+        assert not dropped, (
+            f"losses() leaves out {', '.join(dropped)}, which the pass collected in "
+            f"state.losses (training={training}): start from `super().losses(state, targets)` "
+            "(or `dict(state.losses)`) and add yours"
+        )
+
+
+def describe_value(value: object) -> str:
+    """A loss value in a few words: a tensor's shape, or its type."""
+    if isinstance(value, Tensor):
+        return f"a tensor of shape {tuple(value.shape)}"
+    return f"a {type(value).__name__}, not a tensor"
 
 
 CHECKS: dict[str, Callable[[type[Strategy], float], None]] = {

@@ -398,7 +398,12 @@ def run_pass(
                 stream = stream.with_x(block(stream.x))
                 if kind == "decoder" and training and strategy.wants_attention:
                     ctx = replace(ctx, attention=synthetic_taps(stream, spec, seed + 3 + layer))
+                handed, given = snapshot(stream), stream
                 stream = strategy.exit(stream, ctx, state)
+                result.mutated += [
+                    f"exit at {ctx.name} changed the {part} of the stream it was handed"
+                    for part in changes(handed, given)
+                ]
             assert ctx is not None
             result.outputs[kind] = strategy.finish(stream, ctx, state)
             result.processed[kind], result.represented[kind] = processed, represented
