@@ -8,61 +8,14 @@ from dataclasses import replace
 
 import pytest
 import torch
-from torch import nn
+from conformance_mutants_base import LinearScorer, Stored, failures
 
 from sparsekit import registry
-from sparsekit.errors import describe_error
 from sparsekit.sparsity import (
-    ComposedStrategy,
     GumbelTopKRouter,
     Scores,
-    StoreBuffer,
-    StreamPolicy,
 )
-from sparsekit.sparsity.plan import SparseConfig, plan_schedule
 from sparsekit.testing import CHECKS
-
-
-class LinearScorer(nn.Module):
-    def __init__(self, dim):
-        super().__init__()
-        self.proj = nn.Linear(dim, 1)
-
-    def forward(self, stream, ctx, state):
-        return Scores(score=self.proj(stream.x).squeeze(-1))
-
-
-class Stored(ComposedStrategy):
-    """A correct strategy: learned scores, Gumbel top-k, both streams stored and reactivated."""
-
-    config_class = SparseConfig
-
-    def make_scorer(self, kind, dim):
-        return LinearScorer(dim)
-
-    def make_router(self, kind):
-        return GumbelTopKRouter()
-
-    def __init__(self, config, spec):
-        super().__init__(config, spec)
-        for kind in ("backbone", "decoder"):
-            self.policies[kind] = StreamPolicy(
-                scorer=self.make_scorer(kind, spec.dim(kind)),
-                router=self.make_router(kind),
-                buffer=StoreBuffer(),
-                schedule=plan_schedule(config, spec, kind, reactivate=True),
-            )
-
-
-def failures(cls, tkr=0.5):
-    """`{check: message}` of every check the strategy fails at `tkr`."""
-    out = {}
-    for check, fn in CHECKS.items():
-        try:
-            fn(cls, tkr)
-        except Exception as err:
-            out[check] = describe_error(err)
-    return out
 
 
 class AuxScorer(LinearScorer):
