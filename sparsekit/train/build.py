@@ -183,7 +183,7 @@ def load_weights(detector: Detector, path: Path, *, trained: bool = False) -> se
     own = detector.state_dict()
     # The strategy's own mismatch first (its message names the recipe to use); its warning last,
     # once the detector's keys fit: another architecture's checkpoint is then one error line.
-    untrained = trained and strategy_weights_absent(detector, set(state), set(own), path)
+    untrained = strategy_weights_warning(detector, set(state), set(own), path) if trained else None
     for key, value in state.items():
         if key in own and tuple(own[key].shape) != tuple(value.shape):
             raise UserError(
@@ -211,25 +211,21 @@ def load_weights(detector: Detector, path: Path, *, trained: bool = False) -> se
             file=str(path),
             key=first,
         )
-    if untrained:
-        name = getattr(detector.strategy.config, "name", type(detector.strategy).__name__)
-        count = sum(1 for k in own if k.startswith("strategy."))
-        warnings.warn(
-            f"{path}: no weights for the {name!r} strategy's {count} tensors (a checkpoint "
-            "of a dense run, or of another strategy); its scorers run untrained",
-            stacklevel=2,
-        )
+    if untrained is not None:
+        warnings.warn(untrained, stacklevel=2)
     fresh = [k for k in result.missing_keys if k.startswith("strategy.")]
     if fresh:
         log.info("%s: %d strategy parameters start fresh", path, len(fresh))
     return set(state) & set(own)
 
 
-def strategy_weights_absent(detector: Detector, saved: set[str], own: set[str], path: Path) -> bool:
-    """Whether a checkpoint used as trained holds none of the recipe's strategy weights (a
-    dense run's checkpoint, or another strategy's, under a learned strategy: `load_weights`
-    warns). It holds all of them, or none: some but not all is another configuration of the
-    strategy, an error."""
+def strategy_weights_warning(
+    detector: Detector, saved: set[str], own: set[str], path: Path
+) -> str | None:
+    """The warning `load_weights` gives where a checkpoint used as trained holds none of the
+    recipe's strategy weights (a dense run's checkpoint, or another strategy's, under a learned
+    strategy); None where it holds all of them. Some but not all is another configuration of
+    the strategy, an error."""
     name = getattr(detector.strategy.config, "name", type(detector.strategy).__name__)
     mine = sorted(k for k in own if k.startswith("strategy."))
     lacking = [k for k in mine if k not in saved]
@@ -241,4 +237,9 @@ def strategy_weights_absent(detector: Detector, saved: set[str], own: set[str], 
             file=str(path),
             key=lacking[0],
         )
-    return bool(lacking)
+    if not lacking:
+        return None
+    return (
+        f"{path}: no weights for the {name!r} strategy's {len(mine)} tensors (a checkpoint "
+        "of a dense run, or of another strategy); its scorers run untrained"
+    )

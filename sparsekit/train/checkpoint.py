@@ -77,8 +77,8 @@ def rng_state(device: torch.device | None = None) -> dict[str, Any]:
         },
     }
     if device is not None and device.type == "cuda":
-        # Dropout on the training GPU draws from its generator. Rank 0's is every rank's (each
-        # seeds alike), so the one state fits every process's own device on resume.
+        # Dropout on the training GPU draws from its generator (under torchrun each process's
+        # own, kept in the checkpoint's `ranks`: `Trainer.state`).
         state["cuda"] = torch.cuda.get_rng_state(device)
     return state
 

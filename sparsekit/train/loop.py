@@ -439,8 +439,8 @@ class Trainer:
                         **record,
                     }
                 )
-            out_of_time = bool(cfg.max_minutes) and time.monotonic() - start > 60 * cfg.max_minutes
             # Each process reads its own clock: one out of time stops them all at this step.
+            out_of_time = time.monotonic() - start > 60 * cfg.max_minutes
             if cfg.max_minutes and any_rank(out_of_time, self.world, self.device):
                 break
             if self.position.step % cfg.checkpoint_every == 0:
