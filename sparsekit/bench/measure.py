@@ -229,7 +229,11 @@ def measure(
     router keeps a fixed count per site, so all passes keep the same fractions.
     """
     dev = torch.device(device)
-    gpu = torch.cuda.current_device() if dev.type == "cuda" else None
+    gpu = None  # the current GPU, current again when this returns
+    if dev.type == "cuda":
+        gpu = torch.cuda.current_device()
+        # `cuda` is the current GPU; `set_device` refuses a device without an index.
+        dev = torch.device("cuda", gpu if dev.index is None else dev.index)
     previous = torch.get_num_threads()
     if threads:
         torch.set_num_threads(threads)
@@ -251,10 +255,7 @@ def _measure(
     progress: bool,
 ) -> list[dict[str, Any]]:
     if dev.type == "cuda":
-        # `cuda` is the current GPU; `set_device` refuses a device without an index.
-        index = torch.cuda.current_device() if dev.index is None else dev.index
-        dev = torch.device("cuda", index)
-        torch.cuda.set_device(dev)
+        torch.cuda.set_device(dev)  # an indexed device (`measure`)
     subjects = [build_subject(r, checkpoint, dev) for r in recipes]
     flops, buffers = [], []
     for s in subjects:
