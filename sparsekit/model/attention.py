@@ -10,6 +10,10 @@ windows of all images, `[G, M, C]` with `M` the largest kept count of any window
 - otherwise windows are padded to `M` slots and the padding is masked out as keys.
   Empty windows are dropped, so no query row is ever fully masked.
 
+A joint stream (`sparsekit.sparsity.stream.join_views`: one row per sample, whose images may
+keep different counts) is grouped the same way: its windows are windows of each token's own
+image, and its global attention groups the tokens by image, each padded to the largest count.
+
 Windows tile the grid from the top-left (`sparsekit.sparsity.routers.window_ids`); the last row
 and column of windows may be partial. A partial window is a smaller window: its missing
 positions are absent, not zero tokens. (ViTDet pads the grid with zero tokens that take part in
@@ -44,6 +48,7 @@ class WindowLayout:
         slots: slots per window, M (the largest kept count of any window).
         mask: key mask `[G, M]`, True where a slot holds a token; None when every window is full.
         rows: B, and `tokens`: N, of the stream the layout was built for.
+        identity: the stream's tokens are in slot order already (grouping is a reshape).
     """
 
     dest: Tensor
@@ -53,15 +58,32 @@ class WindowLayout:
     mask: Tensor | None
     rows: int
     tokens: int
+    identity: bool = False
 
     @classmethod
-    def build(cls, pos: Tensor, grid: tuple[int, int], window: int) -> WindowLayout:
-        """The layout for tokens at grid positions `pos` `[B, N, 2]` in windows of `window`."""
+    def build(
+        cls,
+        pos: Tensor,
+        grid: tuple[int, int],
+        window: int,
+        view: Tensor | None = None,
+        views: int = 1,
+    ) -> WindowLayout:
+        """The layout for tokens at grid positions `pos` `[B, N, 2]` in windows of `window`
+        (of each token's image `view` `[B, N]` out of `views` for a joint stream)."""
         ids, per_image = window_ids(pos, grid, window)
+        if view is not None:
+            ids, per_image = view * per_image + ids, views * per_image
+        return cls.of_groups(ids, per_image)
+
+    @classmethod
+    def of_groups(cls, ids: Tensor, per_row: int) -> WindowLayout:
+        """The layout of tokens in groups `ids` `[B, N]` (each in `0 .. per_row - 1`) of their
+        row."""
         b, n = ids.shape
-        offsets = torch.arange(b, device=ids.device).unsqueeze(1) * per_image
-        flat = (ids + offsets).flatten()  # window id over all images, [B * N]
-        counts = torch.bincount(flat, minlength=b * per_image)
+        offsets = torch.arange(b, device=ids.device).unsqueeze(1) * per_row
+        flat = (ids + offsets).flatten()  # group id over all rows, [B * N]
+        counts = torch.bincount(flat, minlength=b * per_row)
         order = torch.argsort(flat, stable=True)
         sorted_ids = flat[order]
         starts = torch.cumsum(counts, 0) - counts
@@ -75,7 +97,10 @@ class WindowLayout:
         source = order.new_zeros(filled.numel() * slots).scatter_(0, sorted_dest, order)
         full = bool((filled == slots).all())
         mask = None if full else torch.arange(slots, device=ids.device) < filled.unsqueeze(1)
-        return cls(dest, source, groups=filled.numel(), slots=slots, mask=mask, rows=b, tokens=n)
+        # Tokens already in group order, groups full (a complete joint stream by image): the
+        # grouping is a view, not a copy.
+        identity = full and bool((order == torch.arange(b * n, device=ids.device)).all())
+        return cls(dest, source, filled.numel(), slots, mask, rows=b, tokens=n, identity=identity)
 
     @property
     def padding_fraction(self) -> float:
@@ -87,11 +112,15 @@ class WindowLayout:
         # A gather (index_select) rather than a scatter into the slots: on the CPU it runs at
         # copy speed, and padding slots then hold real, finite values for masked keys to skip.
         d = t.shape[-1]
+        if self.identity:
+            return t.reshape(self.groups, self.slots, d)
         return t.reshape(-1, d).index_select(0, self.source).view(self.groups, self.slots, d)
 
     def ungroup(self, t: Tensor) -> Tensor:
         """Window-layout values `[G, M, D]` back in stream order `[B, N, D]`."""
         d = t.shape[-1]
+        if self.identity:
+            return t.reshape(self.rows, self.tokens, d)
         return t.reshape(-1, d).index_select(0, self.dest).view(self.rows, self.tokens, d)
 
 
@@ -107,6 +136,8 @@ class TokenGeometry:
         window: window side of the windowed layers.
         rotary: the RoPE tables' maker, or None without RoPE.
         dtype: dtype of the RoPE tables.
+        view: for a joint stream (one row per sample), the image of each token `[B, N]`.
+        views: images per sample of a joint stream.
     """
 
     def __init__(
@@ -116,17 +147,28 @@ class TokenGeometry:
         window: int,
         rotary: Rotary2D | None,
         dtype: torch.dtype,
+        view: Tensor | None = None,
+        views: int = 1,
     ) -> None:
         self.pos = pos
         self.grid = grid
         self.window = window
         self.rotary = rotary
         self.dtype = dtype
+        self.view = view
+        self.views = views
 
     @cached_property
     def windows(self) -> WindowLayout:
         """The window layout of the windowed layers."""
-        return WindowLayout.build(self.pos, self.grid, self.window)
+        return WindowLayout.build(self.pos, self.grid, self.window, self.view, self.views)
+
+    @cached_property
+    def images(self) -> WindowLayout | None:
+        """For a joint stream, its tokens grouped by image for global layers; else None."""
+        if self.view is None:
+            return None
+        return WindowLayout.of_groups(self.view, self.views)
 
     def _rope_tables(self, span: int) -> RopeTables:
         """RoPE tables `[B, N, d]` of the stream's tokens, looked up in tables of the grid.
@@ -149,10 +191,15 @@ class TokenGeometry:
 
     @cached_property
     def rope_global(self) -> RopeTables | None:
-        """RoPE tables `[B, 1, N, d]` for global layers (the grid's long side maps to ref_grid)."""
+        """RoPE tables `[B, 1, N, d]` for global layers (the grid's long side maps to ref_grid);
+        `[G, 1, M, d]` by image (`images`) for a joint stream."""
         if self.rotary is None:
             return None
-        return self._rope_tables(max(self.grid)).map(lambda t: t.unsqueeze(1))
+        tables = self._rope_tables(max(self.grid))
+        images = self.images
+        if images is not None:
+            return tables.map(lambda t: images.group(t).unsqueeze(1))
+        return tables.map(lambda t: t.unsqueeze(1))
 
     @cached_property
     def rope_window(self) -> RopeTables | None:
@@ -191,19 +238,22 @@ class Attention(nn.Module):
             key_policy: optional `[B, N]` weights in [0, 1] of the tokens as keys (a token
                 always sees itself); see `policy_attention`.
         """
-        if is_global:
+        if is_global and geometry.images is None:
             out = self.attend(self.qkv(x), geometry.rope_global, None, key_policy)
             return self.proj(self.norm(out))
-        layout = geometry.windows
+        # Windows, or a joint stream's images.
+        layout = geometry.images if is_global else geometry.windows
+        assert layout is not None
+        rope = geometry.rope_global if is_global else geometry.rope_window
         policy = None if key_policy is None else layout.group(key_policy.unsqueeze(-1))[..., 0]
         if layout.mask is None:
             # Full windows: group the C-wide input (a third of the 3C-wide qkv's traffic, as
             # many rows), so the sparse path moves no more memory than the dense partition.
-            out = self.attend(self.qkv(layout.group(x)), geometry.rope_window, None, policy)
+            out = self.attend(self.qkv(layout.group(x)), rope, None, policy)
         else:
             # Padded windows: project the tokens first, so no matrix product runs on padding.
             qkv = layout.group(self.qkv(x))  # [G, M, 3C]
-            out = self.attend(qkv, geometry.rope_window, layout.mask, policy)
+            out = self.attend(qkv, rope, layout.mask, policy)
         return self.proj(self.norm(layout.ungroup(out)))
 
     def attend(

@@ -24,7 +24,7 @@ from sparsekit.model.attention import Attention, GridGeometry, TokenGeometry
 from sparsekit.model.rope import Rotary2D
 from sparsekit.sparsity.site import SiteContext, SparsityState
 from sparsekit.sparsity.strategy import Strategy
-from sparsekit.sparsity.stream import KEY_POLICY, Stream
+from sparsekit.sparsity.stream import KEY_POLICY, VIEW, Stream
 
 # No detector is wider or deeper (ViT-22B: 6,144 wide, 48 deep, MLP 24,576): a larger width or
 # count overflowed torch's size arithmetic, and a deeper stack took hours to build, before any
@@ -190,11 +190,21 @@ PRESETS: dict[str, ViTConfig] = {
 }
 
 
-def drop_path(x: Tensor, p: float, training: bool) -> Tensor:
-    """Stochastic depth: zero a residual branch per image (row) with probability `p`."""
+def drop_path(
+    x: Tensor, p: float, training: bool, view: Tensor | None = None, views: int = 1
+) -> Tensor:
+    """Stochastic depth: zero a residual branch per image with probability `p`.
+
+    An image is a row `[N, C]` of `x`, or for a joint stream (one row per sample) the tokens
+    of one `view` `[B, N]` of `views`: the same draws either way, one per image.
+    """
     if p == 0.0 or not training:
         return x
-    keep = x.new_empty(x.shape[0], *[1] * (x.dim() - 1)).bernoulli_(1.0 - p)
+    if view is None:
+        keep = x.new_empty(x.shape[0], *[1] * (x.dim() - 1)).bernoulli_(1.0 - p)
+    else:
+        per_image = x.new_empty(x.shape[0] * views).bernoulli_(1.0 - p).view(-1, views)
+        keep = torch.gather(per_image, 1, view).unsqueeze(-1)  # [B, N, 1]
     return x * keep / (1.0 - p)
 
 
@@ -239,8 +249,9 @@ class Block(nn.Module):
         """The block on a stream's tokens `x` `[B, N, C]` at the positions of `geometry`
         (`key_policy` `[B, N]`: optional soft weights of the tokens as attention keys)."""
         attn = self.attn(self.norm1(x), geometry, is_global, key_policy)
-        x = x + drop_path(attn, self.drop, self.training)
-        return x + drop_path(self.mlp(self.norm2(x)), self.drop, self.training)
+        view, views = geometry.view, geometry.views
+        x = x + drop_path(attn, self.drop, self.training, view, views)
+        return x + drop_path(self.mlp(self.norm2(x)), self.drop, self.training, view, views)
 
     def forward_grid(self, x: Tensor, geometry: GridGeometry, is_global: bool) -> Tensor:
         """The block on a full grid `x` `[B, H, W, C]` by the plain dense path."""
@@ -398,7 +409,13 @@ class SparseViT(nn.Module):
             stream = strategy.enter(stream, ctx, state)
             if geometry is None or geometry.pos is not stream.fields["pos"]:
                 geometry = TokenGeometry(
-                    stream.fields["pos"], grid, self.config.window, self.rotary, x.dtype
+                    stream.fields["pos"],
+                    grid,
+                    self.config.window,
+                    self.rotary,
+                    x.dtype,
+                    stream.fields.get(VIEW),
+                    stream.total // (grid[0] * grid[1]),
                 )
             policy = stream.fields.get(KEY_POLICY)
             stream = stream.with_x(block(stream.x, geometry, i in self.global_layers, policy))

@@ -138,6 +138,7 @@ class SparsityState:
     losses: dict[str, Tensor] = field(default_factory=dict)
     fractions: dict[str, float] = field(default_factory=dict)
     indices: dict[str, Tensor] = field(default_factory=dict)
+    totals: dict[str, int] = field(default_factory=dict)
     masks: dict[str, list[Tensor]] = field(default_factory=dict)
     peak_buffer_bytes: int = 0
 
@@ -147,30 +148,35 @@ class SparsityState:
 
     def record(self, ctx: SiteContext, stream: Stream) -> None:
         """Remember what fraction of the dense layout the block at `ctx` processes, and which
-        original items (`stream.index`)."""
+        original items (`stream.index`, of a layout of `stream.total`)."""
         self.fractions[ctx.name] = stream.keep_fraction
         self.indices[ctx.name] = stream.index
+        self.totals[ctx.name] = stream.total
 
     def kept_of(self, kind: SiteKind, marked: Tensor) -> dict[str, tuple[int, int]]:
         """Per recorded site of a kind: how many of the items `marked` (`[R, total]` boolean,
         in the dense layout) its block processed, and how many are marked.
 
         Merged representatives (positions past the layout, ToC3D's) stand for no marked item.
+        A site whose stream is joint (`join_views`: one row per sample) reads the rows of a
+        sample's images side by side, as its layout holds them.
         """
-        rows, total = marked.shape
+        rows, width = marked.shape
         count = int(marked.sum())
         out = {}
         for name, index in self.indices.items():
             if not name.startswith(kind + "."):
                 continue
-            if index.shape[0] != rows:
+            total = self.totals.get(name, width)
+            if index.shape[0] * total != rows * width or total % width:
                 raise ValueError(
-                    f"marked: {rows} rows, but site {name} streams {index.shape[0]}; mark the "
-                    "dense layout of that stream"
+                    f"marked: {rows} rows of {width}, but site {name} streams {index.shape[0]} "
+                    f"rows of a {total}-item layout; mark the dense layout of that stream"
                 )
-            active = marked.new_zeros(rows, total + 1)
+            layout = marked.reshape(index.shape[0], total)  # a joint stream's samples
+            active = marked.new_zeros(layout.shape[0], total + 1)
             active.scatter_(1, index.clamp(max=total).to(marked.device), True)
-            out[name] = (int((active[:, :total] & marked).sum()), count)
+            out[name] = (int((active[:, :total] & layout).sum()), count)
         return out
 
     def mean_fraction(self, kind: SiteKind) -> float:

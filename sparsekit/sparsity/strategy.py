@@ -9,9 +9,10 @@ from torch import Tensor, nn
 
 from sparsekit.sparsity.buffers import MergeBuffer
 from sparsekit.sparsity.interfaces import Buffer, Router, Scorer
+from sparsekit.sparsity.routers import WindowTopKRouter
 from sparsekit.sparsity.schedules import KeepSchedule, keep_count, layer_fractions
 from sparsekit.sparsity.site import DetectorSpec, SiteContext, SiteKind, SparsityState
-from sparsekit.sparsity.stream import Scores, Stream
+from sparsekit.sparsity.stream import Scores, Stream, join_views, split_views
 
 
 @dataclass
@@ -97,22 +98,47 @@ class StreamPolicy(nn.Module):
         router: turns scores into a split.
         buffer: what happens to the rest.
         schedule: keep ratio per site, warm-up and reactivation.
+        joint_views: for tokens, rank the tokens of all of a sample's camera images together
+            (one keep count per sample, so a view full of objects may keep more than an
+            empty one) rather than each image alone (the same count in every image). From
+            the first site on, the stream is joint (`join_views`: one row per sample, field
+            `VIEW`); `finish` hands back one row per image. Stash buffers only (store, drop):
+            a merge buffer's groups are windows of one image. Not with a window router: it
+            keeps the same share of every window (so of every image), and its window ids
+            come from the grid position alone, which on a joint stream would lump the same
+            window of all the views together.
     """
 
     def __init__(
-        self, scorer: Scorer | None, router: Router, buffer: Buffer, schedule: KeepSchedule
+        self,
+        scorer: Scorer | None,
+        router: Router,
+        buffer: Buffer,
+        schedule: KeepSchedule,
+        joint_views: bool = False,
     ) -> None:
         super().__init__()
+        if joint_views and isinstance(buffer, MergeBuffer):
+            raise ValueError("joint_views: a merge buffer's groups are one image's windows")
+        if joint_views and isinstance(router, WindowTopKRouter):
+            raise ValueError(
+                "joint_views: a window router keeps the same share of every image's windows; "
+                "rank the views jointly with a top-k router"
+            )
         self.scorer = scorer
         self.router = router
         self.buffer = buffer
         self.schedule = schedule
+        self.joint_views = joint_views
 
     def enter(self, stream: Stream, ctx: SiteContext, state: SparsityState) -> Stream:
         key = ctx.kind
         if self.schedule.reactivate_at == ctx.layer:
             stream = self.buffer.reactivate(stream, state, key)
-        keep = self.keep_at(ctx.layer, ctx, stream.total)
+        ratio = self.ratio_at(ctx.layer, ctx)
+        if self.joint_views and ctx.kind == "backbone" and ratio is not None:
+            stream = join_views(stream, ctx.spec.views)
+        keep = keep_count(ratio, stream.total) if ratio is not None else None
         if keep is not None and keep < stream.count:
             scores = self.score(stream, ctx, state)
             for name, value in scores.losses.items():
@@ -123,10 +149,14 @@ class StreamPolicy(nn.Module):
             stream = self.buffer.split(stream, routing, scores.score, state, key)
         return stream
 
+    def ratio_at(self, layer: int, ctx: SiteContext) -> float | None:
+        """Keep ratio at site `layer` (None: not a site): the warm-up's ratio in training, the
+        target's at inference."""
+        return self.schedule.keep_ratio_at(layer, ctx.step if ctx.training else None)
+
     def keep_at(self, layer: int, ctx: SiteContext, total: int) -> int | None:
-        """Items of a `total`-item layout to keep at site `layer` (None: not a site): the
-        warm-up's ratio in training, the target's at inference."""
-        ratio = self.schedule.keep_ratio_at(layer, ctx.step if ctx.training else None)
+        """Items of a `total`-item layout to keep at site `layer` (None: not a site)."""
+        ratio = self.ratio_at(layer, ctx)
         return keep_count(ratio, total) if ratio is not None else None
 
     def score(self, stream: Stream, ctx: SiteContext, state: SparsityState) -> Scores:
@@ -168,7 +198,8 @@ class ComposedStrategy(Strategy):
 
     def finish(self, stream: Stream, ctx: SiteContext, state: SparsityState) -> Stream:
         if (policy := self.policy(ctx.kind)) is not None:
-            stream = policy.finish(stream, state, ctx.kind)
+            # A joint stream (`joint_views`) leaves as one row per image again.
+            stream = split_views(policy.finish(stream, state, ctx.kind), ctx.spec.views)
         return stream
 
     def planned_ratios(self, kind: SiteKind) -> dict[int, float]:

@@ -9,6 +9,8 @@ from torch import Tensor
 
 # The token field by which a strategy weights tokens as attention keys (`Stream.fields`).
 KEY_POLICY = "key_policy"
+# The token field of a joint stream (`join_views`): the camera of each token, `[B, N]` int64.
+VIEW = "view"
 
 
 @dataclass
@@ -16,14 +18,17 @@ class Stream:
     """The active items at a site, and what is needed to put them back.
 
     Attributes:
-        x: active items `[B, N, C]`. For tokens B is batch x views (one row per camera image).
+        x: active items `[B, N, C]`. For tokens B is batch x views (one row per camera image),
+            or the batch for a joint stream (`join_views`: one row per sample, all its views).
         index: original position of each active item in the dense layout, `[B, N]` (int64).
-        total: number of items in the dense layout (tokens per image, or queries).
+        total: number of items in the dense layout (tokens per image, or per sample for a
+            joint stream, or queries).
         fields: per-item tensors that travel with `x`, each `[B, N, ...]`: grid positions
             `"pos"` `[B, N, 2]` (row, col) for tokens, reference points `"ref"` `[B, N, 3]` for
             queries, `KEY_POLICY` `[B, N]` for tokens whose attention weights keys by a soft
             keep policy (DynamicViT's masked training; the backbone passes it to every block),
-            anything else a model needs gathered alongside.
+            `VIEW` `[B, N]` for a joint stream's tokens, anything else a model needs gathered
+            alongside.
     """
 
     x: Tensor
@@ -80,6 +85,86 @@ class Stream:
         b, _, c = self.x.shape
         out = fill.clone() if fill is not None else self.x.new_zeros(b, self.total, c)
         return out.scatter(1, self.index.unsqueeze(-1).expand(-1, -1, c), self.x)
+
+
+def join_views(stream: Stream, views: int) -> Stream:
+    """One row per sample from one row per camera image: a sample's `views` rows side by side.
+
+    A token at position `i` of view `v` gets position `v * total + i` in the sample's layout of
+    `views * total` tokens, and the field `VIEW` holds `v`; a router then ranks the tokens of
+    all views together (SToRe3D's `TopK` over a frame's tokens), so views may keep different
+    counts. The backbone's attention still runs within each image (`TokenGeometry`).
+    """
+    if VIEW in stream.fields:
+        return stream
+    bv, n = stream.index.shape
+    if bv % views:
+        raise ValueError(f"a token stream of {bv} rows is not whole samples of {views} views")
+    b = bv // views
+    view = torch.arange(views, device=stream.index.device).repeat_interleave(n).expand(b, -1)
+    fields = {k: v.reshape(b, views * n, *v.shape[2:]) for k, v in stream.fields.items()}
+    fields[VIEW] = view
+    offset = (view * stream.total).view(b, views, n)
+    return Stream(
+        x=stream.x.reshape(b, views * n, *stream.x.shape[2:]),
+        index=(stream.index.view(b, views, n) + offset).view(b, views * n),
+        total=views * stream.total,
+        fields=fields,
+    )
+
+
+def split_views(stream: Stream, views: int) -> Stream:
+    """The inverse of `join_views` for a stream in which every view holds the same count (such
+    as the complete layout a buffer restores): one row per camera image again, in the order
+    the joint stream held them."""
+    if VIEW not in stream.fields:
+        return stream
+    b, n = stream.index.shape
+    view = stream.fields[VIEW]
+    counts = torch.bincount(_image_ids(view, views), minlength=b * views)
+    if n % views or not bool((counts == n // views).all()):
+        raise ValueError(
+            f"a joint token stream splits into images only where every view holds the same "
+            f"count; its views hold {counts.view(b, views).tolist()}"
+        )
+    order = torch.argsort(view, dim=1, stable=True)
+    in_order = bool((order == torch.arange(n, device=order.device)).all())
+    joint = stream if in_order else stream.gather(order)
+    per_image = stream.total // views
+    fields = {
+        k: v.reshape(b * views, n // views, *v.shape[2:])
+        for k, v in joint.fields.items()
+        if k != VIEW
+    }
+    local = joint.index - joint.fields[VIEW] * per_image
+    return Stream(
+        x=joint.x.reshape(b * views, n // views, *joint.x.shape[2:]),
+        index=local.reshape(b * views, n // views),
+        total=per_image,
+        fields=fields,
+    )
+
+
+def view_rows(index: Tensor, view: Tensor, total: int, views: int) -> Tensor:
+    """A joint stream's original positions `index` `[B, N]` (of tokens in cameras `view`) as
+    one row per camera image `[B * views, M]`, each image's positions (into its own layout of
+    `total` tokens) first, in stream order, then -1 to the widest image's count M."""
+    b, n = index.shape
+    flat = _image_ids(view, views)
+    counts = torch.bincount(flat, minlength=b * views)
+    order = torch.argsort(flat, stable=True)
+    starts = torch.cumsum(counts, 0) - counts
+    slot = torch.arange(b * n, device=index.device) - starts[flat[order]]
+    width = int(counts.max()) if counts.numel() else 0
+    out = index.new_full((b * views, width), -1)
+    local = (index - view * total).flatten()[order]
+    out[flat[order], slot] = local
+    return out
+
+
+def _image_ids(view: Tensor, views: int) -> Tensor:
+    """The camera image (`sample * views + view`) of each token of a joint stream, flat."""
+    return (view + views * torch.arange(view.shape[0], device=view.device)[:, None]).flatten()
 
 
 def gather_rows(t: Tensor, idx: Tensor) -> Tensor:

@@ -175,10 +175,10 @@ def assert_sites_keep_plan(strategy: Strategy, result: PassResult, mode: str) ->
     """Each site processed `planned_fractions` of the layout within `count_tolerance`."""
     for kind in KINDS:
         planned = strategy.planned_fractions(kind)
-        total = result.totals[kind]
         slack = strategy.count_tolerance(kind)
         for layer, fraction in enumerate(planned):
             got = result.counts[f"{kind}.{layer}"]
+            total = result.site_totals[f"{kind}.{layer}"]
             want = fraction * total
             assert abs(got - want) <= slack, (
                 f"{kind}.{layer} processed {got} of {total} items ({mode}); the schedule "
@@ -189,7 +189,6 @@ def assert_sites_keep_plan(strategy: Strategy, result: PassResult, mode: str) ->
 def assert_sites_recorded(result: PassResult, exact: bool, mode: str) -> None:
     """Every site recorded what its block processed (`state.record(ctx, stream)`)."""
     for name, count in result.counts.items():
-        kind = name.split(".")[0]
         assert name in result.state.fractions, (
             f"{name} was not recorded ({mode}): a strategy that writes its own `enter` ends it "
             "with `state.record(ctx, stream)` on the stream the block processes"
@@ -197,13 +196,14 @@ def assert_sites_recorded(result: PassResult, exact: bool, mode: str) -> None:
         if not exact:
             continue
         fraction = result.state.fractions[name]
-        want = count / result.totals[kind]
+        total = result.site_totals[name]
+        want = count / total
         recorded = result.state.indices.get(name)
         assert math.isclose(fraction, want) and (
             recorded is not None and torch.equal(recorded, result.site_index[name])
         ), (
             f"{name} recorded a keep fraction of {fraction:.3f} but its block processed {count} "
-            f"of {result.totals[kind]} items ({want:.3f}) ({mode}): record the stream the "
+            f"of {total} items ({want:.3f}) ({mode}): record the stream the "
             "block processes, after thinning"
         )
 
@@ -217,7 +217,7 @@ def check_keep_counts(cls: type[Strategy], tkr: float) -> None:
         result = run_pass(strategy, training=training, identity=False)
         mode = _mode(training)
         assert not result.malformed, f"the stream at {result.malformed[0]} ({mode})"
-        thinned = any(result.counts[n] < result.totals[n.split(".")[0]] for n in result.counts)
+        thinned = any(result.counts[n] < result.site_totals[n] for n in result.counts)
         if not training or thinned:  # masked training (DynamicViT's) removes nothing
             assert_sites_keep_plan(strategy, result, mode)
         assert_sites_recorded(result, exact=not training, mode=mode)

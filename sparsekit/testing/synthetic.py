@@ -28,6 +28,7 @@ from sparsekit.sparsity import (
 )
 from sparsekit.sparsity.site import SiteKind
 from sparsekit.sparsity.strategy import StrategyConfig
+from sparsekit.sparsity.stream import VIEW, join_views
 
 SPEC = DetectorSpec(
     backbone_layers=6,
@@ -149,6 +150,8 @@ class PassResult:
         losses: `strategy.losses` of the pass.
         inputs: the stream handed to the first site of each kind.
         site_index: the `index` of the stream each site's block processed, by site name.
+        site_totals: the size of the layout each site's stream indexes (`Stream.total`): the
+            kind's total, or a sample's tokens of all views for a joint stream (`join_views`).
         processed: per kind `[R, total]`, how many blocks processed each item (an item
             whose `KEY_POLICY` is 0 is masked out, not processed).
         represented: per kind `[R, total]`, how many blocks processed a representative
@@ -165,6 +168,7 @@ class PassResult:
     losses: dict[str, Tensor]
     inputs: dict[str, Stream] = field(default_factory=dict)
     site_index: dict[str, Tensor] = field(default_factory=dict)
+    site_totals: dict[str, int] = field(default_factory=dict)
     processed: dict[str, Tensor] = field(default_factory=dict)
     represented: dict[str, Tensor] = field(default_factory=dict)
     malformed: list[str] = field(default_factory=list)
@@ -389,12 +393,16 @@ def run_pass(
                 ]
                 result.counts[ctx.name] = stream.count
                 result.site_index[ctx.name] = stream.index
-                problems = stream_problems(stream, original)
+                result.site_totals[ctx.name] = stream.total
+                # A joint token stream (one row per sample) against the input joined alike.
+                joint = kind == "backbone" and VIEW in stream.fields
+                reference = join_views(original, spec.views) if joint else original
+                problems = stream_problems(stream, reference)
                 result.malformed += [f"{ctx.name}: {p}" for p in problems]
                 if not problems:
                     kept, stood_in = processed_items(stream)
-                    processed += kept
-                    represented += stood_in
+                    processed += kept.reshape(rows, total)
+                    represented += stood_in.reshape(rows, total)
                 stream = stream.with_x(block(stream.x))
                 if kind == "decoder" and training and strategy.wants_attention:
                     ctx = replace(ctx, attention=synthetic_taps(stream, spec, seed + 3 + layer))

@@ -26,6 +26,7 @@ from torch import Tensor
 
 from sparsekit.sparsity import SiteContext, SparsityState, Strategy, Stream
 from sparsekit.sparsity.site import SiteKind
+from sparsekit.sparsity.stream import VIEW, view_rows
 from sparsekit.viz.stages import categories, stage_starts
 
 # Query fields kept by the record after the decoder (the final predictions).
@@ -114,14 +115,15 @@ class PassRecord:
                 known = _scatter_ref(known, stream)
             self._known_ref[ctx.kind] = known
             ref = _numpy(known)
-        self.sites.append(SiteRecord(ctx.kind, ctx.layer, _numpy(after.index), after.total, ref))
+        index, total = _image_rows(after, ctx.spec.views)
+        self.sites.append(SiteRecord(ctx.kind, ctx.layer, index, total, ref))
 
     def add_exit(self, ctx: SiteContext, stream: Stream) -> None:
         """Note the stream that leaves the block at site `ctx` (after the buffer's
         `after_block`)."""
         for site in reversed(self.sites):
             if (site.kind, site.layer) == (ctx.kind, ctx.layer):
-                site.after = _numpy(stream.index)
+                site.after = _image_rows(stream, ctx.spec.views)[0]
                 return
 
     def add_final(self, ctx: SiteContext, stream: Stream) -> None:
@@ -143,6 +145,15 @@ def _scatter_ref(known: Tensor, stream: Stream) -> Tensor:
     ref = stream.fields["ref"].detach().to(known.dtype)
     spare = torch.cat([known, known[:, :1]], 1)
     return spare.scatter(1, index.unsqueeze(-1).expand(-1, -1, 3), ref)[:, :total]
+
+
+def _image_rows(stream: Stream, views: int) -> tuple[np.ndarray, int]:
+    """A stream's original positions `[R, N]` and its layout's size; a joint token stream's
+    (one row per sample) as one row per camera image, each padded with -1 to the same width."""
+    if VIEW not in stream.fields:
+        return _numpy(stream.index), stream.total
+    per_image = stream.total // views
+    return _numpy(view_rows(stream.index, stream.fields[VIEW], per_image, views)), per_image
 
 
 def _numpy(t: Tensor) -> np.ndarray:

@@ -39,8 +39,10 @@ def test_kept_of_counts_the_marked_items_each_site_processed():
 def test_kept_of_refuses_a_mark_of_another_layout():
     state = SparsityState()
     state.record(site(0), active([[1, 2]], 6))
-    with pytest.raises(ValueError, match="2 rows, but site backbone.0 streams 1"):
+    with pytest.raises(ValueError, match="2 rows of 6, but site backbone.0 streams 1 rows of a 6"):
         state.kept_of("backbone", torch.zeros(2, 6, dtype=torch.bool))
+    # Two images of 3 side by side would be one joint row of 6; of 6 each, they are not.
+    assert state.kept_of("backbone", torch.ones(2, 3, dtype=torch.bool)) == {"backbone.0": (2, 6)}
 
 
 def test_token_recall_pools_frames_per_site_then_averages_sites():
