@@ -108,6 +108,10 @@ class SToRe3DConfig(SparseConfig):
             corridor comes within `d_min` of the ego's.
         lkr_table: `vit-b` or `vit-l` takes the token sites and ratios of the supplement's
             table at `tkr` (0.5, 0.3 or 0.1) instead of the quadratic schedule.
+        rank_tokens: `joint` ranks the tokens of all of a frame's camera images together, as
+            the paper's `TopK(r_l, floor(rho_l N_l))` over the frame's tokens: a view full of
+            relevant objects keeps more tokens than an empty one. `per_image` keeps the same
+            count in every image (each image's tokens ranked alone).
     """
 
     name: str = "store3d"
@@ -127,6 +131,7 @@ class SToRe3DConfig(SparseConfig):
     ego_dim: int = 32
     d_min: float = 1.2
     lkr_table: Literal["none", "vit-b", "vit-l"] = "none"
+    rank_tokens: Literal["per_image", "joint"] = "per_image"
 
     def validate(self) -> None:
         super().validate()
@@ -137,6 +142,7 @@ class SToRe3DConfig(SparseConfig):
             "warmup": ("linear", "flat"),
             "rel_loss_on": ("top", "all"),
             "lkr_table": ("none", *LKR_TABLES),
+            "rank_tokens": ("per_image", "joint"),
         }
         for key, valid in choices.items():
             if getattr(self, key) not in valid:

@@ -12,6 +12,7 @@ import warnings
 from typing import Any
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from sparsekit.model.deformable import Cameras, project_points
@@ -102,7 +103,12 @@ class QueryRelevanceHead(nn.Module):
 
 
 def prior_features(
-    ref: Tensor, pos: Tensor, cams: Cameras, grid: tuple[int, int], sigma: float
+    ref: Tensor,
+    pos: Tensor,
+    cams: Cameras,
+    grid: tuple[int, int],
+    sigma: float,
+    view: Tensor | None = None,
 ) -> tuple[Tensor, Tensor]:
     """Query and token features whose dot product is the geometric attention log-prior.
 
@@ -114,13 +120,20 @@ def prior_features(
     where unseen) with the token features `[r, c, 1, -(r^2 + c^2) / (2 s2)]`, so the prior joins
     the content logits in the same matmul instead of costing passes over `[K, N]`.
 
+    For a joint stream (one row per sample, `view` `[B, N]` the image of each token), the
+    features are 4 per view side by side, the token's own in its view's slot and zeros in
+    the others, so one product still picks each token's own view's prior.
+
     Args:
         ref: reference points `[B, K, 3]` (metric, ego frame).
-        pos: grid positions (row, col) of the active tokens, `[B * V, N, 2]`.
+        pos: grid positions (row, col) of the active tokens, `[B * V, N, 2]` (`[B, N, 2]`
+            for a joint stream).
         grid: the token grid (rows, cols) of one image.
+        view: the image of each token of a joint stream, or None.
 
     Returns:
-        query features `[B * V, K, 4]` and token features `[B * V, N, 4]`.
+        query features `[B * V, K, 4]` and token features `[B * V, N, 4]`; for a joint
+        stream `[B, K, 4 V]` and `[B, N, 4 V]`.
     """
     b, k = ref.shape[:2]
     uv, valid = project_points(ref.float(), cams)  # [B, V, K, 2] in [-1, 1], [B, V, K]
@@ -138,22 +151,28 @@ def prior_features(
             seen,
         ],
         -1,
-    ).flatten(0, 1)  # [B * V, K, 4]
+    )  # [B, V, K, 4]
     p = pos.to(col.dtype)
     r, c = p[..., 0], p[..., 1]
     k_geo = torch.stack([r, c, torch.ones_like(r), -(r**2 + c**2) * (inv / 2)], -1)
-    return q_geo, k_geo
+    if view is None:
+        return q_geo.flatten(0, 1), k_geo
+    views = q_geo.shape[1]
+    slot = F.one_hot(view, views).to(k_geo.dtype)  # [B, N, V]
+    k_joint = (slot.unsqueeze(-1) * k_geo.unsqueeze(2)).flatten(2)  # [B, N, V * 4]
+    return q_geo.transpose(1, 2).flatten(2), k_joint
 
 
 def mean_attention(logits: Tensor, samples: int) -> Tensor:
     """`r_i = 1/K sum_j A_{j->i}`, with `A_j` the softmax of query j's logits over all views.
 
     Args:
-        logits: `[B * V, K, N]` attention logits of K queries over the N tokens of each view.
+        logits: `[B * V, K, N]` attention logits of K queries over the N tokens of each view
+            (`[B, K, N]` over a joint stream's tokens of all views).
         samples: B.
 
     Returns:
-        `[B * V, N]`, summing to 1 over each sample's V x N tokens.
+        `[B * V, N]` (`[B, N]`), summing to 1 over each sample's tokens.
     """
     bv, k, n = logits.shape
     views = bv // samples
@@ -196,12 +215,15 @@ class TokenRelevance(nn.Module):
         ref: Tensor,
         cams: Cameras | None,
         grid: tuple[int, int],
+        view: Tensor | None = None,
     ) -> Tensor:
-        """Log token relevance `[B * V, N]` of tokens `[B * V, N, C]` at grid positions `pos`.
+        """Log token relevance `[B * V, N]` of tokens `[B * V, N, C]` at grid positions `pos`
+        (`[B, N]` of a joint stream's `[B, N, C]`, whose tokens are in images `view`).
 
         Args:
             queries: the top-K relevant queries `[B, K, D]`, at reference points `ref` `[B, K, 3]`.
             cams: the batch's calibration (None: no geometric prior).
+            view: the image of each token of a joint stream `[B, N]`, or None.
         """
         b, k = queries.shape[:2]
         bv = tokens.shape[0]
@@ -215,7 +237,7 @@ class TokenRelevance(nn.Module):
             logits = torch.bmm(q, keys.transpose(1, 2))  # [B * V, K, N]: all views at once
             if cams is not None and self.sigma > 0:
                 # Detached like the queries: the anchors' positions are the detector's to learn.
-                q_geo, k_geo = prior_features(ref.detach(), pos, cams, grid, self.sigma)
+                q_geo, k_geo = prior_features(ref.detach(), pos, cams, grid, self.sigma, view)
                 # In place: the content matmul's output is not needed for its backward.
                 logits = logits.baddbmm_(q_geo, k_geo.transpose(1, 2))
             r = mean_attention(logits, b)  # [B * V, N]

@@ -15,7 +15,7 @@ import torch
 from torch import Tensor, nn
 
 from sparsekit.sparsity import Scores, SiteContext, SparsityState, Stream
-from sparsekit.sparsity.stream import gather_rows
+from sparsekit.sparsity.stream import VIEW, gather_rows
 
 from .heads import (
     EgoEmbedding,
@@ -165,8 +165,14 @@ class TokenScorer(nn.Module):
         top = self.top_queries(ctx, state)
         cams = batch_cameras(ctx.batch, ctx.spec.views)
         log_r = self.relevance[str(ctx.layer)](
-            stream.x, stream.fields["pos"], top.x, top.ref, cams, ctx.spec.grid
-        )  # [B * V, N]
+            stream.x,
+            stream.fields["pos"],
+            top.x,
+            top.ref,
+            cams,
+            ctx.spec.grid,
+            stream.fields.get(VIEW),
+        )  # [B * V, N], or [B, N] for a joint stream (`rank_tokens = "joint"`)
         state.stash.setdefault(TOKEN_PREDICTIONS, []).append(TokenPrediction(log_r, stream.index))
         return Scores(score=log_r)
 

@@ -23,10 +23,14 @@ Where this differs from the paper, and why:
   propagated ones; image-lifted queries are made from its output), with a zero context `c`:
   the anchors' relevance is the same in every frame, so what adapts to the frame is the
   propagated queries and the tokens' content.
-- Tokens are kept per camera image, the same count in each (the router ranks each image's
-  row of the token stream, which is rectangular), where the paper's `TopK(r_l, floor(rho_l N_l))`
-  ranks the tokens of all views together: a view full of relevant objects keeps no more
-  tokens than an empty one.
+- By default tokens are kept per camera image, the same count in each (the router ranks each
+  image's row of the token stream), where the paper's `TopK(r_l, floor(rho_l N_l))` ranks the
+  tokens of all views together. `rank_tokens = "joint"` is the paper's: from the first site
+  on, a frame's views are one row (`sparsekit.sparsity.stream.join_views`), ranked together,
+  so a view full of relevant objects keeps more tokens than an empty one; attention still
+  runs within each image (each image's tokens padded to the largest count in global blocks).
+  It is not the default because the shipped grids were measured per image; on the tiny
+  preset the two score alike (README, "Measured accuracy").
 - "Gumbel-softmax" top-k: the hard forward is the paper's (the top k of Gumbel-perturbed
   scores, plain top-k at inference); the straight-through gradient is that of a sigmoid
   around the midpoint of the k-th and (k+1)-th perturbed scores (`GumbelTopKRouter`), a
@@ -123,6 +127,7 @@ class SToRe3DStrategy(ComposedStrategy):
                 router=GumbelTopKRouter(config.tau),
                 buffer=StoreBuffer() if store else DropBuffer(),
                 schedule=schedule,
+                joint_views=kind == "backbone" and config.rank_tokens == "joint",
             )
         # The token scorers learn the decoder's attention: it hands it over in training.
         self.wants_attention = "backbone" in self.policies and config.lambda_tok > 0

@@ -132,7 +132,10 @@ def token_relevance_loss(
     offset = torch.arange(views, device=target.device).view(1, views, 1) * tokens
     for pred in predictions:
         log_r = pred.log_r.view(b, -1)  # [B, V * Na]: a sample's views side by side
-        flat = (pred.index.view(b, views, -1) + offset).flatten(1)
+        if pred.index.shape[0] == b:  # a joint stream's positions are the sample's already
+            flat = pred.index
+        else:
+            flat = (pred.index.view(b, views, -1) + offset).flatten(1)
         t = torch.gather(target.to(log_r.device), 1, flat)
         mass = t.sum(1, keepdim=True)
         valid = mass.squeeze(1) > 0
