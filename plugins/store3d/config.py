@@ -108,10 +108,11 @@ class SToRe3DConfig(SparseConfig):
             corridor comes within `d_min` of the ego's.
         lkr_table: `vit-b` or `vit-l` takes the token sites and ratios of the supplement's
             table at `tkr` (0.5, 0.3 or 0.1) instead of the quadratic schedule.
-        rank_tokens: `joint` ranks the tokens of all of a frame's camera images together, as
-            the paper's `TopK(r_l, floor(rho_l N_l))` over the frame's tokens: a view full of
-            relevant objects keeps more tokens than an empty one. `per_image` keeps the same
-            count in every image (each image's tokens ranked alone).
+        rank_tokens: `joint` (the default) ranks the tokens of all of a frame's camera images
+            together, as the paper's `TopK(r_l, floor(rho_l N_l))` over the frame's tokens: a
+            view full of relevant objects keeps more tokens than an empty one. `per_image`
+            keeps the same count in every image (each image's tokens ranked alone), as
+            sparsekit did before 2026-12-24 (README, "Measured accuracy", compares them).
     """
 
     name: str = "store3d"
@@ -131,7 +132,7 @@ class SToRe3DConfig(SparseConfig):
     ego_dim: int = 32
     d_min: float = 1.2
     lkr_table: Literal["none", "vit-b", "vit-l"] = "none"
-    rank_tokens: Literal["per_image", "joint"] = "per_image"
+    rank_tokens: Literal["per_image", "joint"] = "joint"
 
     def validate(self) -> None:
         super().validate()

@@ -1,12 +1,16 @@
 """The SToRe3D strategy: joint token/query sparsity with store-reactivate buffers.
 
 Tokens are thinned at backbone sites before a subset of the global-attention blocks, scored by
-the attention of the top-K relevant queries; queries are thinned at decoder sites, scored by
-their relevance head over `[q || c (|| e_t)]`. Gumbel top-k routes both in training (plain
-top-k at inference); stored items return before the final layer of their stream. The query
-heads are supervised by a Gaussian focal relevance loss; the token scores only through
-routing, i.e. through the detection loss (with `lambda_tok > 0` also towards what the paper's
-token relevance is, the decoder's cross-attention of the top-K relevant queries).
+the attention of the top-K relevant queries and ranked over all of a frame's camera images
+together, as the paper's `TopK(r_l, floor(rho_l N_l))` (`rank_tokens = "joint"`: from the
+first site on a frame's views are one row of the token stream, `join_views`, so a view full of
+relevant objects keeps more tokens than an empty one, while attention still runs within each
+image; `"per_image"` keeps the same count in every image); queries are thinned at decoder
+sites, scored by their relevance head over `[q || c (|| e_t)]`. Gumbel top-k routes both in
+training (plain top-k at inference); stored items return before the final layer of their
+stream. The query heads are supervised by a Gaussian focal relevance loss; the token scores
+only through routing, i.e. through the detection loss (with `lambda_tok > 0` also towards what
+the paper's token relevance is, the decoder's cross-attention of the top-K relevant queries).
 
 Where this differs from the paper, and why:
 - Tokens are routed before the decoder runs, so the attention `A_{j->i}` that token
@@ -23,14 +27,6 @@ Where this differs from the paper, and why:
   propagated ones; image-lifted queries are made from its output), with a zero context `c`:
   the anchors' relevance is the same in every frame, so what adapts to the frame is the
   propagated queries and the tokens' content.
-- By default tokens are kept per camera image, the same count in each (the router ranks each
-  image's row of the token stream), where the paper's `TopK(r_l, floor(rho_l N_l))` ranks the
-  tokens of all views together. `rank_tokens = "joint"` is the paper's: from the first site
-  on, a frame's views are one row (`sparsekit.sparsity.stream.join_views`), ranked together,
-  so a view full of relevant objects keeps more tokens than an empty one; attention still
-  runs within each image (each image's tokens padded to the largest count in global blocks).
-  It is not the default because the shipped grids were measured per image; on the tiny
-  preset the two score alike (README, "Measured accuracy").
 - "Gumbel-softmax" top-k: the hard forward is the paper's (the top k of Gumbel-perturbed
   scores, plain top-k at inference); the straight-through gradient is that of a sigmoid
   around the midpoint of the k-th and (k+1)-th perturbed scores (`GumbelTopKRouter`), a

@@ -23,20 +23,25 @@ from sparsekit.viz.record import RecordingStrategy
 
 
 @dataclass
-class JointConfig(SToRe3DConfig):
-    rank_tokens: Literal["per_image", "joint"] = "joint"
+class PerImageConfig(SToRe3DConfig):
+    rank_tokens: Literal["per_image", "joint"] = "per_image"
 
 
-class JointStore3D(SToRe3DStrategy):
-    """SToRe3D whose default ranks tokens jointly, for the conformance kit."""
+class PerImageStore3D(SToRe3DStrategy):
+    """SToRe3D ranking each image's tokens alone, for the conformance kit (the registered
+    store3d, which the kit checks with every plugin, ranks them jointly)."""
 
-    config_class = JointConfig
+    config_class = PerImageConfig
+
+
+def test_store3d_ranks_a_frames_views_jointly_by_default():
+    assert SToRe3DConfig().rank_tokens == "joint"
 
 
 @pytest.mark.parametrize("tkr", RATIOS)
 @pytest.mark.parametrize("check", sorted(CHECKS))
-def test_joint_store3d_conforms(check, tkr):
-    CHECKS[check](JointStore3D, tkr)
+def test_per_image_store3d_conforms(check, tkr):
+    CHECKS[check](PerImageStore3D, tkr)
 
 
 @pytest.mark.parametrize("thinned", [False, True])
@@ -113,7 +118,8 @@ def test_per_image_ranking_keeps_the_stream_per_image():
     cfg = small_config()
     torch.manual_seed(0)
     spec = Detector(cfg).spec
-    detector = Detector(cfg, SToRe3DStrategy(SToRe3DConfig(tkr=0.3), spec)).eval()
+    config = SToRe3DConfig(tkr=0.3, rank_tokens="per_image")
+    detector = Detector(cfg, SToRe3DStrategy(config, spec)).eval()
     with torch.no_grad():
         out = detector(batch_for(cfg))
     first = min(spec.global_layers)

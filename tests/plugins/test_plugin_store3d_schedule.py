@@ -88,13 +88,18 @@ def test_explicit_toml_expresses_the_supplement_table():
     assert LKR_TABLES["vit-b"][0] == (5, 7, 9)
 
 
+# Tokens per image, and per sample: from the first site on, a sample's two views are one row
+# ranked together (`rank_tokens = "joint"`).
+IMAGE, SAMPLE = 4 * 6, 2 * 4 * 6
+
+
 def _counts(s, **kw):
     return run_pass(s, identity=True, spec=VITB, **{"training": False, **kw}).counts
 
 
 def test_stored_items_return_before_the_last_layer_of_both_streams():
     counts = _counts(strategy(tkr=0.3))
-    tokens, queries = 4 * 6, 50
+    tokens, queries = SAMPLE, 50
     assert counts["backbone.10"] < tokens and counts["backbone.11"] == tokens
     assert counts["decoder.4"] < queries and counts["decoder.5"] == queries
     assert counts["backbone.9"] == keep_count(quadratic_lkr(0.3, 10, 12), tokens)
@@ -103,7 +108,7 @@ def test_stored_items_return_before_the_last_layer_of_both_streams():
 def test_remove_never_reactivates_but_still_restores_the_dense_layout():
     s = strategy(tkr=0.3, buffer="remove")
     result = run_pass(s, training=False, identity=True, spec=VITB)
-    assert result.counts["backbone.11"] == result.counts["backbone.9"] < 24
+    assert result.counts["backbone.11"] == result.counts["backbone.9"] < SAMPLE
     assert result.counts["decoder.5"] == result.counts["decoder.4"] < 50
     tokens, queries = synthetic_streams(VITB, 2, 0)
     assert torch.equal(result.outputs["backbone"].x, tokens.x)
@@ -113,12 +118,12 @@ def test_remove_never_reactivates_but_still_restores_the_dense_layout():
 def test_prune_images_leaves_the_queries_whole():
     counts = _counts(strategy(tkr=0.3, prune="images"))
     assert all(counts[f"decoder.{i}"] == 50 for i in range(6))
-    assert counts["backbone.9"] < 24
+    assert counts["backbone.9"] < SAMPLE
 
 
 def test_prune_objects_leaves_the_tokens_whole():
     counts = _counts(strategy(tkr=0.3, prune="objects"))
-    assert all(counts[f"backbone.{i}"] == 24 for i in range(12))
+    assert all(counts[f"backbone.{i}"] == IMAGE for i in range(12))
     assert counts["decoder.4"] < 50
 
 
@@ -130,7 +135,7 @@ def test_the_supplement_table_leaves_tokens_whole_when_they_are_switched_off():
     s = strategy(tkr=0.3, lkr_table="vit-b", tokens=StreamPlan(enabled=False))
     assert not s.config.prunes("backbone") and "backbone" not in s.policies
     counts = _counts(s)
-    assert all(counts[f"backbone.{i}"] == 24 for i in range(12))
+    assert all(counts[f"backbone.{i}"] == IMAGE for i in range(12))
     assert counts["decoder.4"] < 50
 
 
@@ -144,23 +149,28 @@ def test_a_supplement_table_is_for_the_backbone_depth_it_was_printed_for():
 def test_linear_warmup_starts_dense_and_flat_starts_at_the_target():
     linear = _counts(strategy(tkr=0.3, warmup="linear", warmup_steps=100), training=True, step=0)
     flat = _counts(strategy(tkr=0.3, warmup="flat"), training=True, step=0)
-    assert all(v == (24 if k.startswith("backbone") else 50) for k, v in linear.items())
-    assert flat["backbone.9"] == keep_count(quadratic_lkr(0.3, 10, 12), 24)
+    # Every item: each image's before the first site (block 3), each sample's from it on.
+    whole = {f"backbone.{i}": IMAGE if i < 3 else SAMPLE for i in range(12)}
+    assert linear == {**whole, **{f"decoder.{i}": 50 for i in range(6)}}
+    assert flat["backbone.9"] == keep_count(quadratic_lkr(0.3, 10, 12), SAMPLE)
     assert flat["decoder.4"] == keep_count(quadratic_lkr(0.3, 5, 6), 50)
 
 
 def test_linear_warmup_is_halfway_at_half_the_steps():
     counts = _counts(strategy(tkr=0.3, warmup_steps=100), training=True, step=50)
     target = quadratic_lkr(0.3, 10, 12)
-    assert counts["backbone.9"] == keep_count(1 - (1 - target) * 0.5, 24)
+    assert counts["backbone.9"] == keep_count(1 - (1 - target) * 0.5, SAMPLE)
 
 
 def test_store_buffers_hold_exactly_the_unkept_items():
     s = strategy(tkr=0.3)
     result = run_pass(s, training=False, identity=True, spec=VITB, batch=1)
-    tokens_stored = 24 - result.counts["backbone.10"]  # per image, before reactivation
+    # The sample's tokens (one joint row), before reactivation; then its queries.
+    tokens_stored = SAMPLE - result.counts["backbone.10"]
     queries_stored = 50 - result.counts["decoder.4"]
-    want = max(VITB.views * tokens_stored * 16, queries_stored * 16) * 4  # fp32
+    assert tokens_stored == SAMPLE - keep_count(quadratic_lkr(0.3, 10, 12), SAMPLE)
+    assert queries_stored == 50 - keep_count(quadratic_lkr(0.3, 5, 6), 50)
+    want = max(tokens_stored, queries_stored) * 16 * 4  # fp32
     assert result.state.peak_buffer_bytes == want
 
 

@@ -218,6 +218,8 @@ def test_every_token_cell_is_tinted_by_its_category_in_its_view_and_patch(micro_
                     assert cell_category(view[inner], raw[inner]) == cats[s, v, t], (path, v, t)
     # The last stage reactivates what the previous stages stored: every token is back.
     last = cats[starts[-1]]
-    stored_before = sites[starts[-1] - 1].total - sites[starts[-1] - 1].index.shape[1]
-    assert ((last == REACTIVATED).sum(axis=1) == stored_before).all() and stored_before > 0
+    # Per image: its views are ranked jointly, so each kept its own count (-1 pads the rest).
+    before = sites[starts[-1] - 1]
+    stored_before = before.total - (before.index >= 0).sum(axis=1)
+    assert ((last == REACTIVATED).sum(axis=1) == stored_before).all() and stored_before.sum() > 0
     assert ((last == KEPT) | (last == REACTIVATED)).all()

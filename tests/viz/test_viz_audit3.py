@@ -163,7 +163,7 @@ def test_store3d_categories_are_what_each_block_processed(micro_run, monkeypatch
     def build_watched(recipe):
         model = build(recipe)
         for block in model.backbone.blocks:
-            block.register_forward_pre_hook(lambda _, args: processed.append(args[1].pos.clone()))
+            block.register_forward_pre_hook(lambda _, args: processed.append(args[1]))
         return model
 
     monkeypatch.setattr(capture, "build_detector", build_watched)
@@ -171,9 +171,13 @@ def test_store3d_categories_are_what_each_block_processed(micro_run, monkeypatch
     sample = record_sample(recipe, checkpoint, 0, progress=False)  # the split's first frame
     rows, cols = sample.spec.grid
     held = np.zeros((len(processed), sample.spec.views, rows * cols), dtype=bool)
-    for s, pos in enumerate(processed):
-        for v, cells in enumerate(pos.numpy()):
-            held[s, v, cells[:, 0] * cols + cells[:, 1]] = True
+    for s, geometry in enumerate(processed):
+        cells = geometry.pos.numpy()
+        if geometry.view is None:  # one row per image
+            for v, image in enumerate(cells):
+                held[s, v, image[:, 0] * cols + image[:, 1]] = True
+        else:  # store3d ranks the views jointly: one row, each token's image in `view`
+            held[s, geometry.view.numpy()[0], cells[0, :, 0] * cols + cells[0, :, 1]] = True
     expected = np.empty(held.shape, dtype=np.int64)
     for s in range(len(held)):
         left_out = (~held[:s]).any(axis=0)

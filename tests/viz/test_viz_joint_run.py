@@ -13,14 +13,13 @@ from sparsekit.viz.capture import open_run, record_sample
 
 
 def test_a_joint_run_evaluates_and_draws_every_image_from_the_command_line(tmp_path):
-    """`sparsekit eval` and `sparsekit viz` on a run whose recipe ranks views jointly: the
+    """`sparsekit eval` and `sparsekit viz` on a run that ranks views jointly: the
     token recall counts the joint sites' tokens, and the token pages show every view with
     its own kept count."""
     run = micro_run(tmp_path)
     recipe = run / "recipe.toml"
-    text = recipe.read_text(encoding="utf-8")  # resolved: every key written out
-    assert 'rank_tokens = "per_image"' in text
-    recipe.write_text(text.replace('rank_tokens = "per_image"', 'rank_tokens = "joint"'))
+    # The resolved recipe writes every key out: store3d's default ranks views jointly.
+    assert 'rank_tokens = "joint"' in recipe.read_text(encoding="utf-8")
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
