@@ -53,13 +53,51 @@ class TokenRecall:
         return float(np.mean(values)) if values else None
 
 
+class ViewKeep:
+    """MKR per camera slot: the mean fraction of each camera's tokens that the backbone's
+    blocks processed, over sites and frames (merged representatives, past the layout, count
+    for none). Ranked per image every camera keeps alike; ranked over a frame's views jointly
+    (store3d's `rank_tokens = "joint"`), a busy view keeps more than an empty one.
+
+    Args:
+        views: cameras per sample.
+        tokens: tokens of one image's grid.
+    """
+
+    def __init__(self, views: int, tokens: int) -> None:
+        self.views, self.tokens = views, tokens
+        self.sums = np.zeros(views)
+        self.count = 0
+
+    def add(self, state: SparsityState) -> None:
+        for name, index in state.indices.items():
+            if not name.startswith("backbone."):
+                continue
+            total = state.totals.get(name, self.tokens)
+            per_row = total // self.tokens  # images a row holds: 1, or a joint row's views
+            index = index.detach().cpu()
+            inside = index < total
+            row = torch.arange(index.shape[0]).unsqueeze(1) * per_row
+            image = (row + index.clamp(max=total - 1) // self.tokens)[inside]
+            counts = torch.bincount(image, minlength=index.shape[0] * per_row).double()
+            self.sums += counts.view(-1, self.views).mean(0).numpy() / self.tokens
+            self.count += 1
+
+    def mean(self) -> list[float]:
+        """Per camera slot (the data's camera order); 1.0 each when nothing was recorded."""
+        if not self.count:
+            return [1.0] * self.views
+        return [float(v) for v in self.sums / self.count]
+
+
 def evaluate(recipe: Recipe, checkpoint: Path, out: Path, progress: bool = True) -> dict[str, Any]:
     """Predict every validation frame in scene order, write the submission and ground-truth
     files and `eval.json` into `out`, and return the metrics.
 
     Besides the nuScenes and nuScenes-R metrics: `mkr` and `query_keep`, the mean fraction of
     tokens (queries) the blocks processed, and `token_recall`, the same mean over the tokens
-    under the target boxes' centres (`token_recall_sites` per site; None without any).
+    under the target boxes' centres (`token_recall_sites` per site; None without any), and
+    `mkr_by_view`, MKR per camera slot (`ViewKeep`).
     """
     if recipe.train.threads:  # as training does: `sparsekit eval` reads the same key
         torch.set_num_threads(recipe.train.threads)
@@ -73,6 +111,8 @@ def evaluate(recipe: Recipe, checkpoint: Path, out: Path, progress: bool = True)
     poses: dict[str, np.ndarray] = {}
     fractions: dict[SiteKind, list[float]] = {"backbone": [], "decoder": []}
     recall = TokenRecall()
+    rows, cols = model.spec.grid
+    view_keep = ViewKeep(model.cfg.views, rows * cols)
     generator = torch.Generator().manual_seed(recipe.seed)
     start = time.monotonic()
     # The ground truth's velocities as the devkit scores them (the synthetic world's are
@@ -90,6 +130,7 @@ def evaluate(recipe: Recipe, checkpoint: Path, out: Path, progress: bool = True)
             for kind, values in fractions.items():
                 values.append(output.state.mean_fraction(kind))
             recall.add(output.state, object_tokens(model, on_device))
+            view_keep.add(output.state)
             predictions = model.predict(output, on_device, recipe.model.max_boxes)
             for i, boxes in enumerate(predictions):
                 token = batch["sample_token"][i]
@@ -120,6 +161,7 @@ def evaluate(recipe: Recipe, checkpoint: Path, out: Path, progress: bool = True)
     summary = {key: metrics[key] for key in ("mAP", "NDS", "mAP_RA", "NDS_RA", "mAP_RM", "NDS_RM")}
     summary.update(
         mkr=float(np.mean(fractions["backbone"])),
+        mkr_by_view=view_keep.mean(),
         query_keep=float(np.mean(fractions["decoder"])),
         token_recall=recall.mean(),
         token_recall_sites=recall.per_site(),

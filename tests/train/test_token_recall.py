@@ -11,7 +11,7 @@ from sparsekit.data.loader import val_loader
 from sparsekit.recipe import load_recipe
 from sparsekit.sparsity import SiteContext, SparsityState, Stream
 from sparsekit.train.build import build_detector
-from sparsekit.train.evaluate import TokenRecall, evaluate, object_tokens
+from sparsekit.train.evaluate import TokenRecall, ViewKeep, evaluate, object_tokens
 from sparsekit.train.loop import train
 
 MICRO = Path(__file__).with_name("micro.toml")
@@ -84,6 +84,25 @@ def test_object_tokens_marks_the_cell_under_each_box_centre_in_range(cache):
     assert marked[front].nonzero().flatten().tolist() == [cell]
 
 
+def test_mkr_by_view_is_each_cameras_share_of_its_tokens_over_sites_and_frames():
+    """Two cameras of 4 tokens. Frame 1 keeps 2 of each image's (rows per image), frame 2
+    ranks the views jointly (one row of 8) and keeps 3 of camera 0's and 1 of camera 1's,
+    plus a merged representative (position 8), which stands for no token."""
+    keep = ViewKeep(views=2, tokens=4)
+    first = SparsityState()
+    first.record(site(0), Stream.dense(torch.zeros(2, 4, 1)))
+    first.record(site(1), active([[0, 3], [1, 2]], 4))
+    first.record(SiteContext(kind="decoder", layer=0, spec=None), active([[0]], 3))
+    keep.add(first)
+    second = SparsityState()
+    second.record(site(0), Stream.dense(torch.zeros(2, 4, 1)))
+    second.record(site(1), active([[0, 1, 3, 6, 8]], 8))
+    keep.add(second)
+    # Camera 0: 1, 1/2, 1, 3/4 over the four site records; camera 1: 1, 1/2, 1, 1/4.
+    assert keep.mean() == [pytest.approx(3.25 / 4), pytest.approx(2.75 / 4)]
+    assert ViewKeep(views=3, tokens=4).mean() == [1.0, 1.0, 1.0]
+
+
 def test_eval_reports_token_recall_beside_mkr(cache, tmp_path):
     final = train(load_recipe(MICRO, ["train.steps=1"]), tmp_path / "run")
     dense = evaluate(load_recipe(MICRO), final, tmp_path / "dense", progress=False)
@@ -96,3 +115,6 @@ def test_eval_reports_token_recall_beside_mkr(cache, tmp_path):
     sites = sparse["token_recall_sites"]
     assert sites["backbone.0"] == 1.0 and 0.0 < sites["backbone.1"] < 1.0
     assert sparse["token_recall"] == pytest.approx((1.0 + sites["backbone.1"]) / 2)
+    # Ranked per image, every camera keeps what all do.
+    assert dense["mkr_by_view"] == [1.0] * len(dense["mkr_by_view"])
+    assert sparse["mkr_by_view"] == pytest.approx([sparse["mkr"]] * len(sparse["mkr_by_view"]))

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 
+import pytest
 import torch
 from viz_builders import micro_run
 
@@ -46,3 +47,8 @@ def test_a_joint_run_evaluates_and_draws_every_image_from_the_command_line(tmp_p
     assert code == 0
     metrics = json.loads((tmp_path / "eval" / "eval.json").read_text(encoding="utf-8"))
     assert 0.0 <= metrics["token_recall"] <= 1.0 and metrics["mkr"] < 1.0
+    # MKR per camera: its mean over the cameras is MKR (no merged representatives here), and
+    # ranked jointly the cameras keep unequal shares.
+    by_view = metrics["mkr_by_view"]
+    assert len(by_view) == 6 and sum(by_view) / 6 == pytest.approx(metrics["mkr"])
+    assert max(by_view) > min(by_view)
