@@ -98,7 +98,8 @@ class StreamPolicy(nn.Module):
         router: turns scores into a split.
         buffer: what happens to the rest.
         schedule: keep ratio per site, warm-up and reactivation.
-        joint_views: for tokens, rank the tokens of all of a sample's camera images together
+        joint_views: for tokens (a backbone policy; queries, one row per sample already,
+            ignore it), rank the tokens of all of a sample's camera images together
             (one keep count per sample, so a view full of objects may keep more than an
             empty one) rather than each image alone (the same count in every image). From
             the first site on, the stream is joint (`join_views`: one row per sample, field
@@ -119,11 +120,15 @@ class StreamPolicy(nn.Module):
     ) -> None:
         super().__init__()
         if joint_views and isinstance(buffer, MergeBuffer):
-            raise ValueError("joint_views: a merge buffer's groups are one image's windows")
+            # No "key: " prefix: the strategy's code chose this, not a recipe key.
+            raise ValueError(
+                "a merge buffer cannot rank views jointly (StreamPolicy joint_views=True), as "
+                "its groups are one image's windows; use a StoreBuffer or a DropBuffer"
+            )
         if joint_views and isinstance(router, WindowTopKRouter):
             raise ValueError(
-                "joint_views: a window router keeps the same share of every image's windows; "
-                "rank the views jointly with a top-k router"
+                "a window router cannot rank views jointly (StreamPolicy joint_views=True), "
+                "as it keeps the same share of every image's windows; use a top-k router"
             )
         self.scorer = scorer
         self.router = router

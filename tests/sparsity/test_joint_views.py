@@ -179,7 +179,10 @@ def test_a_joint_policy_ranks_a_samples_views_together_and_finishes_per_image():
 
 
 def test_a_merge_buffer_cannot_rank_views_jointly():
-    with pytest.raises(ValueError, match="joint_views: a merge buffer"):
+    with pytest.raises(
+        ValueError,
+        match="a merge buffer cannot rank views jointly .* use a StoreBuffer or a DropBuffer",
+    ):
         joint_strategy(MergeBuffer())
 
 

@@ -204,7 +204,9 @@ def test_a_window_router_cannot_rank_views_jointly():
     alone), so a 50 % split by view kept all of view 1's window and none of view 0's: each
     image's window is not the rule's. Refused, as a merge buffer is."""
     schedule = KeepSchedule(ExplicitSchedule({1: 0.5}))
-    with pytest.raises(ValueError, match="joint_views: a window router keeps"):
+    with pytest.raises(
+        ValueError, match="a window router cannot rank views jointly .* use a top-k router"
+    ):
         StreamPolicy(None, WindowTopKRouter(), StoreBuffer(), schedule, joint_views=True)
     StreamPolicy(None, WindowTopKRouter(), StoreBuffer(), schedule)  # per image: fine
 
