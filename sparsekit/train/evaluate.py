@@ -69,19 +69,16 @@ class ViewKeep:
         self.sums = np.zeros(views)
         self.count = 0
 
-    def add(self, state: SparsityState) -> None:
-        for name, index in state.indices.items():
-            if not name.startswith("backbone."):
-                continue
-            total = state.totals.get(name, self.tokens)
-            per_row = total // self.tokens  # images a row holds: 1, or a joint row's views
-            index = index.detach().cpu()
-            inside = index < total
-            row = torch.arange(index.shape[0]).unsqueeze(1) * per_row
-            image = (row + index.clamp(max=total - 1) // self.tokens)[inside]
-            counts = torch.bincount(image, minlength=index.shape[0] * per_row).double()
-            self.sums += counts.view(-1, self.views).mean(0).numpy() / self.tokens
-            self.count += 1
+    def add(self, state: SparsityState, images: int) -> None:
+        """The sites of one pass over `images` camera images (batch x views)."""
+        # Each camera's tokens marked in turn: `kept_of` reads per-image and joint sites alike.
+        kept: dict[str, tuple[int, int]] = {}
+        for v in range(self.views):
+            marked = torch.zeros(images, self.tokens, dtype=torch.bool)
+            marked[v :: self.views] = True
+            kept = state.kept_of("backbone", marked)
+            self.sums[v] += sum(k / c for k, c in kept.values())
+        self.count += len(kept)  # the sites, the same for every camera
 
     def mean(self) -> list[float]:
         """Per camera slot (the data's camera order); 1.0 each when nothing was recorded."""
@@ -129,8 +126,9 @@ def evaluate(recipe: Recipe, checkpoint: Path, out: Path, progress: bool = True)
             output = model(on_device, generator=generator)
             for kind, values in fractions.items():
                 values.append(output.state.mean_fraction(kind))
-            recall.add(output.state, object_tokens(model, on_device))
-            view_keep.add(output.state)
+            marked = object_tokens(model, on_device)
+            recall.add(output.state, marked)
+            view_keep.add(output.state, marked.shape[0])
             predictions = model.predict(output, on_device, recipe.model.max_boxes)
             for i, boxes in enumerate(predictions):
                 token = batch["sample_token"][i]

@@ -93,11 +93,11 @@ def test_mkr_by_view_is_each_cameras_share_of_its_tokens_over_sites_and_frames()
     first.record(site(0), Stream.dense(torch.zeros(2, 4, 1)))
     first.record(site(1), active([[0, 3], [1, 2]], 4))
     first.record(SiteContext(kind="decoder", layer=0, spec=None), active([[0]], 3))
-    keep.add(first)
+    keep.add(first, images=2)
     second = SparsityState()
     second.record(site(0), Stream.dense(torch.zeros(2, 4, 1)))
     second.record(site(1), active([[0, 1, 3, 6, 8]], 8))
-    keep.add(second)
+    keep.add(second, images=2)
     # Camera 0: 1, 1/2, 1, 3/4 over the four site records; camera 1: 1, 1/2, 1, 1/4.
     assert keep.mean() == [pytest.approx(3.25 / 4), pytest.approx(2.75 / 4)]
     assert ViewKeep(views=3, tokens=4).mean() == [1.0, 1.0, 1.0]
