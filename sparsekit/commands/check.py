@@ -6,7 +6,7 @@ import argparse
 import warnings
 from pathlib import Path
 
-from sparsekit.data.nuscenes_reader import check_table_folder
+from sparsekit.data.nuscenes_tables import check_table_folder
 from sparsekit.errors import UserError
 from sparsekit.recipe import load_recipe
 from sparsekit.train.build import check_builds

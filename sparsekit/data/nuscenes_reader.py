@@ -1,7 +1,14 @@
 """Reading a nuScenes dataset (v1.0-mini, v1.0-trainval, or a synthetic export) without the devkit.
 
-Keyframes only. Annotations are global in nuScenes; they come out in the ego frame of the
-sample (the LIDAR_TOP keyframe's ego pose, or the first camera's where there is no lidar).
+Keyframes only, as `SceneRecord`s, from the tables `nuscenes_tables` loads and checks; what a
+record alone cannot show (each scene's chain of samples, one keyframe per channel, the cameras'
+intrinsics and images, the categories and attributes) is checked as the scenes are read.
+`nuscenes_split` reads the train or val split a recipe names (the scenes that
+`nuscenes_splits.split_scene_names` picks), refusing a scene list that names a scene the
+tables do not hold, an empty split, or a scene in both splits.
+
+Annotations are global in nuScenes; they come out in the ego frame of the sample (the LIDAR_TOP
+keyframe's ego pose, or the first camera's where there is no lidar).
 Each camera's extrinsics map that ego frame to the camera at the camera's own capture time,
 so the small ego motion between the lidar sweep and each exposure is compensated. Sizes are
 read from nuScenes' [w, l, h]; velocities as the devkit's `box_velocity` derives them (centre
@@ -18,9 +25,6 @@ the steps those cannot give come from a synthetic export's `future` and `ego_fut
 
 from __future__ import annotations
 
-import functools
-import math
-import warnings
 from pathlib import Path
 from typing import Any
 
@@ -29,287 +33,21 @@ from PIL import Image, UnidentifiedImageError
 
 from sparsekit.classes import DETECTION_CLASSES
 from sparsekit.data.cameras import CAMERA_NAMES
-from sparsekit.data.config import MAX_METRES, DataConfig, check_version_name
-from sparsekit.data.nuscenes_format import CATEGORY_TO_CLASS, VAL_PREFIX, VISIBILITY_LEVELS
-from sparsekit.data.nuscenes_splits import MINI_SCENES, MINI_VAL, VAL_SCENES
+from sparsekit.data.config import DataConfig
+from sparsekit.data.nuscenes_format import CATEGORY_TO_CLASS
+from sparsekit.data.nuscenes_splits import listed_scenes, split_scene_names
+from sparsekit.data.nuscenes_tables import Tables, check_annotation_links, is_vector
 from sparsekit.data.poses import invert, quaternion_matrix, transform
 from sparsekit.data.scene import ATTRIBUTES, FUTURE_STEPS, SceneRecord
-from sparsekit.errors import RecipeKeyError, UserError, not_utf8
-from sparsekit.strict_json import parse_json
+from sparsekit.errors import RecipeKeyError, UserError
 
-REQUIRED = (
-    "attribute",
-    "calibrated_sensor",
-    "category",
-    "ego_pose",
-    "instance",
-    "log",
-    "sample",
-    "sample_annotation",
-    "sample_data",
-    "scene",
-    "sensor",
-)
 RACK = "static_object.bicycle_rack"  # the devkit leaves bicycles and motorcycles in one out
 MAX_VELOCITY_GAP = 1.5  # seconds, as in the devkit's box_velocity
 # Below this |cos| of the ego's tilt (its z axis all but level) the ground-plane block of its
 # rotation is all but singular: headings and velocities then take its transpose.
 MIN_GROUND_COS = 1e-6
-MAX_TIMESTAMP = 2**53  # microseconds (about the year 2255)
 # The smallest size float32 holds as a normal number: below it a box's size is 0 in the batch.
 MIN_METRES = float(np.finfo(np.float32).tiny)
-
-
-def _is_text(v: Any) -> bool:
-    return isinstance(v, str)
-
-
-def _is_number(v: Any) -> bool:
-    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
-
-
-def _is_timestamp(v: Any) -> bool:
-    # Microseconds since 1970, as nuScenes writes them: up to 2^53, where the float64 seconds
-    # the memory's time steps come from are still exact to a few microseconds.
-    return _is_number(v) and 0 <= v <= MAX_TIMESTAMP
-
-
-def _is_vector(v: Any, n: int, finite: bool = True) -> bool:
-    ok = isinstance(v, list) and len(v) == n
-    ok = ok and all(isinstance(x, int | float) and not isinstance(x, bool) for x in v)
-    return ok and (not finite or all(map(math.isfinite, v)))
-
-
-def _is_quaternion(v: Any) -> bool:
-    # A squared norm that underflows (or overflows) is what scipy refuses as a zero quaternion.
-    return _is_vector(v, 4) and 0 < math.fsum(float(x) * float(x) for x in v) < math.inf
-
-
-def _is_metres(v: Any) -> bool:
-    return _is_vector(v, 3) and all(abs(x) <= MAX_METRES for x in v)
-
-
-def _is_velocity(v: Any) -> bool:
-    return _is_vector(v, 3, finite=False) and all(math.isnan(x) or abs(x) <= MAX_METRES for x in v)
-
-
-def _is_future(v: Any) -> bool:
-    # The export's poses of an agent (or the ego) now and at the next ten keyframes, in the ego
-    # frame of the record's sample: null where the annotations give them.
-    return (
-        isinstance(v, list)
-        and len(v) == FUTURE_STEPS
-        and all(p is None or _is_metres(p) for p in v)
-    )
-
-
-# What a field the reader uses must hold: a check and the words for a valid value.
-KINDS = {
-    "text": (_is_text, "a string"),
-    "timestamp": (_is_timestamp, "microseconds since 1970, a number from 0 to 2^53"),
-    "count": (lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= 0, "a count >= 0"),
-    "metres": (_is_metres, f"3 finite numbers of metres, of magnitude at most {MAX_METRES:,.0f}"),
-    "velocity": (
-        _is_velocity,
-        f"3 numbers [vx, vy, vz] in m/s, finite or NaN (unknown), of magnitude at most "
-        f"{MAX_METRES:,.0f}",
-    ),
-    "flag": (lambda v: isinstance(v, bool), "true or false"),
-    "quaternion": (_is_quaternion, "a non-zero quaternion [w, x, y, z] of finite numbers"),
-    "texts": (lambda v: isinstance(v, list) and all(map(_is_text, v)), "a list of strings"),
-    "visibility": (
-        lambda v: _is_text(v) and (v == "" or v in VISIBILITY_LEVELS),
-        f"a string: a visibility level's token, {', '.join(map(repr, VISIBILITY_LEVELS))}, or '' "
-        "(not annotated)",
-    ),
-    "future": (
-        _is_future,
-        f"{FUTURE_STEPS} entries, each null or [x, y, yaw] (3 finite numbers of magnitude at most "
-        f"{MAX_METRES:,.0f})",
-    ),
-}
-# The fields each table's records need (every record has a `token` too), and optional ones.
-FIELDS: dict[str, dict[str, str]] = {
-    "attribute": {"name": "text"},
-    "calibrated_sensor": {
-        "sensor_token": "text",
-        "translation": "metres",
-        "rotation": "quaternion",
-    },
-    "category": {"name": "text"},
-    "ego_pose": {"translation": "metres", "rotation": "quaternion"},
-    "instance": {"category_token": "text"},
-    "log": {},
-    "sample": {"timestamp": "timestamp", "next": "text"},
-    "sample_annotation": {
-        "sample_token": "text",
-        "instance_token": "text",
-        "translation": "metres",
-        "size": "metres",
-        "rotation": "quaternion",
-        # The devkit's detection evaluation adds the two counts of every box (a KeyError there
-        # without them), and drops the boxes whose sum is zero.
-        "num_lidar_pts": "count",
-        "num_radar_pts": "count",
-    },
-    "sample_data": {
-        "sample_token": "text",
-        "calibrated_sensor_token": "text",
-        "ego_pose_token": "text",
-        "filename": "text",
-        "is_key_frame": "flag",
-    },
-    "scene": {"name": "text", "first_sample_token": "text"},
-    "sensor": {"channel": "text"},
-}
-OPTIONAL: dict[str, dict[str, str]] = {
-    "sample": {"ego_future": "future"},
-    "sample_annotation": {
-        "velocity": "velocity",
-        "prev": "text",
-        "next": "text",
-        "attribute_tokens": "texts",
-        "visibility_token": "visibility",
-        "future": "future",
-    },
-    "sample_data": {"width": "count", "height": "count"},
-    "scene": {"last_sample_token": "text", "nbr_samples": "count"},
-}
-
-
-def check_records(rows: list[Any], table: str, file: str) -> None:
-    """Every record of `table` an object with a string `token` and the fields the reader uses,
-    each of the right kind; the first that is not is named by its token (else its position)
-    and field."""
-    needed = {"token": "text", **FIELDS[table]}
-    optional = OPTIONAL.get(table, {})
-    for i, row in enumerate(rows):
-        if not isinstance(row, dict):
-            raise UserError(
-                f"got {type(row).__name__}; expected a record object",
-                file=file,
-                key=f"{table}[{i}]",
-            )
-        token = row.get("token")
-        where = f"{table} {token}" if _is_text(token) else f"{table}[{i}]"
-        for field, kind in (*needed.items(), *optional.items()):
-            if field not in row:
-                if field in optional:
-                    continue
-                raise UserError("missing", file=file, key=f"{where}.{field}")
-            check, valid = KINDS[kind]
-            if not check(row[field]):
-                raise UserError(
-                    f"got {row[field]!r}; expected {valid}", file=file, key=f"{where}.{field}"
-                )
-
-
-def check_table_folder(root: Path, version: str) -> Path:
-    """`root/version`, the folder of a dataset version's tables; a UserError if there is none
-    (what `sparsekit check` looks at without reading the tables). A version that is not one
-    folder name is refused here too, for callers that do not come through a recipe."""
-    root = Path(root).expanduser()
-    check_version_name(version, file=str(root))
-    folder = root / version
-    if not folder.is_dir():
-        raise UserError(
-            "no such nuScenes table folder; "
-            + _other_versions(root, version)
-            + "set data.nuscenes_root to the folder that holds samples/ and "
-            f"{version}/*.json ({version!r}: data.nuscenes_version)" + _relative_root(root),
-            file=str(folder),
-        )
-    return folder
-
-
-class Tables:
-    """The JSON tables of one dataset version, each indexed by token."""
-
-    def __init__(self, root: Path, version: str) -> None:
-        self.folder = check_table_folder(root, version)
-        self.root = self.folder.parent
-        self.rows: dict[str, list[dict[str, Any]]] = {n: self._load(n) for n in REQUIRED}
-        self.by_token = {n: self._index(n, "token") for n in REQUIRED}
-        self._index("scene", "name")  # split lists name scenes: a name must be one scene
-
-    def _index(self, table: str, field: str) -> dict[str, dict[str, Any]]:
-        """The records of `table` by `field`, which no two of them may share."""
-        out: dict[str, dict[str, Any]] = {}
-        for i, row in enumerate(self.rows[table]):
-            value = row[field]
-            if value in out:
-                first = self.rows[table].index(out[value])
-                raise UserError(
-                    f"{field} {value!r} is also that of {table}[{first}]; each {table} record "
-                    f"needs its own {field}",
-                    file=self.path(table),
-                    key=f"{table}[{i}].{field}",
-                )
-            out[value] = row
-        return out
-
-    def _load(self, name: str) -> list[dict[str, Any]]:
-        path = self.folder / f"{name}.json"
-        if not path.exists():
-            raise UserError(
-                "missing nuScenes table; a dataset version's folder holds a JSON file per "
-                f"table, and the reader needs {', '.join(f'{n}.json' for n in REQUIRED)}",
-                file=str(path),
-                key=name,
-            )
-        try:
-            text = path.read_text(encoding="utf-8")
-        except UnicodeDecodeError as err:
-            raise UserError(
-                f"unreadable JSON: not UTF-8: {not_utf8(err)}; save it as UTF-8",
-                file=str(path),
-                key=name,
-            ) from None
-        except OSError as err:
-            raise UserError(f"unreadable JSON: {err}", file=str(path), key=name) from None
-        rows = parse_json(text, file=str(path), key=name, invalid="unreadable JSON")
-        if not isinstance(rows, list):
-            raise UserError("expected a JSON list of records", file=str(path), key=name)
-        check_records(rows, name, str(path))
-        return rows
-
-    def get(self, table: str, token: str, *, referrer: str) -> dict[str, Any]:
-        """The record `token` of `table`; a dangling reference is a UserError."""
-        try:
-            return self.by_token[table][token]
-        except KeyError:
-            raise UserError(
-                f"refers to {table} {token!r}, which does not exist",
-                file=str(self.folder / f"{table}.json"),
-                key=referrer,
-            ) from None
-
-    def path(self, table: str) -> str:
-        return str(self.folder / f"{table}.json")
-
-
-def _other_versions(root: Path, version: str) -> str:
-    """What the root holds instead of `version`: its table folders (those with a scene.json)."""
-    try:
-        held = sorted(p.name for p in root.iterdir() if (p / "scene.json").is_file())
-    except OSError:
-        return ""
-    if not held:
-        return ""
-    return (
-        f"{root} holds the tables of {', '.join(map(repr, held))}, not of {version!r}: set "
-        f"data.nuscenes_version = {held[0]!r} to read them, or "
-    )
-
-
-def _relative_root(root: Path) -> str:
-    """Where a relative root that does not exist was looked for."""
-    if root.is_absolute() or root.exists():
-        return ""
-    return (
-        f"; a relative data.nuscenes_root is taken from the working directory ({Path.cwd()}), "
-        "not from the recipe's folder"
-    )
 
 
 def _pose(record: dict[str, Any]) -> np.ndarray:
@@ -359,51 +97,6 @@ def _keyframe_channels(t: Tables, sample_token: str) -> list[str]:
             if sd["sample_token"] == sample_token and sd["is_key_frame"]
         }
     )
-
-
-def _check_annotation_links(t: Tables) -> None:
-    """Every annotation's sample, neighbours and attributes exist. Its `prev` and `next` are
-    annotations of the same instance, earlier and later than it, that link back to it: a chain
-    that loops or runs on into another object would give the derived velocity another object's
-    centre."""
-    for ann in t.rows["sample_annotation"]:
-        where = f"sample_annotation {ann['token']}"
-        t.get("sample", ann["sample_token"], referrer=f"{where}.sample_token")
-        t.get("instance", ann["instance_token"], referrer=f"{where}.instance_token")
-        for link in ("prev", "next"):
-            if ann.get(link):
-                t.get("sample_annotation", ann[link], referrer=f"{where}.{link}")
-        for token in ann.get("attribute_tokens", []):
-            t.get("attribute", token, referrer=f"{where}.attribute_tokens")
-    samples, anns = t.by_token["sample"], t.by_token["sample_annotation"]
-    for ann in t.rows["sample_annotation"]:
-        where = f"sample_annotation {ann['token']}"
-        sample = samples[ann["sample_token"]]
-        for link, back, order in (("prev", "next", "before"), ("next", "prev", "after")):
-            if not ann.get(link):
-                continue
-            other = anns[ann[link]]
-            when = samples[other["sample_token"]]["timestamp"]
-            problem = ""
-            if other["instance_token"] != ann["instance_token"]:
-                problem = (
-                    f"an annotation of instance {other['instance_token']!r}, not of this one's "
-                    f"{ann['instance_token']!r}"
-                )
-            elif not (when < sample["timestamp"] if link == "prev" else when > sample["timestamp"]):
-                problem = (
-                    f"of sample {other['sample_token']!r} at {when!r}, not {order} this "
-                    f"annotation's sample at {sample['timestamp']!r}"
-                )
-            elif other.get(back, ann["token"]) != ann["token"]:
-                problem = f"whose {back} is {other[back]!r}, not this annotation"
-            if problem:
-                raise UserError(
-                    f"{link} is {ann[link]!r}, {problem}; {link} must name an annotation of "
-                    f"the same instance {order} this one that links back to it",
-                    file=t.path("sample_annotation"),
-                    key=f"{where}.{link}",
-                )
 
 
 def ground_from_global(world_from_ego: np.ndarray) -> np.ndarray:
@@ -492,7 +185,7 @@ def _intrinsic(t: Tables, cs: dict[str, Any]) -> np.ndarray:
     """A camera's 3x3 intrinsic matrix: finite, [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with
     focal lengths > 0, invertible."""
     k = cs.get("camera_intrinsic")
-    if not (isinstance(k, list) and len(k) == 3 and all(_is_vector(r, 3) for r in k)):
+    if not (isinstance(k, list) and len(k) == 3 and all(is_vector(r, 3) for r in k)):
         raise UserError(
             f"camera_intrinsic {k!r} is not a 3x3 matrix of finite numbers",
             file=t.path("calibrated_sensor"),
@@ -897,7 +590,7 @@ def read_nuscenes(
     t = tables if tables is not None else Tables(Path(root), version)
     keyframes = _keyframe_data(t, cameras)
     chains = scene_chains(t)
-    _check_annotation_links(t)  # after the chains: it compares the samples' times
+    check_annotation_links(t)  # after the chains: it compares the samples' times
     instance_ids = {r["token"]: i for i, r in enumerate(t.rows["instance"])}
     anns_of: dict[str, list[dict]] = {}
     for ann in t.rows["sample_annotation"]:
@@ -919,54 +612,6 @@ def read_nuscenes(
     ]
 
 
-def official_val_scenes(names: list[str]) -> list[str]:
-    """nuScenes' official validation scenes among `names`, in the split's order: on v1.0-mini
-    the devkit's `mini_val` (two of its ten scenes; two others of them are in `val`), else its
-    `val` (`nuscenes_splits.VAL_SCENES`)."""
-    present = set(names)
-    if present == MINI_SCENES:
-        return list(MINI_VAL)
-    return [n for n in VAL_SCENES if n in present]
-
-
-@functools.cache
-def _warn_fallback_split(root: str, val: int, scenes: int) -> None:
-    """Say once per process (not for the train split and again for the val split) that a
-    dataset's validation scenes are a guess."""
-    warnings.warn(
-        f"{root}: data.val_split is empty: validating on the last {val} of {scenes} scenes by "
-        "name: none of them is in nuScenes' official val split; set data.val_split to the "
-        "scenes to validate on",
-        UserWarning,
-        stacklevel=3,
-    )
-
-
-def _listed_scenes(setting: str) -> list[str]:
-    """The scene names of a split setting (`data.train_split`, `data.val_split`): comma-separated,
-    each stripped of surrounding blanks; a setting of blanks and commas lists none."""
-    return [n.strip() for n in setting.split(",") if n.strip()]
-
-
-def split_scene_names(names: list[str], cfg: DataConfig, split: str) -> list[str]:
-    """Scene names of a split: the configured lists, the synthetic export's own split,
-    nuScenes' official val scenes among them (v1.0-mini's mini_val on the mini), or else the
-    last 20% (by name, with a warning) for validation; training takes the rest."""
-    configured = _listed_scenes(cfg.val_split)
-    listed = _listed_scenes(cfg.train_split) if split == "train" else configured
-    if listed:
-        return listed
-    val = [n for n in names if n.startswith(VAL_PREFIX)]
-    if not val and not configured:
-        val = official_val_scenes(names)
-    if not val and not configured:
-        ordered = sorted(names)
-        val = ordered[len(ordered) - max(1, len(ordered) // 5) :]
-        _warn_fallback_split(str(cfg.nuscenes_root), len(val), len(ordered))
-    other = configured or val
-    return val if split == "val" else [n for n in names if n not in set(other)]
-
-
 def nuscenes_split(cfg: DataConfig, split: str) -> list[SceneRecord]:
     """The `split` ("train" or "val") of the nuScenes dataset that `cfg` names."""
     t = Tables(Path(cfg.nuscenes_root), cfg.nuscenes_version)
@@ -980,7 +625,7 @@ def nuscenes_split(cfg: DataConfig, split: str) -> list[SceneRecord]:
     for side in (split, other):
         # Both lists: a misspelt name in the other one would silently move its scene here.
         setting = f"data.{side}_split"
-        listed = _listed_scenes(getattr(cfg, f"{side}_split"))
+        listed = listed_scenes(getattr(cfg, f"{side}_split"))
         unknown = [n for n in listed if n not in known]
         if unknown:
             raise RecipeKeyError(

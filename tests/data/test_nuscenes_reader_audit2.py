@@ -35,13 +35,8 @@ from malformed import TINY, one_error_line
 from nuscenes_reference import rotation_of
 
 from sparsekit.data.config import DataConfig
-from sparsekit.data.nuscenes_reader import (
-    nuscenes_split,
-    official_val_scenes,
-    read_nuscenes,
-    split_scene_names,
-)
-from sparsekit.data.nuscenes_splits import VAL_SCENES
+from sparsekit.data.nuscenes_reader import nuscenes_split, read_nuscenes
+from sparsekit.data.nuscenes_splits import VAL_SCENES, official_val_scenes, split_scene_names
 
 VERSION = "v1.0-mini"
 MINI_TRAIN = ["scene-0061", "scene-0553", "scene-0655", "scene-0757", "scene-0796"]

@@ -15,7 +15,7 @@ import pytest
 
 from sparsekit.data.config import DataConfig
 from sparsekit.data.nuscenes_format import TABLES, export_nuscenes
-from sparsekit.data.nuscenes_reader import _warn_fallback_split, split_scene_names
+from sparsekit.data.nuscenes_splits import _warn_fallback_split, split_scene_names
 from sparsekit.data.scene import SceneRecord
 from sparsekit.data.synthetic import synthetic_split
 

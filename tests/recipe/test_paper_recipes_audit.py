@@ -22,7 +22,7 @@ import torch
 from sparsekit import registry
 from sparsekit.cli import main
 from sparsekit.data.cameras import CAMERA_NAMES
-from sparsekit.data.nuscenes_reader import split_scene_names
+from sparsekit.data.nuscenes_splits import split_scene_names
 from sparsekit.recipe import load_recipe
 from sparsekit.recipe.schema import Recipe
 from sparsekit.train.build import build_detector
