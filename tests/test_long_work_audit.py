@@ -144,7 +144,8 @@ def test_the_in_progress_folder_is_no_version_name(cli, cache, tmp_path):
 def test_atomic_cache_writes_get_the_umask_s_permissions_not_mkstemp_s(tmp_path):
     """Before, every cached scene, exported table and image was 0600 (mkstemp's mode): a cache
     or dataset shared with others was unreadable to them."""
-    from sparsekit.data.cache import atomic_save_npz, atomic_write_bytes
+    from sparsekit.atomic import atomic_write_bytes
+    from sparsekit.data.cache import atomic_save_npz
 
     old = os.umask(0o022)
     try:

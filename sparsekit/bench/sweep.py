@@ -7,8 +7,8 @@ from pathlib import Path
 from typing import Any, cast
 
 from sparsekit import registry
+from sparsekit.atomic import atomic_save_figure
 from sparsekit.recipe import Recipe
-from sparsekit.recipe.schema import atomic_save_figure
 from sparsekit.sparsity.plan import SparseConfig
 
 LEVELS = (1.0, 0.5, 0.1)

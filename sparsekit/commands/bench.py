@@ -8,6 +8,7 @@ import sys
 from dataclasses import asdict
 from pathlib import Path
 
+from sparsekit.atomic import remove_stale_temps
 from sparsekit.bench.measure import ROUNDS_MAX
 from sparsekit.commands.check import add_set_option
 from sparsekit.commands.writable import check_writable
@@ -40,7 +41,6 @@ def configure(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from sparsekit.bench.measure import measure
     from sparsekit.bench.sweep import sensitivity_rows, sweep_recipes, write_sweep_plot
-    from sparsekit.train.checkpoint import remove_stale_temps
 
     check_options(args)
     check_device(args.device, key="--device")

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from sparsekit.atomic import remove_stale_temps
 from sparsekit.commands.check import add_set_option
 from sparsekit.commands.writable import check_writable, refused_writes_in_one_line
 from sparsekit.errors import check_out_folder, check_out_paths
@@ -21,7 +22,6 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 @refused_writes_in_one_line()
 def run(args: argparse.Namespace) -> int:
-    from sparsekit.train.checkpoint import remove_stale_temps
     from sparsekit.train.evaluate import evaluate
 
     recipe = load_recipe(args.recipe, args.overrides)

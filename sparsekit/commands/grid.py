@@ -9,6 +9,7 @@ from contextlib import ExitStack
 from pathlib import Path
 from typing import Any
 
+from sparsekit.atomic import remove_stale_temps
 from sparsekit.commands.check import add_set_option
 from sparsekit.commands.writable import check_writable, refused_writes_in_one_line
 from sparsekit.errors import UserError
@@ -136,7 +137,6 @@ def merge(folders: list[Path], out: Path) -> int:
     """Combine results of shard outputs (deduplicated by run id) and write the tables."""
     from sparsekit.grid.results import RESULTS, write_results
     from sparsekit.grid.runner import check_out
-    from sparsekit.train.checkpoint import remove_stale_temps
     from sparsekit.train.lock import hold_folder
 
     check_out(out, resume=True)  # merging adds to what OUT holds; it must be a folder

@@ -16,12 +16,11 @@ from pathlib import Path
 
 import numpy as np
 
+from sparsekit.atomic import atomic_target, atomic_write_text, remove_stale_temps
 from sparsekit.commands.check import add_set_option
 from sparsekit.commands.writable import check_writable, refused_writes_in_one_line
 from sparsekit.progress import progress_bar
-from sparsekit.recipe import atomic_write_text, load_recipe
-from sparsekit.recipe.schema import atomic_target
-from sparsekit.train.checkpoint import remove_stale_temps
+from sparsekit.recipe import load_recipe
 
 # The files written into --out, summary.json last.
 FILES = ("labels.json", "distances.npy", "cdf.png", "summary.json")

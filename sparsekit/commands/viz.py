@@ -7,6 +7,7 @@ import argparse
 import re
 from pathlib import Path
 
+from sparsekit.atomic import remove_stale_temps
 from sparsekit.commands.writable import check_writable
 from sparsekit.errors import UserError, check_out_folder
 
@@ -61,7 +62,6 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from sparsekit.train.checkpoint import remove_stale_temps
     from sparsekit.viz.capture import open_run, record_sample
     from sparsekit.viz.figures import write_figures
 

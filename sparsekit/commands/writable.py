@@ -7,6 +7,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
+from sparsekit.atomic import refused_write
 from sparsekit.errors import UserError
 
 
@@ -32,10 +33,7 @@ def check_writable(path: Path, what: str = "--out a folder") -> None:
 @contextmanager
 def refused_writes_in_one_line() -> Iterator[None]:
     """Around a command's work: a write the disk refuses midway (full, made read-only) is the
-    one line of `recipe.schema.refused_write`, not a traceback; atomic writes keep the file
-    that was there."""
-    from sparsekit.recipe.schema import refused_write
-
+    one line of `refused_write`, not a traceback; atomic writes keep the file that was there."""
     try:
         yield
     except OSError as err:

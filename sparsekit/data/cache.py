@@ -1,8 +1,7 @@
-"""On-disk cache of generated scenes: content-addressed folders and atomic writes.
+"""On-disk cache of generated scenes: content-addressed folders, written atomically.
 
-A reader never sees half a file: everything is written to a temporary file in the same
-folder and moved into place with `os.replace`, so concurrent workers (or an interrupted
-run) leave either the old state or the new one.
+A reader never sees half a file (`sparsekit.atomic`), so concurrent workers (or an
+interrupted run) leave either the old state or the new one.
 """
 
 from __future__ import annotations
@@ -14,6 +13,8 @@ from typing import Any
 
 import numpy as np
 
+from sparsekit.atomic import atomic_target
+
 
 def config_hash(values: dict[str, Any]) -> str:
     """A short stable hash of a JSON-serialisable mapping (key order does not matter)."""
@@ -21,19 +22,7 @@ def config_hash(values: dict[str, Any]) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write `data` to `path` so that readers see the old file or the whole new one
-    (`recipe.schema.atomic_target`: the umask's permissions, not mkstemp's 0600, so a cache or
-    dataset others read stays readable to them)."""
-    from sparsekit.recipe.schema import atomic_target  # the schema imports the data config
-
-    with atomic_target(path) as tmp:
-        tmp.write_bytes(data)
-
-
 def atomic_save_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
     """`np.savez_compressed` of `arrays` to `path`, atomically."""
-    from sparsekit.recipe.schema import atomic_target
-
     with atomic_target(path) as tmp, open(tmp, "wb") as f:
         np.savez_compressed(f, **arrays)  # type: ignore[arg-type]

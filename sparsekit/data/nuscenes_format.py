@@ -33,8 +33,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from sparsekit.atomic import atomic_write_bytes, remove_stale_temps
 from sparsekit.classes import DETECTION_CLASSES
-from sparsekit.data.cache import atomic_write_bytes
 from sparsekit.data.loader import read_image
 from sparsekit.data.poses import invert, matrix_quaternion, yaw_quaternion
 from sparsekit.data.scene import ATTRIBUTES, FUTURE_STEPS, SceneRecord
@@ -316,8 +316,6 @@ def _scene_tables(scene: SceneRecord, t: dict[str, list[dict]], root: Path) -> N
 
 def remove_stale_temps_of_export(root: Path) -> None:
     """Delete the temporary files a killed export left beside its images and mask."""
-    from sparsekit.train.checkpoint import remove_stale_temps
-
     samples = root / "samples"
     channels = sorted(samples.iterdir()) if samples.is_dir() else []
     for folder in [root / "maps", *(c for c in channels if c.is_dir())]:

@@ -22,7 +22,8 @@ from typing import Any
 import cv2
 import numpy as np
 
-from sparsekit.data.cache import atomic_save_npz, atomic_write_bytes, config_hash
+from sparsekit.atomic import atomic_write_bytes, remove_stale_temps
+from sparsekit.data.cache import atomic_save_npz, config_hash
 from sparsekit.data.cameras import nuscenes_rig
 from sparsekit.data.config import DataConfig
 from sparsekit.data.motion import STEPS_PER_KEYFRAME, velocity
@@ -186,8 +187,6 @@ cache (two shards of a grid) at the time."""
 def remove_stale_scene_temps(folder: Path) -> None:
     """Delete what a generation of this scene killed mid-write left in its folder and camera
     folders; it is about to be generated again."""
-    from sparsekit.train.checkpoint import remove_stale_temps  # it imports the recipe schema
-
     if folder.is_dir():
         for sub in [folder, *(p for p in folder.iterdir() if p.is_dir())]:
             remove_stale_temps(sub, min_age_s=STALE_SCENE_TEMP_AGE_S)

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from sparsekit.atomic import atomic_write_text
 from sparsekit.classes import DETECTION_CLASSES
 
 # Attribute of a box that moves faster than this (m/s) or not, the usual default for
@@ -169,8 +170,6 @@ def write_gt(
 
 
 def _write(path: str | Path, obj: dict) -> Path:
-    from sparsekit.recipe.schema import atomic_write_text
-
     path = Path(path)
     # NaN velocities are legal in nuScenes files; json writes them as NaN, which json reads.
     # Atomically: a kill mid-write leaves the earlier file (or none), never a truncated one.

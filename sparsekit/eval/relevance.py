@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from sparsekit.atomic import atomic_save_figure
 from sparsekit.errors import UserError
 from sparsekit.eval.corridor import corridor_distance
 
@@ -141,9 +142,6 @@ def plot_distance_cdf(
     if title:
         ax.set_title(title, fontsize="medium")
     fig.tight_layout()
-    # Imported here: the recipe schema imports the evaluation's configuration.
-    from sparsekit.recipe.schema import atomic_save_figure
-
     path = Path(path)
     atomic_save_figure(fig, path, dpi=120)
     plt.close(fig)

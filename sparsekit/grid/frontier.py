@@ -12,8 +12,8 @@ import statistics
 from pathlib import Path
 from typing import Any
 
+from sparsekit.atomic import atomic_save_figure
 from sparsekit.grid.report import RowSummary, ablation_switches, summarize
-from sparsekit.recipe.schema import atomic_save_figure
 
 
 def curves(rows: list[RowSummary]) -> dict[str, list[RowSummary]]:

@@ -14,8 +14,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from sparsekit.atomic import atomic_write_text
 from sparsekit.grid.results import METRICS
-from sparsekit.recipe import atomic_write_text
 from sparsekit.recipe.load import flatten
 
 # Accuracy columns of Table 4 after NDS and mAP, as evaluate() names them.

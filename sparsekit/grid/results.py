@@ -13,9 +13,8 @@ import os
 from pathlib import Path
 from typing import Any
 
+from sparsekit.atomic import WRITE_REFUSED, atomic_write_text
 from sparsekit.errors import UserError
-from sparsekit.recipe import atomic_write_text
-from sparsekit.recipe.schema import WRITE_REFUSED
 from sparsekit.strict_json import finite_number, fits_a_float
 
 RESULTS = "results.jsonl"

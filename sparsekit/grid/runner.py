@@ -22,6 +22,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+from sparsekit.atomic import atomic_write_text, remove_stale_temps
 from sparsekit.device import check_device
 from sparsekit.errors import UserError, check_out_folder, check_out_paths
 from sparsekit.grid.expand import Grid, Run, anonymous, shard_runs
@@ -34,7 +35,7 @@ from sparsekit.grid.results import (
 )
 from sparsekit.grid.spec import PRETRAIN_DIR, BenchSpec
 from sparsekit.progress import progress_bar
-from sparsekit.recipe import Recipe, atomic_write_text
+from sparsekit.recipe import Recipe
 from sparsekit.train.config import CHECKPOINT_KEYS, EVAL_FILES, RUN_FILES
 from sparsekit.train.lock import hold_folder
 
@@ -205,8 +206,6 @@ def remove_stale_temps_of_grid(out: Path) -> None:
     """Delete the temporary files a killed attempt left in OUT, the pre-training and every run
     folder (with its evaluation): runs finished before the kill are not trained again, so
     training's own sweep would never reach theirs."""
-    from sparsekit.train.checkpoint import remove_stale_temps
-
     runs = sorted((out / RUNS_DIR).iterdir()) if (out / RUNS_DIR).is_dir() else []
     for folder in [out, out / PRETRAIN_DIR, *runs, *(run / "eval" for run in runs)]:
         remove_stale_temps(folder)

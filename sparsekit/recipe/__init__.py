@@ -1,5 +1,5 @@
 """Recipes: validated TOML that composes a strategy, a detector, data and training."""
 
-from sparsekit.recipe.schema import Recipe, atomic_write_text, load_recipe
+from sparsekit.recipe.schema import Recipe, load_recipe
 
-__all__ = ["Recipe", "atomic_write_text", "load_recipe"]
+__all__ = ["Recipe", "load_recipe"]

@@ -2,22 +2,16 @@
 
 from __future__ import annotations
 
-import contextlib
-import errno
-import hashlib
-import os
 import re
-import tempfile
 import unicodedata
-from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import tomli_w
 
 from sparsekit import registry
+from sparsekit.atomic import atomic_write_text
 from sparsekit.data.cameras import CAMERA_NAMES
 from sparsekit.data.config import DataConfig, check_version_name
 from sparsekit.errors import UserError
@@ -33,9 +27,6 @@ from sparsekit.recipe.validate import _unknown, build, to_table, toml_key
 from sparsekit.sparsity.plan import SparseConfig
 from sparsekit.sparsity.strategy import StrategyConfig
 from sparsekit.train.config import CHECKPOINT_KEYS, TrainConfig
-
-if TYPE_CHECKING:
-    from matplotlib.figure import Figure
 
 
 @dataclass
@@ -307,102 +298,10 @@ def _inline_arrays(text: str) -> str:
     )
 
 
-def new_file_mode() -> int:
-    """The permissions `open` gives a new file under the current umask (`mkstemp` gives 0600)."""
-    umask = os.umask(0)
-    os.umask(umask)
-    return 0o666 & ~umask
-
-
-# The errors of a write that the disk or the folder refuses: full, over quota, made read-only,
-# its permissions taken away, a file larger than the file system holds.
-WRITE_REFUSED = frozenset(
-    {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM, errno.EFBIG}
-)
-
-
-def refused_write(err: OSError, path: Path | None = None) -> UserError | None:
-    """The one line for a write to `path` (or to the `target` an atomic write marked `err`
-    with) that the disk refused (`WRITE_REFUSED`); None for any other OSError."""
-    target = path if path is not None else getattr(err, "target", None)
-    if err.errno not in WRITE_REFUSED or target is None:
-        return None
-    return UserError(
-        f"cannot be written ({err.strerror or type(err).__name__}); the file there, if any, is "
-        "as it was: free some space (or make the folder writable) and run the command again",
-        file=str(target),
-    )
-
-
-# A file name may have 255 bytes, and the temporary one adds 14 (`.`, `.XXXXXXXX.tmp`): a target
-# name longer than this is shortened in it, with a hash of the whole name to tell targets apart.
-TEMP_STEM_MAX = 200
-
-
-def temp_stem(name: str) -> str:
-    """What the temporary files of the target `name` are named after (`atomic_target`)."""
-    if len(name.encode()) <= TEMP_STEM_MAX:
-        return name
-    digest = hashlib.sha1(name.encode()).hexdigest()[:8]
-    return name.encode()[: TEMP_STEM_MAX - 9].decode(errors="ignore") + "~" + digest
-
-
-@contextmanager
-def atomic_target(path: Path) -> Iterator[Path]:
-    """A temporary path beside `path` to write to; renamed over `path` when the block ends, so
-    readers see the old or the new file, never a half. Named `.NAME.XXXXXXXX.tmp` (a long NAME
-    shortened: `temp_stem`), which `train.checkpoint.remove_stale_temps` sweeps after a kill;
-    the file gets the umask's permissions, not mkstemp's 0600. An OSError of a write the disk
-    refuses (full, read-only) is raised marked with `target = path`, which `refused_write`
-    names."""
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(
-            dir=path.parent, prefix=f".{temp_stem(path.name)}.", suffix=".tmp"
-        )
-    except OSError as err:
-        if err.errno in WRITE_REFUSED:
-            err.target = path  # type: ignore[attr-defined]
-        raise
-    os.close(fd)
-    try:
-        yield Path(tmp)
-        os.chmod(tmp, new_file_mode())
-        os.replace(tmp, path)
-    except BaseException as err:
-        # A folder made read-only meanwhile keeps it: the sweep after a kill takes it then.
-        with contextlib.suppress(OSError):
-            Path(tmp).unlink(missing_ok=True)
-        if isinstance(err, OSError) and err.errno in WRITE_REFUSED:
-            err.target = path  # type: ignore[attr-defined]
-        raise
-
-
-def atomic_write_text(path: Path, text: str) -> None:
-    """Write a text file so that readers see the old or the new content, never a half."""
-    with atomic_target(path) as tmp, open(tmp, "w", encoding="utf-8") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-
-
-def atomic_save_figure(fig: Figure, path: Path, dpi: int) -> None:
-    """Save a matplotlib figure so that readers see the earlier picture or the whole new one,
-    never half of one (a kill, a full disk), in the format its suffix names."""
-    with atomic_target(path) as tmp:  # named `.tmp`: the format cannot come from its name
-        fig.savefig(tmp, dpi=dpi, format=path.suffix.lstrip(".").lower())
-
-
 __all__ = [
     "Recipe",
     "SECTIONS",
-    "WRITE_REFUSED",
-    "atomic_save_figure",
-    "atomic_target",
-    "atomic_write_text",
     "check_seed",
     "load_recipe",
-    "new_file_mode",
     "recipe_from_table",
-    "refused_write",
 ]

@@ -3,56 +3,19 @@
 from __future__ import annotations
 
 import random
-import re
-import time
 from pathlib import Path
 from typing import Any, cast
 
 import numpy as np
 import torch
 
-from sparsekit.recipe.schema import atomic_target, temp_stem
+from sparsekit.atomic import atomic_target
 
 
 def save_checkpoint(path: Path, payload: dict[str, Any]) -> None:
     """`torch.save` to a temporary file beside `path`, then rename it over `path`."""
     with atomic_target(path) as tmp:
         torch.save(payload, tmp)
-
-
-# What an atomic write (`recipe.schema.atomic_target`) killed before its rename leaves beside
-# its target: `.NAME.XXXXXXXX.tmp`, the random part as `tempfile.mkstemp` makes it.
-STALE_TEMP = re.compile(r"^\..+\.[a-z0-9_]{8}\.tmp$")
-
-
-def remove_stale_temps(folder: Path, name: str | None = None, min_age_s: float = 0.0) -> list[Path]:
-    """Delete what atomic writes killed before their rename left in `folder` (not below it).
-
-    A kill (SIGKILL, OOM, power) skips the writer's own clean-up, so without this a resumed
-    folder keeps a checkpoint-sized temporary file per kill for good. Call it only where no
-    other process writes into `folder` at the time, or narrow it: `name`, only the temporary
-    files of that target; `min_age_s`, only those last written that long ago (a live write
-    takes milliseconds). Returns the files removed, sorted.
-    """
-    if not folder.is_dir():
-        return []
-    pattern = (
-        STALE_TEMP
-        if name is None
-        else re.compile(rf"^\.{re.escape(temp_stem(name))}\.[a-z0-9_]{{8}}\.tmp$")
-    )
-    now = time.time()
-    stale = []
-    for path in sorted(folder.iterdir()):
-        if not pattern.match(path.name):
-            continue
-        try:
-            if path.is_file() and now - path.stat().st_mtime >= min_age_s:
-                path.unlink(missing_ok=True)
-                stale.append(path)
-        except FileNotFoundError:  # renamed or swept by its writer meanwhile
-            continue
-    return stale
 
 
 def rng_state(device: torch.device | None = None) -> dict[str, Any]:

@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from sparsekit.atomic import atomic_write_text
 from sparsekit.data.ground_truth import bike_racks, with_devkit_velocities
 from sparsekit.data.loader import load_split, val_loader
 from sparsekit.device import process_device, to_device
@@ -18,7 +19,7 @@ from sparsekit.eval.nuscenes_r import evaluate_all
 from sparsekit.eval.relevance import sample_relevance
 from sparsekit.model.detector import Detector
 from sparsekit.progress import progress_bar
-from sparsekit.recipe import Recipe, atomic_write_text
+from sparsekit.recipe import Recipe
 from sparsekit.sparsity import SparsityState
 from sparsekit.sparsity.site import SiteKind
 from sparsekit.train.build import build_detector, load_weights

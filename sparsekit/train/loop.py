@@ -17,19 +17,14 @@ from typing import Any
 import torch
 from torch import nn
 
+from sparsekit.atomic import WRITE_REFUSED, atomic_write_text, remove_stale_temps
 from sparsekit.device import process_device, to_device
 from sparsekit.errors import UserError, not_utf8
 from sparsekit.model.detector import Detector
 from sparsekit.progress import progress_bar
-from sparsekit.recipe import Recipe, atomic_write_text
-from sparsekit.recipe.schema import WRITE_REFUSED
+from sparsekit.recipe import Recipe
 from sparsekit.train.build import build_detector, load_backbone, load_weights, read_checkpoint
-from sparsekit.train.checkpoint import (
-    remove_stale_temps,
-    restore_rng_state,
-    rng_state,
-    save_checkpoint,
-)
+from sparsekit.train.checkpoint import restore_rng_state, rng_state, save_checkpoint
 from sparsekit.train.distributed import (
     World,
     any_rank,

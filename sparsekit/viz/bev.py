@@ -17,7 +17,7 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Patch, Polygon
 
-from sparsekit.recipe.schema import atomic_save_figure
+from sparsekit.atomic import atomic_save_figure
 from sparsekit.viz.draw import CATEGORY_COLORS, PRED_COLOR, RELEVANT_COLOR
 from sparsekit.viz.project import box_footprints
 from sparsekit.viz.stages import CATEGORY_NAMES, DROPPED, KEPT, MERGED, REACTIVATED, STORED

@@ -15,7 +15,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from sparsekit.data.cache import atomic_write_bytes
+from sparsekit.atomic import atomic_write_bytes
 from sparsekit.data.world import EGO_SIZE
 from sparsekit.eval.relevance import sample_relevance
 from sparsekit.model.postprocess import top_boxes

@@ -22,7 +22,7 @@ import pytest
 
 import sparsekit.commands.relevance as relevance
 import sparsekit.data.loader as loader
-import sparsekit.recipe.schema as schema
+import sparsekit.eval.relevance as eval_relevance
 from sparsekit.data.scene import SceneRecord
 
 MICRO = Path(__file__).resolve().parents[1] / "train" / "micro.toml"
@@ -190,13 +190,13 @@ def test_the_cdf_is_the_empirical_step_cdf_with_the_margin_and_percentile_marked
     """Before, the plot marked only the margin in use, not the percentile that proposes it,
     and drew the CDF as straight lines between the sorted distances."""
     figures = []
-    save = schema.atomic_save_figure
+    save = eval_relevance.atomic_save_figure
 
     def keep(fig, path, dpi):
         figures.append(fig)
         save(fig, path, dpi)
 
-    monkeypatch.setattr(schema, "atomic_save_figure", keep)
+    monkeypatch.setattr(eval_relevance, "atomic_save_figure", keep)
     out = tmp_path / "r"
     assert cli("relevance", str(MICRO), "--out", str(out), "--margin", "2.5")[0] == 0
     assert (out / "cdf.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

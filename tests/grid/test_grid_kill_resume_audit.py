@@ -12,11 +12,11 @@ import pytest
 import torch
 from grid_builders import micro_grid
 
+from sparsekit.atomic import remove_stale_temps
 from sparsekit.cli import main
 from sparsekit.grid import runner
 from sparsekit.grid.expand import load_grid
 from sparsekit.grid.results import read_results
-from sparsekit.train.checkpoint import remove_stale_temps
 from sparsekit.train.loop import Trainer
 
 MICRO = Path(__file__).resolve().parent / "micro.toml"
@@ -186,7 +186,7 @@ def test_atomic_writes_give_files_the_umask_s_permissions_not_mkstemp_s(tmp_path
     import os
     import stat
 
-    from sparsekit.recipe import atomic_write_text
+    from sparsekit.atomic import atomic_write_text
     from sparsekit.train.checkpoint import save_checkpoint
 
     old = os.umask(0o022)
@@ -204,8 +204,7 @@ def test_an_atomic_write_of_the_longest_name_a_folder_takes_is_swept_as_its_own(
     """A file name may have 255 bytes; the temporary one had added 14 to it, so a name of 242
     or more failed to write ('File name too long'). Two such names sharing their first 200
     characters keep their temporary files apart."""
-    from sparsekit.recipe import atomic_write_text
-    from sparsekit.recipe.schema import atomic_target
+    from sparsekit.atomic import atomic_target, atomic_write_text
 
     long_a, long_b = "a" * 250 + ".png", "a" * 250 + ".svg"
     atomic_write_text(tmp_path / long_a, "x")
