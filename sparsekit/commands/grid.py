@@ -38,7 +38,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 @refused_writes_in_one_line()
 def run(args: argparse.Namespace) -> int:
-    from sparsekit.grid.expand import check_shard, load_grid, parse_shard
+    from sparsekit.grid.expand import load_grid
+    from sparsekit.grid.shard import check_shard, parse_shard
 
     if args.merge:
         if args.grid:
@@ -95,9 +96,9 @@ def _need_out(args: argparse.Namespace) -> Path:
 def listing(grid: Any, shard: tuple[int, int] | None, out: Path | None) -> str:
     """The runs a grid (shard) expands to: id, row, seed, the row's overrides; with `out`,
     whether each is finished there."""
-    from sparsekit.grid.expand import shard_runs
     from sparsekit.grid.results import RESULTS
     from sparsekit.grid.runner import finished_runs
+    from sparsekit.grid.shard import shard_runs
 
     runs = shard_runs(grid.runs, shard)
     # A line of another grid, or of a run since changed, is no finished run of this one:

@@ -23,7 +23,8 @@ import numpy as np
 
 from sparsekit.classes import DETECTION_CLASSES
 from sparsekit.errors import UserError
-from sparsekit.eval.boxfile import BoxFile, BoxTable, rotation_matrices
+from sparsekit.eval.boxfile import BoxFile, BoxTable
+from sparsekit.eval.quaternion import rotation_matrices
 
 _CYCLES = np.array([DETECTION_CLASSES.index("bicycle"), DETECTION_CLASSES.index("motorcycle")])
 

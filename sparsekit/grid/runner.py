@@ -25,7 +25,7 @@ from typing import Any
 from sparsekit.atomic import atomic_write_text, remove_stale_temps
 from sparsekit.device import check_device
 from sparsekit.errors import UserError, check_out_folder, check_out_paths
-from sparsekit.grid.expand import Grid, Run, anonymous, shard_runs
+from sparsekit.grid.expand import Grid, Run, anonymous
 from sparsekit.grid.results import (
     METRICS,
     RESULTS,
@@ -33,6 +33,7 @@ from sparsekit.grid.results import (
     cut_torn_tail,
     finished_records,
 )
+from sparsekit.grid.shard import shard_runs
 from sparsekit.grid.spec import PRETRAIN_DIR, BenchSpec
 from sparsekit.progress import progress_bar
 from sparsekit.recipe import Recipe

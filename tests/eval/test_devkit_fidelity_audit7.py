@@ -17,8 +17,8 @@ from eval_builders import box, files
 
 from sparsekit.classes import DETECTION_CLASSES
 from sparsekit.errors import UserError
-from sparsekit.eval.boxfile import yaw_from_quaternion
 from sparsekit.eval.detection import TP_METRICS, evaluate, summarize
+from sparsekit.eval.quaternion import yaw_from_quaternion
 
 
 def devkit_yaw(q) -> float:

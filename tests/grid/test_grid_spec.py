@@ -8,7 +8,8 @@ import pytest
 from grid_builders import HEADER, MICRO, ROWS, write_grid
 
 from sparsekit.errors import UserError
-from sparsekit.grid.expand import load_grid, merge_strategy, parse_shard, shard_runs
+from sparsekit.grid.expand import load_grid, merge_strategy
+from sparsekit.grid.shard import parse_shard, shard_runs
 
 
 def test_rows_cross_seeds_into_run_ids_in_row_major_order(tmp_path):

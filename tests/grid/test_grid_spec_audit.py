@@ -10,7 +10,8 @@ import pytest
 from grid_builders import HEADER, MICRO, write_grid
 
 from sparsekit.errors import UserError
-from sparsekit.grid.expand import load_grid, shard_runs
+from sparsekit.grid.expand import load_grid
+from sparsekit.grid.shard import shard_runs
 
 RANDOM = '\n[[rows]]\nname = "r"\nstrategy = { name = "random", tkr = 0.5 }\n'
 
