@@ -19,7 +19,7 @@ ROW_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
 # bytes a file name may have (a longer one failed to make the folder, after the pre-training).
 ROW_NAME_MAX = 255 - len(f"-s{SEED_MAX}")
 PRETRAIN_DIR = "pretrain"
-# Recipe keys the grid sets in every run itself, last (`expand.row_recipe`), so that a row's
+# Recipe keys the grid sets in every run itself, last (`rows.row_recipe`), so that a row's
 # value would be silently replaced: what the key is set from, and how to change it.
 _FINE_TUNED = (
     "each fine-tunes from the pre-trained checkpoint (and backbone_init goes unread); give "

@@ -8,7 +8,8 @@ import pytest
 from grid_builders import HEADER, MICRO, ROWS, write_grid
 
 from sparsekit.errors import UserError
-from sparsekit.grid.expand import load_grid, merge_strategy
+from sparsekit.grid.expand import load_grid
+from sparsekit.grid.rows import merge_strategy
 from sparsekit.grid.shard import parse_shard, shard_runs
 
 
