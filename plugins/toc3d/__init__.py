@@ -14,10 +14,12 @@ What is reproduced (DYZhang09/ToC3D, `backbones/toc3d_eva_vit.py`, `backbones/to
   sample's tokens are scored by DynamicViT's `PredictorLG` instead. In training both branches
   run and each sample takes its own, as ToC3D does, so every parameter is in the graph.
 - Every block from the first stage on is accelerated with the ratio of its stage: inside each
-  window the top `floor(size * ratio)` tokens stay (`WindowTopKRouter`, the same count in
-  every full window), the rest of the window is merged into one score-weighted representative
-  that goes through the block with them, the merged tokens receive the representative's
-  attention and MLP residuals, and the full grid is restored after the block (`MergeBuffer`).
+  window the top `floor(size * k / N)` tokens stay, at least one (`WindowTopKRouter`: k the
+  stage's keep count of the N tokens, so `floor(size * ratio)` but for k's own rounding; the
+  same count in every full window), the rest of the window is merged into one
+  score-weighted representative that goes through the block with them, the merged tokens
+  receive the representative's attention and MLP residuals, and the full grid is restored
+  after the block (`MergeBuffer`).
   A stage is scored once, at its first block, as in ToC3D; since the grid comes back complete
   after every block, every block of the stage keeps the same tokens, so the split is made once
   and reused (`StagePolicy`). Global blocks are routed within the windows of windowed ones
@@ -47,7 +49,7 @@ Where the public code does something odd, we do the evidently intended thing:
   partial window keeps more of its real tokens and its stage more than its ratio says (on
   ViT-L's 20 x 50 grid with window 16, 0.769 / 0.616 / 0.460 of the real tokens at the nominal
   0.7 / 0.5 / 0.3; on the tiny preset's 8 x 22, 0.955 / 0.682 / 0.409); here a partial window is a
-  smaller window without padding and keeps `floor(size * ratio)` of its real tokens, so the
+  smaller window without padding and keeps `floor(size * k / N)` of its real tokens, so the
   keep ratios are the schedule's and the comparison with other strategies is at the TKR
   stated;
 - it supervises a Gumbel-noised soft mask; we supervise the predicted keep probability; and
