@@ -11,6 +11,7 @@ import math
 import torch
 
 from sparsekit.sparsity import (
+    ComposedStrategy,
     DetectorSpec,
     ExplicitSchedule,
     GumbelTopKRouter,
@@ -250,3 +251,21 @@ def test_add_loss_accumulates_losses_of_one_name():
     state.add_loss("ratio", torch.tensor(2.0))
     state.add_loss("focal", torch.tensor(0.25))
     assert {k: float(v) for k, v in state.losses.items()} == {"ratio": 3.5, "focal": 0.25}
+
+
+def test_a_merge_buffer_doubles_the_routers_keep_count_tolerance():
+    """`ComposedStrategy.count_tolerance`: a router rounds by at most one item per routing
+    group, and a merge buffer adds one representative per group on top, so the conformance
+    kit's keep-count tolerance doubles with a merge buffer and stays the router's otherwise."""
+    schedule = KeepSchedule(ExplicitSchedule({1: 0.5}), reactivate_at=None)
+    windows = 9  # 2 x 2 windows over SPEC's 5 x 5 grid, the last row and column partial
+
+    def tolerance(router: TopKRouter, buffer) -> int:
+        strategy = ComposedStrategy(None, SPEC)
+        strategy.policies["backbone"] = StreamPolicy(None, router, buffer, schedule)
+        return strategy.count_tolerance("backbone")
+
+    assert tolerance(WindowTopKRouter(), StoreBuffer()) == windows
+    assert tolerance(WindowTopKRouter(), MergeBuffer()) == 2 * windows
+    assert tolerance(TopKRouter(), MergeBuffer()) == 2
+    assert tolerance(TopKRouter(), StoreBuffer()) == 1
