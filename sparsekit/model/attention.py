@@ -34,6 +34,7 @@ from torch import Tensor, nn
 
 from sparsekit.model.rope import RopeTables, Rotary2D, apply_rope
 from sparsekit.sparsity.routers import window_ids
+from sparsekit.sparsity.stream import group_ranks
 
 
 @dataclass
@@ -83,11 +84,8 @@ class WindowLayout:
         b, n = ids.shape
         offsets = torch.arange(b, device=ids.device).unsqueeze(1) * per_row
         flat = (ids + offsets).flatten()  # group id over all rows, [B * N]
-        counts = torch.bincount(flat, minlength=b * per_row)
-        order = torch.argsort(flat, stable=True)
+        counts, order, rank = group_ranks(flat, b * per_row)
         sorted_ids = flat[order]
-        starts = torch.cumsum(counts, 0) - counts
-        rank = torch.arange(b * n, device=ids.device) - starts[sorted_ids]
         occupied = counts > 0
         compact = torch.cumsum(occupied, 0) - 1
         filled = counts[occupied]

@@ -149,12 +149,9 @@ def view_rows(index: Tensor, view: Tensor, total: int, views: int) -> Tensor:
     """A joint stream's original positions `index` `[B, N]` (of tokens in cameras `view`) as
     one row per camera image `[B * views, M]`, each image's positions (into its own layout of
     `total` tokens) first, in stream order, then -1 to the widest image's count M."""
-    b, n = index.shape
+    b = index.shape[0]
     flat = _image_ids(view, views)
-    counts = torch.bincount(flat, minlength=b * views)
-    order = torch.argsort(flat, stable=True)
-    starts = torch.cumsum(counts, 0) - counts
-    slot = torch.arange(b * n, device=index.device) - starts[flat[order]]
+    counts, order, slot = group_ranks(flat, b * views)
     width = int(counts.max()) if counts.numel() else 0
     out = index.new_full((b * views, width), -1)
     local = (index - view * total).flatten()[order]
@@ -165,6 +162,17 @@ def view_rows(index: Tensor, view: Tensor, total: int, views: int) -> Tensor:
 def _image_ids(view: Tensor, views: int) -> Tensor:
     """The camera image (`sample * views + view`) of each token of a joint stream, flat."""
     return (view + views * torch.arange(view.shape[0], device=view.device)[:, None]).flatten()
+
+
+def group_ranks(ids: Tensor, groups: int) -> tuple[Tensor, Tensor, Tensor]:
+    """Items `[M]` in groups `ids` (each in `0 .. groups - 1`): the count of each group
+    `[groups]`, the stable order that sorts the items by group `[M]`, and the rank of each
+    sorted item within its group `[M]` (its slot, in the items' own order)."""
+    counts = torch.bincount(ids, minlength=groups)
+    order = torch.argsort(ids, stable=True)
+    starts = torch.cumsum(counts, 0) - counts
+    rank = torch.arange(ids.numel(), device=ids.device) - starts[ids[order]]
+    return counts, order, rank
 
 
 def gather_rows(t: Tensor, idx: Tensor) -> Tensor:
